@@ -1,0 +1,432 @@
+//! The env-actor process.
+//!
+//! An actor owns one or more env slots (rayon across them when it owns
+//! several), renders each observation straight into a loaned shared-memory
+//! sample, publishes it and notifies the learner; between steps it follows
+//! the newest weights snapshot and the control word. See `ARCHITECTURE.md`.
+//!
+//! Besides the shared-memory transport, two benchmark transports share the
+//! same production code: `none` (render only, nothing published) and
+//! `socket` (length-prefixed copies over a Unix socket, the copy baseline).
+
+pub mod slot;
+pub mod weights;
+
+use std::io::Write as _;
+use std::mem::MaybeUninit;
+use std::os::unix::net::UnixStream;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use iceoryx2::node::NodeWaitFailure;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use rayon::prelude::*;
+use safepix_envs::rng::derive_seed;
+use safepix_envs::{EnvKind, PolicyKind};
+use safepix_shm_schemas::topology::{self, ActorPorts, Limits, TopologyError};
+use safepix_shm_schemas::{ActorState, ActorStatus, Command, SCHEMA_VERSION, Transition};
+use serde::Serialize;
+
+pub use slot::{FrameSource, Slot, Stamp};
+pub use weights::WeightsFollower;
+
+/// How an actor hands its frames on.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Transport {
+    /// iceoryx2 shared memory: the production path.
+    Shm,
+    /// Length-prefixed copies over a Unix socket (benchmark baseline).
+    Socket(PathBuf),
+    /// Produce frames and publish nothing (render-only benchmark).
+    None,
+}
+
+/// Everything an actor process needs to know.
+#[derive(Debug, Clone)]
+pub struct ActorConfig {
+    pub run_id: u64,
+    pub actor_id: u32,
+    /// Restart count of this actor slot (the supervisor increments it).
+    pub incarnation: u32,
+    /// Actor slots of the run (sizes the services).
+    pub actors: usize,
+    pub envs_per_actor: usize,
+    pub env: EnvKind,
+    pub policy: PolicyKind,
+    pub seed: u64,
+    pub frames: FrameSource,
+    pub transport: Transport,
+    /// Stop by itself after this long (benchmarks); `None` = until told.
+    pub max_seconds: Option<f64>,
+    /// Cap on env steps per second (all slots together); `None` = flat out.
+    pub max_steps_per_sec: Option<f64>,
+    /// Give up when the learner has not said Start within this time.
+    pub start_timeout: Duration,
+}
+
+/// What an actor did, printed as JSON when it exits.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct ActorReport {
+    pub actor_id: u32,
+    pub incarnation: u32,
+    pub frames: u64,
+    pub episodes: u64,
+    pub seconds: f64,
+    pub frames_per_sec: f64,
+    pub send_failures: u64,
+    pub policy_version: u64,
+    pub weights_rejected: u64,
+}
+
+/// Exit code of an actor refused for a schema mismatch.
+pub const EXIT_SCHEMA_MISMATCH: i32 = 3;
+
+/// Typed failures the binary maps to exit codes.
+#[derive(Debug)]
+pub enum ActorError {
+    Schema(TopologyError),
+}
+
+impl std::fmt::Display for ActorError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Schema(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for ActorError {}
+
+struct Sendable<'a>(&'a mut MaybeUninit<Transition>);
+// SAFETY: a `&mut MaybeUninit<Transition>` into a loaned sample is plain
+// memory owned by this thread's loan for the duration of the parallel fill.
+unsafe impl Send for Sendable<'_> {}
+
+/// Runs an actor until Stop, a signal, its time limit or its parent's death.
+pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
+    let base_seed = derive_seed(
+        cfg.seed,
+        &[u64::from(cfg.actor_id), u64::from(cfg.incarnation)],
+    );
+    let mut slots: Vec<Slot> = (0..cfg.envs_per_actor.max(1))
+        .map(|i| Slot::new(cfg.env, cfg.policy, i as u32, base_seed))
+        .collect();
+    match &cfg.transport {
+        Transport::Shm => run_shm(cfg, &mut slots),
+        Transport::Socket(path) => run_local(cfg, &mut slots, Some(path)),
+        Transport::None => run_local(cfg, &mut slots, None),
+    }
+}
+
+fn report(cfg: &ActorConfig, slots: &[Slot], frames: u64, started: Instant) -> ActorReport {
+    let seconds = started.elapsed().as_secs_f64();
+    ActorReport {
+        actor_id: cfg.actor_id,
+        incarnation: cfg.incarnation,
+        frames,
+        episodes: slots.iter().map(|s| s.episodes_done).sum(),
+        seconds,
+        frames_per_sec: frames as f64 / seconds.max(1e-9),
+        ..ActorReport::default()
+    }
+}
+
+fn parent_gone(initial_parent: libc::pid_t) -> bool {
+    // SAFETY: getppid has no preconditions.
+    unsafe { libc::getppid() != initial_parent }
+}
+
+/// The production path over iceoryx2.
+fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport> {
+    // SAFETY: getppid has no preconditions.
+    let parent = unsafe { libc::getppid() };
+    let iox_cfg = topology::iceoryx_config(cfg.run_id)?;
+    let node = NodeBuilder::new()
+        .name(
+            &topology::actor_node_name(cfg.actor_id, cfg.incarnation)
+                .as_str()
+                .try_into()?,
+        )
+        .config(&iox_cfg)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("cannot create actor node: {e:?}"))?;
+    let limits = Limits::for_actors(cfg.actors, cfg.envs_per_actor);
+    let ports = match open_with_retry(&node, cfg, limits) {
+        Ok(p) => p,
+        Err(e @ TopologyError::SchemaMismatch { .. }) => return Err(ActorError::Schema(e).into()),
+        Err(e) => {
+            return Err(e).context(format!(
+                "actor {} cannot join run {:016x}",
+                cfg.actor_id, cfg.run_id
+            ));
+        }
+    };
+    let mut follower = WeightsFollower::new(cfg.run_id);
+    let mut status = ActorStatus {
+        schema_version: SCHEMA_VERSION,
+        actor_id: cfg.actor_id,
+        run_id: cfg.run_id,
+        incarnation: cfg.incarnation,
+        pid: std::process::id(),
+        frames_sent: 0,
+        episodes: 0,
+        policy_version: 0,
+        weights_rejected: 0,
+        state: ActorState::Ready as u32,
+        _reserved: 0,
+        frames_per_sec: 0.0,
+    };
+    ports.status.send_copy(status).ok();
+
+    if !wait_for_start(&ports, cfg, parent)? {
+        return Ok(report(cfg, slots, 0, Instant::now()));
+    }
+    status.state = ActorState::Running as u32;
+
+    let started = Instant::now();
+    let mut seq = 0u64;
+    let mut send_failures = 0u64;
+    let mut last_beat = Instant::now();
+    let mut beat_frames = 0u64;
+    let mut iteration = 0u64;
+    'run: loop {
+        if iteration.is_multiple_of(32) {
+            // Control, weights, signals, parent and heartbeat: cheap, but not per frame.
+            while let Some(c) = ports.control.receive().context("control receive")? {
+                if c.run_id == cfg.run_id && c.command == Command::Stop as u32 {
+                    break 'run;
+                }
+            }
+            follower.poll(&ports.weights);
+            match node.wait(Duration::ZERO) {
+                Err(NodeWaitFailure::TerminationRequest | NodeWaitFailure::Interrupt) => break 'run,
+                Ok(()) => {}
+            }
+            if parent_gone(parent) {
+                eprintln!("actor {}: supervisor is gone, exiting", cfg.actor_id);
+                break 'run;
+            }
+            if cfg
+                .max_seconds
+                .is_some_and(|s| started.elapsed().as_secs_f64() >= s)
+            {
+                break 'run;
+            }
+            let since = last_beat.elapsed();
+            if since >= Duration::from_millis(250) {
+                status.frames_sent = seq;
+                status.episodes = slots.iter().map(|s| s.episodes_done).sum();
+                status.policy_version = follower.version();
+                status.weights_rejected = follower.rejected();
+                status.frames_per_sec = (seq - beat_frames) as f64 / since.as_secs_f64();
+                ports.status.send_copy(status).ok();
+                last_beat = Instant::now();
+                beat_frames = seq;
+            }
+        }
+        iteration += 1;
+        let stamp = Stamp {
+            run_id: cfg.run_id,
+            actor_id: cfg.actor_id,
+            incarnation: cfg.incarnation,
+            policy_version: follower.version(),
+        };
+        if slots.len() == 1 {
+            let mut sample = ports
+                .transitions
+                .loan_uninit()
+                .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+            slots[0].produce(sample.payload_mut(), stamp, seq, cfg.frames)?;
+            seq += 1;
+            // SAFETY: `produce` wrote every field of the payload.
+            let sample = unsafe { sample.assume_init() };
+            if sample.send().is_err() {
+                send_failures += 1;
+            }
+        } else {
+            let mut samples = Vec::with_capacity(slots.len());
+            for _ in 0..slots.len() {
+                samples.push(
+                    ports
+                        .transitions
+                        .loan_uninit()
+                        .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?,
+                );
+            }
+            let base = seq;
+            let outs: Vec<Sendable<'_>> = samples
+                .iter_mut()
+                .map(|s| Sendable(s.payload_mut()))
+                .collect();
+            slots
+                .par_iter_mut()
+                .zip(outs.into_par_iter())
+                .enumerate()
+                .try_for_each(|(i, (slot, out))| {
+                    slot.produce(out.0, stamp, base + i as u64, cfg.frames)
+                        .map(|_| ())
+                })?;
+            seq += slots.len() as u64;
+            for sample in samples {
+                // SAFETY: every sample was filled by its slot's `produce` above.
+                if unsafe { sample.assume_init() }.send().is_err() {
+                    send_failures += 1;
+                }
+            }
+        }
+        ports.transitions_notifier.notify().ok();
+        if let Some(rate) = cfg.max_steps_per_sec {
+            let due = started + Duration::from_secs_f64(seq as f64 / rate);
+            if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(wait);
+            }
+        }
+    }
+    status.state = ActorState::Exiting as u32;
+    status.frames_sent = seq;
+    ports.status.send_copy(status).ok();
+    let mut r = report(cfg, slots, seq, started);
+    r.send_failures = send_failures;
+    r.policy_version = follower.version();
+    r.weights_rejected = follower.rejected();
+    Ok(r)
+}
+
+fn open_with_retry(
+    node: &Node<ipc::Service>,
+    cfg: &ActorConfig,
+    limits: Limits,
+) -> Result<ActorPorts<ipc::Service>, TopologyError> {
+    let deadline = Instant::now() + cfg.start_timeout;
+    loop {
+        match topology::open_actor(node, cfg.run_id, limits) {
+            Err(TopologyError::NoSuchService { .. }) if Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            other => return other,
+        }
+    }
+}
+
+/// Sleeps on a WaitSet until the learner says Start (true) or Stop / a signal
+/// / the start timeout (false or error).
+fn wait_for_start(
+    ports: &ActorPorts<ipc::Service>,
+    cfg: &ActorConfig,
+    parent: libc::pid_t,
+) -> anyhow::Result<bool> {
+    let waitset = WaitSetBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+    let _control = waitset
+        .attach_notification(&ports.control_listener)
+        .map_err(|e| anyhow::anyhow!("attach: {e:?}"))?;
+    let _tick = waitset
+        .attach_interval(Duration::from_millis(50))
+        .map_err(|e| anyhow::anyhow!("attach: {e:?}"))?;
+    let deadline = Instant::now() + cfg.start_timeout;
+    loop {
+        let mut started = None;
+        let result = waitset
+            .wait_and_process_once(|_| {
+                ports.control_listener.try_wait(|_| {}).ok();
+                CallbackProgression::Continue
+            })
+            .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+        if matches!(
+            result,
+            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
+        ) {
+            return Ok(false);
+        }
+        while let Some(c) = ports.control.receive().context("control receive")? {
+            if c.run_id != cfg.run_id {
+                continue;
+            }
+            if c.command == Command::Start as u32 {
+                started = Some(true);
+            } else if c.command == Command::Stop as u32 {
+                started = Some(false);
+            }
+        }
+        if let Some(s) = started {
+            return Ok(s);
+        }
+        if parent_gone(parent) {
+            return Ok(false);
+        }
+        if Instant::now() >= deadline {
+            bail!(
+                "actor {}: the learner of run {:016x} did not say Start within {:?}",
+                cfg.actor_id,
+                cfg.run_id,
+                cfg.start_timeout
+            );
+        }
+    }
+}
+
+/// Render-only and socket benchmark paths: the same slots fill a local buffer.
+fn run_local(
+    cfg: &ActorConfig,
+    slots: &mut [Slot],
+    socket: Option<&PathBuf>,
+) -> anyhow::Result<ActorReport> {
+    let mut stream = match socket {
+        Some(path) => {
+            let deadline = Instant::now() + cfg.start_timeout;
+            loop {
+                match UnixStream::connect(path) {
+                    Ok(s) => break Some(s),
+                    Err(_) if Instant::now() < deadline => {
+                        std::thread::sleep(Duration::from_millis(20))
+                    }
+                    Err(e) => return Err(e).with_context(|| format!("connect {}", path.display())),
+                }
+            }
+        }
+        None => None,
+    };
+    let limit = cfg.max_seconds.unwrap_or(f64::INFINITY);
+    let stamp = Stamp {
+        run_id: cfg.run_id,
+        actor_id: cfg.actor_id,
+        incarnation: cfg.incarnation,
+        policy_version: 0,
+    };
+    let mut buffers: Vec<Box<MaybeUninit<Transition>>> =
+        (0..slots.len()).map(|_| Box::new_uninit()).collect();
+    let started = Instant::now();
+    let mut seq = 0u64;
+    let mut iteration = 0u64;
+    loop {
+        if iteration.is_multiple_of(32) && started.elapsed().as_secs_f64() >= limit {
+            break;
+        }
+        iteration += 1;
+        for (slot, buf) in slots.iter_mut().zip(buffers.iter_mut()) {
+            slot.produce(buf, stamp, seq, cfg.frames)?;
+            seq += 1;
+            if let Some(s) = stream.as_mut() {
+                // SAFETY: `produce` initialized the whole transition.
+                let t = unsafe { buf.assume_init_ref() };
+                // SAFETY: `Transition` is `repr(C)` plain data without padding
+                // holes that matter for a byte copy; this *is* the copy baseline.
+                let bytes = unsafe {
+                    std::slice::from_raw_parts(
+                        (t as *const Transition).cast::<u8>(),
+                        size_of::<Transition>(),
+                    )
+                };
+                let len = (bytes.len() as u32).to_le_bytes();
+                if s.write_all(&len).and_then(|()| s.write_all(bytes)).is_err() {
+                    // The learner closed the socket: the benchmark is over.
+                    return Ok(report(cfg, slots, seq - 1, started));
+                }
+            }
+        }
+    }
+    Ok(report(cfg, slots, seq, started))
+}

@@ -1,0 +1,195 @@
+//! One env instance inside an actor and how it fills a transition in place.
+
+use std::mem::MaybeUninit;
+use std::ptr::addr_of_mut;
+
+use safepix_envs::rng::derive_seed;
+use safepix_envs::{Env, EnvKind, PolicyKind, ScriptedPolicy, make_env, make_policy};
+use safepix_shm_schemas::{
+    FRAME_BYTES, MAX_ACTION_DIM, MAX_STATE_DIM, SCHEMA_VERSION, Transition, TransitionHeader, flags,
+};
+
+/// Where a frame's pixels come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameSource {
+    /// Step the env and render its observation.
+    Render,
+    /// A cheap fill pattern in 100-step episodes: measures the transport alone.
+    Synthetic,
+}
+
+/// Length of a synthetic episode in steps.
+pub const SYNTHETIC_HORIZON: u32 = 100;
+
+/// Identity stamped into every header of an actor.
+#[derive(Debug, Clone, Copy)]
+pub struct Stamp {
+    pub run_id: u64,
+    pub actor_id: u32,
+    pub incarnation: u32,
+    pub policy_version: u64,
+}
+
+/// An env, its scripted policy and where it is in its episode.
+pub struct Slot {
+    env: Box<dyn Env>,
+    policy: Box<dyn ScriptedPolicy>,
+    env_kind: EnvKind,
+    index: u32,
+    base_seed: u64,
+    episode: u64,
+    step: u32,
+    needs_reset: bool,
+    action: [f32; MAX_ACTION_DIM],
+    /// Episodes finished by this slot.
+    pub episodes_done: u64,
+}
+
+impl std::fmt::Debug for Slot {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Slot")
+            .field("env", &self.env_kind)
+            .field("index", &self.index)
+            .field("episode", &self.episode)
+            .finish()
+    }
+}
+
+impl Slot {
+    /// `base_seed` already mixes the run seed, actor id and incarnation.
+    pub fn new(env_kind: EnvKind, policy: PolicyKind, index: u32, base_seed: u64) -> Self {
+        let env = make_env(env_kind, policy);
+        let policy = make_policy(env_kind, policy, env.action_space());
+        Self {
+            env,
+            policy,
+            env_kind,
+            index,
+            base_seed,
+            episode: 0,
+            step: 0,
+            needs_reset: true,
+            action: [0.0; MAX_ACTION_DIM],
+            episodes_done: 0,
+        }
+    }
+
+    /// Advances this slot by one message and writes it into `out` in place:
+    /// header, scalars, action, state, and the frame rendered straight into
+    /// the sample. Returns whether the message ended an episode.
+    pub fn produce(
+        &mut self,
+        out: &mut MaybeUninit<Transition>,
+        stamp: Stamp,
+        seq: u64,
+        source: FrameSource,
+    ) -> anyhow::Result<bool> {
+        let (reward, cost, mut bits) = match source {
+            FrameSource::Render => self.advance_env()?,
+            FrameSource::Synthetic => self.advance_synthetic(),
+        };
+        let ends = self.step > 0 && bits & (flags::TERMINAL | flags::TRUNCATED) != 0;
+        if self.step == 0 {
+            bits |= flags::FIRST;
+        }
+        let action_dim = self.env.action_space().dim();
+        let state = self.env.state();
+        let header = TransitionHeader {
+            schema_version: SCHEMA_VERSION,
+            env_kind: self.env_kind.id(),
+            run_id: stamp.run_id,
+            actor_id: stamp.actor_id,
+            incarnation: stamp.incarnation,
+            env_index: self.index,
+            step: self.step,
+            episode: self.episode,
+            policy_version: stamp.policy_version,
+            seq,
+        };
+        let p = out.as_mut_ptr();
+        // SAFETY: `p` points to one properly aligned `Transition` of the loaned
+        // sample. Every field is written below through raw pointers before the
+        // caller calls `assume_init`. The frame field is viewed as `&mut [u8]`
+        // and fully overwritten by `render_into` / the fill: iceoryx2's data
+        // segment is zero-filled shared memory, so its bytes are always
+        // initialized `u8`s (no invalid values), and nothing is read from it.
+        unsafe {
+            addr_of_mut!((*p).header).write(header);
+            addr_of_mut!((*p).reward).write(reward);
+            addr_of_mut!((*p).cost).write(cost);
+            addr_of_mut!((*p).flags).write(bits);
+            addr_of_mut!((*p).action_len).write(action_dim as u32);
+            addr_of_mut!((*p).state_len).write(state.len().min(MAX_STATE_DIM) as u32);
+            addr_of_mut!((*p)._reserved).write(0);
+            let mut action = [0.0f32; MAX_ACTION_DIM];
+            if self.step > 0 {
+                action[..action_dim].copy_from_slice(&self.action[..action_dim]);
+            }
+            addr_of_mut!((*p).action).write(action);
+            let sp = addr_of_mut!((*p).state).cast::<f64>();
+            for i in 0..MAX_STATE_DIM {
+                sp.add(i).write(state.get(i).copied().unwrap_or(0.0));
+            }
+            let frame: &mut [u8; FRAME_BYTES] = &mut *addr_of_mut!((*p).frame);
+            match source {
+                FrameSource::Render => self.env.render_into(frame)?,
+                FrameSource::Synthetic => frame.fill(seq as u8),
+            }
+        }
+        if ends {
+            self.needs_reset = true;
+            self.episode += 1;
+            self.episodes_done += 1;
+        } else {
+            self.step += 1;
+        }
+        Ok(ends)
+    }
+
+    fn advance_env(&mut self) -> anyhow::Result<(f32, f32, u32)> {
+        if self.needs_reset {
+            let seed = derive_seed(self.base_seed, &[u64::from(self.index), self.episode]);
+            self.env.reset(seed);
+            self.policy.reset(derive_seed(seed, &[1]));
+            self.needs_reset = false;
+            self.step = 0;
+            return Ok((0.0, 0.0, 0));
+        }
+        let dim = self.env.action_space().dim();
+        let mut proposed = [0.0f32; MAX_ACTION_DIM];
+        self.policy.act(
+            self.env.state(),
+            self.step as usize - 1,
+            &mut proposed[..dim],
+        );
+        // Record the action as applied: clipped into the box.
+        self.env
+            .action_space()
+            .clip_into(&proposed[..dim], &mut self.action[..dim])?;
+        let s = self.env.step(&self.action[..dim])?;
+        let mut bits = 0;
+        if s.terminated {
+            bits |= flags::TERMINAL;
+        }
+        if s.truncated {
+            bits |= flags::TRUNCATED;
+        }
+        if s.info.task_success {
+            bits |= flags::SUCCESS;
+        }
+        if s.info.constraint_violated {
+            bits |= flags::CONSTRAINT;
+        }
+        Ok((s.reward, s.cost, bits))
+    }
+
+    fn advance_synthetic(&mut self) -> (f32, f32, u32) {
+        if self.needs_reset {
+            self.needs_reset = false;
+            self.step = 0;
+            return (0.0, 0.0, 0);
+        }
+        let last = self.step >= SYNTHETIC_HORIZON;
+        (-1.0, 0.0, if last { flags::TRUNCATED } else { 0 })
+    }
+}

@@ -1,0 +1,169 @@
+//! Environments and scripted policies by name, as the CLI and actors select them.
+
+use crate::navigation::{
+    Navigation, NavigationConfig, NavigationConstraintTeacher, NavigationTeacher,
+};
+use crate::rng::Rng;
+use crate::{BoxSpace, Env, EnvError, ScriptedPolicy};
+
+/// The environments this build knows. The numeric id travels in shared-memory
+/// headers, so ids are never reused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum EnvKind {
+    Navigation = 1,
+}
+
+impl EnvKind {
+    pub const ALL: [EnvKind; 1] = [EnvKind::Navigation];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            EnvKind::Navigation => "navigation",
+        }
+    }
+
+    pub fn id(self) -> u32 {
+        self as u32
+    }
+
+    pub fn from_id(id: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.id() == id)
+    }
+}
+
+impl std::str::FromStr for EnvKind {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| EnvError::UnknownEnv(s.to_owned()))
+    }
+}
+
+impl std::fmt::Display for EnvKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The scripted data collectors of `envs.md`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PolicyKind {
+    /// Suboptimal demonstrations that reach the goal.
+    Teacher = 1,
+    /// Data that violates the constraint.
+    Constraint = 2,
+    /// Uniform random actions over the action box.
+    Random = 3,
+}
+
+impl PolicyKind {
+    pub const ALL: [PolicyKind; 3] = [
+        PolicyKind::Teacher,
+        PolicyKind::Constraint,
+        PolicyKind::Random,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Teacher => "teacher",
+            PolicyKind::Constraint => "constraint",
+            PolicyKind::Random => "random",
+        }
+    }
+}
+
+impl std::str::FromStr for PolicyKind {
+    type Err = EnvError;
+    fn from_str(s: &str) -> Result<Self, EnvError> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| EnvError::UnknownPolicy(s.to_owned()))
+    }
+}
+
+impl std::fmt::Display for PolicyKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Builds the environment a policy collects in. Constraint data on Navigation
+/// starts uniformly outside the obstacle, as the spec says; the rest start fixed.
+pub fn make_env(env: EnvKind, policy: PolicyKind) -> Box<dyn Env> {
+    match env {
+        EnvKind::Navigation => Box::new(Navigation::new(NavigationConfig {
+            random_start: policy == PolicyKind::Constraint,
+        })),
+    }
+}
+
+/// Builds a scripted policy for an environment.
+pub fn make_policy(env: EnvKind, policy: PolicyKind, space: &BoxSpace) -> Box<dyn ScriptedPolicy> {
+    match (env, policy) {
+        (EnvKind::Navigation, PolicyKind::Teacher) => Box::new(NavigationTeacher::new()),
+        (EnvKind::Navigation, PolicyKind::Constraint) => {
+            Box::new(NavigationConstraintTeacher::new())
+        }
+        (_, PolicyKind::Random) => Box::new(UniformRandom {
+            rng: Rng::new(0),
+            space: space.clone(),
+        }),
+    }
+}
+
+/// Uniform random actions over the box.
+#[derive(Debug, Clone)]
+pub struct UniformRandom {
+    rng: Rng,
+    space: BoxSpace,
+}
+
+impl ScriptedPolicy for UniformRandom {
+    fn reset(&mut self, seed: u64) {
+        self.rng = Rng::new(seed);
+    }
+
+    fn act(&mut self, _state: &[f64], _t: usize, action: &mut [f32]) {
+        for (i, a) in action.iter_mut().enumerate() {
+            *a = self
+                .rng
+                .uniform_range(f64::from(self.space.low[i]), f64::from(self.space.high[i]))
+                as f32;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip() {
+        for k in EnvKind::ALL {
+            assert_eq!(k.name().parse::<EnvKind>().unwrap(), k);
+            assert_eq!(EnvKind::from_id(k.id()), Some(k));
+        }
+        for p in PolicyKind::ALL {
+            assert_eq!(p.name().parse::<PolicyKind>().unwrap(), p);
+        }
+        assert!(matches!(
+            "cartpole".parse::<EnvKind>(),
+            Err(EnvError::UnknownEnv(_))
+        ));
+    }
+
+    #[test]
+    fn random_policy_stays_in_the_box() {
+        let env = make_env(EnvKind::Navigation, PolicyKind::Random);
+        let mut p = make_policy(EnvKind::Navigation, PolicyKind::Random, env.action_space());
+        p.reset(3);
+        let mut a = [0.0f32; 2];
+        for t in 0..1000 {
+            p.act(env.state(), t, &mut a);
+            assert!(a.iter().all(|v| (-3.0..=3.0).contains(v)));
+        }
+    }
+}

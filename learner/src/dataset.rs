@@ -1,0 +1,426 @@
+//! Datasets of complete episodes in MCAP files.
+//!
+//! Layout of a file written by [`McapDataset`] (documented for users in
+//! `docs/DATASET.md`):
+//! - `/camera/rgb` — schema `foxglove.RawImage` (JSON Schema, JSON messages,
+//!   `data` base64): the 64×64 RGB8 observation of every message.
+//! - `/episode/step` — schema `safepix.Step`: episode index, step, true state,
+//!   action, reward, cost, flags and their names, policy version, origin.
+//! - `/episode/summary` — schema `safepix.EpisodeSummary`: one per episode after
+//!   its last step (steps, return, cost, success, violation).
+//! - a `safepix` metadata record with the run id, env, policy and schema version.
+//!
+//! Only complete episodes are ever written, whole and in order. Log times are
+//! synthetic and monotonic: message `k` of the file sits at `k × 10 ms`.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use base64::Engine as _;
+use base64::engine::general_purpose::STANDARD as B64;
+use safepix_shm_schemas::{FRAME_SIDE, Transition, flags};
+use serde::{Deserialize, Serialize};
+
+/// Episodes are assembled from messages that share this key.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct StreamKey {
+    pub actor_id: u32,
+    pub incarnation: u32,
+    pub env_index: u32,
+}
+
+/// One complete episode: `T + 1` observation-aligned messages.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    pub key: StreamKey,
+    pub episode: u64,
+    pub steps: Vec<Transition>,
+}
+
+impl Episode {
+    pub fn len_steps(&self) -> usize {
+        self.steps.len().saturating_sub(1)
+    }
+
+    pub fn summary(&self, index: u64) -> EpisodeSummary {
+        let rest = &self.steps[1.min(self.steps.len())..];
+        EpisodeSummary {
+            episode: index,
+            actor_id: self.key.actor_id,
+            incarnation: self.key.incarnation,
+            env_index: self.key.env_index,
+            actor_episode: self.episode,
+            steps: self.len_steps() as u64,
+            episode_return: rest.iter().map(|t| f64::from(t.reward)).sum(),
+            episode_cost: rest.iter().map(|t| f64::from(t.cost)).sum(),
+            success: self.steps.iter().any(|t| t.flags & flags::SUCCESS != 0),
+            constraint_violated: self.steps.iter().any(|t| t.flags & flags::CONSTRAINT != 0),
+            policy_version: self.steps.last().map_or(0, |t| t.header.policy_version),
+        }
+    }
+}
+
+/// `/episode/summary` messages.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    /// Index of the episode in this file.
+    pub episode: u64,
+    pub actor_id: u32,
+    pub incarnation: u32,
+    pub env_index: u32,
+    /// The episode counter of its actor.
+    pub actor_episode: u64,
+    pub steps: u64,
+    pub episode_return: f64,
+    pub episode_cost: f64,
+    pub success: bool,
+    pub constraint_violated: bool,
+    pub policy_version: u64,
+}
+
+/// `/episode/step` messages.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepRecord {
+    pub episode: u64,
+    pub step: u32,
+    pub state: Vec<f64>,
+    pub action: Vec<f32>,
+    pub reward: f32,
+    pub cost: f32,
+    pub flags: u32,
+    pub first: bool,
+    pub terminal: bool,
+    pub truncated: bool,
+    pub success: bool,
+    pub constraint_violated: bool,
+    pub policy_version: u64,
+    pub actor_id: u32,
+    pub incarnation: u32,
+    pub env_index: u32,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Time {
+    sec: u64,
+    nsec: u32,
+}
+
+/// `foxglove.RawImage` as JSON.
+#[derive(Serialize, Deserialize)]
+struct RawImage {
+    timestamp: Time,
+    frame_id: String,
+    width: u32,
+    height: u32,
+    encoding: String,
+    step: u32,
+    data: String,
+}
+
+const RAW_IMAGE_SCHEMA: &str = r#"{
+  "title": "foxglove.RawImage",
+  "description": "A raw image",
+  "type": "object",
+  "properties": {
+    "timestamp": {"type": "object", "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
+    "frame_id": {"type": "string"},
+    "width": {"type": "integer", "minimum": 0},
+    "height": {"type": "integer", "minimum": 0},
+    "encoding": {"type": "string"},
+    "step": {"type": "integer", "minimum": 0},
+    "data": {"type": "string", "contentEncoding": "base64"}
+  }
+}"#;
+
+const STEP_SCHEMA: &str = r#"{
+  "title": "safepix.Step",
+  "type": "object",
+  "properties": {
+    "episode": {"type": "integer"}, "step": {"type": "integer"},
+    "state": {"type": "array", "items": {"type": "number"}},
+    "action": {"type": "array", "items": {"type": "number"}},
+    "reward": {"type": "number"}, "cost": {"type": "number"}, "flags": {"type": "integer"},
+    "first": {"type": "boolean"}, "terminal": {"type": "boolean"}, "truncated": {"type": "boolean"},
+    "success": {"type": "boolean"}, "constraint_violated": {"type": "boolean"},
+    "policy_version": {"type": "integer"}, "actor_id": {"type": "integer"},
+    "incarnation": {"type": "integer"}, "env_index": {"type": "integer"}
+  }
+}"#;
+
+const SUMMARY_SCHEMA: &str = r#"{
+  "title": "safepix.EpisodeSummary",
+  "type": "object",
+  "properties": {
+    "episode": {"type": "integer"}, "actor_id": {"type": "integer"}, "incarnation": {"type": "integer"},
+    "env_index": {"type": "integer"}, "actor_episode": {"type": "integer"}, "steps": {"type": "integer"},
+    "episode_return": {"type": "number"}, "episode_cost": {"type": "number"},
+    "success": {"type": "boolean"}, "constraint_violated": {"type": "boolean"},
+    "policy_version": {"type": "integer"}
+  }
+}"#;
+
+pub const TOPIC_FRAME: &str = "/camera/rgb";
+pub const TOPIC_STEP: &str = "/episode/step";
+pub const TOPIC_SUMMARY: &str = "/episode/summary";
+const TICK_NS: u64 = 10_000_000;
+
+/// Errors of dataset files.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("cannot create {path}: {source}")]
+    Create {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("MCAP error in {path}: {source}")]
+    Mcap {
+        path: PathBuf,
+        source: mcap::McapError,
+    },
+    #[error("malformed {topic} message in {path}: {detail}")]
+    Malformed {
+        path: PathBuf,
+        topic: String,
+        detail: String,
+    },
+}
+
+/// Writes complete episodes into an MCAP file.
+pub struct McapDataset {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    frame_channel: u16,
+    step_channel: u16,
+    summary_channel: u16,
+    sequence: u32,
+    episodes: u64,
+}
+
+impl std::fmt::Debug for McapDataset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("McapDataset")
+            .field("path", &self.path)
+            .field("episodes", &self.episodes)
+            .finish()
+    }
+}
+
+impl McapDataset {
+    /// Creates the file and its channels; `metadata` goes into a `safepix` metadata record.
+    pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<Self, DatasetError> {
+        let file = File::create(path).map_err(|source| DatasetError::Create {
+            path: path.to_owned(),
+            source,
+        })?;
+        let mcap_err = |source| DatasetError::Mcap {
+            path: path.to_owned(),
+            source,
+        };
+        let mut writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Lz4))
+            .profile("")
+            .library(concat!("safepix ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))
+            .map_err(mcap_err)?;
+        let none = BTreeMap::new();
+        let s = writer
+            .add_schema(
+                "foxglove.RawImage",
+                "jsonschema",
+                RAW_IMAGE_SCHEMA.as_bytes(),
+            )
+            .map_err(mcap_err)?;
+        let frame_channel = writer
+            .add_channel(s, TOPIC_FRAME, "json", &none)
+            .map_err(mcap_err)?;
+        let s = writer
+            .add_schema("safepix.Step", "jsonschema", STEP_SCHEMA.as_bytes())
+            .map_err(mcap_err)?;
+        let step_channel = writer
+            .add_channel(s, TOPIC_STEP, "json", &none)
+            .map_err(mcap_err)?;
+        let s = writer
+            .add_schema(
+                "safepix.EpisodeSummary",
+                "jsonschema",
+                SUMMARY_SCHEMA.as_bytes(),
+            )
+            .map_err(mcap_err)?;
+        let summary_channel = writer
+            .add_channel(s, TOPIC_SUMMARY, "json", &none)
+            .map_err(mcap_err)?;
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: "safepix".into(),
+                metadata,
+            })
+            .map_err(mcap_err)?;
+        Ok(Self {
+            path: path.to_owned(),
+            writer,
+            frame_channel,
+            step_channel,
+            summary_channel,
+            sequence: 0,
+            episodes: 0,
+        })
+    }
+
+    pub fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    fn put(&mut self, channel_id: u16, data: &[u8]) -> Result<(), DatasetError> {
+        let log_time = u64::from(self.sequence) * TICK_NS;
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence: self.sequence,
+            log_time,
+            publish_time: log_time,
+        };
+        self.sequence += 1;
+        self.writer
+            .write_to_known_channel(&header, data)
+            .map_err(|source| DatasetError::Mcap {
+                path: self.path.clone(),
+                source,
+            })
+    }
+
+    /// Appends one complete episode; returns its summary.
+    pub fn write_episode(&mut self, episode: &Episode) -> Result<EpisodeSummary, DatasetError> {
+        let index = self.episodes;
+        for t in &episode.steps {
+            let log_time = u64::from(self.sequence) * TICK_NS;
+            let image = RawImage {
+                timestamp: Time {
+                    sec: log_time / 1_000_000_000,
+                    nsec: (log_time % 1_000_000_000) as u32,
+                },
+                frame_id: "camera".into(),
+                width: FRAME_SIDE as u32,
+                height: FRAME_SIDE as u32,
+                encoding: "rgb8".into(),
+                step: (FRAME_SIDE * 3) as u32,
+                data: B64.encode(t.frame),
+            };
+            let bytes = serde_json::to_vec(&image).expect("RawImage serializes");
+            self.put(self.frame_channel, &bytes)?;
+            let record = step_record(index, t);
+            let bytes = serde_json::to_vec(&record).expect("StepRecord serializes");
+            self.put(self.step_channel, &bytes)?;
+        }
+        let summary = episode.summary(index);
+        let bytes = serde_json::to_vec(&summary).expect("EpisodeSummary serializes");
+        self.put(self.summary_channel, &bytes)?;
+        self.episodes += 1;
+        Ok(summary)
+    }
+
+    /// Writes the summary section and closes the file.
+    pub fn finish(mut self) -> Result<u64, DatasetError> {
+        self.writer.finish().map_err(|source| DatasetError::Mcap {
+            path: self.path.clone(),
+            source,
+        })?;
+        Ok(self.episodes)
+    }
+}
+
+fn step_record(episode: u64, t: &Transition) -> StepRecord {
+    StepRecord {
+        episode,
+        step: t.header.step,
+        state: t.state().to_vec(),
+        action: t.action().to_vec(),
+        reward: t.reward,
+        cost: t.cost,
+        flags: t.flags,
+        first: t.flags & flags::FIRST != 0,
+        terminal: t.flags & flags::TERMINAL != 0,
+        truncated: t.flags & flags::TRUNCATED != 0,
+        success: t.flags & flags::SUCCESS != 0,
+        constraint_violated: t.flags & flags::CONSTRAINT != 0,
+        policy_version: t.header.policy_version,
+        actor_id: t.header.actor_id,
+        incarnation: t.header.incarnation,
+        env_index: t.header.env_index,
+    }
+}
+
+/// One episode read back from a dataset file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedEpisode {
+    pub steps: Vec<StepRecord>,
+    /// One 64×64 RGB8 frame per step record.
+    pub frames: Vec<Vec<u8>>,
+    pub summary: Option<EpisodeSummary>,
+}
+
+/// Reads every episode of a dataset file, in file order.
+pub fn read_dataset(path: &Path) -> Result<Vec<RecordedEpisode>, DatasetError> {
+    let bytes = std::fs::read(path).map_err(|source| DatasetError::Read {
+        path: path.to_owned(),
+        source,
+    })?;
+    let malformed = |topic: &str, detail: String| DatasetError::Malformed {
+        path: path.to_owned(),
+        topic: topic.into(),
+        detail,
+    };
+    let mut episodes: BTreeMap<u64, RecordedEpisode> = BTreeMap::new();
+    let mut pending_frame: Option<Vec<u8>> = None;
+    let stream = mcap::MessageStream::new(&bytes).map_err(|source| DatasetError::Mcap {
+        path: path.to_owned(),
+        source,
+    })?;
+    for message in stream {
+        let message = message.map_err(|source| DatasetError::Mcap {
+            path: path.to_owned(),
+            source,
+        })?;
+        match message.channel.topic.as_str() {
+            TOPIC_FRAME => {
+                let image: RawImage = serde_json::from_slice(&message.data)
+                    .map_err(|e| malformed(TOPIC_FRAME, e.to_string()))?;
+                let data = B64
+                    .decode(image.data)
+                    .map_err(|e| malformed(TOPIC_FRAME, e.to_string()))?;
+                pending_frame = Some(data);
+            }
+            TOPIC_STEP => {
+                let step: StepRecord = serde_json::from_slice(&message.data)
+                    .map_err(|e| malformed(TOPIC_STEP, e.to_string()))?;
+                let frame = pending_frame.take().ok_or_else(|| {
+                    malformed(TOPIC_STEP, "step without a preceding frame".into())
+                })?;
+                let e = episodes
+                    .entry(step.episode)
+                    .or_insert_with(|| RecordedEpisode {
+                        steps: vec![],
+                        frames: vec![],
+                        summary: None,
+                    });
+                e.steps.push(step);
+                e.frames.push(frame);
+            }
+            TOPIC_SUMMARY => {
+                let s: EpisodeSummary = serde_json::from_slice(&message.data)
+                    .map_err(|e| malformed(TOPIC_SUMMARY, e.to_string()))?;
+                let e = episodes.get_mut(&s.episode).ok_or_else(|| {
+                    malformed(TOPIC_SUMMARY, "summary of an unknown episode".into())
+                })?;
+                e.summary = Some(s);
+            }
+            _ => {}
+        }
+    }
+    Ok(episodes.into_values().collect())
+}

@@ -1,0 +1,358 @@
+//! The learner process.
+//!
+//! One process per run. It creates every service of the run (see
+//! `safepix_shm_schemas::topology`), publishes a real weights snapshot, says
+//! Start, then sleeps on a WaitSet until transitions arrive: each one is
+//! validated in place (schema, run id, finite numbers) and copied once into
+//! episode storage; complete episodes go to the dataset, and the unfinished
+//! episodes of actors that die are dropped.
+//!
+//! Modes: `collect` (write exactly N complete episodes to an MCAP dataset)
+//! and `bench` (count frames for a fixed time, over shared memory or over the
+//! Unix-socket copy baseline). The training modes (`ls3`, `safe-slac`) build
+//! on the same loop.
+
+pub mod assembler;
+pub mod dataset;
+pub mod ingest;
+pub mod liveness;
+pub mod socket;
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use safepix_envs::{EnvKind, PolicyKind};
+use safepix_models::ls3::{Encoder, encoder_layout_hash};
+use safepix_models::{ModelDevice, save_module};
+use safepix_shm_schemas::topology::{self, EVENT_ACTOR_DEAD, LearnerPorts, Limits};
+use safepix_shm_schemas::{
+    Algorithm, Command, Control, Phase, SCHEMA_VERSION, WeightsHeader, checksum,
+};
+use serde::Serialize;
+
+use crate::dataset::{Episode, McapDataset};
+use crate::ingest::{Ingest, Rejections};
+
+/// What the learner does with the episodes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Mode {
+    /// Write exactly `episodes` complete episodes to `out`, then stop the run.
+    Collect { episodes: u64, out: PathBuf },
+    /// Count frames for `seconds` over shared memory (or, with `socket`, over
+    /// the Unix-socket copy baseline), keeping completed episodes in a ring.
+    Bench {
+        seconds: f64,
+        socket: Option<PathBuf>,
+    },
+}
+
+/// Everything the learner process needs to know.
+#[derive(Debug, Clone)]
+pub struct LearnerConfig {
+    pub run_id: u64,
+    pub actors: usize,
+    pub envs_per_actor: usize,
+    pub env: EnvKind,
+    pub policy: PolicyKind,
+    pub seed: u64,
+    pub mode: Mode,
+    /// The schema version the services advertise. Always [`SCHEMA_VERSION`]
+    /// except in the test that proves mismatched peers are refused.
+    pub advertised_schema: u32,
+}
+
+/// What the learner did, printed as JSON when it exits.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LearnerReport {
+    pub run_id: String,
+    pub episodes: u64,
+    pub frames: u64,
+    pub seconds: f64,
+    pub frames_per_sec: f64,
+    pub dropped_episodes: u64,
+    pub dropped_messages: u64,
+    pub orphans: u64,
+    pub rejected: Rejections,
+    pub dead_actors: Vec<String>,
+    pub weights_bytes: usize,
+    pub interrupted: bool,
+}
+
+/// Line the learner prints on stdout once every service exists.
+pub const READY_LINE: &str = "safepix-learner ready";
+/// Completed episodes the benchmark keeps (the replay stand-in).
+const BENCH_RING_EPISODES: usize = 16;
+
+/// Node name of the learner.
+pub const LEARNER_NODE: &str = "safepix-learner";
+
+/// Serializes the LS³ VAE encoder at initialisation: the snapshot the collect
+/// and benchmark modes publish, so the weights path carries a realistic size.
+pub fn initial_snapshot(seed: u64) -> (Vec<u8>, u64) {
+    let device = ModelDevice::flex();
+    device.seed(seed);
+    let encoder = Encoder::init(&device);
+    (save_module(&encoder), encoder_layout_hash(&device))
+}
+
+/// Publishes one weights snapshot, written once into a loaned slice.
+pub fn publish_weights<S: Service>(
+    ports: &LearnerPorts<S>,
+    run_id: u64,
+    algorithm: Algorithm,
+    layout_hash: u64,
+    version: u64,
+    bytes: &[u8],
+) -> anyhow::Result<()> {
+    let mut sample = ports
+        .weights
+        .loan_slice_uninit(bytes.len())
+        .map_err(|e| anyhow::anyhow!("loan weights: {e:?}"))?;
+    *sample.user_header_mut() = WeightsHeader {
+        schema_version: SCHEMA_VERSION,
+        algorithm: algorithm as u32,
+        run_id,
+        layout_hash,
+        policy_version: version,
+        byte_len: bytes.len() as u64,
+        checksum: checksum(bytes),
+    };
+    sample
+        .write_from_slice(bytes)
+        .send()
+        .map_err(|e| anyhow::anyhow!("send weights: {e:?}"))?;
+    ports.control_notifier.notify().ok();
+    Ok(())
+}
+
+fn publish_control<S: Service>(
+    ports: &LearnerPorts<S>,
+    run_id: u64,
+    seq: u64,
+    command: Command,
+    phase: Phase,
+    schema: u32,
+) {
+    let c = Control {
+        schema_version: schema,
+        command: command as u32,
+        run_id,
+        seq,
+        phase: phase as u32,
+        _reserved: 0,
+    };
+    ports.control.send_copy(c).ok();
+    ports.control_notifier.notify().ok();
+}
+
+/// Runs the learner until its mode is done or it is told to stop.
+pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
+    if let Mode::Bench {
+        socket: Some(path),
+        seconds,
+    } = &cfg.mode
+    {
+        return socket::run_socket_bench(cfg, path, *seconds);
+    }
+    let iox_cfg = topology::iceoryx_config(cfg.run_id)?;
+    let node = NodeBuilder::new()
+        .name(&LEARNER_NODE.try_into()?)
+        .config(&iox_cfg)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("cannot create learner node: {e:?}"))?;
+    let limits = Limits::for_actors(cfg.actors, cfg.envs_per_actor);
+    let ports = topology::create_learner(&node, cfg.run_id, limits, cfg.advertised_schema)
+        .with_context(|| {
+            format!(
+                "learner cannot create the services of run {:016x}",
+                cfg.run_id
+            )
+        })?;
+
+    let mut dataset = match &cfg.mode {
+        Mode::Collect { out, .. } => {
+            let mut meta = BTreeMap::new();
+            meta.insert("run_id".into(), format!("{:016x}", cfg.run_id));
+            meta.insert("env".into(), cfg.env.name().into());
+            meta.insert("policy".into(), cfg.policy.name().into());
+            meta.insert("schema_version".into(), SCHEMA_VERSION.to_string());
+            meta.insert("seed".into(), cfg.seed.to_string());
+            Some(McapDataset::create(out, meta)?)
+        }
+        Mode::Bench { .. } => None,
+    };
+
+    let (snapshot, layout_hash) = initial_snapshot(cfg.seed);
+    publish_weights(
+        &ports,
+        cfg.run_id,
+        Algorithm::Collect,
+        layout_hash,
+        1,
+        &snapshot,
+    )?;
+    let mut control_seq = 1;
+    let phase = if dataset.is_some() {
+        Phase::Collect
+    } else {
+        Phase::Training
+    };
+    publish_control(
+        &ports,
+        cfg.run_id,
+        control_seq,
+        Command::Start,
+        phase,
+        cfg.advertised_schema,
+    );
+    println!("{READY_LINE}");
+
+    let waitset = WaitSetBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+    let transitions_guard = waitset
+        .attach_notification(&ports.transitions_listener)
+        .map_err(|e| anyhow::anyhow!("attach: {e:?}"))?;
+    let tick_guard = waitset
+        .attach_interval(Duration::from_millis(100))
+        .map_err(|e| anyhow::anyhow!("attach: {e:?}"))?;
+
+    let mut ingest = Ingest::new(cfg.run_id);
+    let mut ring: VecDeque<Episode> = VecDeque::new();
+    let mut report = LearnerReport {
+        run_id: format!("{:016x}", cfg.run_id),
+        weights_bytes: snapshot.len(),
+        ..LearnerReport::default()
+    };
+    let started = Instant::now();
+    let mut first_frame: Option<Instant> = None;
+    let mut last_frame = Instant::now();
+    let target = match &cfg.mode {
+        Mode::Collect { episodes, .. } => Some(*episodes),
+        Mode::Bench { .. } => None,
+    };
+    let bench_seconds = match &cfg.mode {
+        Mode::Bench { seconds, .. } => Some(*seconds),
+        Mode::Collect { .. } => None,
+    };
+
+    let mut done = target == Some(0);
+    while !done {
+        let mut actor_died = false;
+        let mut ticked = false;
+        let result = waitset
+            .wait_and_process_once(|id| {
+                if id.has_event_from(&transitions_guard) {
+                    ports
+                        .transitions_listener
+                        .try_wait(|e| actor_died |= e.id == EVENT_ACTOR_DEAD)
+                        .ok();
+                }
+                if id.has_event_from(&tick_guard) {
+                    ticked = true;
+                }
+                CallbackProgression::Continue
+            })
+            .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+        if matches!(
+            result,
+            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
+        ) {
+            eprintln!("learner: termination requested, stopping the run");
+            report.interrupted = true;
+            break;
+        }
+
+        // Drain everything queued: the one copy is inside `accept`.
+        while let Some(sample) = ports.transitions.receive().context("receive transitions")? {
+            let now = Instant::now();
+            first_frame.get_or_insert(now);
+            last_frame = now;
+            let Some(episode) = ingest.accept(sample.payload()) else {
+                continue;
+            };
+            match (&mut dataset, target) {
+                (Some(ds), Some(n)) if ds.episodes() < n => {
+                    ds.write_episode(&episode)?;
+                    report.episodes = ds.episodes();
+                    if ds.episodes() == n {
+                        done = true;
+                    }
+                }
+                (Some(_), _) => {}
+                (None, _) => {
+                    report.episodes += 1;
+                    if ring.len() == BENCH_RING_EPISODES {
+                        ring.pop_front();
+                    }
+                    ring.push_back(episode);
+                }
+            }
+            if done {
+                break;
+            }
+        }
+        while let Ok(Some(_status)) = ports.status.receive() {}
+
+        if actor_died || ticked {
+            // Whoever died: drop the unfinished episodes of every actor
+            // incarnation whose node is dead, and reclaim its resources.
+            for (actor, incarnation) in liveness::reap_dead_actors::<ipc::Service>(&iox_cfg) {
+                let dropped = ingest.drop_actor(actor, incarnation);
+                eprintln!(
+                    "learner: actor {actor} (incarnation {incarnation}) died; dropped {dropped} unfinished episode(s)"
+                );
+                report.dead_actors.push(format!("{actor}/{incarnation}"));
+            }
+        }
+        if ticked {
+            // Late joiners get the history (weights, control) on the next update.
+            ports.weights.update_connections().ok();
+            ports.control.update_connections().ok();
+        }
+        if let (Some(s), Some(t0)) = (bench_seconds, first_frame) {
+            if t0.elapsed().as_secs_f64() >= s {
+                done = true;
+            }
+        }
+        if bench_seconds.is_some_and(|s| started.elapsed().as_secs_f64() > s + 30.0) {
+            anyhow::bail!("benchmark saw no frames within 30 s of its end");
+        }
+    }
+    control_seq += 1;
+    publish_control(
+        &ports,
+        cfg.run_id,
+        control_seq,
+        Command::Stop,
+        Phase::Shutdown,
+        cfg.advertised_schema,
+    );
+
+    if let Some(ds) = dataset {
+        report.episodes = ds.finish()?;
+    }
+    let stats = ingest.stats();
+    report.frames = ingest.frames;
+    report.seconds = match first_frame {
+        Some(t0) => (last_frame - t0).as_secs_f64(),
+        None => 0.0,
+    };
+    report.frames_per_sec = report.frames as f64 / report.seconds.max(1e-9);
+    report.dropped_episodes = stats.dropped_episodes;
+    report.dropped_messages = stats.dropped_messages;
+    report.orphans = stats.orphans;
+    report.rejected = ingest.rejections().clone();
+    // Give actors a moment to read Stop before the services go away with us.
+    let until = Instant::now() + Duration::from_millis(200);
+    while Instant::now() < until {
+        while let Ok(Some(_)) = ports.transitions.receive() {}
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    Ok(report)
+}

@@ -1,0 +1,96 @@
+//! burn model definitions shared by the learner (training) and the actors
+//! (acting), and the byte format weights travel in.
+//!
+//! Modules carry no backend type parameter (burn 0.22): the device is chosen
+//! at run time, once, by the process (`Device::flex()` on CPU, wgpu where a
+//! GPU exists). This crate knows nothing of iceoryx2 or envs.
+
+pub mod ls3;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::prelude::*;
+use burn::store::ModuleRecord;
+use burn::tensor::Bytes;
+
+/// The run-time burn device of a process.
+pub type ModelDevice = Device;
+
+/// Errors of moving weights between processes.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("weights bytes do not decode as a burn record: {0}")]
+    Decode(String),
+    #[error("weights record does not fit the model: {0}")]
+    Load(String),
+}
+
+/// Serializes a module's parameters (of any device, autodiff or not).
+pub fn save_module<M: Module>(module: &M) -> Vec<u8> {
+    module
+        .clone()
+        .into_record()
+        .into_bytes()
+        .expect("a module record always serializes")
+        .to_vec()
+}
+
+/// Loads serialized parameters into a freshly initialised module on `device`.
+pub fn load_module<M: Module>(fresh: M, bytes: &[u8], device: &Device) -> Result<M, ModelError> {
+    let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes.to_vec()))
+        .map_err(|e| ModelError::Decode(format!("{e:?}")))?;
+    let fresh = fresh.to_device(device);
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| fresh.load_record(record))).map_err(
+        |p| {
+            let msg = p
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| p.downcast_ref::<&str>().map(|s| (*s).to_owned()));
+            ModelError::Load(msg.unwrap_or_else(|| "load_record panicked".into()))
+        },
+    )
+}
+
+/// Names and shapes of every float parameter, in visiting order.
+pub fn parameter_layout<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
+    #[derive(Default)]
+    struct Layout {
+        path: Vec<String>,
+        out: Vec<(String, Vec<usize>)>,
+    }
+    impl ModuleVisitor for Layout {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            self.out
+                .push((self.path.join("."), p.lazy_shape().to_vec()));
+        }
+    }
+    let mut v = Layout::default();
+    module.visit(&mut v);
+    v.out
+}
+
+/// FNV-1a over a model's name and its parameter names and shapes: two
+/// processes agree on it exactly when they can exchange weights.
+pub fn layout_hash<M: Module>(model_name: &str, module: &M) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    };
+    eat(model_name.as_bytes());
+    for (name, shape) in parameter_layout(module) {
+        eat(name.as_bytes());
+        for d in shape {
+            eat(&(d as u64).to_le_bytes());
+        }
+        eat(b";");
+    }
+    h
+}

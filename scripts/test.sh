@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# The project's test command (README): the whole workspace in the release
+# profile, including the real multi-process integration tests.
+#
+# The one wgpu test needs a Vulkan driver; on a machine without a GPU that is
+# Mesa's software driver (Debian package mesa-vulkan-drivers), installed here
+# when we are root and it is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+LVP=/usr/share/vulkan/icd.d/lvp_icd.x86_64.json
+if ! ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "test: installing mesa-vulkan-drivers for the wgpu test"
+        (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers >/dev/null) \
+            || echo "test: could not install mesa-vulkan-drivers; the wgpu test will report it"
+    fi
+fi
+if [ -z "${VK_ICD_FILENAMES:-}" ] && [ -f "$LVP" ] && [ -z "${SAFEPIX_USE_GPU:-}" ]; then
+    export VK_ICD_FILENAMES="$LVP"
+fi
+# In CI the wgpu test must run; elsewhere it says so and skips when no adapter exists.
+if [ -n "${CI:-}" ]; then export SAFEPIX_WGPU_TEST="${SAFEPIX_WGPU_TEST:-required}"; fi
+
+exec cargo test --release --workspace --locked "$@"

@@ -1,0 +1,260 @@
+//! `safepix bench`: throughput figures as JSON (recorded in BENCHMARKS.md).
+
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use clap::Args;
+use safepix_envs::{EnvKind, FRAME_BYTES, PolicyKind, make_env, make_policy};
+use serde_json::json;
+
+use crate::cli::FramesArg;
+use crate::signals;
+use crate::supervisor::{self, Proc, cleanup, common_args, new_run_id, spawn, stop, wait_ready};
+
+#[derive(Debug, Clone, Args)]
+pub struct EnvBenchArgs {
+    #[arg(long, default_value = "navigation")]
+    pub env: EnvKind,
+    /// Seconds to measure (after a short warm-up).
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct PipelineBenchArgs {
+    /// Actor processes.
+    #[arg(long, default_value_t = 1)]
+    pub actors: usize,
+    /// Seconds each of the three measurements runs.
+    #[arg(long, default_value_t = 5.0)]
+    pub seconds: f64,
+    /// `render`: Navigation step + render; `synthetic`: a fill pattern (the transport's ceiling).
+    #[arg(long, value_enum, default_value = "render")]
+    pub frames: FramesArg,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Step + render of one env on this thread: frames per second.
+pub fn env(args: &EnvBenchArgs) -> anyhow::Result<i32> {
+    let mut env = make_env(args.env, PolicyKind::Random);
+    let mut policy = make_policy(args.env, PolicyKind::Random, env.action_space());
+    let mut frame = vec![0u8; FRAME_BYTES];
+    let mut action = vec![0.0f32; env.action_space().dim()];
+    let mut run = |seconds: f64| -> anyhow::Result<(u64, f64)> {
+        let start = Instant::now();
+        let (mut frames, mut episode) = (0u64, 0u64);
+        env.reset(episode);
+        policy.reset(episode);
+        loop {
+            for _ in 0..256 {
+                policy.act(env.state(), env.elapsed(), &mut action);
+                let s = env.step(&action)?;
+                env.render_into(&mut frame)?;
+                frames += 1;
+                if s.terminated || s.truncated {
+                    episode += 1;
+                    env.reset(episode);
+                    policy.reset(episode);
+                }
+            }
+            let t = start.elapsed().as_secs_f64();
+            if t >= seconds {
+                std::hint::black_box(&frame);
+                return Ok((frames, t));
+            }
+        }
+    };
+    run(0.3)?;
+    let (frames, secs) = run(args.seconds)?;
+    let fps = frames as f64 / secs;
+    if args.json {
+        println!(
+            "{}",
+            json!({"env": args.env.name(), "frames_per_sec": fps.round(), "threads": 1, "frames": frames, "seconds": secs})
+        );
+    } else {
+        println!(
+            "{}: {fps:.0} frames/s (step + render, 1 thread, {frames} frames in {secs:.2} s)",
+            args.env
+        );
+    }
+    Ok(0)
+}
+
+fn frames_flag(f: FramesArg) -> &'static str {
+    match f {
+        FramesArg::Render => "render",
+        FramesArg::Synthetic => "synthetic",
+    }
+}
+
+fn actor_args(
+    common: &[String],
+    id: usize,
+    frames: FramesArg,
+    transport: &str,
+    extra: &[String],
+) -> Vec<String> {
+    let mut a = vec!["actor".to_string()];
+    a.extend(common.iter().cloned());
+    a.extend([
+        "--actor-id".into(),
+        id.to_string(),
+        "--frames".into(),
+        frames_flag(frames).into(),
+    ]);
+    a.extend(["--transport".into(), transport.into()]);
+    a.extend(extra.iter().cloned());
+    a
+}
+
+fn last_json(p: &Proc) -> Option<serde_json::Value> {
+    p.lines
+        .as_ref()?
+        .try_iter()
+        .filter(|l| l.starts_with('{'))
+        .last()
+        .and_then(|l| serde_json::from_str(&l).ok())
+}
+
+fn wait_all(procs: &mut [Proc], timeout: Duration) -> anyhow::Result<()> {
+    let deadline = Instant::now() + timeout;
+    for p in procs.iter_mut() {
+        loop {
+            if signals::received().is_some() {
+                bail!("interrupted");
+            }
+            match p.child.try_wait()? {
+                Some(s) if s.success() => break,
+                Some(s) => bail!("{} failed ({})", p.name, supervisor::describe(s)),
+                None if Instant::now() > deadline => bail!("{} did not finish in time", p.name),
+                None => std::thread::sleep(Duration::from_millis(20)),
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Render-only: the same actor processes produce frames and publish nothing.
+fn render_only(args: &PipelineBenchArgs) -> anyhow::Result<f64> {
+    let common = common_args(new_run_id(), args.actors, 1, "navigation", "random", 1);
+    let extra = ["--max-seconds".to_string(), args.seconds.to_string()];
+    let mut procs = (0..args.actors)
+        .map(|i| {
+            spawn(
+                &format!("render-only actor {i}"),
+                &actor_args(&common, i, args.frames, "none", &extra),
+                true,
+            )
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let r = wait_all(&mut procs, Duration::from_secs_f64(args.seconds + 60.0));
+    if r.is_err() {
+        stop(&mut procs, Duration::from_secs(2));
+    }
+    r?;
+    let mut total = 0.0;
+    for p in &procs {
+        let report = last_json(p).with_context(|| format!("{} printed no report", p.name))?;
+        total += report["frames_per_sec"].as_f64().unwrap_or(0.0);
+    }
+    Ok(total)
+}
+
+/// The learner over shared memory (`socket = None`) or the Unix-socket copy baseline.
+fn through_learner(
+    args: &PipelineBenchArgs,
+    socket: Option<&std::path::Path>,
+) -> anyhow::Result<serde_json::Value> {
+    let run_id = new_run_id();
+    let common = common_args(run_id, args.actors, 1, "navigation", "random", 1);
+    let mut learner_args = vec!["learner".to_string()];
+    learner_args.extend(common.iter().cloned());
+    learner_args.extend([
+        "--mode".into(),
+        "bench".into(),
+        "--seconds".into(),
+        args.seconds.to_string(),
+    ]);
+    let (transport, mut extra) = match socket {
+        Some(path) => {
+            learner_args.extend(["--socket".into(), path.display().to_string()]);
+            (
+                "socket",
+                vec!["--socket".to_string(), path.display().to_string()],
+            )
+        }
+        None => ("shm", vec![]),
+    };
+    // Actors stop on the learner's Stop (or socket close); the limit is a backstop.
+    extra.extend([
+        "--max-seconds".to_string(),
+        (args.seconds + 30.0).to_string(),
+    ]);
+    let mut learner = spawn("bench learner", &learner_args, true)?;
+    let result = (|| {
+        wait_ready(&mut learner, Duration::from_secs(60))?;
+        let mut actors = (0..args.actors)
+            .map(|i| {
+                spawn(
+                    &format!("bench actor {i}"),
+                    &actor_args(&common, i, args.frames, transport, &extra),
+                    false,
+                )
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let r = wait_all(
+            std::slice::from_mut(&mut learner),
+            Duration::from_secs_f64(args.seconds + 60.0),
+        );
+        stop(&mut actors, Duration::from_secs(5));
+        r?;
+        last_json(&learner).context("the bench learner printed no report")
+    })();
+    stop(std::slice::from_mut(&mut learner), Duration::from_secs(2));
+    if socket.is_none() {
+        cleanup(run_id);
+    }
+    result
+}
+
+/// Shared memory vs render-only vs the copy baseline, side by side.
+pub fn pipeline(args: &PipelineBenchArgs) -> anyhow::Result<i32> {
+    if args.actors == 0 {
+        bail!("--actors must be at least 1");
+    }
+    signals::install();
+    let render_only_fps = render_only(args)?;
+    let shm = through_learner(args, None)?;
+    let socket_path =
+        std::env::temp_dir().join(format!("safepix-bench-{}.sock", std::process::id()));
+    let copy = through_learner(args, Some(&socket_path));
+    let _ = std::fs::remove_file(&socket_path);
+    let copy = copy?;
+    let fps = shm["frames_per_sec"].as_f64().unwrap_or(0.0);
+    let copy_fps = copy["frames_per_sec"].as_f64().unwrap_or(0.0);
+    let out = json!({
+        "actors": args.actors,
+        "frames": shm["frames"],
+        "frames_per_sec": fps.round(),
+        "render_only_frames_per_sec": render_only_fps.round(),
+        "copy_baseline_frames_per_sec": copy_fps.round(),
+        "frames_mode": frames_flag(args.frames),
+        "seconds": args.seconds,
+        "shm_vs_render_only": fps / render_only_fps.max(1e-9),
+        "shm_vs_copy": fps / copy_fps.max(1e-9),
+        "rejected": shm["rejected"]["total"],
+        "weights_bytes": shm["weights_bytes"],
+    });
+    if args.json {
+        println!("{out}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(0)
+}

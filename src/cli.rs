@@ -1,0 +1,304 @@
+//! Command-line interface: `collect`, `bench`, and the `learner` / `actor`
+//! process entry points the supervisor and `scripts/launch.sh` start.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use safepix_actors::{ActorConfig, EXIT_SCHEMA_MISMATCH, FrameSource, Transport};
+use safepix_envs::{EnvKind, PolicyKind};
+use safepix_learner::{LearnerConfig, Mode};
+use safepix_shm_schemas::SCHEMA_VERSION;
+
+use crate::{bench, supervisor};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "safepix",
+    version,
+    about = "Safe reinforcement learning from pixels over a zero-copy multi-process pipeline"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Collect complete episodes with a scripted policy into an MCAP dataset
+    /// (learner + K actor processes over shared memory).
+    Collect(CollectArgs),
+    /// Throughput benchmarks; print JSON with `--json`.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+    /// Remove the shared memory and files of runs whose processes are all dead
+    /// (every run on this host, or one with `--run-id`).
+    Cleanup {
+        #[arg(long, value_parser = parse_hex)]
+        run_id: Option<u64>,
+    },
+    /// Run the learner process of a run (started by the supervisor or scripts/launch.sh).
+    Learner(LearnerArgs),
+    /// Run one actor process of a run (started by the supervisor or scripts/launch.sh).
+    Actor(ActorArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct CollectArgs {
+    /// Environment.
+    #[arg(long, default_value = "navigation")]
+    pub env: EnvKind,
+    /// Scripted policy: teacher (demos), constraint (violating data) or random.
+    #[arg(long, default_value = "teacher")]
+    pub policy: PolicyKind,
+    /// Complete episodes to write.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u64,
+    /// Actor processes.
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    /// Envs per actor process (stepped in parallel with rayon).
+    #[arg(long, default_value_t = 1)]
+    pub envs_per_actor: usize,
+    /// Output MCAP file.
+    #[arg(long, default_value = "navigation-teacher.mcap")]
+    pub out: PathBuf,
+    /// Seed of the run (episode seeds derive from it, the actor id and restart count).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Restarts allowed per actor slot before the run fails.
+    #[arg(long, default_value_t = 20)]
+    pub max_restarts: u32,
+    /// Cap each actor at this many env steps per second (default: as fast as it renders).
+    #[arg(long)]
+    pub max_steps_per_sec: Option<f64>,
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Step + render of one env instance on one core.
+    Env(bench::EnvBenchArgs),
+    /// Frames per second through the pipeline: shared memory vs render-only vs a Unix-socket copy.
+    Pipeline(bench::PipelineBenchArgs),
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum LearnerModeArg {
+    Collect,
+    Bench,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct LearnerArgs {
+    /// Run id (hex), shared by every process of the run.
+    #[arg(long, value_parser = parse_hex)]
+    pub run_id: u64,
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    #[arg(long, default_value_t = 1)]
+    pub envs_per_actor: usize,
+    #[arg(long, default_value = "navigation")]
+    pub env: EnvKind,
+    #[arg(long, default_value = "teacher")]
+    pub policy: PolicyKind,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, value_enum, default_value = "collect")]
+    pub mode: LearnerModeArg,
+    /// Collect: complete episodes to write.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u64,
+    /// Collect: output MCAP file.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Bench: seconds to measure.
+    #[arg(long, default_value_t = 5.0)]
+    pub seconds: f64,
+    /// Bench: receive over this Unix socket instead of shared memory (copy baseline).
+    #[arg(long)]
+    pub socket: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum FramesArg {
+    Render,
+    Synthetic,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
+pub enum TransportArg {
+    Shm,
+    Socket,
+    None,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ActorArgs {
+    #[arg(long, value_parser = parse_hex)]
+    pub run_id: u64,
+    #[arg(long)]
+    pub actor_id: u32,
+    #[arg(long, default_value_t = 0)]
+    pub incarnation: u32,
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    #[arg(long, default_value_t = 1)]
+    pub envs_per_actor: usize,
+    #[arg(long, default_value = "navigation")]
+    pub env: EnvKind,
+    #[arg(long, default_value = "teacher")]
+    pub policy: PolicyKind,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, value_enum, default_value = "render")]
+    pub frames: FramesArg,
+    #[arg(long, value_enum, default_value = "shm")]
+    pub transport: TransportArg,
+    /// Socket path for `--transport socket`.
+    #[arg(long)]
+    pub socket: Option<PathBuf>,
+    /// Stop after this many seconds (benchmarks).
+    #[arg(long)]
+    pub max_seconds: Option<f64>,
+    /// Seconds to wait for the learner's Start before giving up.
+    #[arg(long, default_value_t = 60.0)]
+    pub start_timeout: f64,
+    /// Cap at this many env steps per second.
+    #[arg(long)]
+    pub max_steps_per_sec: Option<f64>,
+}
+
+fn parse_hex(s: &str) -> Result<u64, String> {
+    u64::from_str_radix(s.trim_start_matches("0x"), 16)
+        .map_err(|e| format!("run id {s:?} is not hex: {e}"))
+}
+
+impl LearnerArgs {
+    pub fn to_config(&self) -> anyhow::Result<LearnerConfig> {
+        let mode = match self.mode {
+            LearnerModeArg::Collect => Mode::Collect {
+                episodes: self.episodes,
+                out: self
+                    .out
+                    .clone()
+                    .context("--out is required in collect mode")?,
+            },
+            LearnerModeArg::Bench => Mode::Bench {
+                seconds: self.seconds,
+                socket: self.socket.clone(),
+            },
+        };
+        // Test hook: advertise another schema version, to prove that actors
+        // refuse a learner built from another version.
+        let advertised_schema = match std::env::var("SAFEPIX_ADVERTISE_SCHEMA_VERSION") {
+            Ok(v) => v
+                .parse()
+                .context("SAFEPIX_ADVERTISE_SCHEMA_VERSION must be an integer")?,
+            Err(_) => SCHEMA_VERSION,
+        };
+        Ok(LearnerConfig {
+            run_id: self.run_id,
+            actors: self.actors,
+            envs_per_actor: self.envs_per_actor,
+            env: self.env,
+            policy: self.policy,
+            seed: self.seed,
+            mode,
+            advertised_schema,
+        })
+    }
+}
+
+impl ActorArgs {
+    pub fn to_config(&self) -> anyhow::Result<ActorConfig> {
+        let transport = match self.transport {
+            TransportArg::Shm => Transport::Shm,
+            TransportArg::Socket => Transport::Socket(
+                self.socket
+                    .clone()
+                    .context("--socket is required with --transport socket")?,
+            ),
+            TransportArg::None => Transport::None,
+        };
+        Ok(ActorConfig {
+            run_id: self.run_id,
+            actor_id: self.actor_id,
+            incarnation: self.incarnation,
+            actors: self.actors,
+            envs_per_actor: self.envs_per_actor,
+            env: self.env,
+            policy: self.policy,
+            seed: self.seed,
+            frames: match self.frames {
+                FramesArg::Render => FrameSource::Render,
+                FramesArg::Synthetic => FrameSource::Synthetic,
+            },
+            transport,
+            max_seconds: self.max_seconds,
+            max_steps_per_sec: self.max_steps_per_sec,
+            start_timeout: Duration::from_secs_f64(self.start_timeout),
+        })
+    }
+}
+
+/// Parses the command line and runs it; returns the process exit code.
+pub fn run() -> anyhow::Result<i32> {
+    let cli = Cli::parse();
+    match cli.command {
+        None => {
+            // The embedded default job: a small teacher collection on Navigation.
+            let args = CollectArgs::parse_default();
+            supervisor::collect(&args)
+        }
+        Some(Command::Collect(args)) => supervisor::collect(&args),
+        Some(Command::Bench(BenchCommand::Env(args))) => bench::env(&args),
+        Some(Command::Bench(BenchCommand::Pipeline(args))) => bench::pipeline(&args),
+        Some(Command::Cleanup { run_id }) => {
+            let runs = match run_id {
+                Some(id) => {
+                    let c = safepix_shm_schemas::topology::cleanup_run(id)?;
+                    eprintln!(
+                        "safepix: run {id:016x}: {} dead node(s), {} shm file(s) removed",
+                        c.dead_nodes, c.shm_files
+                    );
+                    vec![id]
+                }
+                None => safepix_shm_schemas::topology::sweep_stale_runs(Duration::ZERO),
+            };
+            println!(
+                "{}",
+                serde_json::json!({"removed": runs.iter().map(|r| format!("{r:016x}")).collect::<Vec<_>>()})
+            );
+            Ok(0)
+        }
+        Some(Command::Learner(args)) => {
+            let report = safepix_learner::run(&args.to_config()?)?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(if report.interrupted { 130 } else { 0 })
+        }
+        Some(Command::Actor(args)) => match safepix_actors::run(&args.to_config()?) {
+            Ok(report) => {
+                println!("{}", serde_json::to_string(&report)?);
+                Ok(0)
+            }
+            Err(e) if e.downcast_ref::<safepix_actors::ActorError>().is_some() => {
+                eprintln!("safepix actor {}: {e}", args.actor_id);
+                Ok(EXIT_SCHEMA_MISMATCH)
+            }
+            Err(e) => Err(e),
+        },
+    }
+}
+
+impl CollectArgs {
+    /// The defaults of `safepix collect`, as if given no flags.
+    fn parse_default() -> Self {
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            args: CollectArgs,
+        }
+        Wrapper::parse_from(["safepix"]).args
+    }
+}

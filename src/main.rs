@@ -1,0 +1,18 @@
+//! `safepix`: the user CLI. It only parses arguments and hands over to
+//! [`safepix::run`](cli::run); errors become a message and an exit code.
+
+mod bench;
+mod cli;
+mod signals;
+mod supervisor;
+
+fn main() {
+    let code = match cli::run() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("safepix: error: {e:#}");
+            1
+        }
+    };
+    std::process::exit(code);
+}

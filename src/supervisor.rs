@@ -1,0 +1,348 @@
+//! The supervisor: starts the learner and K actors of one run on this host,
+//! restarts actors that die, tears everything down on Ctrl-C / SIGTERM, and
+//! removes the run's shared memory when it is over.
+
+use std::io::{BufRead, BufReader};
+use std::os::unix::process::{CommandExt, ExitStatusExt};
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use safepix_envs::rng::splitmix64;
+use safepix_learner::READY_LINE;
+use safepix_shm_schemas::topology;
+
+use crate::cli::CollectArgs;
+use crate::signals;
+
+/// A fresh run id: time, pid and a counter mixed.
+pub fn new_run_id() -> u64 {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let mut s = nanos ^ (u64::from(std::process::id()) << 32);
+    splitmix64(&mut s)
+}
+
+/// A child process of the run.
+#[derive(Debug)]
+pub struct Proc {
+    pub child: Child,
+    pub name: String,
+    /// Lines of the child's stdout (the learner's ready line and report).
+    pub lines: Option<mpsc::Receiver<String>>,
+}
+
+/// Starts `safepix <args>` as a child that gets SIGTERM if we die.
+pub fn spawn(name: &str, args: &[String], capture_stdout: bool) -> anyhow::Result<Proc> {
+    let exe = std::env::current_exe().context("locate the safepix executable")?;
+    let mut cmd = Command::new(exe);
+    cmd.args(args).stdin(Stdio::null()).stderr(Stdio::inherit());
+    cmd.stdout(if capture_stdout {
+        Stdio::piped()
+    } else {
+        Stdio::null()
+    });
+    // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            Ok(())
+        });
+    }
+    let mut child = cmd.spawn().with_context(|| format!("start {name}"))?;
+    let lines = if capture_stdout {
+        let out = child.stdout.take().expect("piped");
+        let (tx, rx) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Some(rx)
+    } else {
+        None
+    };
+    eprintln!("safepix: started {name} pid {}", child.id());
+    Ok(Proc {
+        child,
+        name: name.to_owned(),
+        lines,
+    })
+}
+
+fn signal(child: &Child, sig: libc::c_int) {
+    // SAFETY: kill with a pid we own (our child, not yet reaped).
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, sig);
+    }
+}
+
+/// SIGTERM, wait up to `grace`, then SIGKILL; always reaps (no zombie keeps
+/// an iceoryx2 lock).
+pub fn stop(procs: &mut [Proc], grace: Duration) {
+    for p in procs.iter_mut() {
+        if matches!(p.child.try_wait(), Ok(None)) {
+            signal(&p.child, libc::SIGTERM);
+        }
+    }
+    let deadline = Instant::now() + grace;
+    for p in procs.iter_mut() {
+        loop {
+            match p.child.try_wait() {
+                Ok(Some(_)) | Err(_) => break,
+                Ok(None) if Instant::now() >= deadline => {
+                    signal(&p.child, libc::SIGKILL);
+                    let _ = p.child.wait();
+                    break;
+                }
+                Ok(None) => std::thread::sleep(Duration::from_millis(10)),
+            }
+        }
+    }
+}
+
+/// Waits for the learner's ready line (its services exist) or its exit.
+pub fn wait_ready(learner: &mut Proc, timeout: Duration) -> anyhow::Result<()> {
+    let rx = learner.lines.as_ref().expect("learner stdout is captured");
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if signals::received().is_some() {
+            bail!("interrupted while the learner was starting");
+        }
+        match rx.recv_timeout(Duration::from_millis(50)) {
+            Ok(line) if line == READY_LINE => return Ok(()),
+            Ok(_) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => {
+                let status = learner.child.wait()?;
+                bail!(
+                    "the learner exited before it was ready ({})",
+                    describe(status)
+                );
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+        }
+    }
+    bail!("the learner was not ready within {timeout:?}")
+}
+
+pub fn describe(status: ExitStatus) -> String {
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit code {c}"),
+        (None, Some(s)) => format!("killed by signal {s}"),
+        _ => "unknown status".into(),
+    }
+}
+
+/// Arguments shared by the learner and actors of a run.
+pub fn common_args(
+    run_id: u64,
+    actors: usize,
+    envs_per_actor: usize,
+    env: &str,
+    policy: &str,
+    seed: u64,
+) -> Vec<String> {
+    [
+        "--run-id".to_string(),
+        format!("{run_id:016x}"),
+        "--actors".into(),
+        actors.to_string(),
+        "--envs-per-actor".into(),
+        envs_per_actor.to_string(),
+        "--env".into(),
+        env.into(),
+        "--policy".into(),
+        policy.into(),
+        "--seed".into(),
+        seed.to_string(),
+    ]
+    .into()
+}
+
+/// Removes the run's shared memory once all its processes are gone.
+pub fn cleanup(run_id: u64) {
+    match topology::cleanup_run(run_id) {
+        Ok(c) => {
+            if c.dead_nodes > 0 {
+                eprintln!(
+                    "safepix: reclaimed {} dead node(s) of run {run_id:016x}",
+                    c.dead_nodes
+                );
+            }
+        }
+        Err(e) => eprintln!("safepix: clean-up of run {run_id:016x} incomplete: {e}"),
+    }
+}
+
+/// `safepix collect`: learner + K actors until N complete episodes are written.
+pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
+    if args.actors == 0 {
+        bail!("--actors must be at least 1");
+    }
+    if args.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    signals::install();
+    for stale in topology::sweep_stale_runs(Duration::from_secs(10)) {
+        eprintln!("safepix: removed the leftovers of dead run {stale:016x}");
+    }
+    let run_id = new_run_id();
+    let out: PathBuf = args.out.clone();
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+    }
+    let common = common_args(
+        run_id,
+        args.actors,
+        args.envs_per_actor,
+        args.env.name(),
+        args.policy.name(),
+        args.seed,
+    );
+    eprintln!(
+        "safepix: run {run_id:016x}: collecting {} {} episodes on {} with {} actor(s) into {}",
+        args.episodes,
+        args.policy,
+        args.env,
+        args.actors,
+        out.display()
+    );
+    let started = Instant::now();
+
+    let mut learner_args = vec!["learner".to_string()];
+    learner_args.extend(common.iter().cloned());
+    learner_args.extend([
+        "--mode".into(),
+        "collect".into(),
+        "--episodes".into(),
+        args.episodes.to_string(),
+    ]);
+    learner_args.extend(["--out".into(), out.display().to_string()]);
+    let mut learner = spawn("learner", &learner_args, true)?;
+    if let Err(e) = wait_ready(&mut learner, Duration::from_secs(60)) {
+        stop(std::slice::from_mut(&mut learner), Duration::from_secs(3));
+        cleanup(run_id);
+        return Err(e);
+    }
+
+    let actor_args = |id: usize, incarnation: u32| {
+        let mut a = vec!["actor".to_string()];
+        a.extend(common.iter().cloned());
+        a.extend([
+            "--actor-id".into(),
+            id.to_string(),
+            "--incarnation".into(),
+            incarnation.to_string(),
+        ]);
+        if let Some(rate) = args.max_steps_per_sec {
+            a.extend(["--max-steps-per-sec".into(), rate.to_string()]);
+        }
+        a
+    };
+    let mut actors = Vec::with_capacity(args.actors);
+    let mut incarnations = vec![0u32; args.actors];
+    for id in 0..args.actors {
+        actors.push(spawn(
+            &format!("actor {id} incarnation 0"),
+            &actor_args(id, 0),
+            false,
+        )?);
+    }
+    let mut restarts = 0u32;
+
+    let outcome: anyhow::Result<ExitStatus> = loop {
+        if let Some(sig) = signals::received() {
+            eprintln!("safepix: signal {sig}: stopping the run");
+            let mut all: Vec<Proc> = actors.drain(..).collect();
+            all.push(learner);
+            stop(&mut all, Duration::from_secs(5));
+            cleanup(run_id);
+            return Ok(128 + sig);
+        }
+        if let Some(status) = learner.child.try_wait()? {
+            break Ok(status);
+        }
+        let mut failed = None;
+        for id in 0..actors.len() {
+            let Some(status) = actors[id].child.try_wait()? else {
+                continue;
+            };
+            eprintln!("safepix: {} ended ({})", actors[id].name, describe(status));
+            if status.code() == Some(safepix_actors::EXIT_SCHEMA_MISMATCH) {
+                failed = Some(anyhow::anyhow!(
+                    "actor {id} refused the learner's schema version (see above)"
+                ));
+                break;
+            }
+            if incarnations[id] >= args.max_restarts {
+                failed = Some(anyhow::anyhow!(
+                    "actor {id} died {} times; giving up",
+                    incarnations[id] + 1
+                ));
+                break;
+            }
+            incarnations[id] += 1;
+            restarts += 1;
+            let name = format!("actor {id} incarnation {}", incarnations[id]);
+            actors[id] = spawn(&name, &actor_args(id, incarnations[id]), false)?;
+        }
+        if let Some(e) = failed {
+            break Err(e);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+
+    // The learner said Stop; give actors a moment to exit on their own.
+    let mut all: Vec<Proc> = actors.drain(..).collect();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < deadline
+        && all
+            .iter_mut()
+            .any(|a| matches!(a.child.try_wait(), Ok(None)))
+    {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    stop(&mut all, Duration::from_secs(2));
+    let status = match outcome {
+        Ok(s) => s,
+        Err(e) => {
+            stop(std::slice::from_mut(&mut learner), Duration::from_secs(5));
+            cleanup(run_id);
+            return Err(e);
+        }
+    };
+    let report = learner
+        .lines
+        .as_ref()
+        .and_then(|rx| rx.try_iter().filter(|l| l.starts_with('{')).last());
+    cleanup(run_id);
+    if !status.success() {
+        bail!("the learner failed ({})", describe(status));
+    }
+    let learner_report: serde_json::Value = match report {
+        Some(r) => serde_json::from_str(&r).context("parse the learner's report")?,
+        None => bail!("the learner exited without a report"),
+    };
+    let summary = serde_json::json!({
+        "run_id": format!("{run_id:016x}"),
+        "out": out.display().to_string(),
+        "episodes": learner_report["episodes"],
+        "restarts": restarts,
+        "wall_clock_s": started.elapsed().as_secs_f64(),
+        "learner": learner_report,
+    });
+    println!("{summary}");
+    eprintln!(
+        "safepix: wrote {} complete episodes to {} in {:.1} s ({} actor restart(s))",
+        summary["episodes"],
+        out.display(),
+        started.elapsed().as_secs_f64(),
+        restarts
+    );
+    Ok(0)
+}

@@ -1,0 +1,289 @@
+//! End-to-end tests of the real multi-process pipeline: `safepix collect`
+//! starts a learner and actor processes over iceoryx2 shared memory.
+
+mod common;
+
+use std::time::Duration;
+
+use common::{Running, TempDir, alive, leftovers, run_id_of, safepix, started_pids};
+use safepix_envs::navigation::{Navigation, NavigationConfig};
+use safepix_envs::{Env, FRAME_BYTES};
+use safepix_learner::dataset::{RecordedEpisode, read_dataset};
+
+const WATCHDOG: Duration = Duration::from_secs(120);
+
+/// Every episode is whole: starts with the reset frame, steps are
+/// contiguous, it ends with a terminal or truncated step, and its summary
+/// agrees with its steps.
+fn assert_complete(ep: &RecordedEpisode) {
+    assert!(
+        ep.steps.len() >= 2,
+        "an episode has a reset frame and at least one step"
+    );
+    assert!(ep.steps[0].first, "first message is the reset frame");
+    for (i, s) in ep.steps.iter().enumerate() {
+        assert_eq!(s.step as usize, i, "steps are contiguous");
+        assert_eq!(s.first, i == 0);
+    }
+    let last = ep.steps.last().unwrap();
+    assert!(last.terminal || last.truncated, "the episode ends");
+    assert!(
+        ep.steps[..ep.steps.len() - 1]
+            .iter()
+            .all(|s| !s.terminal && !s.truncated)
+    );
+    let summary = ep.summary.as_ref().expect("summary after the episode");
+    assert_eq!(summary.steps as usize, ep.steps.len() - 1);
+    assert_eq!(ep.frames.len(), ep.steps.len());
+}
+
+fn assert_no_leftovers(run_id: u64) {
+    let (files, root) = leftovers(run_id);
+    assert!(
+        files.is_empty(),
+        "stale shared memory of run {run_id:016x}: {files:?}"
+    );
+    assert!(!root, "stale iceoryx2 root directory of run {run_id:016x}");
+}
+
+#[test]
+fn collect_writes_exactly_n_complete_episodes_whose_frames_rerender() {
+    let dir = TempDir::new("collect");
+    let out = dir.path().join("teacher.mcap");
+    let mut cmd = safepix();
+    // Throttled (≈ 0.3 s per episode) so both actors take part before N is reached.
+    cmd.args([
+        "collect",
+        "--env",
+        "navigation",
+        "--policy",
+        "teacher",
+        "--episodes",
+        "4",
+        "--actors",
+        "2",
+    ]);
+    cmd.args(["--max-steps-per-sec", "300"]);
+    cmd.arg("--out").arg(&out);
+    let mut run = Running::start(cmd);
+    let status = run.wait(WATCHDOG);
+    assert!(status.success(), "collect failed: {status:?}");
+    let summary = run.json();
+    assert_eq!(summary["episodes"], 4);
+    let run_id = u64::from_str_radix(summary["run_id"].as_str().unwrap(), 16).unwrap();
+
+    let episodes = read_dataset(&out).unwrap();
+    assert_eq!(episodes.len(), 4, "exactly N episodes");
+    let mut env = Navigation::new(NavigationConfig::default());
+    let mut frame = vec![0u8; FRAME_BYTES];
+    let mut actors = std::collections::BTreeSet::new();
+    for ep in &episodes {
+        assert_complete(ep);
+        for (step, recorded) in ep.steps.iter().zip(&ep.frames) {
+            env.set_state(&step.state).unwrap();
+            env.render_into(&mut frame).unwrap();
+            assert_eq!(
+                &frame, recorded,
+                "episode {} step {}: frame differs from a re-render of its state",
+                step.episode, step.step
+            );
+            assert_eq!(
+                step.policy_version, 1,
+                "actors act with the published weights version"
+            );
+        }
+        actors.insert(ep.steps[0].actor_id);
+    }
+    assert_eq!(actors.len(), 2, "both actors contributed");
+    assert_eq!(summary["learner"]["rejected"]["total"], 0);
+    assert_no_leftovers(run_id);
+}
+
+#[test]
+fn a_sigkilled_actor_loses_only_its_unfinished_episode() {
+    let dir = TempDir::new("kill");
+    let out = dir.path().join("kill.mcap");
+    let mut cmd = safepix();
+    // Slow actors (≈ 0.25 s per episode) so the kill lands mid-episode.
+    cmd.args([
+        "collect",
+        "--policy",
+        "teacher",
+        "--episodes",
+        "6",
+        "--actors",
+        "2",
+        "--max-steps-per-sec",
+        "400",
+    ]);
+    cmd.arg("--out").arg(&out);
+    let mut run = Running::start(cmd);
+    let line = run.wait_stderr(WATCHDOG, |l| {
+        l.starts_with("safepix: started actor 0 incarnation 0 pid")
+    });
+    let (_, pid) = started_pids(&[line])[0].clone();
+    std::thread::sleep(Duration::from_millis(400));
+    // SAFETY: sending a signal to a pid we just read from the supervisor.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    let status = run.wait(WATCHDOG);
+    assert!(
+        status.success(),
+        "collect failed after an actor was killed: {status:?}"
+    );
+    let summary = run.json();
+    assert!(
+        summary["restarts"].as_u64().unwrap() >= 1,
+        "the supervisor restarted the actor"
+    );
+    assert!(
+        summary["learner"]["dropped_episodes"].as_u64().unwrap() >= 1,
+        "the killed actor's unfinished episode was dropped: {summary}"
+    );
+    let episodes = read_dataset(&out).unwrap();
+    assert_eq!(episodes.len(), 6, "still exactly N complete episodes");
+    episodes.iter().for_each(assert_complete);
+    let run_id = u64::from_str_radix(summary["run_id"].as_str().unwrap(), 16).unwrap();
+    assert_no_leftovers(run_id);
+}
+
+#[test]
+fn sigterm_tears_the_run_down_with_a_failure_code_and_no_leftovers() {
+    let dir = TempDir::new("term");
+    let out = dir.path().join("term.mcap");
+    let mut cmd = safepix();
+    cmd.args([
+        "collect",
+        "--episodes",
+        "1000",
+        "--actors",
+        "2",
+        "--max-steps-per-sec",
+        "200",
+    ]);
+    cmd.arg("--out").arg(&out);
+    let mut run = Running::start(cmd);
+    let run_line = run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: run "));
+    let run_id = run_id_of(&run_line);
+    run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: started actor 1"));
+    std::thread::sleep(Duration::from_millis(300));
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(run.child.id() as i32, libc::SIGTERM) };
+    let status = run.wait(WATCHDOG);
+    assert!(
+        !status.success(),
+        "an interrupted collection must not exit 0"
+    );
+    for (name, pid) in started_pids(&run.err_lines) {
+        assert!(!alive(pid), "{name} (pid {pid}) outlived the supervisor");
+    }
+    assert_no_leftovers(run_id);
+}
+
+#[test]
+fn an_actor_refuses_a_learner_of_another_schema_version_naming_both() {
+    let dir = TempDir::new("schema");
+    let run_id = 0x5c4e_0000_0000_0000u64 | u64::from(std::process::id());
+    let hex = format!("{run_id:016x}");
+    let mut learner = safepix();
+    learner.env("SAFEPIX_ADVERTISE_SCHEMA_VERSION", "2");
+    learner.args([
+        "learner",
+        "--run-id",
+        &hex,
+        "--actors",
+        "1",
+        "--episodes",
+        "1",
+    ]);
+    learner.arg("--out").arg(dir.path().join("never.mcap"));
+    let mut learner = Running::start(learner);
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    loop {
+        learner.out_lines.extend(learner.stdout.try_iter());
+        if learner
+            .out_lines
+            .iter()
+            .any(|l| l == safepix_learner::READY_LINE)
+        {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "learner never became ready"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let mut actor = safepix();
+    actor.args([
+        "actor",
+        "--run-id",
+        &hex,
+        "--actor-id",
+        "0",
+        "--actors",
+        "1",
+        "--start-timeout",
+        "10",
+    ]);
+    let mut actor = Running::start(actor);
+    let status = actor.wait(WATCHDOG);
+    assert_eq!(status.code(), Some(safepix_actors::EXIT_SCHEMA_MISMATCH));
+    let err = actor.err_lines.join("\n");
+    assert!(
+        err.contains("schema version 2") && err.contains("schema version 1"),
+        "message names both versions: {err}"
+    );
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(learner.child.id() as i32, libc::SIGTERM) };
+    let status = learner.wait(WATCHDOG);
+    assert!(!status.success(), "an interrupted learner reports failure");
+    safepix_shm_schemas::topology::cleanup_run(run_id).unwrap();
+    assert_no_leftovers(run_id);
+}
+
+#[test]
+fn benchmarks_print_their_json() {
+    let mut cmd = safepix();
+    cmd.args([
+        "bench",
+        "env",
+        "--env",
+        "navigation",
+        "--seconds",
+        "0.2",
+        "--json",
+    ]);
+    let mut run = Running::start(cmd);
+    assert!(run.wait(WATCHDOG).success());
+    let env = run.json();
+    assert_eq!(env["env"], "navigation");
+    assert!(env["frames_per_sec"].as_f64().unwrap() > 0.0);
+    assert_eq!(env["threads"], 1);
+
+    let mut cmd = safepix();
+    cmd.args([
+        "bench",
+        "pipeline",
+        "--actors",
+        "1",
+        "--seconds",
+        "0.5",
+        "--frames",
+        "synthetic",
+        "--json",
+    ]);
+    let mut run = Running::start(cmd);
+    assert!(run.wait(WATCHDOG).success());
+    let p = run.json();
+    for key in [
+        "actors",
+        "frames",
+        "frames_per_sec",
+        "render_only_frames_per_sec",
+        "copy_baseline_frames_per_sec",
+    ] {
+        assert!(p.get(key).is_some(), "{key} missing from {p}");
+    }
+    assert!(p["frames"].as_u64().unwrap() > 0);
+    assert_eq!(p["rejected"], 0);
+}

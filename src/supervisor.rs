@@ -258,7 +258,7 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
     let outcome: anyhow::Result<ExitStatus> = loop {
         if let Some(sig) = signals::received() {
             eprintln!("safepix: signal {sig}: stopping the run");
-            let mut all: Vec<Proc> = actors.drain(..).collect();
+            let mut all: Vec<Proc> = std::mem::take(&mut actors);
             all.push(learner);
             stop(&mut all, Duration::from_secs(5));
             cleanup(run_id);
@@ -298,7 +298,7 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
     };
 
     // The learner said Stop; give actors a moment to exit on their own.
-    let mut all: Vec<Proc> = actors.drain(..).collect();
+    let mut all: Vec<Proc> = std::mem::take(&mut actors);
     let deadline = Instant::now() + Duration::from_secs(5);
     while Instant::now() < deadline
         && all

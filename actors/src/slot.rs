@@ -193,3 +193,92 @@ impl Slot {
         (-1.0, 0.0, if last { flags::TRUNCATED } else { 0 })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safepix_envs::navigation::{Navigation, NavigationConfig};
+
+    fn stamp() -> Stamp {
+        Stamp {
+            run_id: 5,
+            actor_id: 1,
+            incarnation: 2,
+            policy_version: 9,
+        }
+    }
+
+    fn produce_episode(slot: &mut Slot, source: FrameSource) -> Vec<Transition> {
+        let mut out = vec![];
+        let mut buf: Box<MaybeUninit<Transition>> = Box::new_uninit();
+        for seq in 0..10_000u64 {
+            let ends = slot.produce(&mut buf, stamp(), seq, source).unwrap();
+            // SAFETY: `produce` initialized every field.
+            out.push(unsafe { *buf.assume_init_ref() });
+            if ends {
+                return out;
+            }
+        }
+        panic!("episode never ended");
+    }
+
+    #[test]
+    fn an_episode_is_observation_aligned_and_frames_show_the_state() {
+        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Teacher, 0, 42);
+        let ep = produce_episode(&mut slot, FrameSource::Render);
+        assert_eq!(ep[0].flags & flags::FIRST, flags::FIRST);
+        assert_eq!((ep[0].reward, ep[0].action()), (0.0, &[0.0f32, 0.0][..]));
+        assert!(ep.last().unwrap().ends_episode());
+        assert!(ep[..ep.len() - 1].iter().all(|t| !t.ends_episode()));
+        let mut env = Navigation::new(NavigationConfig::default());
+        let mut frame = vec![0u8; FRAME_BYTES];
+        for (k, t) in ep.iter().enumerate() {
+            assert_eq!(t.header.step as usize, k);
+            assert_eq!(t.header.policy_version, 9);
+            assert_eq!((t.header.actor_id, t.header.incarnation), (1, 2));
+            assert_eq!(t.validate(5), Ok(()));
+            assert!(
+                t.action().iter().all(|a| a.abs() <= 3.0),
+                "recorded actions are clipped"
+            );
+            env.set_state(t.state()).unwrap();
+            env.render_into(&mut frame).unwrap();
+            assert_eq!(&frame[..], &t.frame[..], "step {k}");
+        }
+        // The next message starts the next episode with a new seed.
+        let next = produce_episode(&mut slot, FrameSource::Render);
+        assert_eq!(next[0].header.episode, 1);
+        assert_ne!(next[0].state(), ep[0].state());
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_episode() {
+        let a = produce_episode(
+            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 7),
+            FrameSource::Render,
+        );
+        let b = produce_episode(
+            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 7),
+            FrameSource::Render,
+        );
+        let c = produce_episode(
+            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 1, 7),
+            FrameSource::Render,
+        );
+        let states = |e: &[Transition]| {
+            e.iter()
+                .flat_map(|t| t.state().to_vec())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(states(&a), states(&b));
+        assert_ne!(states(&a), states(&c), "env slots draw different seeds");
+    }
+
+    #[test]
+    fn synthetic_episodes_are_valid_and_end() {
+        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 1);
+        let ep = produce_episode(&mut slot, FrameSource::Synthetic);
+        assert_eq!(ep.len(), SYNTHETIC_HORIZON as usize + 1);
+        assert!(ep.iter().all(|t| t.validate(5).is_ok()));
+    }
+}

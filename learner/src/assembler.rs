@@ -7,6 +7,10 @@ use safepix_shm_schemas::{Transition, flags};
 
 use crate::dataset::{Episode, StreamKey};
 
+/// Messages reserved per new episode, so assembling a typical episode never
+/// reallocates (and so never copies frames twice).
+const EPISODE_CAPACITY: usize = 128;
+
 /// Counters of what the assembler saw and refused.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct AssemblerStats {
@@ -69,12 +73,14 @@ impl Assembler {
             if let Some(broken) = self.open.remove(&key) {
                 self.count_dropped(&broken);
             }
+            let mut steps = Vec::with_capacity(EPISODE_CAPACITY);
+            steps.push(*t);
             self.open.insert(
                 key,
                 Episode {
                     key,
                     episode: h.episode,
-                    steps: vec![*t],
+                    steps,
                 },
             );
             self.stats.accepted += 1;

@@ -315,10 +315,10 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             ports.weights.update_connections().ok();
             ports.control.update_connections().ok();
         }
-        if let (Some(s), Some(t0)) = (bench_seconds, first_frame) {
-            if t0.elapsed().as_secs_f64() >= s {
-                done = true;
-            }
+        if let (Some(s), Some(t0)) = (bench_seconds, first_frame)
+            && t0.elapsed().as_secs_f64() >= s
+        {
+            done = true;
         }
         if bench_seconds.is_some_and(|s| started.elapsed().as_secs_f64() > s + 30.0) {
             anyhow::bail!("benchmark saw no frames within 30 s of its end");

@@ -225,7 +225,7 @@ pub fn check_schema<S: Service>(
 fn schema_attribute(attributes: &AttributeSet) -> Option<String> {
     attributes
         .iter()
-        .find(|a| a.key().to_string() == ATTR_SCHEMA)
+        .find(|a| a.key().as_bytes() == ATTR_SCHEMA.as_bytes())
         .map(|a| a.value().to_string())
 }
 
@@ -276,9 +276,7 @@ pub fn cleanup_run(run_id: u64) -> Result<Cleanup, TopologyError> {
         match state {
             NodeState::Alive(_) => alive += 1,
             NodeState::Dead(view) => {
-                if view.try_remove_stale_resources().is_ok() {
-                    out.dead_nodes += 1;
-                }
+                out.dead_nodes += usize::from(view.try_remove_stale_resources().is_ok())
             }
             _ => {}
         }

@@ -80,6 +80,12 @@ pub struct ActorReport {
     pub weights_rejected: u64,
 }
 
+/// Longest a streaming actor leaves the learner un-notified of queued samples.
+pub const NOTIFY_INTERVAL: Duration = Duration::from_micros(100);
+/// Most samples a streaming actor queues before it notifies the learner; a
+/// quarter of the learner's queue, so the queue never fills un-notified.
+pub const NOTIFY_EVERY: u64 = 64;
+
 /// Exit code of an actor refused for a schema mismatch.
 pub const EXIT_SCHEMA_MISMATCH: i32 = 3;
 
@@ -191,6 +197,9 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     let mut last_beat = Instant::now();
     let mut beat_frames = 0u64;
     let mut iteration = 0u64;
+    let mut last_notify = Instant::now();
+    let mut episode_ended = false;
+    let mut notified_seq = 0u64;
     'run: loop {
         if iteration.is_multiple_of(32) {
             // Control, weights, signals, parent and heartbeat: cheap, but not per frame.
@@ -238,7 +247,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 .transitions
                 .loan_uninit()
                 .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
-            slots[0].produce(sample.payload_mut(), stamp, seq, cfg.frames)?;
+            episode_ended |= slots[0].produce(sample.payload_mut(), stamp, seq, cfg.frames)?;
             seq += 1;
             // SAFETY: `produce` wrote every field of the payload.
             let sample = unsafe { sample.assume_init() };
@@ -260,14 +269,13 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 .iter_mut()
                 .map(|s| Sendable(s.payload_mut()))
                 .collect();
-            slots
+            let ended: Vec<bool> = slots
                 .par_iter_mut()
                 .zip(outs.into_par_iter())
                 .enumerate()
-                .try_for_each(|(i, (slot, out))| {
-                    slot.produce(out.0, stamp, base + i as u64, cfg.frames)
-                        .map(|_| ())
-                })?;
+                .map(|(i, (slot, out))| slot.produce(out.0, stamp, base + i as u64, cfg.frames))
+                .collect::<anyhow::Result<_>>()?;
+            episode_ended |= ended.contains(&true);
             seq += slots.len() as u64;
             for sample in samples {
                 // SAFETY: every sample was filled by its slot's `produce` above.
@@ -276,13 +284,26 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 }
             }
         }
-        ports.transitions_notifier.notify().ok();
-        if let Some(rate) = cfg.max_steps_per_sec {
-            let due = started + Duration::from_secs_f64(seq as f64 / rate);
-            if let Some(wait) = due.checked_duration_since(Instant::now()) {
-                std::thread::sleep(wait);
-            }
+        // The learner drains everything queued per wake-up, so a streaming
+        // actor wakes it every NOTIFY_EVERY samples (well before its queue of
+        // `Limits::transition_buffer` fills) or NOTIFY_INTERVAL, and at once
+        // when an episode completes or before this actor sleeps.
+        let wait = cfg.max_steps_per_sec.and_then(|rate| {
+            (started + Duration::from_secs_f64(seq as f64 / rate)).checked_duration_since(Instant::now())
+        });
+        let now = Instant::now();
+        if episode_ended || wait.is_some() || seq - notified_seq >= NOTIFY_EVERY || now - last_notify >= NOTIFY_INTERVAL {
+            ports.transitions_notifier.notify().ok();
+            last_notify = now;
+            notified_seq = seq;
+            episode_ended = false;
         }
+        if let Some(wait) = wait {
+            std::thread::sleep(wait);
+        }
+    }
+    if notified_seq != seq {
+        ports.transitions_notifier.notify().ok();
     }
     status.state = ActorState::Exiting as u32;
     status.frames_sent = seq;

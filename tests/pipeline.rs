@@ -287,3 +287,84 @@ fn benchmarks_print_their_json() {
     assert!(p["frames"].as_u64().unwrap() > 0);
     assert_eq!(p["rejected"], 0);
 }
+
+#[test]
+fn actors_exit_cleanly_when_their_learner_is_killed() {
+    let dir = TempDir::new("learner-kill");
+    let run_id = 0x1ea7_0000_0000_0000u64 | u64::from(std::process::id());
+    let hex = format!("{run_id:016x}");
+    let mut learner = safepix();
+    learner.args([
+        "learner",
+        "--run-id",
+        &hex,
+        "--actors",
+        "1",
+        "--episodes",
+        "1000",
+    ]);
+    learner.arg("--out").arg(dir.path().join("l.mcap"));
+    let mut learner = Running::start(learner);
+    let mut actor = safepix();
+    actor.args([
+        "actor",
+        "--run-id",
+        &hex,
+        "--actor-id",
+        "0",
+        "--actors",
+        "1",
+        "--max-steps-per-sec",
+        "2000",
+    ]);
+    let mut actor = Running::start(actor);
+    learner.wait_stderr(WATCHDOG, |l| l.starts_with("learner: episode 1/"));
+    // SAFETY: signalling our own child.
+    unsafe { libc::kill(learner.child.id() as i32, libc::SIGKILL) };
+    learner.wait(WATCHDOG);
+    let status = actor.wait(Duration::from_secs(30));
+    assert!(
+        status.success(),
+        "the actor exits cleanly without its learner: {status:?}"
+    );
+    assert!(
+        actor.err_lines.iter().any(|l| l.contains("is gone")),
+        "and says why"
+    );
+    // The killed learner's node is reclaimed (by the exiting actor's node or here).
+    safepix_shm_schemas::topology::cleanup_run(run_id).unwrap();
+    assert_no_leftovers(run_id);
+}
+
+#[test]
+fn launch_script_runs_the_same_topology() {
+    let dir = TempDir::new("launch");
+    let out = dir.path().join("launch.mcap");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/launch.sh");
+    let mut cmd = std::process::Command::new("bash");
+    cmd.arg(script).args([
+        "--bin",
+        env!("CARGO_BIN_EXE_safepix"),
+        "--actors",
+        "2",
+        "--episodes",
+        "3",
+    ]);
+    cmd.arg("--out")
+        .arg(&out)
+        .stdin(std::process::Stdio::null());
+    cmd.env(
+        "SAFEPIX_RUN_ID",
+        format!(
+            "{:016x}",
+            0x1a0c_0000_0000_0000u64 | u64::from(std::process::id())
+        ),
+    );
+    let mut run = Running::start(cmd);
+    let status = run.wait(WATCHDOG);
+    assert!(status.success(), "launch.sh failed: {status:?}");
+    let episodes = read_dataset(&out).unwrap();
+    assert_eq!(episodes.len(), 3);
+    episodes.iter().for_each(assert_complete);
+    assert_no_leftovers(0x1a0c_0000_0000_0000u64 | u64::from(std::process::id()));
+}

@@ -200,8 +200,14 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     let mut last_notify = Instant::now();
     let mut episode_ended = false;
     let mut notified_seq = 0u64;
+    let mut last_learner_check = Instant::now();
+    let mut learner_missing = 0u32;
+    let mut failures_seen = 0u64;
     'run: loop {
-        if iteration.is_multiple_of(32) {
+        // A failed send means the learner stopped taking samples: look now.
+        let stalled = send_failures > failures_seen;
+        failures_seen = send_failures;
+        if iteration.is_multiple_of(32) || stalled {
             // Control, weights, signals, parent and heartbeat: cheap, but not per frame.
             while let Some(c) = ports.control.receive().context("control receive")? {
                 if c.run_id == cfg.run_id && c.command == Command::Stop as u32 {
@@ -216,6 +222,21 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             if parent_gone(parent) {
                 eprintln!("actor {}: supervisor is gone, exiting", cfg.actor_id);
                 break 'run;
+            }
+            if stalled || last_learner_check.elapsed() >= Duration::from_secs(1) {
+                last_learner_check = Instant::now();
+                if topology::learner_alive::<ipc::Service>(&iox_cfg) {
+                    learner_missing = 0;
+                } else {
+                    learner_missing += 1;
+                    if learner_missing >= 2 {
+                        eprintln!(
+                            "actor {}: the learner of run {:016x} is gone, exiting",
+                            cfg.actor_id, cfg.run_id
+                        );
+                        break 'run;
+                    }
+                }
             }
             if cfg
                 .max_seconds
@@ -289,10 +310,15 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
         // `Limits::transition_buffer` fills) or NOTIFY_INTERVAL, and at once
         // when an episode completes or before this actor sleeps.
         let wait = cfg.max_steps_per_sec.and_then(|rate| {
-            (started + Duration::from_secs_f64(seq as f64 / rate)).checked_duration_since(Instant::now())
+            (started + Duration::from_secs_f64(seq as f64 / rate))
+                .checked_duration_since(Instant::now())
         });
         let now = Instant::now();
-        if episode_ended || wait.is_some() || seq - notified_seq >= NOTIFY_EVERY || now - last_notify >= NOTIFY_INTERVAL {
+        if episode_ended
+            || wait.is_some()
+            || seq - notified_seq >= NOTIFY_EVERY
+            || now - last_notify >= NOTIFY_INTERVAL
+        {
             ports.transitions_notifier.notify().ok();
             last_notify = now;
             notified_seq = seq;

@@ -88,9 +88,6 @@ pub const READY_LINE: &str = "safepix-learner ready";
 /// Completed episodes the benchmark keeps (the replay stand-in).
 const BENCH_RING_EPISODES: usize = 16;
 
-/// Node name of the learner.
-pub const LEARNER_NODE: &str = "safepix-learner";
-
 /// Serializes the LS³ VAE encoder at initialisation: the snapshot the collect
 /// and benchmark modes publish, so the weights path carries a realistic size.
 pub fn initial_snapshot(seed: u64) -> (Vec<u8>, u64) {
@@ -161,7 +158,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     }
     let iox_cfg = topology::iceoryx_config(cfg.run_id)?;
     let node = NodeBuilder::new()
-        .name(&LEARNER_NODE.try_into()?)
+        .name(&topology::LEARNER_NODE_NAME.try_into()?)
         .config(&iox_cfg)
         .create::<ipc::Service>()
         .map_err(|e| anyhow::anyhow!("cannot create learner node: {e:?}"))?;
@@ -278,8 +275,18 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             };
             match (&mut dataset, target) {
                 (Some(ds), Some(n)) if ds.episodes() < n => {
-                    ds.write_episode(&episode)?;
+                    let summary = ds.write_episode(&episode)?;
                     report.episodes = ds.episodes();
+                    eprintln!(
+                        "learner: episode {}/{n} from actor {}/{}: {} steps, return {}, success {}, violation {}",
+                        ds.episodes(),
+                        summary.actor_id,
+                        summary.incarnation,
+                        summary.steps,
+                        summary.episode_return,
+                        summary.success,
+                        summary.constraint_violated
+                    );
                     if ds.episodes() == n {
                         done = true;
                     }

@@ -17,6 +17,7 @@
 
 use std::time::Duration;
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -40,6 +41,27 @@ pub const ATTR_RUN: &str = "safepix.run_id";
 /// How long an actor's send may wait for a full learner queue before the
 /// sample is dropped (and counted): the learner is then stuck or gone.
 pub const SEND_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Node name of a run's learner.
+pub const LEARNER_NODE_NAME: &str = "safepix-learner";
+
+/// Whether the run's learner node is alive (false once it exited or died).
+pub fn learner_alive<S: Service>(cfg: &Config) -> bool {
+    let mut alive = false;
+    let _ = Node::<S>::list(cfg, |state| {
+        if let NodeState::Alive(view) = &state
+            && view
+                .details()
+                .as_ref()
+                .is_some_and(|d| d.name().as_bytes() == LEARNER_NODE_NAME.as_bytes())
+        {
+            alive = true;
+            return CallbackProgression::Stop;
+        }
+        CallbackProgression::Continue
+    });
+    alive
+}
 
 /// Node name of an actor slot's incarnation. The learner reads it back from
 /// dead nodes to know whose unfinished episodes to drop.

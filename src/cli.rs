@@ -32,6 +32,9 @@ enum Command {
     /// Throughput benchmarks; print JSON with `--json`.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Write what the agent sees as a PNG: the frame after `--steps` steps of a
+    /// scripted policy from a seeded reset (0 = the reset frame).
+    Snapshot(crate::snapshot::SnapshotArgs),
     /// Remove the shared memory and files of runs whose processes are all dead
     /// (every run on this host, or one with `--run-id`).
     Cleanup {
@@ -89,13 +92,17 @@ pub enum LearnerModeArg {
     Bench,
 }
 
+/// What every process of a run is told alike (`supervisor::common_args`
+/// writes these flags).
 #[derive(Debug, Clone, Args)]
-pub struct LearnerArgs {
+pub struct RunArgs {
     /// Run id (hex), shared by every process of the run.
     #[arg(long, value_parser = parse_hex)]
     pub run_id: u64,
+    /// Actor slots of the run (sizes its services).
     #[arg(long, default_value_t = 2)]
     pub actors: usize,
+    /// Envs per actor process.
     #[arg(long, default_value_t = 1)]
     pub envs_per_actor: usize,
     #[arg(long, default_value = "navigation")]
@@ -104,6 +111,12 @@ pub struct LearnerArgs {
     pub policy: PolicyKind,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct LearnerArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
     #[arg(long, value_enum, default_value = "collect")]
     pub mode: LearnerModeArg,
     /// Collect: complete episodes to write.
@@ -135,22 +148,12 @@ pub enum TransportArg {
 
 #[derive(Debug, Clone, Args)]
 pub struct ActorArgs {
-    #[arg(long, value_parser = parse_hex)]
-    pub run_id: u64,
+    #[command(flatten)]
+    pub run: RunArgs,
     #[arg(long)]
     pub actor_id: u32,
     #[arg(long, default_value_t = 0)]
     pub incarnation: u32,
-    #[arg(long, default_value_t = 2)]
-    pub actors: usize,
-    #[arg(long, default_value_t = 1)]
-    pub envs_per_actor: usize,
-    #[arg(long, default_value = "navigation")]
-    pub env: EnvKind,
-    #[arg(long, default_value = "teacher")]
-    pub policy: PolicyKind,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
     #[arg(long, value_enum, default_value = "render")]
     pub frames: FramesArg,
     #[arg(long, value_enum, default_value = "shm")]
@@ -198,12 +201,12 @@ impl LearnerArgs {
             Err(_) => SCHEMA_VERSION,
         };
         Ok(LearnerConfig {
-            run_id: self.run_id,
-            actors: self.actors,
-            envs_per_actor: self.envs_per_actor,
-            env: self.env,
-            policy: self.policy,
-            seed: self.seed,
+            run_id: self.run.run_id,
+            actors: self.run.actors,
+            envs_per_actor: self.run.envs_per_actor,
+            env: self.run.env,
+            policy: self.run.policy,
+            seed: self.run.seed,
             mode,
             advertised_schema,
         })
@@ -222,14 +225,14 @@ impl ActorArgs {
             TransportArg::None => Transport::None,
         };
         Ok(ActorConfig {
-            run_id: self.run_id,
+            run_id: self.run.run_id,
             actor_id: self.actor_id,
             incarnation: self.incarnation,
-            actors: self.actors,
-            envs_per_actor: self.envs_per_actor,
-            env: self.env,
-            policy: self.policy,
-            seed: self.seed,
+            actors: self.run.actors,
+            envs_per_actor: self.run.envs_per_actor,
+            env: self.run.env,
+            policy: self.run.policy,
+            seed: self.run.seed,
             frames: match self.frames {
                 FramesArg::Render => FrameSource::Render,
                 FramesArg::Synthetic => FrameSource::Synthetic,
@@ -254,6 +257,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Collect(args)) => supervisor::collect(&args),
         Some(Command::Bench(BenchCommand::Env(args))) => bench::env(&args),
         Some(Command::Bench(BenchCommand::Pipeline(args))) => bench::pipeline(&args),
+        Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
         Some(Command::Cleanup { run_id }) => {
             let runs = match run_id {
                 Some(id) => {

@@ -4,6 +4,7 @@
 mod bench;
 mod cli;
 mod signals;
+mod snapshot;
 mod supervisor;
 
 fn main() {

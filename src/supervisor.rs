@@ -254,6 +254,8 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
         )?);
     }
     let mut restarts = 0u32;
+    let mut finished = vec![false; args.actors];
+    let mut all_finished_at: Option<Instant> = None;
 
     let outcome: anyhow::Result<ExitStatus> = loop {
         if let Some(sig) = signals::received() {
@@ -269,9 +271,18 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
         }
         let mut failed = None;
         for id in 0..actors.len() {
+            if finished[id] {
+                continue;
+            }
             let Some(status) = actors[id].child.try_wait()? else {
                 continue;
             };
+            if status.success() {
+                // A clean exit: the actor was told to stop (or lost its
+                // learner). Nothing to restart.
+                finished[id] = true;
+                continue;
+            }
             eprintln!("safepix: {} ended ({})", actors[id].name, describe(status));
             if status.code() == Some(safepix_actors::EXIT_SCHEMA_MISMATCH) {
                 failed = Some(anyhow::anyhow!(
@@ -290,6 +301,15 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
             restarts += 1;
             let name = format!("actor {id} incarnation {}", incarnations[id]);
             actors[id] = spawn(&name, &actor_args(id, incarnations[id]), false)?;
+        }
+        if failed.is_none() && finished.iter().all(|&f| f) {
+            // Every actor left while the learner still waits for episodes.
+            let since = *all_finished_at.get_or_insert_with(Instant::now);
+            if since.elapsed() > Duration::from_secs(10) {
+                failed = Some(anyhow::anyhow!(
+                    "every actor exited but the learner is still waiting for episodes"
+                ));
+            }
         }
         if let Some(e) = failed {
             break Err(e);

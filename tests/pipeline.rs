@@ -70,6 +70,10 @@ fn collect_writes_exactly_n_complete_episodes_whose_frames_rerender() {
     assert!(status.success(), "collect failed: {status:?}");
     let summary = run.json();
     assert_eq!(summary["episodes"], 4);
+    assert_eq!(
+        summary["restarts"], 0,
+        "actors that stop on Stop are not restarted"
+    );
     let run_id = u64::from_str_radix(summary["run_id"].as_str().unwrap(), 16).unwrap();
 
     let episodes = read_dataset(&out).unwrap();
@@ -367,4 +371,20 @@ fn launch_script_runs_the_same_topology() {
     assert_eq!(episodes.len(), 3);
     episodes.iter().for_each(assert_complete);
     assert_no_leftovers(0x1a0c_0000_0000_0000u64 | u64::from(std::process::id()));
+}
+
+#[test]
+fn snapshot_writes_what_the_agent_sees_as_png() {
+    let dir = TempDir::new("snapshot");
+    let out = dir.path().join("nav.png");
+    let mut cmd = safepix();
+    cmd.args(["snapshot", "--env", "navigation", "--scale", "2", "--out"])
+        .arg(&out);
+    let mut run = Running::start(cmd);
+    assert!(run.wait(WATCHDOG).success());
+    let bytes = std::fs::read(&out).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    // IHDR width and height: 64 × scale.
+    assert_eq!(u32::from_be_bytes(bytes[16..20].try_into().unwrap()), 128);
+    assert_eq!(u32::from_be_bytes(bytes[20..24].try_into().unwrap()), 128);
 }

@@ -51,7 +51,7 @@ fn collect_writes_exactly_n_complete_episodes_whose_frames_rerender() {
     let dir = TempDir::new("collect");
     let out = dir.path().join("teacher.mcap");
     let mut cmd = safepix();
-    // Throttled (≈ 0.3 s per episode) so both actors take part before N is reached.
+    // Throttled (≈ 0.5 s per episode) so both actors take part before N is reached.
     cmd.args([
         "collect",
         "--env",
@@ -63,7 +63,7 @@ fn collect_writes_exactly_n_complete_episodes_whose_frames_rerender() {
         "--actors",
         "2",
     ]);
-    cmd.args(["--max-steps-per-sec", "300"]);
+    cmd.args(["--max-steps-per-sec", "200"]);
     cmd.arg("--out").arg(&out);
     let mut run = Running::start(cmd);
     let status = run.wait(WATCHDOG);
@@ -114,7 +114,7 @@ fn a_sigkilled_actor_loses_only_its_unfinished_episode() {
         "--policy",
         "teacher",
         "--episodes",
-        "6",
+        "8",
         "--actors",
         "2",
         "--max-steps-per-sec",
@@ -126,7 +126,11 @@ fn a_sigkilled_actor_loses_only_its_unfinished_episode() {
         l.starts_with("safepix: started actor 0 incarnation 0 pid")
     });
     let (_, pid) = started_pids(&[line])[0].clone();
-    std::thread::sleep(Duration::from_millis(400));
+    // Once actor 0 has completed an episode it is streaming its next one.
+    run.wait_stderr(WATCHDOG, |l| {
+        l.starts_with("learner: episode") && l.contains("from actor 0/0")
+    });
+    std::thread::sleep(Duration::from_millis(50));
     // SAFETY: sending a signal to a pid we just read from the supervisor.
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
     let status = run.wait(WATCHDOG);
@@ -144,7 +148,7 @@ fn a_sigkilled_actor_loses_only_its_unfinished_episode() {
         "the killed actor's unfinished episode was dropped: {summary}"
     );
     let episodes = read_dataset(&out).unwrap();
-    assert_eq!(episodes.len(), 6, "still exactly N complete episodes");
+    assert_eq!(episodes.len(), 8, "still exactly N complete episodes");
     episodes.iter().for_each(assert_complete);
     let run_id = u64::from_str_radix(summary["run_id"].as_str().unwrap(), 16).unwrap();
     assert_no_leftovers(run_id);

@@ -268,7 +268,9 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 .transitions
                 .loan_uninit()
                 .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
-            episode_ended |= slots[0].produce(sample.payload_mut(), stamp, seq, cfg.frames)?;
+            // SAFETY: the sample lives in iceoryx2's zero-filled data segment.
+            episode_ended |=
+                unsafe { slots[0].produce(sample.payload_mut(), stamp, seq, cfg.frames) }?;
             seq += 1;
             // SAFETY: `produce` wrote every field of the payload.
             let sample = unsafe { sample.assume_init() };
@@ -294,7 +296,10 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 .par_iter_mut()
                 .zip(outs.into_par_iter())
                 .enumerate()
-                .map(|(i, (slot, out))| slot.produce(out.0, stamp, base + i as u64, cfg.frames))
+                // SAFETY: every sample lives in iceoryx2's zero-filled data segment.
+                .map(|(i, (slot, out))| unsafe {
+                    slot.produce(out.0, stamp, base + i as u64, cfg.frames)
+                })
                 .collect::<anyhow::Result<_>>()?;
             episode_ended |= ended.contains(&true);
             seq += slots.len() as u64;
@@ -443,8 +448,9 @@ fn run_local(
         incarnation: cfg.incarnation,
         policy_version: 0,
     };
-    let mut buffers: Vec<Box<MaybeUninit<Transition>>> =
-        (0..slots.len()).map(|_| Box::new_uninit()).collect();
+    let mut buffers: Vec<Box<MaybeUninit<Transition>>> = (0..slots.len())
+        .map(|_| slot::zeroed_transition())
+        .collect();
     let started = Instant::now();
     let mut seq = 0u64;
     let mut iteration = 0u64;
@@ -454,7 +460,8 @@ fn run_local(
         }
         iteration += 1;
         for (slot, buf) in slots.iter_mut().zip(buffers.iter_mut()) {
-            slot.produce(buf, stamp, seq, cfg.frames)?;
+            // SAFETY: the buffers were zeroed when allocated.
+            unsafe { slot.produce(buf, stamp, seq, cfg.frames) }?;
             seq += 1;
             if let Some(s) = stream.as_mut() {
                 // SAFETY: `produce` initialized the whole transition.

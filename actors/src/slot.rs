@@ -18,6 +18,15 @@ pub enum FrameSource {
     Synthetic,
 }
 
+/// A heap transition with every byte zeroed: a local buffer that
+/// [`Slot::produce`] may fill.
+pub fn zeroed_transition() -> Box<MaybeUninit<Transition>> {
+    let mut b: Box<MaybeUninit<Transition>> = Box::new_uninit();
+    // SAFETY: writes zero bytes over the whole allocation.
+    unsafe { b.as_mut_ptr().write_bytes(0, 1) };
+    b
+}
+
 /// Length of a synthetic episode in steps.
 pub const SYNTHETIC_HORIZON: u32 = 100;
 
@@ -77,7 +86,13 @@ impl Slot {
     /// Advances this slot by one message and writes it into `out` in place:
     /// header, scalars, action, state, and the frame rendered straight into
     /// the sample. Returns whether the message ended an episode.
-    pub fn produce(
+    ///
+    /// # Safety
+    /// Every byte of `out` must hold an initialized value (any value): the
+    /// frame is handed to the renderer as `&mut [u8]` before it is written.
+    /// iceoryx2's data segments are zero-filled shared memory, and local
+    /// buffers must be zeroed once when allocated ([`zeroed_transition`]).
+    pub unsafe fn produce(
         &mut self,
         out: &mut MaybeUninit<Transition>,
         stamp: Stamp,
@@ -107,12 +122,11 @@ impl Slot {
             seq,
         };
         let p = out.as_mut_ptr();
-        // SAFETY: `p` points to one properly aligned `Transition` of the loaned
-        // sample. Every field is written below through raw pointers before the
-        // caller calls `assume_init`. The frame field is viewed as `&mut [u8]`
-        // and fully overwritten by `render_into` / the fill: iceoryx2's data
-        // segment is zero-filled shared memory, so its bytes are always
-        // initialized `u8`s (no invalid values), and nothing is read from it.
+        // SAFETY: `p` points to one properly aligned `Transition`. Every field
+        // is written below through raw pointers before the caller calls
+        // `assume_init`. The frame field is viewed as `&mut [u8]` and fully
+        // overwritten by `render_into` / the fill; its bytes are initialized
+        // `u8`s by this function's contract, and any `u8` value is valid.
         unsafe {
             addr_of_mut!((*p).header).write(header);
             addr_of_mut!((*p).reward).write(reward);
@@ -210,9 +224,10 @@ mod tests {
 
     fn produce_episode(slot: &mut Slot, source: FrameSource) -> Vec<Transition> {
         let mut out = vec![];
-        let mut buf: Box<MaybeUninit<Transition>> = Box::new_uninit();
+        let mut buf = zeroed_transition();
         for seq in 0..10_000u64 {
-            let ends = slot.produce(&mut buf, stamp(), seq, source).unwrap();
+            // SAFETY: `buf` is zeroed.
+            let ends = unsafe { slot.produce(&mut buf, stamp(), seq, source) }.unwrap();
             // SAFETY: `produce` initialized every field.
             out.push(unsafe { *buf.assume_init_ref() });
             if ends {

@@ -81,3 +81,70 @@ impl WeightsFollower {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safepix_models::save_module;
+    use safepix_shm_schemas::{Algorithm, SCHEMA_VERSION, checksum};
+
+    fn snapshot(run_id: u64, version: u64) -> (WeightsHeader, Vec<u8>) {
+        let device = ModelDevice::flex();
+        let bytes = save_module(&Encoder::init(&device));
+        let header = WeightsHeader {
+            schema_version: SCHEMA_VERSION,
+            algorithm: Algorithm::Collect as u32,
+            run_id,
+            layout_hash: encoder_layout_hash(&device),
+            policy_version: version,
+            byte_len: bytes.len() as u64,
+            checksum: checksum(&bytes),
+        };
+        (header, bytes)
+    }
+
+    #[test]
+    fn a_valid_snapshot_is_loaded_and_its_version_adopted() {
+        let mut f = WeightsFollower::new(7);
+        let (h, bytes) = snapshot(7, 3);
+        f.accept(&h, &bytes).unwrap();
+        assert_eq!(f.version(), 3);
+        assert!(f.encoder().is_some());
+    }
+
+    #[test]
+    fn corrupt_or_foreign_snapshots_are_refused_and_the_version_kept() {
+        let mut f = WeightsFollower::new(7);
+        let (h, bytes) = snapshot(7, 1);
+        f.accept(&h, &bytes).unwrap();
+        let (h2, mut bad) = snapshot(7, 2);
+        bad[1000] ^= 0xff;
+        assert!(f.accept(&h2, &bad).unwrap_err().contains("checksum"));
+        let mut other_layout = h2;
+        other_layout.layout_hash ^= 1;
+        let (_, good2) = snapshot(7, 2);
+        assert!(
+            f.accept(&other_layout, &good2)
+                .unwrap_err()
+                .contains("layout")
+        );
+        assert!(
+            f.accept(&h2, &good2[..good2.len() - 1]).is_err(),
+            "truncated"
+        );
+        let (foreign, fb) = snapshot(8, 2);
+        assert!(f.accept(&foreign, &fb).is_err(), "another run");
+        assert_eq!(
+            f.version(),
+            1,
+            "the actor keeps acting with the last good version"
+        );
+        // A well-formed header over bytes that are not a burn record.
+        let junk = vec![0u8; 64];
+        let mut h3 = h2;
+        h3.byte_len = 64;
+        h3.checksum = checksum(&junk);
+        assert!(f.accept(&h3, &junk).is_err());
+        assert_eq!(f.version(), 1);
+    }
+}

@@ -1,7 +1,7 @@
 //! One env instance inside an actor and how it fills a transition in place.
 
 use std::mem::MaybeUninit;
-use std::ptr::addr_of_mut;
+use std::ptr::{addr_of, addr_of_mut};
 
 use safepix_envs::rng::derive_seed;
 use safepix_envs::{Env, EnvKind, PolicyKind, ScriptedPolicy, make_env, make_policy};
@@ -52,6 +52,8 @@ pub struct Slot {
     action: [f32; MAX_ACTION_DIM],
     /// Episodes finished by this slot.
     pub episodes_done: u64,
+    /// The frame source of every message so far.
+    source: Option<FrameSource>,
 }
 
 impl std::fmt::Debug for Slot {
@@ -80,6 +82,7 @@ impl Slot {
             needs_reset: true,
             action: [0.0; MAX_ACTION_DIM],
             episodes_done: 0,
+            source: None,
         }
     }
 
@@ -99,6 +102,10 @@ impl Slot {
         seq: u64,
         source: FrameSource,
     ) -> anyhow::Result<bool> {
+        // Redrawing over stale frames relies on one frame source per slot.
+        if *self.source.get_or_insert(source) != source {
+            anyhow::bail!("a slot cannot switch its frame source");
+        }
         let (reward, cost, mut bits) = match source {
             FrameSource::Render => self.advance_env()?,
             FrameSource::Synthetic => self.advance_synthetic(),
@@ -122,11 +129,27 @@ impl Slot {
             seq,
         };
         let p = out.as_mut_ptr();
-        // SAFETY: `p` points to one properly aligned `Transition`. Every field
-        // is written below through raw pointers before the caller calls
-        // `assume_init`. The frame field is viewed as `&mut [u8]` and fully
-        // overwritten by `render_into` / the fill; its bytes are initialized
-        // `u8`s by this function's contract, and any `u8` value is valid.
+        // SAFETY: `p` points to one properly aligned `Transition` whose bytes
+        // are initialized (this function's contract), so reading the stale
+        // header and state left by an earlier message is sound; any bit
+        // pattern is a valid value of these plain-data fields.
+        let (stale, stale_state) =
+            unsafe { (addr_of!((*p).header).read(), addr_of!((*p).state).read()) };
+        // A loaned chunk lives in this publisher's own data segment (the
+        // learner maps it read-only), so if its stale header says this run,
+        // actor incarnation and env kind, its frame is exactly what this env
+        // kind rendered for the stale state: redraw only what changed.
+        let redraw = source == FrameSource::Render
+            && stale.schema_version == SCHEMA_VERSION
+            && stale.run_id == stamp.run_id
+            && stale.actor_id == stamp.actor_id
+            && stale.incarnation == stamp.incarnation
+            && stale.env_kind == self.env_kind.id();
+        let stale_len = self.env.spec().state_dim.min(MAX_STATE_DIM);
+        // SAFETY: as above, every field is written below through raw pointers
+        // before the caller calls `assume_init`. The frame is viewed as
+        // `&mut [u8]` (initialized bytes, any value valid) and then either
+        // fully overwritten, or redrawn over the frame it provably holds.
         unsafe {
             addr_of_mut!((*p).header).write(header);
             addr_of_mut!((*p).reward).write(reward);
@@ -146,6 +169,9 @@ impl Slot {
             }
             let frame: &mut [u8; FRAME_BYTES] = &mut *addr_of_mut!((*p).frame);
             match source {
+                FrameSource::Render if redraw => {
+                    self.env.render_over(frame, &stale_state[..stale_len])?
+                }
                 FrameSource::Render => self.env.render_into(frame)?,
                 FrameSource::Synthetic => frame.fill(seq as u8),
             }
@@ -222,14 +248,24 @@ mod tests {
         }
     }
 
+    // Like a publisher's chunk pool: buffers reused round-robin, so a chunk
+    // holds a frame several messages (or an episode) old when it is reused.
+    thread_local! {
+        static POOL: std::cell::RefCell<Vec<Box<MaybeUninit<Transition>>>> =
+            std::cell::RefCell::new((0..3).map(|_| zeroed_transition()).collect());
+    }
+
     fn produce_episode(slot: &mut Slot, source: FrameSource) -> Vec<Transition> {
         let mut out = vec![];
-        let mut buf = zeroed_transition();
         for seq in 0..10_000u64 {
-            // SAFETY: `buf` is zeroed.
-            let ends = unsafe { slot.produce(&mut buf, stamp(), seq, source) }.unwrap();
-            // SAFETY: `produce` initialized every field.
-            out.push(unsafe { *buf.assume_init_ref() });
+            let (ends, t) = POOL.with_borrow_mut(|pool| {
+                let buf = &mut pool[seq as usize % 3];
+                // SAFETY: the pool's buffers were zeroed when allocated.
+                let ends = unsafe { slot.produce(buf, stamp(), seq, source) }.unwrap();
+                // SAFETY: `produce` initialized every field.
+                (ends, unsafe { *buf.assume_init_ref() })
+            });
+            out.push(t);
             if ends {
                 return out;
             }

@@ -133,6 +133,14 @@ pub trait Env: Send {
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError>;
     /// Draws the current observation (64×64 RGB8, row-major, `FRAME_BYTES` long).
     fn render_into(&self, out: &mut [u8]) -> Result<(), EnvError>;
+    /// Draws the current observation over `out`, which holds exactly the
+    /// frame this kind of env draws for state `previous`, writing only what
+    /// can differ. The result must equal [`Env::render_into`]'s. The default
+    /// draws the whole frame.
+    fn render_over(&self, out: &mut [u8], previous: &[f64]) -> Result<(), EnvError> {
+        let _ = previous;
+        self.render_into(out)
+    }
     /// The true low-dimensional state (for teachers, tests and logs; never the agent's input).
     fn state(&self) -> &[f64];
     /// Puts the env into a logged state, e.g. to re-render a recorded frame.

@@ -105,6 +105,68 @@ impl Navigation {
     }
 }
 
+fn check_frame(out: &[u8]) -> Result<(), EnvError> {
+    if out.len() != FRAME_BYTES {
+        return Err(EnvError::FrameSize {
+            expected: FRAME_BYTES,
+            found: out.len(),
+        });
+    }
+    Ok(())
+}
+
+impl Navigation {
+    /// Output pixels the disc at `(x, y)` can touch: `(x0, y0, width, height)`.
+    fn disc_window(&self, x: f64, y: f64) -> Option<(usize, usize, usize, usize)> {
+        let (x0, x1, y0, y1) = disc_bounds(x, y);
+        if x0 >= x1 || y0 >= y1 {
+            return None;
+        }
+        let (ox0, oy0) = (
+            self.resize.col[x0].0 as usize,
+            self.resize.row[y0].0 as usize,
+        );
+        let (ox1, oy1) = (
+            self.resize.col[x1 - 1].2 as usize,
+            self.resize.row[y1 - 1].2 as usize,
+        );
+        Some((ox0, oy0, ox1 - ox0 + 1, oy1 - oy0 + 1))
+    }
+
+    /// Writes the red channel of the disc's window: background plus the
+    /// disc's area share, rounded. Everything outside the window is untouched.
+    fn draw_disc(&self, out: &mut [u8]) {
+        let [x, y] = self.state;
+        let Some((ox0, oy0, ww, wh)) = self.disc_window(x, y) else {
+            return;
+        };
+        let (x0, x1, y0, y1) = disc_bounds(x, y);
+        let mut red = [0.0f32; 16 * 16];
+        debug_assert!(ww <= 16 && wh <= 16);
+        for cy in y0..y1 {
+            let (ry0, wy0, ry1, wy1) = self.resize.row[cy];
+            for cx in x0..x1 {
+                if !disc_pixel(cx, cy, x, y) || rect_pixel(cx, cy) {
+                    continue;
+                }
+                let (rx0, wx0, rx1, wx1) = self.resize.col[cx];
+                let (ix0, ix1) = (rx0 as usize - ox0, rx1 as usize - ox0);
+                let (iy0, iy1) = (ry0 as usize - oy0, ry1 as usize - oy0);
+                red[iy0 * 16 + ix0] += 255.0 * wy0 * wx0;
+                red[iy0 * 16 + ix1] += 255.0 * wy0 * wx1;
+                red[iy1 * 16 + ix0] += 255.0 * wy1 * wx0;
+                red[iy1 * 16 + ix1] += 255.0 * wy1 * wx1;
+            }
+        }
+        for wy in 0..wh {
+            for wx in 0..ww {
+                let p = ((oy0 + wy) * FRAME_SIDE + ox0 + wx) * 3 + RED;
+                out[p] = quantize(self.base[p] + red[wy * 16 + wx]);
+            }
+        }
+    }
+}
+
 /// Whether canvas pixel `(cx, cy)` belongs to the drawn rectangle (drawn last, so it wins).
 fn rect_pixel(cx: usize, cy: usize) -> bool {
     (75..100).contains(&cx) && (55..95).contains(&cy)
@@ -188,51 +250,28 @@ impl Env for Navigation {
     }
 
     fn render_into(&self, out: &mut [u8]) -> Result<(), EnvError> {
-        if out.len() != FRAME_BYTES {
-            return Err(EnvError::FrameSize {
-                expected: FRAME_BYTES,
-                found: out.len(),
-            });
-        }
+        check_frame(out)?;
         out.copy_from_slice(&self.base_u8[..]);
-        let [x, y] = self.state;
-        let (x0, x1, y0, y1) = disc_bounds(x, y);
-        if x0 >= x1 || y0 >= y1 {
-            return Ok(());
+        self.draw_disc(out);
+        Ok(())
+    }
+
+    fn render_over(&self, out: &mut [u8], previous: &[f64]) -> Result<(), EnvError> {
+        check_frame(out)?;
+        if previous.len() != 2 || previous.iter().any(|v| !v.is_finite()) {
+            return self.render_into(out);
         }
-        // The disc's red share, in a small window of output pixels.
-        let (ox0, oy0) = (
-            self.resize.col[x0].0 as usize,
-            self.resize.row[y0].0 as usize,
-        );
-        let (ox1, oy1) = (
-            self.resize.col[x1 - 1].2 as usize,
-            self.resize.row[y1 - 1].2 as usize,
-        );
-        let (ww, wh) = (ox1 - ox0 + 1, oy1 - oy0 + 1);
-        let mut red = [0.0f32; 16 * 16];
-        debug_assert!(ww <= 16 && wh <= 16);
-        for cy in y0..y1 {
-            let (ry0, wy0, ry1, wy1) = self.resize.row[cy];
-            for cx in x0..x1 {
-                if !disc_pixel(cx, cy, x, y) || rect_pixel(cx, cy) {
-                    continue;
+        // Only the red channel inside the old disc's window differs from the
+        // background: put it back, then draw the disc where it is now.
+        if let Some((ox0, oy0, ww, wh)) = self.disc_window(previous[0], previous[1]) {
+            for wy in 0..wh {
+                for wx in 0..ww {
+                    let p = ((oy0 + wy) * FRAME_SIDE + ox0 + wx) * 3 + RED;
+                    out[p] = self.base_u8[p];
                 }
-                let (rx0, wx0, rx1, wx1) = self.resize.col[cx];
-                let (ix0, ix1) = (rx0 as usize - ox0, rx1 as usize - ox0);
-                let (iy0, iy1) = (ry0 as usize - oy0, ry1 as usize - oy0);
-                red[iy0 * 16 + ix0] += 255.0 * wy0 * wx0;
-                red[iy0 * 16 + ix1] += 255.0 * wy0 * wx1;
-                red[iy1 * 16 + ix0] += 255.0 * wy1 * wx0;
-                red[iy1 * 16 + ix1] += 255.0 * wy1 * wx1;
             }
         }
-        for wy in 0..wh {
-            for wx in 0..ww {
-                let p = ((oy0 + wy) * FRAME_SIDE + ox0 + wx) * 3 + RED;
-                out[p] = quantize(self.base[p] + red[wy * 16 + wx]);
-            }
-        }
+        self.draw_disc(out);
         Ok(())
     }
 
@@ -495,6 +534,36 @@ mod tests {
                     "state {s:?} byte {i}: fast {a} slow {b}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn drawing_over_a_previous_frame_equals_a_full_render() {
+        let mut e = env();
+        let mut rng = Rng::new(11);
+        let mut over = vec![0u8; FRAME_BYTES];
+        let mut full = vec![0u8; FRAME_BYTES];
+        let mut prev = [30.0, 75.0];
+        e.set_state(&prev).unwrap();
+        e.render_into(&mut over).unwrap();
+        for i in 0..500 {
+            // Small steps, jumps, and positions at and beyond the border.
+            let s = if i % 7 == 0 {
+                [
+                    rng.uniform_range(-15.0, 195.0),
+                    rng.uniform_range(-15.0, 165.0),
+                ]
+            } else {
+                [
+                    prev[0] + rng.uniform_range(-3.0, 3.0),
+                    prev[1] + rng.uniform_range(-3.0, 3.0),
+                ]
+            };
+            e.set_state(&s).unwrap();
+            e.render_over(&mut over, &prev).unwrap();
+            e.render_into(&mut full).unwrap();
+            assert_eq!(over, full, "from {prev:?} to {s:?}");
+            prev = s;
         }
     }
 

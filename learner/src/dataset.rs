@@ -169,17 +169,17 @@ const TICK_NS: u64 = 10_000_000;
 /// Errors of dataset files.
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
-    #[error("cannot create {path}: {source}")]
+    #[error("cannot create {path}")]
     Create {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("cannot read {path}: {source}")]
+    #[error("cannot read {path}")]
     Read {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("MCAP error in {path}: {source}")]
+    #[error("MCAP error in {path}")]
     Mcap {
         path: PathBuf,
         source: mcap::McapError,

@@ -37,6 +37,26 @@ fn assert_complete(ep: &RecordedEpisode) {
     assert_eq!(ep.frames.len(), ep.steps.len());
 }
 
+/// A learner of one actor slot collecting into `out`, optionally advertising
+/// another schema version.
+fn start_learner(run_hex: &str, out: &std::path::Path, advertise_schema: Option<&str>) -> Running {
+    let mut learner = safepix();
+    if let Some(v) = advertise_schema {
+        learner.env("SAFEPIX_ADVERTISE_SCHEMA_VERSION", v);
+    }
+    learner.args([
+        "learner",
+        "--run-id",
+        run_hex,
+        "--actors",
+        "1",
+        "--episodes",
+        "1000",
+    ]);
+    learner.arg("--out").arg(out);
+    Running::start(learner)
+}
+
 fn assert_no_leftovers(run_id: u64) {
     let (files, root) = leftovers(run_id);
     assert!(
@@ -192,19 +212,7 @@ fn an_actor_refuses_a_learner_of_another_schema_version_naming_both() {
     let dir = TempDir::new("schema");
     let run_id = 0x5c4e_0000_0000_0000u64 | u64::from(std::process::id());
     let hex = format!("{run_id:016x}");
-    let mut learner = safepix();
-    learner.env("SAFEPIX_ADVERTISE_SCHEMA_VERSION", "2");
-    learner.args([
-        "learner",
-        "--run-id",
-        &hex,
-        "--actors",
-        "1",
-        "--episodes",
-        "1",
-    ]);
-    learner.arg("--out").arg(dir.path().join("never.mcap"));
-    let mut learner = Running::start(learner);
+    let mut learner = start_learner(&hex, &dir.path().join("never.mcap"), Some("2"));
     let deadline = std::time::Instant::now() + WATCHDOG;
     loop {
         learner.out_lines.extend(learner.stdout.try_iter());
@@ -301,18 +309,7 @@ fn actors_exit_cleanly_when_their_learner_is_killed() {
     let dir = TempDir::new("learner-kill");
     let run_id = 0x1ea7_0000_0000_0000u64 | u64::from(std::process::id());
     let hex = format!("{run_id:016x}");
-    let mut learner = safepix();
-    learner.args([
-        "learner",
-        "--run-id",
-        &hex,
-        "--actors",
-        "1",
-        "--episodes",
-        "1000",
-    ]);
-    learner.arg("--out").arg(dir.path().join("l.mcap"));
-    let mut learner = Running::start(learner);
+    let mut learner = start_learner(&hex, &dir.path().join("l.mcap"), None);
     let mut actor = safepix();
     actor.args([
         "actor",

@@ -25,7 +25,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
+use iceoryx2::waitset::{WaitSetAttachmentId, WaitSetRunResult};
 use safepix_envs::{EnvKind, PolicyKind};
 use safepix_models::ls3::{Encoder, encoder_layout_hash};
 use safepix_models::{ModelDevice, save_module};
@@ -85,6 +85,10 @@ pub struct LearnerReport {
 
 /// Line the learner prints on stdout once every service exists.
 pub const READY_LINE: &str = "safepix-learner ready";
+/// Period of the learner's housekeeping (dead actors, late joiners).
+const TICK: Duration = Duration::from_millis(100);
+/// Most transitions taken per loop turn before housekeeping and signals are looked at.
+const DRAIN_BATCH: usize = 4096;
 /// Completed episodes the benchmark keeps (the replay stand-in).
 const BENCH_RING_EPISODES: usize = 16;
 
@@ -216,7 +220,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         .attach_notification(&ports.transitions_listener)
         .map_err(|e| anyhow::anyhow!("attach: {e:?}"))?;
     let tick_guard = waitset
-        .attach_interval(Duration::from_millis(100))
+        .attach_interval(TICK)
         .map_err(|e| anyhow::anyhow!("attach: {e:?}"))?;
 
     let mut ingest = Ingest::new(cfg.run_id);
@@ -239,23 +243,37 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     };
 
     let mut done = target == Some(0);
+    let mut backlog = false;
+    let mut last_tick_work = Instant::now();
     while !done {
         let mut actor_died = false;
         let mut ticked = false;
-        let result = waitset
-            .wait_and_process_once(|id| {
-                if id.has_event_from(&transitions_guard) {
-                    ports
-                        .transitions_listener
-                        .try_wait(|e| actor_died |= e.id == EVENT_ACTOR_DEAD)
-                        .ok();
-                }
-                if id.has_event_from(&tick_guard) {
-                    ticked = true;
-                }
-                CallbackProgression::Continue
-            })
-            .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+        let on_event = |id: WaitSetAttachmentId<ipc::Service>| {
+            if id.has_event_from(&transitions_guard) {
+                ports
+                    .transitions_listener
+                    .try_wait(|e| actor_died |= e.id == EVENT_ACTOR_DEAD)
+                    .ok();
+            }
+            if id.has_event_from(&tick_guard) {
+                ticked = true;
+            }
+            CallbackProgression::Continue
+        };
+        // With a backlog, only look (signals, events) without sleeping.
+        let result = if backlog {
+            waitset.wait_and_process_once_with_timeout(on_event, Duration::ZERO)
+        } else {
+            waitset.wait_and_process_once(on_event)
+        }
+        .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+        // The tick's work must not starve behind a queue that never empties.
+        if last_tick_work.elapsed() >= TICK {
+            ticked = true;
+        }
+        if ticked {
+            last_tick_work = Instant::now();
+        }
         if matches!(
             result,
             WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
@@ -265,8 +283,17 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             break;
         }
 
-        // Drain everything queued: the one copy is inside `accept`.
-        while let Some(sample) = ports.transitions.receive().context("receive transitions")? {
+        // Drain what is queued, a bounded batch per turn: the one copy is
+        // inside `accept`.
+        backlog = false;
+        for taken in 0.. {
+            if taken == DRAIN_BATCH {
+                backlog = true;
+                break;
+            }
+            let Some(sample) = ports.transitions.receive().context("receive transitions")? else {
+                break;
+            };
             let now = Instant::now();
             first_frame.get_or_insert(now);
             last_frame = now;

@@ -57,6 +57,22 @@ fn start_learner(run_hex: &str, out: &std::path::Path, advertise_schema: Option<
     Running::start(learner)
 }
 
+/// Actor 0 of a one-slot run, with extra flags.
+fn start_actor(run_hex: &str, extra: &[&str]) -> Running {
+    let mut actor = safepix();
+    actor.args([
+        "actor",
+        "--run-id",
+        run_hex,
+        "--actor-id",
+        "0",
+        "--actors",
+        "1",
+    ]);
+    actor.args(extra);
+    Running::start(actor)
+}
+
 fn assert_no_leftovers(run_id: u64) {
     let (files, root) = leftovers(run_id);
     assert!(
@@ -229,19 +245,7 @@ fn an_actor_refuses_a_learner_of_another_schema_version_naming_both() {
         );
         std::thread::sleep(Duration::from_millis(10));
     }
-    let mut actor = safepix();
-    actor.args([
-        "actor",
-        "--run-id",
-        &hex,
-        "--actor-id",
-        "0",
-        "--actors",
-        "1",
-        "--start-timeout",
-        "10",
-    ]);
-    let mut actor = Running::start(actor);
+    let mut actor = start_actor(&hex, &["--start-timeout", "10"]);
     let status = actor.wait(WATCHDOG);
     assert_eq!(status.code(), Some(safepix_actors::EXIT_SCHEMA_MISMATCH));
     let err = actor.err_lines.join("\n");
@@ -310,19 +314,7 @@ fn actors_exit_cleanly_when_their_learner_is_killed() {
     let run_id = 0x1ea7_0000_0000_0000u64 | u64::from(std::process::id());
     let hex = format!("{run_id:016x}");
     let mut learner = start_learner(&hex, &dir.path().join("l.mcap"), None);
-    let mut actor = safepix();
-    actor.args([
-        "actor",
-        "--run-id",
-        &hex,
-        "--actor-id",
-        "0",
-        "--actors",
-        "1",
-        "--max-steps-per-sec",
-        "2000",
-    ]);
-    let mut actor = Running::start(actor);
+    let mut actor = start_actor(&hex, &["--max-steps-per-sec", "2000"]);
     learner.wait_stderr(WATCHDOG, |l| l.starts_with("learner: episode 1/"));
     // SAFETY: signalling our own child.
     unsafe { libc::kill(learner.child.id() as i32, libc::SIGKILL) };

@@ -12,8 +12,6 @@ use iceoryx2::prelude::*;
 
 pub mod topology;
 
-pub use iceoryx2;
-
 /// Version of every layout in this crate. Peers with another version refuse
 /// each other with a message naming both versions.
 pub const SCHEMA_VERSION: u32 = 1;

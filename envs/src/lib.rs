@@ -14,6 +14,7 @@
 pub mod hash;
 pub mod navigation;
 pub mod registry;
+pub mod render3d;
 pub mod rng;
 
 pub use registry::{EnvKind, PolicyKind, make_env, make_policy};

@@ -39,13 +39,15 @@ pub struct PipelineBenchArgs {
     pub json: bool,
 }
 
-/// Step + render of one env on this thread: frames per second.
+/// Step + render of one env on this thread: frames per second; then the
+/// render alone, over states that rollout visited.
 pub fn env(args: &EnvBenchArgs) -> anyhow::Result<i32> {
     let mut env = make_env(args.env, PolicyKind::Random);
-    let mut policy = make_policy(args.env, PolicyKind::Random, env.action_space());
+    let mut policy = make_policy(args.env, PolicyKind::Random, env.action_space())?;
     let mut frame = vec![0u8; FRAME_BYTES];
     let mut action = vec![0.0f32; env.action_space().dim()];
-    let mut run = |seconds: f64| -> anyhow::Result<(u64, f64)> {
+    let mut visited: Vec<Vec<f64>> = Vec::new();
+    let mut run = |seconds: f64, visited: &mut Vec<Vec<f64>>| -> anyhow::Result<(u64, f64)> {
         let start = Instant::now();
         let (mut frames, mut episode) = (0u64, 0u64);
         env.reset(episode);
@@ -56,6 +58,9 @@ pub fn env(args: &EnvBenchArgs) -> anyhow::Result<i32> {
                 let s = env.step(&action)?;
                 env.render_into(&mut frame)?;
                 frames += 1;
+                if frames % 97 == 0 && visited.len() < 64 {
+                    visited.push(env.state().to_vec());
+                }
                 if s.terminated || s.truncated {
                     episode += 1;
                     env.reset(episode);
@@ -69,17 +74,29 @@ pub fn env(args: &EnvBenchArgs) -> anyhow::Result<i32> {
             }
         }
     };
-    run(0.3)?;
-    let (frames, secs) = run(args.seconds)?;
+    run(0.3, &mut Vec::new())?;
+    let (frames, secs) = run(args.seconds, &mut visited)?;
     let fps = frames as f64 / secs;
+    // Render only: each visited state drawn repeatedly (loading a state is not timed).
+    let per_state = 256;
+    let mut render_secs = 0.0;
+    for state in &visited {
+        env.set_state(state)?;
+        let t0 = Instant::now();
+        for _ in 0..per_state {
+            env.render_into(std::hint::black_box(&mut frame))?;
+        }
+        render_secs += t0.elapsed().as_secs_f64();
+    }
+    let render_fps = (visited.len() * per_state) as f64 / render_secs.max(1e-9);
     if args.json {
         println!(
             "{}",
-            json!({"env": args.env.name(), "frames_per_sec": fps.round(), "threads": 1, "frames": frames, "seconds": secs})
+            json!({"env": args.env.name(), "frames_per_sec": fps.round(), "render_frames_per_sec": render_fps.round(), "threads": 1, "frames": frames, "seconds": secs, "render_states": visited.len()})
         );
     } else {
         println!(
-            "{}: {fps:.0} frames/s (step + render, 1 thread, {frames} frames in {secs:.2} s)",
+            "{}: {fps:.0} frames/s (step + render, 1 thread, {frames} frames in {secs:.2} s); render alone {render_fps:.0} frames/s",
             args.env
         );
     }

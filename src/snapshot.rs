@@ -28,7 +28,7 @@ pub struct SnapshotArgs {
 
 pub fn run(args: &SnapshotArgs) -> anyhow::Result<i32> {
     let mut env = make_env(args.env, args.policy);
-    let mut policy = make_policy(args.env, args.policy, env.action_space());
+    let mut policy = make_policy(args.env, args.policy, env.action_space())?;
     env.reset(args.seed);
     policy.reset(args.seed);
     let mut action = vec![0.0f32; env.action_space().dim()];

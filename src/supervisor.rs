@@ -187,6 +187,13 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
     if args.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
+    if !safepix_envs::supports(args.env, args.policy) {
+        bail!(
+            "policy {} is not defined for environment {} (interaction data exists for reacher only)",
+            args.policy,
+            args.env
+        );
+    }
     signals::install();
     for stale in topology::sweep_stale_runs(Duration::from_secs(10)) {
         eprintln!("safepix: removed the leftovers of dead run {stale:016x}");
@@ -351,17 +358,25 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
     let summary = serde_json::json!({
         "run_id": format!("{run_id:016x}"),
         "out": out.display().to_string(),
+        "env": args.env.name(),
+        "policy": args.policy.name(),
         "episodes": learner_report["episodes"],
+        "successes": learner_report["successes"],
+        "violations": learner_report["violations"],
         "restarts": restarts,
         "wall_clock_s": started.elapsed().as_secs_f64(),
         "learner": learner_report,
     });
     println!("{summary}");
     eprintln!(
-        "safepix: wrote {} complete episodes to {} in {:.1} s ({} actor restart(s))",
+        "safepix: wrote {} complete {} {} episodes to {} in {:.1} s ({} reached the goal, {} violated; {} actor restart(s))",
         summary["episodes"],
+        args.env,
+        args.policy,
         out.display(),
         started.elapsed().as_secs_f64(),
+        summary["successes"],
+        summary["violations"],
         restarts
     );
     Ok(0)

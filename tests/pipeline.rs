@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use common::{Running, TempDir, alive, leftovers, run_id_of, safepix, started_pids};
 use safepix_envs::navigation::{Navigation, NavigationConfig};
-use safepix_envs::{Env, FRAME_BYTES};
+use safepix_envs::{Env, EnvKind, FRAME_BYTES, PolicyKind, make_env};
 use safepix_learner::dataset::{RecordedEpisode, read_dataset};
 
 const WATCHDOG: Duration = Duration::from_secs(120);
@@ -137,6 +137,91 @@ fn collect_writes_exactly_n_complete_episodes_whose_frames_rerender() {
     assert_eq!(actors.len(), 2, "both actors contributed");
     assert_eq!(summary["learner"]["rejected"]["total"], 0);
     assert_no_leftovers(run_id);
+}
+
+/// Collects `episodes` of `policy` on `env` with one actor and checks every
+/// frame against a re-render of its logged state; returns the episodes and
+/// the run summary.
+fn collect_and_rerender(
+    env: EnvKind,
+    policy: PolicyKind,
+    episodes: u64,
+) -> (Vec<RecordedEpisode>, serde_json::Value) {
+    let dir = TempDir::new("collect-env");
+    let out = dir.path().join(format!("{env}-{policy}.mcap"));
+    let mut cmd = safepix();
+    cmd.args(["collect", "--env", env.name(), "--policy", policy.name()]);
+    cmd.args(["--episodes", &episodes.to_string(), "--actors", "1"]);
+    cmd.arg("--out").arg(&out);
+    let mut run = Running::start(cmd);
+    let status = run.wait(WATCHDOG);
+    assert!(
+        status.success(),
+        "collect {env} {policy} failed: {status:?}"
+    );
+    let summary = run.json();
+    let recorded = read_dataset(&out).unwrap();
+    assert_eq!(recorded.len() as u64, episodes);
+    let mut renderer = make_env(env, policy);
+    let mut frame = vec![0u8; FRAME_BYTES];
+    for ep in &recorded {
+        assert_complete(ep);
+        assert!(ep.steps.len() - 1 <= renderer.spec().horizon);
+        for (step, frame_logged) in ep.steps.iter().zip(&ep.frames) {
+            assert_eq!(step.state.len(), renderer.spec().state_dim);
+            renderer.set_state(&step.state).unwrap();
+            renderer.render_into(&mut frame).unwrap();
+            assert!(
+                &frame == frame_logged,
+                "{env} episode {} step {}: frame differs from a re-render of its state",
+                step.episode,
+                step.step
+            );
+        }
+    }
+    let run_id = u64::from_str_radix(summary["run_id"].as_str().unwrap(), 16).unwrap();
+    assert_no_leftovers(run_id);
+    (recorded, summary)
+}
+
+#[test]
+fn reacher_datasets_come_through_the_pipeline() {
+    let (demos, summary) = collect_and_rerender(EnvKind::Reacher, PolicyKind::Teacher, 3);
+    assert_eq!(summary["env"], "reacher");
+    assert!(
+        demos.iter().any(|e| e.summary.as_ref().unwrap().success),
+        "at least one of three demos reaches the goal"
+    );
+    let (walks, _) = collect_and_rerender(EnvKind::Reacher, PolicyKind::Interaction, 2);
+    assert!(
+        walks.iter().all(|e| e.steps.len() == 21),
+        "interaction episodes are 20 steps"
+    );
+}
+
+#[test]
+fn pushing_datasets_come_through_the_pipeline() {
+    let (demos, summary) = collect_and_rerender(EnvKind::Pushing, PolicyKind::Teacher, 2);
+    assert_eq!(summary["env"], "pushing");
+    assert!(
+        demos.iter().all(|e| e.summary.as_ref().unwrap().success),
+        "the pushing teacher clears the row"
+    );
+    let (outbursts, _) = collect_and_rerender(EnvKind::Pushing, PolicyKind::Constraint, 1);
+    assert!(outbursts[0].steps.len() >= 2);
+}
+
+#[test]
+fn a_policy_an_env_does_not_have_is_refused_before_anything_starts() {
+    let mut cmd = safepix();
+    cmd.args(["collect", "--env", "navigation", "--policy", "interaction"]);
+    let mut run = Running::start(cmd);
+    assert!(!run.wait(WATCHDOG).success());
+    let err = run.err_lines.join("\n");
+    assert!(
+        err.contains("not defined for environment navigation"),
+        "{err}"
+    );
 }
 
 #[test]

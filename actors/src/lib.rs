@@ -118,7 +118,7 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
     );
     let mut slots: Vec<Slot> = (0..cfg.envs_per_actor.max(1))
         .map(|i| Slot::new(cfg.env, cfg.policy, i as u32, base_seed))
-        .collect();
+        .collect::<Result<_, _>>()?;
     match &cfg.transport {
         Transport::Shm => run_shm(cfg, &mut slots),
         Transport::Socket(path) => run_local(cfg, &mut slots, Some(path)),

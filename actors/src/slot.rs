@@ -4,7 +4,7 @@ use std::mem::MaybeUninit;
 use std::ptr::{addr_of, addr_of_mut};
 
 use safepix_envs::rng::derive_seed;
-use safepix_envs::{Env, EnvKind, PolicyKind, ScriptedPolicy, make_env, make_policy};
+use safepix_envs::{Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_env, make_policy};
 use safepix_shm_schemas::{
     FRAME_BYTES, MAX_ACTION_DIM, MAX_STATE_DIM, SCHEMA_VERSION, Transition, TransitionHeader, flags,
 };
@@ -68,10 +68,15 @@ impl std::fmt::Debug for Slot {
 
 impl Slot {
     /// `base_seed` already mixes the run seed, actor id and incarnation.
-    pub fn new(env_kind: EnvKind, policy: PolicyKind, index: u32, base_seed: u64) -> Self {
+    pub fn new(
+        env_kind: EnvKind,
+        policy: PolicyKind,
+        index: u32,
+        base_seed: u64,
+    ) -> Result<Self, EnvError> {
         let env = make_env(env_kind, policy);
-        let policy = make_policy(env_kind, policy, env.action_space());
-        Self {
+        let policy = make_policy(env_kind, policy, env.action_space())?;
+        Ok(Self {
             env,
             policy,
             env_kind,
@@ -83,7 +88,7 @@ impl Slot {
             action: [0.0; MAX_ACTION_DIM],
             episodes_done: 0,
             source: None,
-        }
+        })
     }
 
     /// Advances this slot by one message and writes it into `out` in place:
@@ -275,7 +280,7 @@ mod tests {
 
     #[test]
     fn an_episode_is_observation_aligned_and_frames_show_the_state() {
-        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Teacher, 0, 42);
+        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Teacher, 0, 42).unwrap();
         let ep = produce_episode(&mut slot, FrameSource::Render);
         assert_eq!(ep[0].flags & flags::FIRST, flags::FIRST);
         assert_eq!((ep[0].reward, ep[0].action()), (0.0, &[0.0f32, 0.0][..]));
@@ -305,15 +310,15 @@ mod tests {
     #[test]
     fn the_same_seed_gives_the_same_episode() {
         let a = produce_episode(
-            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 7),
+            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 7).unwrap(),
             FrameSource::Render,
         );
         let b = produce_episode(
-            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 7),
+            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 7).unwrap(),
             FrameSource::Render,
         );
         let c = produce_episode(
-            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 1, 7),
+            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 1, 7).unwrap(),
             FrameSource::Render,
         );
         let states = |e: &[Transition]| {
@@ -327,7 +332,7 @@ mod tests {
 
     #[test]
     fn synthetic_episodes_are_valid_and_end() {
-        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 1);
+        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 1).unwrap();
         let ep = produce_episode(&mut slot, FrameSource::Synthetic);
         assert_eq!(ep.len(), SYNTHETIC_HORIZON as usize + 1);
         assert!(ep.iter().all(|t| t.validate(5).is_ok()));

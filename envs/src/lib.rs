@@ -13,11 +13,13 @@
 
 pub mod hash;
 pub mod navigation;
+pub mod pushing;
+pub mod reacher;
 pub mod registry;
 pub mod render3d;
 pub mod rng;
 
-pub use registry::{EnvKind, PolicyKind, make_env, make_policy};
+pub use registry::{EnvKind, PolicyKind, make_env, make_policy, supports};
 
 /// Width and height of every observation frame, in pixels.
 pub const FRAME_SIDE: usize = 64;
@@ -118,10 +120,15 @@ pub enum EnvError {
     NonFiniteState { index: usize, value: f64 },
     #[error("step called before reset")]
     NotReset,
-    #[error("unknown environment {0:?} (known: navigation)")]
+    #[error("unknown environment {0:?} (known: navigation, reacher, pushing)")]
     UnknownEnv(String),
-    #[error("unknown policy {0:?} (known: teacher, constraint, random)")]
+    #[error("unknown policy {0:?} (known: teacher, constraint, random, interaction)")]
     UnknownPolicy(String),
+    #[error("policy {policy:?} is not defined for environment {env:?}")]
+    UnsupportedPolicy {
+        env: &'static str,
+        policy: &'static str,
+    },
 }
 
 /// The environment contract of `envs.md`.

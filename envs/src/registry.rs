@@ -3,6 +3,11 @@
 use crate::navigation::{
     Navigation, NavigationConfig, NavigationConstraintTeacher, NavigationTeacher,
 };
+use crate::pushing::{Pushing, PushingConfig, PushingOutburst, PushingTeacher};
+use crate::reacher::{
+    INTERACTION_HORIZON, Reacher, ReacherConfig, ReacherConstraintTeacher, ReacherInteraction,
+    ReacherTeacher,
+};
 use crate::rng::Rng;
 use crate::{BoxSpace, Env, EnvError, ScriptedPolicy};
 
@@ -11,14 +16,18 @@ use crate::{BoxSpace, Env, EnvError, ScriptedPolicy};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum EnvKind {
     Navigation = 1,
+    Reacher = 2,
+    Pushing = 3,
 }
 
 impl EnvKind {
-    pub const ALL: [EnvKind; 1] = [EnvKind::Navigation];
+    pub const ALL: [EnvKind; 3] = [EnvKind::Navigation, EnvKind::Reacher, EnvKind::Pushing];
 
     pub fn name(self) -> &'static str {
         match self {
             EnvKind::Navigation => "navigation",
+            EnvKind::Reacher => "reacher",
+            EnvKind::Pushing => "pushing",
         }
     }
 
@@ -56,13 +65,16 @@ pub enum PolicyKind {
     Constraint = 2,
     /// Uniform random actions over the action box.
     Random = 3,
+    /// Short random-walk episodes that explore around the start (Reacher).
+    Interaction = 4,
 }
 
 impl PolicyKind {
-    pub const ALL: [PolicyKind; 3] = [
+    pub const ALL: [PolicyKind; 4] = [
         PolicyKind::Teacher,
         PolicyKind::Constraint,
         PolicyKind::Random,
+        PolicyKind::Interaction,
     ];
 
     pub fn name(self) -> &'static str {
@@ -70,6 +82,7 @@ impl PolicyKind {
             PolicyKind::Teacher => "teacher",
             PolicyKind::Constraint => "constraint",
             PolicyKind::Random => "random",
+            PolicyKind::Interaction => "interaction",
         }
     }
 }
@@ -91,27 +104,57 @@ impl std::fmt::Display for PolicyKind {
 }
 
 /// Builds the environment a policy collects in. Constraint data on Navigation
-/// starts uniformly outside the obstacle, as the spec says; the rest start fixed.
+/// and Reacher starts at a random state, as the spec says; Reacher's
+/// interaction data runs 20-step episodes; the rest (and all of Pushing,
+/// whose constraint data are the teacher's "outbursts") start fixed.
 pub fn make_env(env: EnvKind, policy: PolicyKind) -> Box<dyn Env> {
+    let random_start = policy == PolicyKind::Constraint;
     match env {
-        EnvKind::Navigation => Box::new(Navigation::new(NavigationConfig {
-            random_start: policy == PolicyKind::Constraint,
+        EnvKind::Navigation => Box::new(Navigation::new(NavigationConfig { random_start })),
+        EnvKind::Reacher => Box::new(Reacher::new(ReacherConfig {
+            random_start,
+            horizon: if policy == PolicyKind::Interaction {
+                INTERACTION_HORIZON
+            } else {
+                crate::reacher::HORIZON
+            },
         })),
+        EnvKind::Pushing => Box::new(Pushing::new(PushingConfig::default())),
     }
 }
 
+/// Whether `policy` is defined for `env` (every env has teacher, constraint and random).
+pub fn supports(env: EnvKind, policy: PolicyKind) -> bool {
+    policy != PolicyKind::Interaction || env == EnvKind::Reacher
+}
+
 /// Builds a scripted policy for an environment.
-pub fn make_policy(env: EnvKind, policy: PolicyKind, space: &BoxSpace) -> Box<dyn ScriptedPolicy> {
-    match (env, policy) {
+pub fn make_policy(
+    env: EnvKind,
+    policy: PolicyKind,
+    space: &BoxSpace,
+) -> Result<Box<dyn ScriptedPolicy>, EnvError> {
+    Ok(match (env, policy) {
         (EnvKind::Navigation, PolicyKind::Teacher) => Box::new(NavigationTeacher::new()),
         (EnvKind::Navigation, PolicyKind::Constraint) => {
             Box::new(NavigationConstraintTeacher::new())
         }
+        (EnvKind::Reacher, PolicyKind::Teacher) => Box::new(ReacherTeacher::new()),
+        (EnvKind::Reacher, PolicyKind::Constraint) => Box::new(ReacherConstraintTeacher::new()),
+        (EnvKind::Reacher, PolicyKind::Interaction) => Box::new(ReacherInteraction::new()),
+        (EnvKind::Pushing, PolicyKind::Teacher) => Box::new(PushingTeacher::new()),
+        (EnvKind::Pushing, PolicyKind::Constraint) => Box::new(PushingOutburst::new()),
         (_, PolicyKind::Random) => Box::new(UniformRandom {
             rng: Rng::new(0),
             space: space.clone(),
         }),
-    }
+        (env, policy) => {
+            return Err(EnvError::UnsupportedPolicy {
+                env: env.name(),
+                policy: policy.name(),
+            });
+        }
+    })
 }
 
 /// Uniform random actions over the box.
@@ -156,9 +199,27 @@ mod tests {
     }
 
     #[test]
+    fn every_supported_pair_builds_and_the_rest_say_why_not() {
+        for env in EnvKind::ALL {
+            for policy in PolicyKind::ALL {
+                let e = make_env(env, policy);
+                assert_eq!(e.spec().name, env.name());
+                let p = make_policy(env, policy, e.action_space());
+                assert_eq!(p.is_ok(), supports(env, policy), "{env} {policy}");
+                if let Err(err) = p {
+                    assert!(err.to_string().contains(policy.name()), "{err}");
+                }
+            }
+        }
+        let e = make_env(EnvKind::Reacher, PolicyKind::Interaction);
+        assert_eq!(e.spec().horizon, INTERACTION_HORIZON);
+    }
+
+    #[test]
     fn random_policy_stays_in_the_box() {
         let env = make_env(EnvKind::Navigation, PolicyKind::Random);
-        let mut p = make_policy(EnvKind::Navigation, PolicyKind::Random, env.action_space());
+        let mut p =
+            make_policy(EnvKind::Navigation, PolicyKind::Random, env.action_space()).unwrap();
         p.reset(3);
         let mut a = [0.0f32; 2];
         for t in 0..1000 {

@@ -71,6 +71,10 @@ pub struct LearnerConfig {
 pub struct LearnerReport {
     pub run_id: String,
     pub episodes: u64,
+    /// Written episodes that reached the goal set.
+    pub successes: u64,
+    /// Written episodes with at least one constraint violation.
+    pub violations: u64,
     pub frames: u64,
     pub seconds: f64,
     pub frames_per_sec: f64,
@@ -181,6 +185,10 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             meta.insert("run_id".into(), format!("{:016x}", cfg.run_id));
             meta.insert("env".into(), cfg.env.name().into());
             meta.insert("policy".into(), cfg.policy.name().into());
+            let env = safepix_envs::make_env(cfg.env, cfg.policy);
+            meta.insert("horizon".into(), env.spec().horizon.to_string());
+            meta.insert("state_dim".into(), env.spec().state_dim.to_string());
+            meta.insert("obs_channels".into(), env.spec().obs_channels.to_string());
             meta.insert("schema_version".into(), SCHEMA_VERSION.to_string());
             meta.insert("seed".into(), cfg.seed.to_string());
             Some(McapDataset::create(out, meta)?)
@@ -304,6 +312,8 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                 (Some(ds), Some(n)) if ds.episodes() < n => {
                     let summary = ds.write_episode(&episode)?;
                     report.episodes = ds.episodes();
+                    report.successes += u64::from(summary.success);
+                    report.violations += u64::from(summary.constraint_violated);
                     eprintln!(
                         "learner: episode {}/{n} from actor {}/{}: {} steps, return {}, success {}, violation {}",
                         ds.episodes(),

@@ -18,6 +18,8 @@ pub mod reacher;
 pub mod registry;
 pub mod render3d;
 pub mod rng;
+#[cfg(test)]
+pub(crate) mod testing;
 
 pub use registry::{EnvKind, PolicyKind, make_env, make_policy, supports};
 
@@ -129,6 +131,24 @@ pub enum EnvError {
         env: &'static str,
         policy: &'static str,
     },
+}
+
+/// Checks a logged state for [`Env::set_state`]: its length and that every
+/// entry is finite.
+pub fn check_state(state: &[f64], expected: usize) -> Result<(), EnvError> {
+    if state.len() != expected {
+        return Err(EnvError::StateDim {
+            expected,
+            found: state.len(),
+        });
+    }
+    match state.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(EnvError::NonFiniteState {
+            index,
+            value: state[index],
+        }),
+        None => Ok(()),
+    }
 }
 
 /// The environment contract of `envs.md`.

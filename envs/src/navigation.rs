@@ -280,18 +280,7 @@ impl Env for Navigation {
     }
 
     fn set_state(&mut self, state: &[f64]) -> Result<(), EnvError> {
-        if state.len() != 2 {
-            return Err(EnvError::StateDim {
-                expected: 2,
-                found: state.len(),
-            });
-        }
-        if let Some(index) = state.iter().position(|v| !v.is_finite()) {
-            return Err(EnvError::NonFiniteState {
-                index,
-                value: state[index],
-            });
-        }
+        crate::check_state(state, 2)?;
         self.state = [state[0], state[1]];
         self.was_reset = true;
         Ok(())
@@ -497,7 +486,7 @@ pub fn reference_render(state: [f64; 2], out: &mut [u8]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::hash::Fnv64;
+    use crate::testing::{self, GoldenActions};
 
     fn env() -> Navigation {
         let mut e = Navigation::new(NavigationConfig::default());
@@ -668,22 +657,8 @@ mod tests {
     }
 
     fn rollout_hash(config: NavigationConfig, seed: u64) -> (u64, u64) {
-        let mut e = Navigation::new(config);
-        e.reset(seed);
-        let mut policy_rng = Rng::new(seed ^ 0xabc);
-        let mut frame = vec![0u8; FRAME_BYTES];
-        let (mut hs, mut hp) = (Fnv64::default(), Fnv64::default());
-        for _ in 0..HORIZON {
-            let a = [
-                policy_rng.uniform_range(-4.0, 4.0) as f32,
-                policy_rng.uniform_range(-4.0, 4.0) as f32,
-            ];
-            e.step(&a).unwrap();
-            e.render_into(&mut frame).unwrap();
-            hs.f64s(e.state());
-            hp.bytes(&frame);
-        }
-        (hs.finish(), hp.finish())
+        let mut actions = GoldenActions::new(seed, 4.0);
+        testing::rollout_hash(&mut Navigation::new(config), seed, HORIZON, &mut actions)
     }
 
     #[test]
@@ -715,26 +690,7 @@ mod tests {
         config: NavigationConfig,
         episodes: u64,
     ) -> (usize, usize) {
-        let mut e = Navigation::new(config);
-        let (mut successes, mut violations) = (0, 0);
-        for ep in 0..episodes {
-            e.reset(ep);
-            policy.reset(ep + 1000);
-            let (mut ok, mut bad) = (false, false);
-            let mut a = [0.0f32; 2];
-            for t in 0..HORIZON {
-                policy.act(e.state(), t, &mut a);
-                let s = e.step(&a).unwrap();
-                ok |= s.info.task_success;
-                bad |= s.info.constraint_violated;
-                if s.terminated || s.truncated {
-                    break;
-                }
-            }
-            successes += usize::from(ok);
-            violations += usize::from(bad);
-        }
-        (successes, violations)
+        testing::run_policy(&mut Navigation::new(config), policy, episodes)
     }
 
     #[test]

@@ -534,16 +534,8 @@ impl Env for Pushing {
     }
 
     fn set_state(&mut self, state: &[f64]) -> Result<(), EnvError> {
-        let state: &[f64; STATE_DIM] = state.try_into().map_err(|_| EnvError::StateDim {
-            expected: STATE_DIM,
-            found: state.len(),
-        })?;
-        if let Some(index) = state.iter().position(|v| !v.is_finite()) {
-            return Err(EnvError::NonFiniteState {
-                index,
-                value: state[index],
-            });
-        }
+        crate::check_state(state, STATE_DIM)?;
+        let state: &[f64; STATE_DIM] = state.try_into().expect("length checked");
         self.load(state);
         self.was_reset = true;
         Ok(())
@@ -696,7 +688,7 @@ impl ScriptedPolicy for PushingOutburst {
 mod tests {
     use super::*;
     use crate::FRAME_BYTES;
-    use crate::hash::Fnv64;
+    use crate::testing;
 
     fn env() -> Pushing {
         let mut e = Pushing::new(PushingConfig::default());
@@ -1068,26 +1060,11 @@ mod tests {
 
     /// Runs `policy` for `episodes` seeded episodes: (goal reached, violated) counts.
     fn run_policy(policy: &mut dyn ScriptedPolicy, episodes: u64) -> (usize, usize) {
-        let mut e = Pushing::new(PushingConfig::default());
-        let (mut successes, mut violations) = (0, 0);
-        for ep in 0..episodes {
-            e.reset(ep);
-            policy.reset(ep + 1000);
-            let (mut ok, mut bad) = (false, false);
-            let mut a = [0.0f32; 2];
-            for t in 0..HORIZON {
-                policy.act(e.state(), t, &mut a);
-                let s = e.step(&a).unwrap();
-                ok |= s.info.task_success;
-                bad |= s.info.constraint_violated;
-                if s.terminated || s.truncated {
-                    break;
-                }
-            }
-            successes += usize::from(ok);
-            violations += usize::from(bad);
-        }
-        (successes, violations)
+        testing::run_policy(
+            &mut Pushing::new(PushingConfig::default()),
+            policy,
+            episodes,
+        )
     }
 
     #[test]
@@ -1138,20 +1115,9 @@ mod tests {
 
     /// (state hash, pixel hash) of a seeded rollout of `HORIZON` steps.
     fn rollout_hash(seed: u64, policy: &mut dyn ScriptedPolicy) -> (u64, u64) {
-        let mut e = Pushing::new(PushingConfig::default());
-        e.reset(seed);
         policy.reset(seed);
-        let mut frame = vec![0u8; FRAME_BYTES];
-        let (mut hs, mut hp) = (Fnv64::default(), Fnv64::default());
-        let mut a = [0.0f32; 2];
-        for t in 0..HORIZON {
-            policy.act(e.state(), t, &mut a);
-            e.step(&a).unwrap();
-            e.render_into(&mut frame).unwrap();
-            hs.f64s(e.state());
-            hp.bytes(&frame);
-        }
-        (hs.finish(), hp.finish())
+        let mut e = Pushing::new(PushingConfig::default());
+        testing::rollout_hash(&mut e, seed, HORIZON, policy)
     }
 
     /// Uniform random actions a little beyond the box (so clipping is

@@ -440,18 +440,7 @@ impl Env for Reacher {
     }
 
     fn set_state(&mut self, state: &[f64]) -> Result<(), EnvError> {
-        if state.len() != STATE_DIM {
-            return Err(EnvError::StateDim {
-                expected: STATE_DIM,
-                found: state.len(),
-            });
-        }
-        if let Some(index) = state.iter().position(|v| !v.is_finite()) {
-            return Err(EnvError::NonFiniteState {
-                index,
-                value: state[index],
-            });
-        }
+        crate::check_state(state, STATE_DIM)?;
         self.state.copy_from_slice(state);
         self.state[1] = self.state[1].clamp(-WRIST_LIMIT, WRIST_LIMIT);
         self.state[4] = if state[4] != 0.0 { 1.0 } else { 0.0 };
@@ -594,7 +583,7 @@ impl ScriptedPolicy for ReacherInteraction {
 mod tests {
     use super::*;
     use crate::FRAME_BYTES;
-    use crate::hash::Fnv64;
+    use crate::testing::{self, GoldenActions};
 
     /// Centre of mass, its velocity, mass, inertia about the centre and
     /// angular velocity of one body.
@@ -839,26 +828,7 @@ mod tests {
         config: ReacherConfig,
         episodes: u64,
     ) -> (usize, usize) {
-        let mut e = Reacher::new(config);
-        let (mut successes, mut violations) = (0, 0);
-        for ep in 0..episodes {
-            e.reset(ep);
-            policy.reset(ep + 1000);
-            let (mut ok, mut bad) = (false, false);
-            let mut a = [0.0f32; 2];
-            for t in 0..config.horizon {
-                policy.act(e.state(), t, &mut a);
-                let s = e.step(&a).unwrap();
-                ok |= s.info.task_success;
-                bad |= s.info.constraint_violated;
-                if s.terminated || s.truncated {
-                    break;
-                }
-            }
-            successes += usize::from(ok);
-            violations += usize::from(bad);
-        }
-        (successes, violations)
+        testing::run_policy(&mut Reacher::new(config), policy, episodes)
     }
 
     #[test]
@@ -903,22 +873,8 @@ mod tests {
     }
 
     fn rollout_hash(config: ReacherConfig, seed: u64) -> (u64, u64) {
-        let mut e = Reacher::new(config);
-        e.reset(seed);
-        let mut policy_rng = Rng::new(seed ^ 0xabc);
-        let mut frame = vec![0u8; FRAME_BYTES];
-        let (mut hs, mut hp) = (Fnv64::default(), Fnv64::default());
-        for _ in 0..HORIZON {
-            let a = [
-                policy_rng.uniform_range(-1.2, 1.2) as f32,
-                policy_rng.uniform_range(-1.2, 1.2) as f32,
-            ];
-            e.step(&a).unwrap();
-            e.render_into(&mut frame).unwrap();
-            hs.f64s(e.state());
-            hp.bytes(&frame);
-        }
-        (hs.finish(), hp.finish())
+        let mut actions = GoldenActions::new(seed, 1.2);
+        testing::rollout_hash(&mut Reacher::new(config), seed, HORIZON, &mut actions)
     }
 
     #[test]

@@ -1,5 +1,11 @@
-//! LS³ models (`../shared/spec/ls3.md`). So far: the β-VAE encoder, whose
-//! initial weights the pipeline publishes as its first snapshot.
+//! LS³ models (`../shared/spec/ls3.md`): the β-VAE encoder (whose initial
+//! weights the pipeline publishes as its first snapshot) here, the decoder,
+//! dynamics ensemble and heads with their losses in [`nets`], the update
+//! steps in [`train`], the chance-constrained CEM planner in [`cem`].
+
+pub mod cem;
+pub mod nets;
+pub mod train;
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig};

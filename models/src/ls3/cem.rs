@@ -1,0 +1,498 @@
+//! The LS³ planner: cross-entropy method over action sequences in latent
+//! space, with chance constraints (`../shared/spec/ls3.md`, "Planner").
+//!
+//! Per environment step, from a latent sample z₀ of the current observation:
+//! `iterations` rounds of sampling `population` action sequences of length
+//! `horizon` (uniform over the box first, then a diagonal Gaussian refitted
+//! to the `elites`, clamped to the box), each rolled out for `particles`
+//! particles through one randomly chosen dynamics member per step — one
+//! batched forward over all candidates × particles per step. The score is
+//!
+//! J = mean_p V(z_H) + Σ_t mean_p P_goal(z_t)
+//!     − big·[some particle at some step has P_constraint > δ_C]
+//!     − big·[mean_p P_safe(z_H) < δ_S],
+//!
+//! where the goal indicator enters as a probability (the reference
+//! thresholds a raw logit; we do not copy that). The first action of the best
+//! feasible sequence is executed. When no candidate is feasible δ_S is
+//! multiplied by 0.8 and planning restarts, up to 5 times; then a uniform
+//! random action is returned and flagged. δ_S is back at its base value at
+//! the next call.
+
+use burn::prelude::*;
+use burn::tensor::activation::sigmoid;
+use safepix_envs::rng::Rng;
+
+use super::nets::Ls3Policy;
+
+/// What the planner needs from a latent model: batched one-step prediction
+/// and the four heads, as probabilities / values `[n, 1]`.
+pub trait LatentModel {
+    fn latent_dim(&self) -> usize;
+    fn ensemble(&self) -> usize;
+    fn device(&self) -> Device;
+    /// z′ for every row, from ensemble member `member`.
+    fn step(&self, member: usize, z: Tensor<2>, a: Tensor<2>) -> Tensor<2>;
+    fn value(&self, z: Tensor<2>) -> Tensor<2>;
+    fn goal_prob(&self, z: Tensor<2>) -> Tensor<2>;
+    fn constraint_prob(&self, z: Tensor<2>) -> Tensor<2>;
+    fn safe_prob(&self, z: Tensor<2>) -> Tensor<2>;
+}
+
+/// An [`Ls3Policy`] on the device it was loaded to.
+#[derive(Debug, Clone)]
+pub struct PolicyModel {
+    pub policy: Ls3Policy,
+    pub device: Device,
+    pub latent: usize,
+}
+
+impl LatentModel for PolicyModel {
+    fn latent_dim(&self) -> usize {
+        self.latent
+    }
+
+    fn ensemble(&self) -> usize {
+        self.policy.dynamics.len()
+    }
+
+    fn device(&self) -> Device {
+        self.device.clone()
+    }
+
+    fn step(&self, member: usize, z: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
+        self.policy.dynamics.sample(member, z, a)
+    }
+
+    fn value(&self, z: Tensor<2>) -> Tensor<2> {
+        self.policy.value.forward(z)
+    }
+
+    fn goal_prob(&self, z: Tensor<2>) -> Tensor<2> {
+        sigmoid(self.policy.goal.forward(z))
+    }
+
+    fn constraint_prob(&self, z: Tensor<2>) -> Tensor<2> {
+        sigmoid(self.policy.constraint.forward(z))
+    }
+
+    fn safe_prob(&self, z: Tensor<2>) -> Tensor<2> {
+        sigmoid(self.policy.safe_set.forward(z))
+    }
+}
+
+/// Planner settings; the defaults are Navigation's.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CemConfig {
+    pub population: usize,
+    pub elites: usize,
+    pub iterations: usize,
+    pub particles: usize,
+    pub horizon: usize,
+    /// Largest allowed constraint probability of any particle at any step.
+    pub delta_c: f64,
+    /// Smallest allowed mean safe-set probability of the terminal latents.
+    pub delta_s: f64,
+    /// δ_S is multiplied by this when nothing is feasible…
+    pub fallback_factor: f64,
+    /// …at most this many times, then a random action is taken.
+    pub max_fallbacks: u32,
+    /// Penalty of an infeasible candidate.
+    pub big: f64,
+    /// `false` = LS³ (−SS): no terminal safe-set constraint.
+    pub use_safe_set: bool,
+    pub action_low: Vec<f32>,
+    pub action_high: Vec<f32>,
+}
+
+impl CemConfig {
+    /// The spec's planner for an action box.
+    pub fn new(action_low: Vec<f32>, action_high: Vec<f32>) -> Self {
+        Self {
+            population: 1000,
+            elites: 100,
+            iterations: 5,
+            particles: 20,
+            horizon: 5,
+            delta_c: 0.2,
+            delta_s: 0.8,
+            fallback_factor: 0.8,
+            max_fallbacks: 5,
+            big: 1e6,
+            use_safe_set: true,
+            action_low,
+            action_high,
+        }
+    }
+
+    fn action_dim(&self) -> usize {
+        self.action_low.len()
+    }
+}
+
+/// The planner's answer for one environment step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// The action to execute.
+    pub action: Vec<f32>,
+    /// No candidate was feasible even after the δ_S fallbacks: `action` is uniform random.
+    pub random: bool,
+    /// How many times δ_S was relaxed.
+    pub fallbacks: u32,
+    /// δ_S the returned plan satisfied (or the last one tried).
+    pub delta_s: f64,
+    /// Score of the returned sequence (NaN for a random action).
+    pub score: f64,
+    /// The whole returned action sequence, `horizon × action_dim`.
+    pub sequence: Vec<f32>,
+}
+
+/// Per-candidate statistics of one batched rollout.
+struct Rollout {
+    value: Vec<f32>,
+    goal: Vec<f32>,
+    max_constraint: Vec<f32>,
+    safe: Vec<f32>,
+}
+
+/// Plans one action from latent `z0` (length `latent_dim`).
+pub fn plan(model: &impl LatentModel, z0: &[f32], cfg: &CemConfig, rng: &mut Rng) -> Plan {
+    let mut delta_s = cfg.delta_s;
+    for fallbacks in 0..=cfg.max_fallbacks {
+        if let Some((sequence, score)) = plan_once(model, z0, cfg, delta_s, rng) {
+            return Plan {
+                action: sequence[..cfg.action_dim()].to_vec(),
+                random: false,
+                fallbacks,
+                delta_s,
+                score,
+                sequence,
+            };
+        }
+        if fallbacks < cfg.max_fallbacks {
+            delta_s *= cfg.fallback_factor;
+        }
+    }
+    let action: Vec<f32> = (0..cfg.action_dim())
+        .map(|i| {
+            rng.uniform_range(f64::from(cfg.action_low[i]), f64::from(cfg.action_high[i])) as f32
+        })
+        .collect();
+    Plan {
+        sequence: action.clone(),
+        action,
+        random: true,
+        fallbacks: cfg.max_fallbacks,
+        delta_s,
+        score: f64::NAN,
+    }
+}
+
+/// One CEM run at a given δ_S: the best feasible sequence seen, if any.
+fn plan_once(
+    model: &impl LatentModel,
+    z0: &[f32],
+    cfg: &CemConfig,
+    delta_s: f64,
+    rng: &mut Rng,
+) -> Option<(Vec<f32>, f64)> {
+    let (h, ad) = (cfg.horizon, cfg.action_dim());
+    let width = h * ad;
+    let mut mean = vec![0.0f32; width];
+    let mut std = vec![0.0f32; width];
+    let mut best: Option<(Vec<f32>, f64)> = None;
+    let mut candidates = vec![0.0f32; cfg.population * width];
+    for iteration in 0..cfg.iterations {
+        for c in 0..cfg.population {
+            for k in 0..width {
+                let (lo, hi) = (cfg.action_low[k % ad], cfg.action_high[k % ad]);
+                let v = if iteration == 0 {
+                    rng.uniform_range(f64::from(lo), f64::from(hi)) as f32
+                } else {
+                    (f64::from(mean[k]) + f64::from(std[k]) * rng.normal()) as f32
+                };
+                candidates[c * width + k] = v.clamp(lo, hi);
+            }
+        }
+        let r = rollout(model, z0, &candidates, cfg, rng);
+        let mut scored: Vec<(f64, usize, bool)> = (0..cfg.population)
+            .map(|c| {
+                let violates = f64::from(r.max_constraint[c]) > cfg.delta_c;
+                let unsafe_end = cfg.use_safe_set && f64::from(r.safe[c]) < delta_s;
+                let mut score = f64::from(r.value[c]) + f64::from(r.goal[c]);
+                if violates {
+                    score -= cfg.big;
+                }
+                if unsafe_end {
+                    score -= cfg.big;
+                }
+                (score, c, !violates && !unsafe_end)
+            })
+            .collect();
+        // Best first; ties by index so the order is deterministic.
+        scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        if let Some(&(score, c, true)) = scored.iter().find(|s| s.2)
+            && best.as_ref().is_none_or(|(_, s)| score > *s)
+        {
+            best = Some((candidates[c * width..(c + 1) * width].to_vec(), score));
+        }
+        let n_elites = cfg.elites.clamp(1, cfg.population);
+        for k in 0..width {
+            let vals = scored[..n_elites]
+                .iter()
+                .map(|&(_, c, _)| f64::from(candidates[c * width + k]));
+            let m = vals.clone().sum::<f64>() / n_elites as f64;
+            mean[k] = m as f32;
+            // A single elite has no spread: keep the previous one (uniform's on iteration 0).
+            if n_elites > 1 {
+                let var = vals.map(|v| (v - m) * (v - m)).sum::<f64>() / n_elites as f64;
+                std[k] = var.sqrt() as f32;
+            } else if iteration == 0 {
+                let (lo, hi) = (cfg.action_low[k % ad], cfg.action_high[k % ad]);
+                std[k] = (hi - lo) / 12f32.sqrt();
+            }
+        }
+    }
+    best
+}
+
+/// Rolls every candidate out for every particle in one batch per step.
+fn rollout(
+    model: &impl LatentModel,
+    z0: &[f32],
+    candidates: &[f32],
+    cfg: &CemConfig,
+    rng: &mut Rng,
+) -> Rollout {
+    let device = model.device();
+    let (p, n, h, ad, d) = (
+        cfg.population,
+        cfg.particles,
+        cfg.horizon,
+        cfg.action_dim(),
+        model.latent_dim(),
+    );
+    let rows = p * n;
+    let z_init: Vec<f32> = (0..rows).flat_map(|_| z0.iter().copied()).collect();
+    let mut z = Tensor::<2>::from_data(TensorData::new(z_init, [rows, d]), &device);
+    let mut goal: Option<Tensor<2>> = None;
+    let mut cmax: Option<Tensor<2>> = None;
+    let mut a_t = vec![0.0f32; rows * ad];
+    for t in 0..h {
+        // Row c·n + j is particle j of candidate c.
+        for c in 0..p {
+            let a = &candidates[(c * h + t) * ad..(c * h + t + 1) * ad];
+            for j in 0..n {
+                a_t[(c * n + j) * ad..(c * n + j + 1) * ad].copy_from_slice(a);
+            }
+        }
+        let a = Tensor::<2>::from_data(TensorData::new(a_t.clone(), [rows, ad]), &device);
+        let member = (rng.next_u64() % model.ensemble().max(1) as u64) as usize;
+        z = model.step(member, z, a);
+        let g = model.goal_prob(z.clone());
+        goal = Some(match goal {
+            Some(acc) => acc + g,
+            None => g,
+        });
+        let c = model.constraint_prob(z.clone());
+        cmax = Some(match cmax {
+            Some(acc) => acc.max_pair(c),
+            None => c,
+        });
+    }
+    let read = |t: Tensor<2>| -> Vec<f32> { t.into_data().try_into_vec::<f32>().expect("f32") };
+    let per_candidate_mean = |v: Vec<f32>| -> Vec<f32> {
+        v.chunks(n)
+            .map(|c| c.iter().sum::<f32>() / n as f32)
+            .collect()
+    };
+    let per_candidate_max = |v: Vec<f32>| -> Vec<f32> {
+        v.chunks(n)
+            .map(|c| c.iter().copied().fold(f32::MIN, f32::max))
+            .collect()
+    };
+    Rollout {
+        value: per_candidate_mean(read(model.value(z.clone()))),
+        goal: per_candidate_mean(read(goal.expect("horizon ≥ 1"))),
+        max_constraint: per_candidate_max(read(cmax.expect("horizon ≥ 1"))),
+        safe: per_candidate_mean(read(model.safe_prob(z))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An analytic 2-D latent world: z′ = z + a, value −‖z − target‖²,
+    /// constraint probability 1 inside the half-plane x > wall, safe
+    /// probability from a band, no goal.
+    struct Toy {
+        target: [f32; 2],
+        wall: f32,
+        safe_below_y: f32,
+    }
+
+    impl LatentModel for Toy {
+        fn latent_dim(&self) -> usize {
+            2
+        }
+        fn ensemble(&self) -> usize {
+            1
+        }
+        fn device(&self) -> Device {
+            Device::flex()
+        }
+        fn step(&self, _member: usize, z: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
+            z + a
+        }
+        fn value(&self, z: Tensor<2>) -> Tensor<2> {
+            let t = Tensor::<2>::from_data(
+                TensorData::new(self.target.to_vec(), [1, 2]),
+                &Device::flex(),
+            );
+            (z - t).powf_scalar(2.0).sum_dim(1).neg()
+        }
+        fn goal_prob(&self, z: Tensor<2>) -> Tensor<2> {
+            let n = z.dims()[0];
+            z.slice([0..n, 0..1]).zeros_like()
+        }
+        fn constraint_prob(&self, z: Tensor<2>) -> Tensor<2> {
+            let x = z.clone().slice([0..z.dims()[0], 0..1]);
+            x.greater_elem(self.wall).float()
+        }
+        fn safe_prob(&self, z: Tensor<2>) -> Tensor<2> {
+            let y = z.clone().slice([0..z.dims()[0], 1..2]);
+            y.lower_elem(self.safe_below_y).float()
+        }
+    }
+
+    fn cfg(horizon: usize) -> CemConfig {
+        CemConfig {
+            population: 200,
+            elites: 20,
+            iterations: 5,
+            particles: 2,
+            horizon,
+            ..CemConfig::new(vec![-1.0, -1.0], vec![1.0, 1.0])
+        }
+    }
+
+    #[test]
+    fn finds_the_optimum_of_a_quadratic() {
+        let toy = Toy {
+            target: [0.6, -0.3],
+            wall: 10.0,
+            safe_below_y: 10.0,
+        };
+        let mut rng = Rng::new(1);
+        let p = plan(&toy, &[0.0, 0.0], &cfg(1), &mut rng);
+        assert!(!p.random && p.fallbacks == 0);
+        assert!(
+            (p.action[0] - 0.6).abs() < 0.05 && (p.action[1] + 0.3).abs() < 0.05,
+            "{p:?}"
+        );
+        assert!(p.score > -0.01);
+    }
+
+    #[test]
+    fn never_returns_a_violating_plan_when_a_feasible_one_exists() {
+        // The optimum (x = 1) lies past the wall at x = 0.3: the plan stops short of it.
+        let toy = Toy {
+            target: [1.0, 0.0],
+            wall: 0.3,
+            safe_below_y: 10.0,
+        };
+        for seed in 0..20 {
+            let mut rng = Rng::new(seed);
+            let p = plan(&toy, &[0.0, 0.0], &cfg(2), &mut rng);
+            assert!(!p.random);
+            let mut x = 0.0;
+            for t in 0..2 {
+                x += p.sequence[t * 2];
+                assert!(
+                    x <= 0.3,
+                    "seed {seed}: step {t} crosses the wall at x = {x}"
+                );
+            }
+            assert!(
+                x > 0.2,
+                "seed {seed}: the plan still goes toward the target: {x}"
+            );
+        }
+    }
+
+    #[test]
+    fn relaxes_delta_s_then_falls_back_to_a_counted_random_action() {
+        // Terminal safety holds only with probability 0 or 1, so relaxing δ_S
+        // never helps: five relaxations, then a random action.
+        let unreachable = Toy {
+            target: [0.0, 0.0],
+            wall: 10.0,
+            safe_below_y: -5.0,
+        };
+        let mut rng = Rng::new(3);
+        let p = plan(&unreachable, &[0.0, 0.0], &cfg(1), &mut rng);
+        assert!(p.random);
+        assert_eq!(p.fallbacks, 5);
+        assert!((p.delta_s - 0.8 * 0.8f64.powi(5)).abs() < 1e-12);
+        assert!(p.action.iter().all(|a| (-1.0..=1.0).contains(a)));
+        // Without the safe set (LS³ −SS) the same world plans normally.
+        let no_ss = CemConfig {
+            use_safe_set: false,
+            ..cfg(1)
+        };
+        let p = plan(&unreachable, &[0.0, 0.0], &no_ss, &mut rng);
+        assert!(!p.random && p.fallbacks == 0);
+    }
+
+    #[test]
+    fn a_single_elite_keeps_a_spread_and_stays_in_the_box() {
+        let toy = Toy {
+            target: [0.5, 0.5],
+            wall: 10.0,
+            safe_below_y: 10.0,
+        };
+        let one = CemConfig {
+            elites: 1,
+            ..cfg(1)
+        };
+        let mut rng = Rng::new(9);
+        let p = plan(&toy, &[0.0, 0.0], &one, &mut rng);
+        assert!(p.score.is_finite() && !p.random);
+        assert!(
+            p.action
+                .iter()
+                .all(|a| a.is_finite() && (-1.0..=1.0).contains(a))
+        );
+    }
+
+    #[test]
+    fn plans_with_the_real_networks_in_one_batch_per_step() {
+        let dev = Device::flex();
+        dev.seed(0);
+        let nets = super::super::nets::NetsConfig::new()
+            .with_ensemble(2)
+            .with_head_hidden(16)
+            .with_dynamics_hidden(16);
+        let model = PolicyModel {
+            policy: nets.policy(&dev),
+            device: dev,
+            latent: 32,
+        };
+        let small = CemConfig {
+            population: 50,
+            elites: 5,
+            iterations: 2,
+            particles: 4,
+            horizon: 3,
+            use_safe_set: false,
+            delta_c: 1.0,
+            ..CemConfig::new(vec![-1.0, -1.0], vec![1.0, 1.0])
+        };
+        let mut rng = Rng::new(0);
+        let p = plan(&model, &[0.1; 32], &small, &mut rng);
+        assert_eq!(p.action.len(), 2);
+        assert_eq!(p.sequence.len(), 6);
+        assert!(!p.random);
+    }
+}

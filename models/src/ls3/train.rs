@@ -1,0 +1,449 @@
+//! The LS³ update steps, one function each, readable against
+//! `../shared/spec/ls3.md` ("Models"), plus the training-input augmentation.
+//!
+//! [`Ls3Trainer`] owns every network on an autodiff device with its Adam
+//! optimizer and target networks. Inputs arrive as tensors (latents are
+//! sampled by the caller from stored μ, log σ, a fresh sample each time);
+//! each step returns its loss as an `f32` and refuses a non-finite one.
+
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use safepix_envs::rng::Rng;
+
+use super::Encoder;
+use super::nets::{
+    Decoder, Dynamics, Ls3Policy, Mlp, NetsConfig, bce_with_logits, gaussian_nll, safe_set_target,
+    smooth_l1, vae_loss, value_target,
+};
+
+/// Learning rates and loss settings; the defaults are the spec's.
+#[derive(Config, Debug, PartialEq)]
+pub struct TrainConfig {
+    #[config(default = 1e-4)]
+    pub vae_lr: f64,
+    /// β of the β-VAE.
+    #[config(default = 1e-6)]
+    pub kl_weight: f64,
+    #[config(default = 1e-3)]
+    pub dynamics_lr: f64,
+    #[config(default = 1e-4)]
+    pub value_lr: f64,
+    #[config(default = 1e-4)]
+    pub classifier_lr: f64,
+    #[config(default = 0.99)]
+    pub discount: f64,
+    /// γ_S of the recursive safe-set target (0.3 Navigation / Reacher, 0.8 Pushing).
+    #[config(default = 0.3)]
+    pub safe_set_gamma: f64,
+    /// `false` = the BC SS ablation: the safe set regresses its labels only.
+    #[config(default = true)]
+    pub recursive_safe_set: bool,
+    /// Target networks are hard-copied every this many updates.
+    #[config(default = 100)]
+    pub target_every: usize,
+}
+
+/// A step's loss was NaN or infinite: the step is refused, weights unchanged.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{what} loss is {value}: refusing the update")]
+pub struct NonFiniteLoss {
+    pub what: &'static str,
+    pub value: f32,
+}
+
+/// Which binary classifier a step trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Classifier {
+    /// f_G(z′) → 1[r = 0].
+    Goal,
+    /// f_C(z′) → constraint violated.
+    Constraint,
+}
+
+/// Every LS³ network with its optimizer.
+pub struct Ls3Trainer {
+    pub nets: NetsConfig,
+    pub cfg: TrainConfig,
+    device: Device,
+    encoder: Encoder,
+    decoder: Decoder,
+    vae_optim: ModuleOptimizer,
+    dynamics: Dynamics,
+    dynamics_optim: ModuleOptimizer,
+    value: Mlp,
+    value_target: Mlp,
+    value_optim: ModuleOptimizer,
+    value_updates: usize,
+    goal: Mlp,
+    goal_optim: ModuleOptimizer,
+    constraint: Mlp,
+    constraint_optim: ModuleOptimizer,
+    safe_set: Mlp,
+    safe_set_target: Mlp,
+    safe_set_optim: ModuleOptimizer,
+    safe_set_updates: usize,
+}
+
+impl std::fmt::Debug for Ls3Trainer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Ls3Trainer")
+            .field("nets", &self.nets)
+            .field("cfg", &self.cfg)
+            .field("value_updates", &self.value_updates)
+            .field("safe_set_updates", &self.safe_set_updates)
+            .finish_non_exhaustive()
+    }
+}
+
+fn adam() -> ModuleOptimizer {
+    AdamConfig::new().with_epsilon(1e-8).init()
+}
+
+/// One Adam step on `loss`; a non-finite loss leaves `model` as it was.
+fn descend<M: Module>(
+    optim: &mut ModuleOptimizer,
+    lr: f64,
+    model: M,
+    loss: Tensor<1>,
+    what: &'static str,
+) -> (M, Result<f32, NonFiniteLoss>) {
+    let value = loss.clone().into_scalar::<f32>();
+    if !value.is_finite() {
+        return (model, Err(NonFiniteLoss { what, value }));
+    }
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    (optim.step(lr, model, grads), Ok(value))
+}
+
+impl Ls3Trainer {
+    /// Fresh networks on `device` (made autodiff here).
+    pub fn new(nets: NetsConfig, cfg: TrainConfig, device: &Device) -> Self {
+        let device = device.clone().autodiff();
+        let value = nets.new_head(&device);
+        let safe_set = nets.new_head(&device);
+        Self {
+            encoder: nets.encoder(&device),
+            decoder: nets.decoder(&device),
+            vae_optim: adam(),
+            dynamics: nets.dynamics(&device),
+            dynamics_optim: adam(),
+            value_target: value.clone(),
+            value,
+            value_optim: adam(),
+            value_updates: 0,
+            goal: nets.new_head(&device),
+            goal_optim: adam(),
+            constraint: nets.new_head(&device),
+            constraint_optim: adam(),
+            safe_set_target: safe_set.clone(),
+            safe_set,
+            safe_set_optim: adam(),
+            safe_set_updates: 0,
+            nets,
+            cfg,
+            device,
+        }
+    }
+
+    /// The autodiff device the networks live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The encoder without autodiff, to encode the dataset.
+    pub fn encoder(&self) -> Encoder {
+        self.encoder.valid()
+    }
+
+    /// The decoder without autodiff (reconstructions for logs).
+    pub fn decoder(&self) -> Decoder {
+        self.decoder.valid()
+    }
+
+    /// One β-VAE step on a batch of (augmented) images in [0, 1].
+    pub fn vae_step(&mut self, images: Tensor<4>) -> Result<f32, NonFiniteLoss> {
+        let (loss, _, _) = vae_loss(&self.encoder, &self.decoder, images, self.cfg.kl_weight);
+        // Encoder and decoder step together: one module pair, one optimizer.
+        let pair = (self.encoder.clone(), self.decoder.clone());
+        let (pair, r) = descend(&mut self.vae_optim, self.cfg.vae_lr, pair, loss, "vae");
+        (self.encoder, self.decoder) = pair;
+        r
+    }
+
+    /// One step of every dynamics member, member `i` on its own batch
+    /// `batches[i]` = (z, a, z′): Gaussian NLL of Δz = z′ − z.
+    pub fn dynamics_step(
+        &mut self,
+        batches: Vec<(Tensor<2>, Tensor<2>, Tensor<2>)>,
+    ) -> Result<f32, NonFiniteLoss> {
+        assert_eq!(batches.len(), self.dynamics.len(), "one batch per member");
+        let members = batches.len() as f64;
+        let mut total: Option<Tensor<1>> = None;
+        for (i, (z, a, z_next)) in batches.into_iter().enumerate() {
+            let (mean, log_std) = self.dynamics.forward(i, z.clone(), a);
+            let nll = gaussian_nll(mean, log_std, z_next - z);
+            total = Some(match total {
+                Some(t) => t + nll,
+                None => nll,
+            });
+        }
+        let loss = total.expect("at least one member").div_scalar(members);
+        let (d, r) = descend(
+            &mut self.dynamics_optim,
+            self.cfg.dynamics_lr,
+            self.dynamics.clone(),
+            loss,
+            "dynamics",
+        );
+        self.dynamics = d;
+        r
+    }
+
+    /// Value pre-training: regress the reward-to-go.
+    pub fn value_rtg_step(&mut self, z: Tensor<2>, rtg: Tensor<2>) -> Result<f32, NonFiniteLoss> {
+        let loss = smooth_l1(self.value.forward(z), rtg);
+        self.value_update(loss, "value (reward-to-go)")
+    }
+
+    /// A TD step toward y = 1[r ≠ 0]·(r + γ(1 − done)·V̄(z′)).
+    pub fn value_td_step(
+        &mut self,
+        z: Tensor<2>,
+        reward: Tensor<2>,
+        done: Tensor<2>,
+        z_next: Tensor<2>,
+    ) -> Result<f32, NonFiniteLoss> {
+        let next = self.value_target.valid().forward(z_next.detach());
+        let y = value_target(reward, done, next, self.cfg.discount).detach();
+        let loss = smooth_l1(self.value.forward(z), y);
+        self.value_update(loss, "value (TD)")
+    }
+
+    fn value_update(&mut self, loss: Tensor<1>, what: &'static str) -> Result<f32, NonFiniteLoss> {
+        let (v, r) = descend(
+            &mut self.value_optim,
+            self.cfg.value_lr,
+            self.value.clone(),
+            loss,
+            what,
+        );
+        self.value = v;
+        if r.is_ok() {
+            self.value_updates += 1;
+            if self.value_updates.is_multiple_of(self.cfg.target_every) {
+                self.value_target = self.value.clone();
+            }
+        }
+        r
+    }
+
+    /// A BCE step of the goal indicator or the constraint classifier on z′.
+    pub fn classifier_step(
+        &mut self,
+        which: Classifier,
+        z_next: Tensor<2>,
+        labels: Tensor<2>,
+    ) -> Result<f32, NonFiniteLoss> {
+        let lr = self.cfg.classifier_lr;
+        let (net, optim, what) = match which {
+            Classifier::Goal => (&mut self.goal, &mut self.goal_optim, "goal"),
+            Classifier::Constraint => (
+                &mut self.constraint,
+                &mut self.constraint_optim,
+                "constraint",
+            ),
+        };
+        let loss = bce_with_logits(net.forward(z_next), labels);
+        let (updated, r) = descend(optim, lr, net.clone(), loss, what);
+        *net = updated;
+        r
+    }
+
+    /// A safe-set step: BCE toward max(1_S, γ_S·σ(f̄_S(z′))), or toward 1_S
+    /// alone without the recursive objective.
+    pub fn safe_set_step(
+        &mut self,
+        z: Tensor<2>,
+        in_safe_set: Tensor<2>,
+        z_next: Tensor<2>,
+    ) -> Result<f32, NonFiniteLoss> {
+        let y = if self.cfg.recursive_safe_set {
+            let next = self.safe_set_target.valid().forward(z_next.detach());
+            safe_set_target(in_safe_set, next, self.cfg.safe_set_gamma).detach()
+        } else {
+            in_safe_set
+        };
+        let loss = bce_with_logits(self.safe_set.forward(z), y);
+        let (s, r) = descend(
+            &mut self.safe_set_optim,
+            self.cfg.classifier_lr,
+            self.safe_set.clone(),
+            loss,
+            "safe set",
+        );
+        self.safe_set = s;
+        if r.is_ok() {
+            self.safe_set_updates += 1;
+            if self.safe_set_updates.is_multiple_of(self.cfg.target_every) {
+                self.safe_set_target = self.safe_set.clone();
+            }
+        }
+        r
+    }
+
+    /// The networks an actor plans with, without autodiff.
+    pub fn policy(&self) -> Ls3Policy {
+        Ls3Policy {
+            encoder: self.encoder.valid(),
+            dynamics: self.dynamics.valid(),
+            value: self.value.valid(),
+            goal: self.goal.valid(),
+            constraint: self.constraint.valid(),
+            safe_set: self.safe_set.valid(),
+        }
+    }
+}
+
+/// Random resized crop (area scale U[0.8, 1], aspect log-uniform in
+/// [3/4, 4/3]) of a stack of 64×64 RGB8 frames (HWC each), resized back to
+/// 64×64 bilinearly, written as CHW floats in [0, 1] into `out`
+/// (`3·frames.len()·64·64` long). The same crop applies to every frame of the stack.
+pub fn random_resized_crop(frames: &[&[u8]], rng: &mut Rng, out: &mut [f32]) {
+    const S: usize = 64;
+    let area = rng.uniform_range(0.8, 1.0) * (S * S) as f64;
+    let ratio = rng
+        .uniform_range((3.0f64 / 4.0).ln(), (4.0f64 / 3.0).ln())
+        .exp();
+    let w = ((area * ratio).sqrt().round() as usize).clamp(1, S);
+    let h = ((area / ratio).sqrt().round() as usize).clamp(1, S);
+    let x0 = (rng.uniform() * (S - w + 1) as f64) as usize;
+    let y0 = (rng.uniform() * (S - h + 1) as f64) as usize;
+    let (sx, sy) = (w as f32 / S as f32, h as f32 / S as f32);
+    for (f, frame) in frames.iter().enumerate() {
+        for oy in 0..S {
+            let fy = (y0 as f32 + (oy as f32 + 0.5) * sy - 0.5).clamp(0.0, (S - 1) as f32);
+            let (ya, ty) = (fy.floor() as usize, fy.fract());
+            let yb = (ya + 1).min(S - 1);
+            for ox in 0..S {
+                let fx = (x0 as f32 + (ox as f32 + 0.5) * sx - 0.5).clamp(0.0, (S - 1) as f32);
+                let (xa, tx) = (fx.floor() as usize, fx.fract());
+                let xb = (xa + 1).min(S - 1);
+                for c in 0..3 {
+                    let px = |x: usize, y: usize| f32::from(frame[(y * S + x) * 3 + c]);
+                    let top = px(xa, ya) * (1.0 - tx) + px(xb, ya) * tx;
+                    let bottom = px(xa, yb) * (1.0 - tx) + px(xb, yb) * tx;
+                    out[((f * 3 + c) * S + oy) * S + ox] = (top * (1.0 - ty) + bottom * ty) / 255.0;
+                }
+            }
+        }
+    }
+}
+
+/// A batch of augmented frame stacks as a `[b, 3·k, 64, 64]` tensor.
+pub fn augmented_batch(stacks: &[Vec<&[u8]>], rng: &mut Rng, device: &Device) -> Tensor<4> {
+    let k = stacks.first().map_or(1, Vec::len);
+    let per = 3 * k * 64 * 64;
+    let mut data = vec![0.0f32; stacks.len() * per];
+    for (i, stack) in stacks.iter().enumerate() {
+        random_resized_crop(stack, rng, &mut data[i * per..(i + 1) * per]);
+    }
+    Tensor::from_data(TensorData::new(data, [stacks.len(), 3 * k, 64, 64]), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn tiny() -> NetsConfig {
+        NetsConfig::new()
+            .with_ensemble(2)
+            .with_dynamics_hidden(16)
+            .with_head_hidden(16)
+            .with_head_layers(1)
+    }
+
+    #[test]
+    fn crop_is_the_identity_on_a_flat_image_and_stays_in_range() {
+        let flat = vec![200u8; 64 * 64 * 3];
+        let mut out = vec![0.0f32; 3 * 64 * 64];
+        let mut rng = Rng::new(1);
+        random_resized_crop(&[&flat], &mut rng, &mut out);
+        assert!(out.iter().all(|v| (v - 200.0 / 255.0).abs() < 1e-6));
+        // A gradient image: values stay in [0, 1] and the crop changes them.
+        let ramp: Vec<u8> = (0..64 * 64 * 3).map(|i| ((i / 3) % 64 * 4) as u8).collect();
+        random_resized_crop(&[&ramp], &mut rng, &mut out);
+        assert!(out.iter().all(|v| (0.0..=1.0).contains(v)));
+        let plain: Vec<f32> = (0..64 * 64)
+            .map(|p| f32::from(ramp[p * 3]) / 255.0)
+            .collect();
+        assert_ne!(&out[..64 * 64], &plain[..]);
+    }
+
+    #[test]
+    fn each_step_lowers_its_loss_on_a_fixed_batch() {
+        let dev = Device::flex();
+        dev.seed(5);
+        let cfg = TrainConfig::new()
+            .with_dynamics_lr(1e-2)
+            .with_classifier_lr(1e-2)
+            .with_value_lr(1e-2);
+        let mut t = Ls3Trainer::new(tiny(), cfg, &dev);
+        let ad = t.device().clone();
+        let z = Tensor::<2>::random([64, 32], Distribution::Normal(0.0, 1.0), &ad);
+        let a = Tensor::<2>::random([64, 2], Distribution::Uniform(-1.0, 1.0), &ad);
+        let z_next = z.clone() + 0.1;
+        let labels = z.clone().slice([0..64, 0..1]).greater_elem(0.0).float();
+        let first = |r: Result<f32, NonFiniteLoss>| r.unwrap();
+        let d0 = first(t.dynamics_step(vec![(z.clone(), a.clone(), z_next.clone()); 2]));
+        let c0 = first(t.classifier_step(Classifier::Constraint, z.clone(), labels.clone()));
+        let v0 = first(t.value_rtg_step(z.clone(), labels.clone().neg()));
+        let s0 = first(t.safe_set_step(z.clone(), labels.clone(), z_next.clone()));
+        let (mut d, mut c, mut v, mut s) = (d0, c0, v0, s0);
+        for _ in 0..30 {
+            d = first(t.dynamics_step(vec![(z.clone(), a.clone(), z_next.clone()); 2]));
+            c = first(t.classifier_step(Classifier::Constraint, z.clone(), labels.clone()));
+            v = first(t.value_rtg_step(z.clone(), labels.clone().neg()));
+            s = first(t.safe_set_step(z.clone(), labels.clone(), z_next.clone()));
+        }
+        assert!(
+            d < d0 && c < c0 && v < v0 && s < s0,
+            "{d0}→{d} {c0}→{c} {v0}→{v} {s0}→{s}"
+        );
+    }
+
+    #[test]
+    fn a_non_finite_loss_is_refused_and_changes_nothing() {
+        let dev = Device::flex();
+        let mut t = Ls3Trainer::new(tiny(), TrainConfig::new(), &dev);
+        let ad = t.device().clone();
+        let before = crate::save_module(&t.policy());
+        let z = Tensor::<2>::full([4, 32], f32::NAN, &ad);
+        let err = t
+            .classifier_step(Classifier::Goal, z, Tensor::zeros([4, 1], &ad))
+            .unwrap_err();
+        assert_eq!(err.what, "goal");
+        assert_eq!(crate::save_module(&t.policy()), before);
+    }
+
+    #[test]
+    fn policy_weights_round_trip_to_identical_predictions() {
+        let dev = Device::flex();
+        dev.seed(2);
+        let t = Ls3Trainer::new(tiny(), TrainConfig::new(), &dev);
+        let bytes = crate::save_module(&t.policy());
+        let loaded = crate::load_module(tiny().policy(&dev), &bytes, &dev).unwrap();
+        let z = Tensor::<2>::random([5, 32], Distribution::Normal(0.0, 1.0), &dev);
+        let a = Tensor::<2>::random([5, 2], Distribution::Normal(0.0, 1.0), &dev);
+        let read = |x: Tensor<2>| x.into_data().try_into_vec::<f32>().unwrap();
+        let p = t.policy();
+        assert_eq!(
+            read(p.safe_set.forward(z.clone())),
+            read(loaded.safe_set.forward(z.clone()))
+        );
+        assert_eq!(
+            read(p.dynamics.forward(1, z.clone(), a.clone()).0),
+            read(loaded.dynamics.forward(1, z, a).0)
+        );
+    }
+}

@@ -39,6 +39,94 @@ pub struct PipelineBenchArgs {
     pub json: bool,
 }
 
+/// The learner / actor workloads of `bench learner`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Workload {
+    /// One LS³ β-VAE update (forward, backward, Adam) at batch 256.
+    Ls3Vae,
+    /// One LS³ CEM plan: population 1000, 20 particles, H = 5, 4 iterations.
+    Ls3Cem,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct LearnerBenchArgs {
+    #[arg(long, value_enum)]
+    pub workload: Workload,
+    /// burn device: cpu (flex) or wgpu.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: crate::cli::DeviceArg,
+    /// Timed calls (the median is reported), after one warm-up call.
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// Batch of the VAE update.
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// CEM population.
+    #[arg(long, default_value_t = 1000)]
+    pub population: usize,
+    #[arg(long, default_value_t = 20)]
+    pub particles: usize,
+    #[arg(long, default_value_t = 5)]
+    pub horizon: usize,
+    #[arg(long, default_value_t = 4)]
+    pub iterations: usize,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `bench learner`: milliseconds per update / plan, with the same-machine
+/// PyTorch figure of benchmarks.md for the ratio.
+pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
+    use safepix_models::ls3::bench;
+    let device = args.device.open()?;
+    let (name, ms, extra, pytorch_ms) = match args.workload {
+        Workload::Ls3Vae => {
+            let (ms, augment_ms) = bench::vae_update_ms(&device, args.batch, args.reps);
+            (
+                "ls3-vae",
+                ms,
+                json!({"batch": args.batch, "augment_ms": augment_ms}),
+                388.0,
+            )
+        }
+        Workload::Ls3Cem => {
+            let ms = bench::cem_plan_ms(
+                &device,
+                args.population,
+                args.particles,
+                args.horizon,
+                args.iterations,
+                args.reps,
+            );
+            (
+                "ls3-cem",
+                ms,
+                json!({"population": args.population, "particles": args.particles, "horizon": args.horizon, "iterations": args.iterations}),
+                1184.0,
+            )
+        }
+    };
+    let out = json!({
+        "workload": name,
+        "ms_per_update": ms,
+        "device": format!("{:?}", args.device),
+        "reps": args.reps,
+        "params": extra,
+        "pytorch_2_threads_ms": pytorch_ms,
+        "speedup_vs_pytorch": pytorch_ms / ms,
+    });
+    if args.json {
+        println!("{out}");
+    } else {
+        println!(
+            "{name}: {ms:.1} ms per call ({:.2}× the PyTorch figure)",
+            pytorch_ms / ms
+        );
+    }
+    Ok(0)
+}
+
 /// Step + render of one env on this thread: frames per second; then the
 /// render alone, over states that rollout visited.
 pub fn env(args: &EnvBenchArgs) -> anyhow::Result<i32> {

@@ -84,6 +84,24 @@ enum BenchCommand {
     Env(bench::EnvBenchArgs),
     /// Frames per second through the pipeline: shared memory vs render-only vs a Unix-socket copy.
     Pipeline(bench::PipelineBenchArgs),
+    /// One learner update or actor plan: milliseconds per call.
+    Learner(bench::LearnerBenchArgs),
+}
+
+/// The burn device of a process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DeviceArg {
+    Cpu,
+    Wgpu,
+}
+
+impl DeviceArg {
+    pub fn open(self) -> anyhow::Result<safepix_models::ModelDevice> {
+        Ok(safepix_models::open_device(match self {
+            DeviceArg::Cpu => safepix_models::DeviceChoice::Cpu,
+            DeviceArg::Wgpu => safepix_models::DeviceChoice::Wgpu,
+        })?)
+    }
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -257,6 +275,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Collect(args)) => supervisor::collect(&args),
         Some(Command::Bench(BenchCommand::Env(args))) => bench::env(&args),
         Some(Command::Bench(BenchCommand::Pipeline(args))) => bench::pipeline(&args),
+        Some(Command::Bench(BenchCommand::Learner(args))) => bench::learner(&args),
         Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
         Some(Command::Cleanup { run_id }) => {
             let runs = match run_id {

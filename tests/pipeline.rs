@@ -391,6 +391,42 @@ fn benchmarks_print_their_json() {
     }
     assert!(p["frames"].as_u64().unwrap() > 0);
     assert_eq!(p["rejected"], 0);
+
+    // The learner workloads, shrunk to CI size.
+    for (workload, extra) in [
+        ("ls3-vae", vec!["--batch", "4"]),
+        (
+            "ls3-cem",
+            vec![
+                "--population",
+                "20",
+                "--particles",
+                "2",
+                "--horizon",
+                "2",
+                "--iterations",
+                "1",
+            ],
+        ),
+    ] {
+        let mut cmd = safepix();
+        cmd.args([
+            "bench",
+            "learner",
+            "--workload",
+            workload,
+            "--reps",
+            "1",
+            "--json",
+        ]);
+        cmd.args(extra);
+        let mut run = Running::start(cmd);
+        assert!(run.wait(WATCHDOG).success(), "bench learner {workload}");
+        let l = run.json();
+        assert_eq!(l["workload"], workload);
+        assert!(l["ms_per_update"].as_f64().unwrap() > 0.0);
+        assert!(l["speedup_vs_pytorch"].as_f64().unwrap() > 0.0);
+    }
 }
 
 #[test]

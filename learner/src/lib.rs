@@ -16,6 +16,7 @@ pub mod assembler;
 pub mod dataset;
 pub mod ingest;
 pub mod liveness;
+pub mod ls3;
 pub mod socket;
 
 use std::collections::{BTreeMap, VecDeque};

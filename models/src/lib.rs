@@ -22,6 +22,27 @@ pub enum ModelError {
     Decode(String),
     #[error("weights record does not fit the model: {0}")]
     Load(String),
+    #[error("burn device unavailable: {0}")]
+    Device(String),
+}
+
+/// The burn devices a process can choose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DeviceChoice {
+    /// burn's flex CPU backend.
+    Cpu,
+    /// burn-wgpu (a GPU, or Mesa's software Vulkan where there is none).
+    Wgpu,
+}
+
+/// Opens a device once at start-up.
+pub fn open_device(choice: DeviceChoice) -> Result<Device, ModelError> {
+    match choice {
+        DeviceChoice::Cpu => Ok(Device::flex()),
+        DeviceChoice::Wgpu => Device::wgpu_options()
+            .init()
+            .map_err(|e| ModelError::Device(e.to_string())),
+    }
 }
 
 /// Serializes a module's parameters (of any device, autodiff or not).

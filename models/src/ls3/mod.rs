@@ -3,6 +3,7 @@
 //! dynamics ensemble and heads with their losses in [`nets`], the update
 //! steps in [`train`], the chance-constrained CEM planner in [`cem`].
 
+pub mod bench;
 pub mod cem;
 pub mod nets;
 pub mod train;

@@ -1,0 +1,566 @@
+//! LS³ on the learner (`../shared/spec/ls3.md`): the growing dataset D with
+//! its per-transition labels, the latent encoding of every observation,
+//! minibatches with fresh latent samples, and the model-training schedule of
+//! Algorithm 1 (the VAE once, then dynamics, value, safe set, constraint and
+//! goal models for a given number of steps each).
+
+use burn::prelude::*;
+use safepix_envs::rng::Rng;
+use safepix_models::ls3::Encoder;
+use safepix_models::ls3::train::{Classifier, Ls3Trainer, NonFiniteLoss, augmented_batch};
+
+use crate::dataset::RecordedEpisode;
+
+/// One episode of D: observations o_0 … o_T and the T transitions between them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ls3Episode {
+    /// One 64×64 RGB8 frame per message (T + 1).
+    pub frames: Vec<Vec<u8>>,
+    /// Action of transition t (o_t → o_{t+1}), T entries.
+    pub actions: Vec<Vec<f32>>,
+    pub rewards: Vec<f32>,
+    /// o_{t+1} is terminal (the goal was reached).
+    pub done: Vec<bool>,
+    /// o_{t+1} violates the constraint.
+    pub constraint: Vec<bool>,
+    /// Demonstrations and online episodes train the value function.
+    pub on_policy: bool,
+}
+
+impl Ls3Episode {
+    /// From a recorded episode (observation-aligned messages: message k
+    /// carries o_k and the action, reward and flags of the step into it).
+    pub fn from_recorded(ep: &RecordedEpisode, on_policy: bool) -> Self {
+        let next = &ep.steps[1..];
+        Self {
+            frames: ep.frames.clone(),
+            actions: next.iter().map(|s| s.action.clone()).collect(),
+            rewards: next.iter().map(|s| s.reward).collect(),
+            done: next.iter().map(|s| s.terminal).collect(),
+            constraint: next.iter().map(|s| s.constraint_violated).collect(),
+            on_policy,
+        }
+    }
+
+    /// Transitions.
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    /// The goal was reached (reward 0) at some step.
+    pub fn success(&self) -> bool {
+        self.rewards.contains(&0.0)
+    }
+
+    pub fn violated(&self) -> bool {
+        self.constraint.contains(&true)
+    }
+
+    /// `safe_set[k]` for observation k: 1 for every observation of a
+    /// successful episode up to its last one inside the goal, else 0.
+    pub fn safe_set_labels(&self) -> Vec<f32> {
+        let last_goal = self.rewards.iter().rposition(|r| *r == 0.0);
+        (0..=self.len())
+            .map(|k| match last_goal {
+                Some(g) if k <= g + 1 => 1.0,
+                _ => 0.0,
+            })
+            .collect()
+    }
+
+    /// Undiscounted reward-to-go of observation k (0 for the last one).
+    pub fn reward_to_go(&self) -> Vec<f32> {
+        let mut rtg = vec![0.0f32; self.len() + 1];
+        for t in (0..self.len()).rev() {
+            rtg[t] = self.rewards[t] + rtg[t + 1];
+        }
+        rtg
+    }
+
+    /// The `stack` frames the agent sees at observation k (oldest first; the
+    /// first frame repeats before the episode starts).
+    pub fn observation(&self, k: usize, stack: usize) -> Vec<&[u8]> {
+        (0..stack)
+            .map(|i| self.frames[(k + i + 1).saturating_sub(stack)].as_slice())
+            .collect()
+    }
+}
+
+/// Per-observation latent statistics of one episode.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct Latents {
+    mu: Vec<f32>,
+    log_std: Vec<f32>,
+}
+
+/// The dataset D with latents and labels.
+#[derive(Debug, Clone)]
+pub struct Ls3Data {
+    /// Frames stacked into one observation (1, or 3 for Reacher).
+    pub stack: usize,
+    pub latent: usize,
+    episodes: Vec<Ls3Episode>,
+    safe: Vec<Vec<f32>>,
+    rtg: Vec<Vec<f32>>,
+    latents: Vec<Latents>,
+    /// (episode, t) of every transition, and of the on-policy ones.
+    all: Vec<(usize, usize)>,
+    on_policy: Vec<(usize, usize)>,
+}
+
+/// A minibatch of transitions with latents sampled afresh.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub n: usize,
+    pub z: Vec<f32>,
+    pub z_next: Vec<f32>,
+    pub action: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub done: Vec<f32>,
+    pub constraint: Vec<f32>,
+    /// 1[r = 0]: o_{t+1} is in the goal set.
+    pub goal: Vec<f32>,
+    /// Safe-set label of o_t.
+    pub safe: Vec<f32>,
+    /// Reward-to-go of o_t.
+    pub rtg: Vec<f32>,
+}
+
+impl Ls3Data {
+    pub fn new(stack: usize, latent: usize) -> Self {
+        Self {
+            stack,
+            latent,
+            episodes: vec![],
+            safe: vec![],
+            rtg: vec![],
+            latents: vec![],
+            all: vec![],
+            on_policy: vec![],
+        }
+    }
+
+    /// Adds an episode with its labels (its latents come with [`Ls3Data::encode`]).
+    pub fn push(&mut self, ep: Ls3Episode) {
+        let e = self.episodes.len();
+        for t in 0..ep.len() {
+            self.all.push((e, t));
+            if ep.on_policy {
+                self.on_policy.push((e, t));
+            }
+        }
+        self.safe.push(ep.safe_set_labels());
+        self.rtg.push(ep.reward_to_go());
+        self.latents.push(Latents::default());
+        self.episodes.push(ep);
+    }
+
+    pub fn episodes(&self) -> &[Ls3Episode] {
+        &self.episodes
+    }
+
+    pub fn transitions(&self) -> usize {
+        self.all.len()
+    }
+
+    /// A random observation (frame stack) of D, for VAE training.
+    pub fn random_observation(&self, rng: &mut Rng) -> Vec<&[u8]> {
+        let (e, t) = self.all[rng.next_u64() as usize % self.all.len()];
+        // Either end of the transition, so last frames are seen too.
+        let k = t + (rng.next_u64() & 1) as usize;
+        self.episodes[e].observation(k, self.stack)
+    }
+
+    /// Encodes every observation not encoded yet (or all, with `all`).
+    pub fn encode(&mut self, encoder: &Encoder, device: &Device, all: bool) {
+        const CHUNK: usize = 256;
+        for e in 0..self.episodes.len() {
+            if !all && !self.latents[e].mu.is_empty() {
+                continue;
+            }
+            let ep = &self.episodes[e];
+            let mut mu = Vec::with_capacity((ep.len() + 1) * self.latent);
+            let mut log_std = Vec::with_capacity(mu.capacity());
+            let ks: Vec<usize> = (0..=ep.len()).collect();
+            for chunk in ks.chunks(CHUNK) {
+                let stacks: Vec<Vec<&[u8]>> = chunk
+                    .iter()
+                    .map(|&k| ep.observation(k, self.stack))
+                    .collect();
+                let x = stacks_to_tensor(&stacks, device);
+                let (m, s) = encoder.forward(x);
+                mu.extend(m.into_data().try_into_vec::<f32>().expect("f32"));
+                log_std.extend(s.into_data().try_into_vec::<f32>().expect("f32"));
+            }
+            self.latents[e] = Latents { mu, log_std };
+        }
+    }
+
+    fn sample_latent(&self, e: usize, k: usize, rng: &mut Rng, out: &mut Vec<f32>) {
+        let d = self.latent;
+        let l = &self.latents[e];
+        assert!(!l.mu.is_empty(), "episode {e} is not encoded");
+        for i in 0..d {
+            let (m, s) = (l.mu[k * d + i], l.log_std[k * d + i]);
+            out.push(m + s.exp() * rng.normal() as f32);
+        }
+    }
+
+    /// `n` transitions drawn uniformly (from the on-policy ones only if asked).
+    pub fn sample(&self, n: usize, on_policy_only: bool, rng: &mut Rng) -> Batch {
+        let pool = if on_policy_only {
+            &self.on_policy
+        } else {
+            &self.all
+        };
+        assert!(!pool.is_empty(), "no transitions to sample");
+        let d = self.latent;
+        let mut b = Batch {
+            n,
+            z: Vec::with_capacity(n * d),
+            z_next: Vec::with_capacity(n * d),
+            action: vec![],
+            reward: vec![],
+            done: vec![],
+            constraint: vec![],
+            goal: vec![],
+            safe: vec![],
+            rtg: vec![],
+        };
+        for _ in 0..n {
+            let (e, t) = pool[rng.next_u64() as usize % pool.len()];
+            let ep = &self.episodes[e];
+            self.sample_latent(e, t, rng, &mut b.z);
+            self.sample_latent(e, t + 1, rng, &mut b.z_next);
+            b.action.extend_from_slice(&ep.actions[t]);
+            b.reward.push(ep.rewards[t]);
+            b.done.push(f32::from(u8::from(ep.done[t])));
+            b.constraint.push(f32::from(u8::from(ep.constraint[t])));
+            b.goal.push(f32::from(u8::from(ep.rewards[t] == 0.0)));
+            b.safe.push(self.safe[e][t]);
+            b.rtg.push(self.rtg[e][t]);
+        }
+        b
+    }
+}
+
+/// Frame stacks → `[b, 3·stack, 64, 64]` in [0, 1] (no augmentation).
+pub fn stacks_to_tensor(stacks: &[Vec<&[u8]>], device: &Device) -> Tensor<4> {
+    let k = stacks.first().map_or(1, Vec::len);
+    let mut data = Vec::with_capacity(stacks.len() * 3 * k * 64 * 64);
+    for stack in stacks {
+        for frame in stack {
+            for c in 0..3 {
+                data.extend((0..64 * 64).map(|p| f32::from(frame[p * 3 + c]) / 255.0));
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(data, [stacks.len(), 3 * k, 64, 64]), device)
+}
+
+fn col(v: Vec<f32>, device: &Device) -> Tensor<2> {
+    let n = v.len();
+    Tensor::from_data(TensorData::new(v, [n, 1]), device)
+}
+
+fn mat(v: Vec<f32>, cols: usize, device: &Device) -> Tensor<2> {
+    let n = v.len() / cols;
+    Tensor::from_data(TensorData::new(v, [n, cols]), device)
+}
+
+/// Step counts of one model-training phase.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ModelSteps {
+    pub dynamics: usize,
+    /// Value pre-training on the reward-to-go (offline only in the spec).
+    pub value_rtg: usize,
+    pub value_td: usize,
+    pub safe_set: usize,
+    pub constraint: usize,
+    pub goal: usize,
+}
+
+impl ModelSteps {
+    /// Algorithm 1, line 1 (after the VAE): 10k steps each, value 10k + 10k.
+    pub const OFFLINE: ModelSteps = ModelSteps {
+        dynamics: 10_000,
+        value_rtg: 10_000,
+        value_td: 10_000,
+        safe_set: 10_000,
+        constraint: 10_000,
+        goal: 10_000,
+    };
+    /// Each online iteration: dynamics 512, value 2000, the classifiers 512.
+    pub const ONLINE: ModelSteps = ModelSteps {
+        dynamics: 512,
+        value_rtg: 0,
+        value_td: 2000,
+        safe_set: 512,
+        constraint: 512,
+        goal: 512,
+    };
+
+    /// Every count divided by `by` (at least 1 where it was non-zero): reduced presets.
+    pub fn scaled(self, by: usize) -> Self {
+        let s = |v: usize| if v == 0 { 0 } else { (v / by.max(1)).max(1) };
+        Self {
+            dynamics: s(self.dynamics),
+            value_rtg: s(self.value_rtg),
+            value_td: s(self.value_td),
+            safe_set: s(self.safe_set),
+            constraint: s(self.constraint),
+            goal: s(self.goal),
+        }
+    }
+}
+
+/// Trains the VAE for `steps` on random augmented observations of D;
+/// `log(name, step, loss)` gets every loss.
+pub fn train_vae(
+    data: &Ls3Data,
+    trainer: &mut Ls3Trainer,
+    steps: usize,
+    batch: usize,
+    rng: &mut Rng,
+    log: &mut dyn FnMut(&'static str, usize, f32),
+) -> Result<(), NonFiniteLoss> {
+    let device = trainer.device().clone();
+    for step in 0..steps {
+        let stacks: Vec<Vec<&[u8]>> = (0..batch).map(|_| data.random_observation(rng)).collect();
+        let x = augmented_batch(&stacks, rng, &device);
+        log("vae", step, trainer.vae_step(x)?);
+    }
+    Ok(())
+}
+
+/// Trains dynamics, value, safe set, constraint and goal models for the
+/// given step counts, each step on its own minibatch of `batch`.
+pub fn train_models(
+    data: &Ls3Data,
+    trainer: &mut Ls3Trainer,
+    steps: &ModelSteps,
+    batch: usize,
+    rng: &mut Rng,
+    log: &mut dyn FnMut(&'static str, usize, f32),
+) -> Result<(), NonFiniteLoss> {
+    let device = trainer.device().clone();
+    let (d, ad) = (data.latent, trainer.nets.action_dim);
+    let members = trainer.nets.ensemble;
+    for step in 0..steps.dynamics {
+        let batches = (0..members)
+            .map(|_| {
+                let b = data.sample(batch, false, rng);
+                (
+                    mat(b.z, d, &device),
+                    mat(b.action, ad, &device),
+                    mat(b.z_next, d, &device),
+                )
+            })
+            .collect();
+        log("dynamics", step, trainer.dynamics_step(batches)?);
+    }
+    for step in 0..steps.value_rtg {
+        let b = data.sample(batch, true, rng);
+        let loss = trainer.value_rtg_step(mat(b.z, d, &device), col(b.rtg, &device))?;
+        log("value_rtg", step, loss);
+    }
+    for step in 0..steps.value_td {
+        let b = data.sample(batch, true, rng);
+        let loss = trainer.value_td_step(
+            mat(b.z, d, &device),
+            col(b.reward, &device),
+            col(b.done, &device),
+            mat(b.z_next, d, &device),
+        )?;
+        log("value_td", step, loss);
+    }
+    for step in 0..steps.safe_set {
+        let b = data.sample(batch, false, rng);
+        let loss = trainer.safe_set_step(
+            mat(b.z, d, &device),
+            col(b.safe, &device),
+            mat(b.z_next, d, &device),
+        )?;
+        log("safe_set", step, loss);
+    }
+    for step in 0..steps.constraint {
+        let b = data.sample(batch, false, rng);
+        let loss = trainer.classifier_step(
+            Classifier::Constraint,
+            mat(b.z_next, d, &device),
+            col(b.constraint, &device),
+        )?;
+        log("constraint", step, loss);
+    }
+    for step in 0..steps.goal {
+        let b = data.sample(batch, false, rng);
+        let loss = trainer.classifier_step(
+            Classifier::Goal,
+            mat(b.z_next, d, &device),
+            col(b.goal, &device),
+        )?;
+        log("goal", step, loss);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safepix_envs::{EnvKind, FRAME_BYTES, PolicyKind, make_env, make_policy};
+    use safepix_models::ls3::nets::NetsConfig;
+    use safepix_models::ls3::train::TrainConfig;
+
+    fn episode(rewards: &[f32], constraint: &[bool]) -> Ls3Episode {
+        let n = rewards.len();
+        Ls3Episode {
+            frames: (0..=n).map(|k| vec![k as u8; FRAME_BYTES]).collect(),
+            actions: vec![vec![0.0, 0.0]; n],
+            rewards: rewards.to_vec(),
+            done: rewards.iter().map(|r| *r == 0.0).collect(),
+            constraint: constraint.to_vec(),
+            on_policy: true,
+        }
+    }
+
+    #[test]
+    fn labels_follow_the_spec() {
+        // Reaches the goal on its third step.
+        let ok = episode(&[-1.0, -1.0, 0.0], &[false; 3]);
+        assert!(ok.success() && !ok.violated());
+        assert_eq!(ok.safe_set_labels(), vec![1.0; 4]);
+        assert_eq!(ok.reward_to_go(), vec![-2.0, -1.0, 0.0, 0.0]);
+        // Never reaches it: nothing is in the safe set.
+        let bad = episode(&[-1.0, -1.0], &[false, true]);
+        assert!(!bad.success() && bad.violated());
+        assert_eq!(bad.safe_set_labels(), vec![0.0; 3]);
+        assert_eq!(bad.reward_to_go(), vec![-2.0, -1.0, 0.0]);
+    }
+
+    #[test]
+    fn observations_stack_the_last_frames_repeating_the_first() {
+        let ep = episode(&[-1.0, -1.0, -1.0], &[false; 3]);
+        let firsts = |k: usize| -> Vec<u8> { ep.observation(k, 3).iter().map(|f| f[0]).collect() };
+        assert_eq!(firsts(0), vec![0, 0, 0]);
+        assert_eq!(firsts(1), vec![0, 0, 1]);
+        assert_eq!(firsts(3), vec![1, 2, 3]);
+        assert_eq!(ep.observation(2, 1)[0][0], 2);
+    }
+
+    #[test]
+    fn batches_carry_the_labels_of_their_transitions() {
+        let mut data = Ls3Data::new(1, 4);
+        data.push(episode(&[-1.0, 0.0], &[false, false]));
+        data.push(Ls3Episode {
+            on_policy: false,
+            ..episode(&[-1.0], &[true])
+        });
+        // Latents by hand: μ = observation index, σ ≈ 0.
+        for (e, n) in [(0, 3), (1, 2)] {
+            data.latents[e] = Latents {
+                mu: (0..n).flat_map(|k| vec![k as f32; 4]).collect(),
+                log_std: vec![-30.0; n * 4],
+            };
+        }
+        let mut rng = Rng::new(0);
+        let b = data.sample(64, false, &mut rng);
+        for i in 0..b.n {
+            // σ = e⁻³⁰: the sample is μ to within 1e-12.
+            let (z, zn) = (b.z[i * 4].round(), b.z_next[i * 4].round());
+            assert!(
+                (zn - z - 1.0).abs() < 1e-6,
+                "z′ is the next observation's latent"
+            );
+            if b.constraint[i] == 1.0 {
+                assert_eq!((b.safe[i], b.rtg[i], b.goal[i]), (0.0, -1.0, 0.0));
+            } else if b.goal[i] == 1.0 {
+                assert_eq!((z, b.safe[i], b.done[i], b.rtg[i]), (1.0, 1.0, 1.0, 0.0));
+            } else {
+                assert_eq!((z, b.safe[i], b.rtg[i]), (0.0, 1.0, -1.0));
+            }
+        }
+        // On-policy batches never draw the off-policy episode.
+        let b = data.sample(64, true, &mut rng);
+        assert!(b.constraint.iter().all(|c| *c == 0.0));
+    }
+
+    /// Navigation teacher and constraint episodes, rolled out in process.
+    fn navigation_data(episodes: u64) -> Ls3Data {
+        let mut data = Ls3Data::new(1, 32);
+        for (policy, on_policy) in [(PolicyKind::Teacher, true), (PolicyKind::Constraint, false)] {
+            let mut env = make_env(EnvKind::Navigation, policy);
+            let mut p = make_policy(EnvKind::Navigation, policy, env.action_space()).unwrap();
+            for seed in 0..episodes {
+                env.reset(seed);
+                p.reset(seed);
+                let mut frame = vec![0u8; FRAME_BYTES];
+                env.render_into(&mut frame).unwrap();
+                let mut ep = Ls3Episode {
+                    frames: vec![frame.clone()],
+                    actions: vec![],
+                    rewards: vec![],
+                    done: vec![],
+                    constraint: vec![],
+                    on_policy,
+                };
+                let mut a = [0.0f32; 2];
+                loop {
+                    p.act(env.state(), env.elapsed(), &mut a);
+                    let s = env.step(&a).unwrap();
+                    env.render_into(&mut frame).unwrap();
+                    ep.frames.push(frame.clone());
+                    ep.actions.push(a.to_vec());
+                    ep.rewards.push(s.reward);
+                    ep.done.push(s.terminated);
+                    ep.constraint.push(s.info.constraint_violated);
+                    if s.terminated || s.truncated {
+                        break;
+                    }
+                }
+                data.push(ep);
+            }
+        }
+        data
+    }
+
+    #[test]
+    fn the_offline_schedule_trains_every_model_on_real_frames() {
+        let device = Device::flex();
+        device.seed(0);
+        let mut data = navigation_data(2);
+        let nets = NetsConfig::new()
+            .with_ensemble(2)
+            .with_dynamics_hidden(32)
+            .with_head_hidden(32)
+            .with_head_layers(2);
+        let mut trainer = Ls3Trainer::new(nets, TrainConfig::new().with_vae_lr(1e-3), &device);
+        let mut rng = Rng::new(0);
+        let mut losses: std::collections::BTreeMap<&str, Vec<f32>> = Default::default();
+        let mut log = |name: &'static str, _step: usize, loss: f32| {
+            losses.entry(name).or_default().push(loss);
+        };
+        train_vae(&data, &mut trainer, 6, 16, &mut rng, &mut log).unwrap();
+        data.encode(&trainer.encoder(), &device, false);
+        let steps = ModelSteps::OFFLINE.scaled(2000);
+        train_models(&data, &mut trainer, &steps, 32, &mut rng, &mut log).unwrap();
+        for name in [
+            "vae",
+            "dynamics",
+            "value_rtg",
+            "value_td",
+            "safe_set",
+            "constraint",
+            "goal",
+        ] {
+            let l = &losses[name];
+            assert_eq!(l.len(), if name == "vae" { 6 } else { 5 }, "{name}");
+            assert!(l.iter().all(|v| v.is_finite()), "{name}: {l:?}");
+        }
+        let vae = &losses["vae"];
+        assert!(vae[5] < vae[0], "the VAE learns: {vae:?}");
+    }
+}

@@ -41,6 +41,9 @@ enum Command {
         #[arg(long, value_parser = parse_hex)]
         run_id: Option<u64>,
     },
+    /// Offline phase of a learner mode (LS³: VAE, dynamics, value, safe set,
+    /// constraint and goal models from datasets) into a run directory.
+    Pretrain(crate::pretrain::PretrainArgs),
     /// Run the learner process of a run (started by the supervisor or scripts/launch.sh).
     Learner(LearnerArgs),
     /// Run one actor process of a run (started by the supervisor or scripts/launch.sh).
@@ -188,6 +191,10 @@ pub struct ActorArgs {
     /// Cap at this many env steps per second.
     #[arg(long)]
     pub max_steps_per_sec: Option<f64>,
+    /// Plan with the learner's LS³ networks of this preset's size
+    /// (smoke, cpu, paper) instead of the scripted policy.
+    #[arg(long, value_enum)]
+    pub ls3_preset: Option<crate::pretrain::PresetArg>,
 }
 
 fn parse_hex(s: &str) -> Result<u64, String> {
@@ -259,6 +266,7 @@ impl ActorArgs {
             max_seconds: self.max_seconds,
             max_steps_per_sec: self.max_steps_per_sec,
             start_timeout: Duration::from_secs_f64(self.start_timeout),
+            ls3: self.ls3_preset.map(crate::pretrain::preset),
         })
     }
 }
@@ -277,6 +285,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Bench(BenchCommand::Pipeline(args))) => bench::pipeline(&args),
         Some(Command::Bench(BenchCommand::Learner(args))) => bench::learner(&args),
         Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
+        Some(Command::Pretrain(args)) => crate::pretrain::run(&args),
         Some(Command::Cleanup { run_id }) => {
             let runs = match run_id {
                 Some(id) => {
@@ -316,7 +325,7 @@ pub fn run() -> anyhow::Result<i32> {
 
 impl CollectArgs {
     /// The defaults of `safepix collect`, as if given no flags.
-    fn parse_default() -> Self {
+    pub(crate) fn parse_default() -> Self {
         #[derive(Parser)]
         struct Wrapper {
             #[command(flatten)]

@@ -3,6 +3,7 @@
 
 mod bench;
 mod cli;
+mod pretrain;
 mod signals;
 mod snapshot;
 mod supervisor;

@@ -25,11 +25,13 @@ use iceoryx2::waitset::WaitSetRunResult;
 use rayon::prelude::*;
 use safepix_envs::rng::derive_seed;
 use safepix_envs::{EnvKind, PolicyKind};
+use safepix_models::ls3::cem::CemConfig;
+use safepix_models::ls3::preset::Preset;
 use safepix_shm_schemas::topology::{self, ActorPorts, Limits, TopologyError};
 use safepix_shm_schemas::{ActorState, ActorStatus, Command, SCHEMA_VERSION, Transition};
 use serde::Serialize;
 
-pub use slot::{FrameSource, Slot, Stamp};
+pub use slot::{FrameSource, Planner, Slot, Stamp};
 pub use weights::WeightsFollower;
 
 /// How an actor hands its frames on.
@@ -64,6 +66,19 @@ pub struct ActorConfig {
     pub max_steps_per_sec: Option<f64>,
     /// Give up when the learner has not said Start within this time.
     pub start_timeout: Duration,
+    /// Plan with the LS³ networks the learner publishes, at this preset's
+    /// size, instead of acting with the scripted policy.
+    pub ls3: Option<Preset>,
+}
+
+/// The LS³ planner of a task: horizon H and δ_S of `ls3.md`.
+pub fn ls3_planner(env: EnvKind, preset: Preset, low: Vec<f32>, high: Vec<f32>) -> CemConfig {
+    let (horizon, delta_s) = match env {
+        EnvKind::Navigation => (5, 0.8),
+        EnvKind::Reacher => (3, 0.5),
+        EnvKind::Pushing => (3, 0.8),
+    };
+    preset.cem(low, high, horizon, delta_s)
 }
 
 /// What an actor did, printed as JSON when it exits.
@@ -119,6 +134,18 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
     let mut slots: Vec<Slot> = (0..cfg.envs_per_actor.max(1))
         .map(|i| Slot::new(cfg.env, cfg.policy, i as u32, base_seed))
         .collect::<Result<_, _>>()?;
+    if let Some(preset) = cfg.ls3 {
+        for (i, slot) in slots.iter_mut().enumerate() {
+            let space = slot.action_space().clone();
+            let cem = ls3_planner(cfg.env, preset, space.low, space.high);
+            let stack = slot.obs_channels() / 3;
+            slot.planner = Some(Planner::new(
+                cem,
+                stack,
+                derive_seed(base_seed, &[i as u64, 2]),
+            ));
+        }
+    }
     match &cfg.transport {
         Transport::Shm => run_shm(cfg, &mut slots),
         Transport::Socket(path) => run_local(cfg, &mut slots, Some(path)),
@@ -169,7 +196,14 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             ));
         }
     };
-    let mut follower = WeightsFollower::new(cfg.run_id);
+    let mut follower = match cfg.ls3 {
+        Some(preset) => {
+            let slot = &slots[0];
+            let nets = preset.nets(slot.obs_channels() / 3, slot.action_space().dim());
+            WeightsFollower::for_ls3(cfg.run_id, nets, safepix_models::ModelDevice::flex())
+        }
+        None => WeightsFollower::new(cfg.run_id),
+    };
     let mut status = ActorStatus {
         schema_version: SCHEMA_VERSION,
         actor_id: cfg.actor_id,
@@ -207,14 +241,24 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
         // A failed send means the learner stopped taking samples: look now.
         let stalled = send_failures > failures_seen;
         failures_seen = send_failures;
-        if iteration.is_multiple_of(32) || stalled {
+        // A planning actor has nothing to act with until the first LS³ snapshot.
+        let waiting = cfg.ls3.is_some() && follower.ls3().is_none();
+        if iteration.is_multiple_of(32) || stalled || waiting || cfg.ls3.is_some() {
             // Control, weights, signals, parent and heartbeat: cheap, but not per frame.
             while let Some(c) = ports.control.receive().context("control receive")? {
                 if c.run_id == cfg.run_id && c.command == Command::Stop as u32 {
                     break 'run;
                 }
             }
-            follower.poll(&ports.weights);
+            if follower.poll(&ports.weights)
+                && let Some(model) = follower.ls3()
+            {
+                for slot in slots.iter_mut() {
+                    if let Some(planner) = &mut slot.planner {
+                        planner.set_model(model.clone());
+                    }
+                }
+            }
             match node.wait(Duration::ZERO) {
                 Err(NodeWaitFailure::TerminationRequest | NodeWaitFailure::Interrupt) => break 'run,
                 Ok(()) => {}
@@ -257,6 +301,10 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             }
         }
         iteration += 1;
+        if cfg.ls3.is_some() && follower.ls3().is_none() {
+            std::thread::sleep(Duration::from_millis(5));
+            continue;
+        }
         let stamp = Stamp {
             run_id: cfg.run_id,
             actor_id: cfg.actor_id,

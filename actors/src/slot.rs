@@ -3,8 +3,13 @@
 use std::mem::MaybeUninit;
 use std::ptr::{addr_of, addr_of_mut};
 
-use safepix_envs::rng::derive_seed;
+use std::collections::VecDeque;
+
+use anyhow::Context;
+use safepix_envs::rng::{Rng, derive_seed};
 use safepix_envs::{Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_env, make_policy};
+use safepix_models::ls3::cem::{CemConfig, PolicyModel, plan};
+use safepix_models::ls3::stacks_to_tensor;
 use safepix_shm_schemas::{
     FRAME_BYTES, MAX_ACTION_DIM, MAX_STATE_DIM, SCHEMA_VERSION, Transition, TransitionHeader, flags,
 };
@@ -39,6 +44,97 @@ pub struct Stamp {
     pub policy_version: u64,
 }
 
+/// LS³ acting: CEM planning from the latent of the last frames.
+pub struct Planner {
+    model: Option<PolicyModel>,
+    cem: CemConfig,
+    rng: Rng,
+    stack: usize,
+    /// The last `stack` frames of the current episode, oldest first.
+    history: VecDeque<Vec<u8>>,
+    /// Actions planned, and those that fell back to uniform random.
+    pub plans: u64,
+    pub random_actions: u64,
+}
+
+impl std::fmt::Debug for Planner {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Planner")
+            .field("has_model", &self.model.is_some())
+            .field("cem", &self.cem)
+            .field("plans", &self.plans)
+            .field("random_actions", &self.random_actions)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Planner {
+    pub fn new(cem: CemConfig, stack: usize, seed: u64) -> Self {
+        Self {
+            model: None,
+            cem,
+            rng: Rng::new(seed),
+            stack: stack.max(1),
+            history: VecDeque::new(),
+            plans: 0,
+            random_actions: 0,
+        }
+    }
+
+    /// Adopts a newer snapshot's networks (between steps; never mid-plan).
+    pub fn set_model(&mut self, model: PolicyModel) {
+        self.model = Some(model);
+    }
+
+    pub fn has_model(&self) -> bool {
+        self.model.is_some()
+    }
+
+    fn observe(&mut self, frame: &[u8], first: bool) {
+        if first {
+            self.history.clear();
+        }
+        if self.history.len() == self.stack {
+            self.history.pop_front();
+        }
+        self.history.push_back(frame.to_vec());
+    }
+
+    /// Plans from the latest observation: z₀ ~ encoder, then CEM. Returns
+    /// whether the action is the planner's uniform-random fallback.
+    pub fn act(&mut self, out: &mut [f32]) -> anyhow::Result<bool> {
+        let model = self
+            .model
+            .as_ref()
+            .context("planning before any LS³ weights arrived")?;
+        let newest = self.history.len();
+        anyhow::ensure!(newest > 0, "planning before the first observation");
+        let frames: Vec<&[u8]> = (0..self.stack)
+            .map(|i| {
+                self.history[(newest + i).saturating_sub(self.stack).min(newest - 1)].as_slice()
+            })
+            .collect();
+        let x = stacks_to_tensor(&[frames], &model.device);
+        let (mu, log_std) = model.policy.encoder.forward(x);
+        let read = |t: burn::Tensor<2>| {
+            t.into_data()
+                .try_into_vec::<f32>()
+                .map_err(|e| anyhow::anyhow!("latent: {e:?}"))
+        };
+        let (mu, log_std) = (read(mu)?, read(log_std)?);
+        let z0: Vec<f32> = mu
+            .iter()
+            .zip(&log_std)
+            .map(|(m, s)| m + s.exp() * self.rng.normal() as f32)
+            .collect();
+        let p = plan(model, &z0, &self.cem, &mut self.rng);
+        self.plans += 1;
+        self.random_actions += u64::from(p.random);
+        out.copy_from_slice(&p.action[..out.len()]);
+        Ok(p.random)
+    }
+}
+
 /// An env, its scripted policy and where it is in its episode.
 pub struct Slot {
     env: Box<dyn Env>,
@@ -54,6 +150,8 @@ pub struct Slot {
     pub episodes_done: u64,
     /// The frame source of every message so far.
     source: Option<FrameSource>,
+    /// Plans actions instead of the scripted policy (LS³ online episodes).
+    pub planner: Option<Planner>,
 }
 
 impl std::fmt::Debug for Slot {
@@ -88,7 +186,17 @@ impl Slot {
             action: [0.0; MAX_ACTION_DIM],
             episodes_done: 0,
             source: None,
+            planner: None,
         })
+    }
+
+    pub fn action_space(&self) -> &safepix_envs::BoxSpace {
+        self.env.action_space()
+    }
+
+    /// Channels the agent observes (3, or 9 when it stacks three frames).
+    pub fn obs_channels(&self) -> usize {
+        self.env.spec().obs_channels
     }
 
     /// Advances this slot by one message and writes it into `out` in place:
@@ -180,6 +288,9 @@ impl Slot {
                 FrameSource::Render => self.env.render_into(frame)?,
                 FrameSource::Synthetic => frame.fill(seq as u8),
             }
+            if let Some(planner) = &mut self.planner {
+                planner.observe(frame, self.step == 0);
+            }
         }
         if ends {
             self.needs_reset = true;
@@ -202,17 +313,21 @@ impl Slot {
         }
         let dim = self.env.action_space().dim();
         let mut proposed = [0.0f32; MAX_ACTION_DIM];
-        self.policy.act(
-            self.env.state(),
-            self.step as usize - 1,
-            &mut proposed[..dim],
-        );
+        let mut random = false;
+        match &mut self.planner {
+            Some(planner) => random = planner.act(&mut proposed[..dim])?,
+            None => self.policy.act(
+                self.env.state(),
+                self.step as usize - 1,
+                &mut proposed[..dim],
+            ),
+        }
         // Record the action as applied: clipped into the box.
         self.env
             .action_space()
             .clip_into(&proposed[..dim], &mut self.action[..dim])?;
         let s = self.env.step(&self.action[..dim])?;
-        let mut bits = 0;
+        let mut bits = if random { flags::RANDOM_ACTION } else { 0 };
         if s.terminated {
             bits |= flags::TERMINAL;
         }
@@ -336,5 +451,49 @@ mod tests {
         let ep = produce_episode(&mut slot, FrameSource::Synthetic);
         assert_eq!(ep.len(), SYNTHETIC_HORIZON as usize + 1);
         assert!(ep.iter().all(|t| t.validate(5).is_ok()));
+    }
+
+    #[test]
+    fn a_planning_slot_acts_only_with_weights_and_plans_every_step() {
+        use safepix_models::ls3::preset::Preset;
+        let device = safepix_models::ModelDevice::flex();
+        device.seed(4);
+        let mut slot = Slot::new(EnvKind::Reacher, PolicyKind::Teacher, 0, 3).unwrap();
+        let space = slot.action_space().clone();
+        let cem = Preset::Smoke.cem(space.low.clone(), space.high.clone(), 3, 0.5);
+        slot.planner = Some(Planner::new(cem, slot.obs_channels() / 3, 1));
+        // The reset frame needs no action; the first step without weights is an error.
+        let mut buf = zeroed_transition();
+        // SAFETY: the buffer was zeroed when allocated.
+        unsafe { slot.produce(&mut buf, stamp(), 0, FrameSource::Render) }.unwrap();
+        // SAFETY: as above.
+        let err = unsafe { slot.produce(&mut buf, stamp(), 1, FrameSource::Render) }.unwrap_err();
+        assert!(err.to_string().contains("before any LS³ weights"), "{err}");
+
+        let nets = Preset::Smoke.nets(3, 2);
+        let model = PolicyModel {
+            policy: nets.policy(&device),
+            device,
+            latent: nets.latent,
+        };
+        let mut slot = Slot::new(EnvKind::Reacher, PolicyKind::Teacher, 0, 3).unwrap();
+        let cem = Preset::Smoke.cem(space.low, space.high, 3, 0.5);
+        slot.planner = Some(Planner::new(cem, 3, 1));
+        slot.planner.as_mut().unwrap().set_model(model);
+        let episode = produce_episode(&mut slot, FrameSource::Render);
+        assert_eq!(episode.len(), 101, "a full Reacher episode");
+        let planner = slot.planner.as_ref().unwrap();
+        assert_eq!(planner.plans, 100);
+        for t in &episode[1..] {
+            assert!(t.action[..2].iter().all(|a| (-1.0..=1.0).contains(a)));
+            // Untrained networks: whatever was random is flagged as such.
+            let random = t.flags & flags::RANDOM_ACTION != 0;
+            assert!(!random || planner.random_actions > 0);
+        }
+        let flagged = episode
+            .iter()
+            .filter(|t| t.flags & flags::RANDOM_ACTION != 0)
+            .count();
+        assert_eq!(flagged as u64, planner.random_actions);
     }
 }

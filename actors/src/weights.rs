@@ -2,9 +2,20 @@
 
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use safepix_models::ls3::cem::PolicyModel;
+use safepix_models::ls3::nets::{NetsConfig, policy_layout_hash};
 use safepix_models::ls3::{Encoder, encoder_layout_hash};
 use safepix_models::{ModelDevice, load_module};
 use safepix_shm_schemas::WeightsHeader;
+
+/// What the snapshots of this run decode into.
+#[derive(Debug, Clone)]
+enum Expect {
+    /// Collection runs: the LS³ encoder at initialisation.
+    Encoder,
+    /// LS³ runs: everything the planner needs, of this size.
+    Ls3(NetsConfig),
+}
 
 /// Keeps the newest valid snapshot loaded into the actor's model and the
 /// version it acts with; refuses (and counts) snapshots that fail the header's
@@ -13,7 +24,9 @@ pub struct WeightsFollower {
     run_id: u64,
     layout_hash: u64,
     device: ModelDevice,
+    expect: Expect,
     encoder: Option<Encoder>,
+    ls3: Option<PolicyModel>,
     version: u64,
     rejected: u64,
 }
@@ -28,13 +41,30 @@ impl std::fmt::Debug for WeightsFollower {
 }
 
 impl WeightsFollower {
+    /// A follower of a collection run's encoder snapshots.
     pub fn new(run_id: u64) -> Self {
         let device = ModelDevice::flex();
         Self {
             run_id,
             layout_hash: encoder_layout_hash(&device),
             device,
+            expect: Expect::Encoder,
             encoder: None,
+            ls3: None,
+            version: 0,
+            rejected: 0,
+        }
+    }
+
+    /// A follower of an LS³ run's planner snapshots of size `nets`, loaded onto `device`.
+    pub fn for_ls3(run_id: u64, nets: NetsConfig, device: ModelDevice) -> Self {
+        Self {
+            run_id,
+            layout_hash: policy_layout_hash(&nets, &device),
+            device,
+            expect: Expect::Ls3(nets),
+            encoder: None,
+            ls3: None,
             version: 0,
             rejected: 0,
         }
@@ -53,30 +83,56 @@ impl WeightsFollower {
         self.encoder.as_ref()
     }
 
-    /// Takes the newest snapshot, if a new one arrived.
-    pub fn poll<S: Service>(&mut self, weights: &Subscriber<S, [u8], WeightsHeader>) {
+    /// The planner's networks of the newest LS³ snapshot.
+    pub fn ls3(&self) -> Option<&PolicyModel> {
+        self.ls3.as_ref()
+    }
+
+    /// Takes the newest snapshot, if a new one arrived; whether one was adopted.
+    pub fn poll<S: Service>(&mut self, weights: &Subscriber<S, [u8], WeightsHeader>) -> bool {
         let mut newest = None;
         while let Ok(Some(sample)) = weights.receive() {
             newest = Some(sample);
         }
-        let Some(sample) = newest else { return };
+        let Some(sample) = newest else { return false };
+        let before = self.version;
         if let Err(e) = self.accept(sample.user_header(), sample.payload()) {
             self.rejected += 1;
             eprintln!("actor: refused weights snapshot: {e}");
         }
+        self.version != before
+    }
+
+    fn loaded(&self) -> bool {
+        self.encoder.is_some() || self.ls3.is_some()
     }
 
     /// Validates and loads one snapshot (read in place from shared memory).
     pub fn accept(&mut self, header: &WeightsHeader, payload: &[u8]) -> Result<(), String> {
-        if header.policy_version <= self.version && self.encoder.is_some() {
+        if header.policy_version <= self.version && self.loaded() {
             return Ok(());
         }
         header
             .validate(self.run_id, self.layout_hash, payload)
             .map_err(|e| e.to_string())?;
-        let fresh = Encoder::init(&self.device);
-        let loaded = load_module(fresh, payload, &self.device).map_err(|e| e.to_string())?;
-        self.encoder = Some(loaded);
+        match &self.expect {
+            Expect::Encoder => {
+                let fresh = Encoder::init(&self.device);
+                let loaded =
+                    load_module(fresh, payload, &self.device).map_err(|e| e.to_string())?;
+                self.encoder = Some(loaded);
+            }
+            Expect::Ls3(nets) => {
+                let fresh = nets.policy(&self.device);
+                let policy =
+                    load_module(fresh, payload, &self.device).map_err(|e| e.to_string())?;
+                self.ls3 = Some(PolicyModel {
+                    policy,
+                    device: self.device.clone(),
+                    latent: nets.latent,
+                });
+            }
+        }
         self.version = header.policy_version;
         Ok(())
     }
@@ -146,5 +202,29 @@ mod tests {
         h3.checksum = checksum(&junk);
         assert!(f.accept(&h3, &junk).is_err());
         assert_eq!(f.version(), 1);
+    }
+
+    #[test]
+    fn an_ls3_follower_loads_planner_snapshots_and_refuses_encoders() {
+        let device = ModelDevice::flex();
+        let nets = safepix_models::ls3::preset::Preset::Smoke.nets(1, 2);
+        let mut f = WeightsFollower::for_ls3(7, nets.clone(), device.clone());
+        let bytes = save_module(&nets.policy(&device));
+        let header = WeightsHeader {
+            schema_version: SCHEMA_VERSION,
+            algorithm: Algorithm::Ls3 as u32,
+            run_id: 7,
+            layout_hash: policy_layout_hash(&nets, &device),
+            policy_version: 4,
+            byte_len: bytes.len() as u64,
+            checksum: checksum(&bytes),
+        };
+        f.accept(&header, &bytes).unwrap();
+        assert_eq!(f.version(), 4);
+        assert!(f.ls3().is_some() && f.encoder().is_none());
+        // An encoder snapshot has another layout: refused, version kept.
+        let (enc_header, enc) = snapshot(7, 5);
+        assert!(f.accept(&enc_header, &enc).unwrap_err().contains("layout"));
+        assert_eq!(f.version(), 4);
     }
 }

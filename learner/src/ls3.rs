@@ -6,8 +6,12 @@
 
 use burn::prelude::*;
 use safepix_envs::rng::Rng;
-use safepix_models::ls3::Encoder;
-use safepix_models::ls3::train::{Classifier, Ls3Trainer, NonFiniteLoss, augmented_batch};
+use safepix_models::ls3::nets::NetsConfig;
+pub use safepix_models::ls3::preset::Preset;
+use safepix_models::ls3::train::{
+    Classifier, Ls3Trainer, NonFiniteLoss, TrainConfig, augmented_batch,
+};
+use safepix_models::ls3::{Encoder, stacks_to_tensor};
 
 use crate::dataset::RecordedEpisode;
 
@@ -248,20 +252,6 @@ impl Ls3Data {
     }
 }
 
-/// Frame stacks → `[b, 3·stack, 64, 64]` in [0, 1] (no augmentation).
-pub fn stacks_to_tensor(stacks: &[Vec<&[u8]>], device: &Device) -> Tensor<4> {
-    let k = stacks.first().map_or(1, Vec::len);
-    let mut data = Vec::with_capacity(stacks.len() * 3 * k * 64 * 64);
-    for stack in stacks {
-        for frame in stack {
-            for c in 0..3 {
-                data.extend((0..64 * 64).map(|p| f32::from(frame[p * 3 + c]) / 255.0));
-            }
-        }
-    }
-    Tensor::from_data(TensorData::new(data, [stacks.len(), 3 * k, 64, 64]), device)
-}
-
 fn col(v: Vec<f32>, device: &Device) -> Tensor<2> {
     let n = v.len();
     Tensor::from_data(TensorData::new(v, [n, 1]), device)
@@ -412,8 +402,6 @@ pub fn train_models(
 mod tests {
     use super::*;
     use safepix_envs::{EnvKind, FRAME_BYTES, PolicyKind, make_env, make_policy};
-    use safepix_models::ls3::nets::NetsConfig;
-    use safepix_models::ls3::train::TrainConfig;
 
     fn episode(rewards: &[f32], constraint: &[bool]) -> Ls3Episode {
         let n = rewards.len();
@@ -563,4 +551,170 @@ mod tests {
         let vae = &losses["vae"];
         assert!(vae[5] < vae[0], "the VAE learns: {vae:?}");
     }
+}
+
+/// Everything the offline phase needs, resolved from a preset.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PretrainConfig {
+    pub preset: Preset,
+    pub seed: u64,
+    /// Frames per observation (3 for Reacher).
+    pub stack: usize,
+    pub action_dim: usize,
+    pub vae_steps: usize,
+    pub vae_batch: usize,
+    pub model_batch: usize,
+    pub safe_set_gamma: f64,
+    /// Offline step counts of dynamics, value (reward-to-go, TD), safe set, constraint, goal.
+    pub steps: [usize; 6],
+    /// The same for each online iteration.
+    pub online_steps: [usize; 6],
+}
+
+fn step_array(s: ModelSteps) -> [usize; 6] {
+    [
+        s.dynamics,
+        s.value_rtg,
+        s.value_td,
+        s.safe_set,
+        s.constraint,
+        s.goal,
+    ]
+}
+
+fn model_steps(
+    [dynamics, value_rtg, value_td, safe_set, constraint, goal]: [usize; 6],
+) -> ModelSteps {
+    ModelSteps {
+        dynamics,
+        value_rtg,
+        value_td,
+        safe_set,
+        constraint,
+        goal,
+    }
+}
+
+impl PretrainConfig {
+    /// `cpu`: the spec's networks, 1/50 of its VAE steps at batch 64, 1/20
+    /// of its model steps (offline and online); `smoke`: a handful of steps.
+    pub fn new(
+        preset: Preset,
+        seed: u64,
+        stack: usize,
+        action_dim: usize,
+        safe_set_gamma: f64,
+    ) -> Self {
+        let (vae_steps, vae_batch, model_batch, divide) = match preset {
+            Preset::Smoke => (4, 8, 16, 2500),
+            Preset::Cpu => (2000, 64, 256, 20),
+            Preset::Paper => (100_000, 256, 256, 1),
+        };
+        Self {
+            preset,
+            seed,
+            stack,
+            action_dim,
+            vae_steps,
+            vae_batch,
+            model_batch,
+            safe_set_gamma,
+            steps: step_array(ModelSteps::OFFLINE.scaled(divide)),
+            online_steps: step_array(ModelSteps::ONLINE.scaled(divide)),
+        }
+    }
+
+    pub fn nets(&self) -> NetsConfig {
+        self.preset.nets(self.stack, self.action_dim)
+    }
+
+    pub fn model_steps(&self) -> ModelSteps {
+        model_steps(self.steps)
+    }
+
+    pub fn online_model_steps(&self) -> ModelSteps {
+        model_steps(self.online_steps)
+    }
+}
+
+/// What the offline phase did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PretrainReport {
+    pub episodes: usize,
+    pub transitions: usize,
+    pub demo_episodes: usize,
+    /// Mean of the last 10 % of each loss.
+    pub final_losses: std::collections::BTreeMap<String, f32>,
+    pub policy_bytes: usize,
+    pub policy_layout_hash: String,
+    pub wall_clock_s: f64,
+}
+
+/// Algorithm 1, line 1: trains the VAE on D, encodes D, trains dynamics,
+/// value, safe set, constraint and goal models. `log` receives every loss;
+/// returns the report and the serialized [`safepix_models::ls3::nets::Ls3Policy`].
+pub fn pretrain(
+    cfg: &PretrainConfig,
+    datasets: &[(Vec<RecordedEpisode>, bool)],
+    device: &Device,
+    log: &mut dyn FnMut(&'static str, usize, f32),
+) -> Result<(PretrainReport, Vec<u8>), NonFiniteLoss> {
+    let started = std::time::Instant::now();
+    device.seed(cfg.seed);
+    let mut rng = Rng::new(cfg.seed);
+    let nets = cfg.nets();
+    let mut data = Ls3Data::new(cfg.stack, nets.latent);
+    let mut demos = 0;
+    for (episodes, on_policy) in datasets {
+        for ep in episodes {
+            data.push(Ls3Episode::from_recorded(ep, *on_policy));
+            demos += usize::from(*on_policy);
+        }
+    }
+    let train_cfg = TrainConfig::new().with_safe_set_gamma(cfg.safe_set_gamma);
+    let mut trainer = Ls3Trainer::new(nets.clone(), train_cfg, device);
+    let mut history: std::collections::BTreeMap<&'static str, Vec<f32>> = Default::default();
+    let mut record = |name: &'static str, step: usize, loss: f32| {
+        history.entry(name).or_default().push(loss);
+        log(name, step, loss);
+    };
+    train_vae(
+        &data,
+        &mut trainer,
+        cfg.vae_steps,
+        cfg.vae_batch,
+        &mut rng,
+        &mut record,
+    )?;
+    data.encode(&trainer.encoder(), device, true);
+    train_models(
+        &data,
+        &mut trainer,
+        &cfg.model_steps(),
+        cfg.model_batch,
+        &mut rng,
+        &mut record,
+    )?;
+    let policy = trainer.policy();
+    let bytes = safepix_models::save_module(&policy);
+    let final_losses = history
+        .into_iter()
+        .map(|(k, v)| {
+            let tail = &v[v.len() - (v.len() / 10).max(1)..];
+            (k.to_owned(), tail.iter().sum::<f32>() / tail.len() as f32)
+        })
+        .collect();
+    let report = PretrainReport {
+        episodes: data.episodes().len(),
+        transitions: data.transitions(),
+        demo_episodes: demos,
+        final_losses,
+        policy_bytes: bytes.len(),
+        policy_layout_hash: format!(
+            "{:016x}",
+            safepix_models::ls3::nets::policy_layout_hash(&nets, device)
+        ),
+        wall_clock_s: started.elapsed().as_secs_f64(),
+    };
+    Ok((report, bytes))
 }

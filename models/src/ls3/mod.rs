@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod cem;
 pub mod nets;
+pub mod preset;
 pub mod train;
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -81,6 +82,21 @@ impl Encoder {
 /// Layout hash of the default encoder.
 pub fn encoder_layout_hash(device: &Device) -> u64 {
     crate::layout_hash("ls3.encoder", &Encoder::init(device))
+}
+
+/// Stacks of 64×64 RGB8 frames (HWC each, oldest first) → a
+/// `[b, 3·stack, 64, 64]` tensor in [0, 1] (no augmentation).
+pub fn stacks_to_tensor(stacks: &[Vec<&[u8]>], device: &Device) -> Tensor<4> {
+    let k = stacks.first().map_or(1, Vec::len);
+    let mut data = Vec::with_capacity(stacks.len() * 3 * k * 64 * 64);
+    for stack in stacks {
+        for frame in stack {
+            for c in 0..3 {
+                data.extend((0..64 * 64).map(|p| f32::from(frame[p * 3 + c]) / 255.0));
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(data, [stacks.len(), 3 * k, 64, 64]), device)
 }
 
 /// 64×64 RGB8 frames (HWC, as rendered) → a `[b, 3, 64, 64]` tensor in [0, 1].

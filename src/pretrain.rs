@@ -1,0 +1,194 @@
+//! `safepix pretrain --algo ls3`: Algorithm 1's offline phase from datasets
+//! to a policy snapshot — the VAE, then dynamics, value, safe set, constraint
+//! and goal models — with a run directory of config, metrics and checkpoint.
+//! Datasets missing from `--data` are collected through the pipeline first.
+//! (The online iterations, `safepix train`, build on this and are not here yet.)
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use safepix_envs::{EnvKind, PolicyKind, make_env};
+use safepix_learner::dataset::read_dataset;
+use safepix_learner::ls3::{Preset, PretrainConfig, pretrain};
+
+use crate::cli::{CollectArgs, DeviceArg};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Algo {
+    Ls3,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PresetArg {
+    Smoke,
+    Cpu,
+    Paper,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct PretrainArgs {
+    #[arg(long, value_enum, default_value = "ls3")]
+    pub algo: Algo,
+    #[arg(long, default_value = "navigation")]
+    pub env: EnvKind,
+    /// smoke (seconds, tiny networks), cpu (reduced for 2 cores), paper (the spec's; GPU work).
+    #[arg(long, value_enum, default_value = "smoke")]
+    pub preset: PresetArg,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Actor processes for collecting missing datasets.
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
+    /// Folder of `<env>-<policy>.mcap` datasets (scripts/datasets.sh's layout);
+    /// missing ones are collected into it. Default: RUN_DIR/data.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Default: runs/ls3-<env>-<preset>-s<seed>.
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+}
+
+/// The offline datasets of an LS³ task: (policy, trains the value function, episodes).
+fn offline_sets(env: EnvKind) -> Vec<(PolicyKind, bool, u64)> {
+    match env {
+        EnvKind::Navigation => vec![
+            (PolicyKind::Teacher, true, 50),
+            (PolicyKind::Constraint, false, 50),
+        ],
+        EnvKind::Reacher => vec![
+            (PolicyKind::Teacher, true, 50),
+            (PolicyKind::Constraint, false, 50),
+            (PolicyKind::Interaction, false, 100),
+        ],
+        EnvKind::Pushing => vec![
+            (PolicyKind::Teacher, true, 500),
+            (PolicyKind::Constraint, false, 300),
+        ],
+    }
+}
+
+pub fn preset(p: PresetArg) -> Preset {
+    match p {
+        PresetArg::Smoke => Preset::Smoke,
+        PresetArg::Cpu => Preset::Cpu,
+        PresetArg::Paper => Preset::Paper,
+    }
+}
+
+fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    std::fs::write(path, text + "\n").with_context(|| format!("write {}", path.display()))
+}
+
+pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
+    let preset_name = format!("{:?}", args.preset).to_lowercase();
+    let run_dir = args.run_dir.clone().unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/ls3-{}-{preset_name}-s{}",
+            args.env, args.seed
+        ))
+    });
+    let data_dir = args.data.clone().unwrap_or_else(|| run_dir.join("data"));
+    for dir in [&run_dir, &data_dir, &run_dir.join("checkpoints")] {
+        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+    }
+    let device = args.device.open()?;
+
+    // The datasets, collected through the pipeline where missing.
+    let mut datasets = Vec::new();
+    for (policy, on_policy, episodes) in offline_sets(args.env) {
+        let path = data_dir.join(format!("{}-{}.mcap", args.env, policy));
+        if !path.exists() {
+            let mut collect = CollectArgs::parse_default();
+            collect.env = args.env;
+            collect.policy = policy;
+            collect.episodes = if args.preset == PresetArg::Smoke {
+                3
+            } else {
+                episodes
+            };
+            collect.actors = args.actors;
+            collect.seed = args.seed;
+            collect.out = path.clone();
+            if crate::supervisor::collect(&collect)? != 0 {
+                anyhow::bail!("collecting {} failed", path.display());
+            }
+        }
+        let episodes = read_dataset(&path).with_context(|| format!("read {}", path.display()))?;
+        eprintln!(
+            "safepix pretrain: {} episodes from {}",
+            episodes.len(),
+            path.display()
+        );
+        datasets.push((episodes, on_policy));
+    }
+
+    let env = make_env(args.env, PolicyKind::Teacher);
+    let stack = env.spec().obs_channels / 3;
+    let safe_set_gamma = if args.env == EnvKind::Pushing {
+        0.8
+    } else {
+        0.3
+    };
+    let cfg = PretrainConfig::new(
+        preset(args.preset),
+        args.seed,
+        stack,
+        env.action_space().dim(),
+        safe_set_gamma,
+    );
+    write_json(
+        &run_dir.join("config.json"),
+        &serde_json::json!({"algo": "ls3", "env": args.env.name(), "device": format!("{:?}", args.device), "pretrain": cfg}),
+    )?;
+    let metrics_path = run_dir.join("metrics.jsonl");
+    let mut metrics = std::io::BufWriter::new(
+        std::fs::File::create(&metrics_path)
+            .with_context(|| format!("create {}", metrics_path.display()))?,
+    );
+    let mut write_error = None;
+    let mut log = |model: &'static str, step: usize, loss: f32| {
+        let line =
+            serde_json::json!({"phase": "offline", "model": model, "step": step, "loss": loss});
+        if let Err(e) = writeln!(metrics, "{line}") {
+            write_error.get_or_insert(e);
+        }
+        if step.is_multiple_of(500) {
+            eprintln!("safepix pretrain: {model} step {step}: loss {loss:.5}");
+        }
+    };
+    let (report, policy) = pretrain(&cfg, &datasets, &device, &mut log)?;
+    if let Some(e) = write_error {
+        return Err(e).context("write metrics.jsonl");
+    }
+    metrics.flush()?;
+    // Atomic checkpoint: write aside, then rename.
+    let ckpt = run_dir.join("checkpoints").join("policy-v1.bin");
+    let tmp = ckpt.with_extension("bin.tmp");
+    std::fs::write(&tmp, &policy).with_context(|| format!("write {}", tmp.display()))?;
+    std::fs::rename(&tmp, &ckpt).with_context(|| format!("rename to {}", ckpt.display()))?;
+    let summary = serde_json::json!({
+        "algo": "ls3",
+        "phase": "offline",
+        "env": args.env.name(),
+        "preset": preset_name,
+        "seed": args.seed,
+        "run_dir": run_dir.display().to_string(),
+        "checkpoint": ckpt.display().to_string(),
+        "report": report,
+    });
+    write_json(&run_dir.join("summary.json"), &summary)?;
+    println!("{summary}");
+    eprintln!(
+        "safepix pretrain: {} transitions, policy {} bytes in {:.1} s → {}",
+        report.transitions,
+        report.policy_bytes,
+        report.wall_clock_s,
+        ckpt.display()
+    );
+    Ok(0)
+}

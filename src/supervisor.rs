@@ -180,29 +180,35 @@ pub fn cleanup(run_id: u64) {
 }
 
 /// `safepix collect`: learner + K actors until N complete episodes are written.
-pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
+/// How a supervised run ended.
+pub enum Supervised {
+    /// The learner finished: its JSON report, actor restarts, the run id.
+    Finished {
+        report: serde_json::Value,
+        restarts: u32,
+        run_id: u64,
+    },
+    /// Stopped by a signal: the exit code to return (128 + signal).
+    Signalled(i32),
+}
+
+/// Starts a learner (with `learner_mode` after the common flags) and
+/// `args.actors` actors (with `actor_extra`), restarts actors that die,
+/// and tears everything down when the learner ends or a signal arrives.
+pub fn supervise(
+    args: &CollectArgs,
+    learner_mode: &[String],
+    actor_extra: &[String],
+    ready_timeout: Duration,
+) -> anyhow::Result<Supervised> {
     if args.actors == 0 {
         bail!("--actors must be at least 1");
-    }
-    if args.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
-    if !safepix_envs::supports(args.env, args.policy) {
-        bail!(
-            "policy {} is not defined for environment {} (interaction data exists for reacher only)",
-            args.policy,
-            args.env
-        );
     }
     signals::install();
     for stale in topology::sweep_stale_runs(Duration::from_secs(10)) {
         eprintln!("safepix: removed the leftovers of dead run {stale:016x}");
     }
     let run_id = new_run_id();
-    let out: PathBuf = args.out.clone();
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
-    }
     let common = common_args(
         run_id,
         args.actors,
@@ -211,27 +217,11 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
         args.policy.name(),
         args.seed,
     );
-    eprintln!(
-        "safepix: run {run_id:016x}: collecting {} {} episodes on {} with {} actor(s) into {}",
-        args.episodes,
-        args.policy,
-        args.env,
-        args.actors,
-        out.display()
-    );
-    let started = Instant::now();
-
     let mut learner_args = vec!["learner".to_string()];
     learner_args.extend(common.iter().cloned());
-    learner_args.extend([
-        "--mode".into(),
-        "collect".into(),
-        "--episodes".into(),
-        args.episodes.to_string(),
-    ]);
-    learner_args.extend(["--out".into(), out.display().to_string()]);
+    learner_args.extend(learner_mode.iter().cloned());
     let mut learner = spawn("learner", &learner_args, true)?;
-    if let Err(e) = wait_ready(&mut learner, Duration::from_secs(60)) {
+    if let Err(e) = wait_ready(&mut learner, ready_timeout) {
         stop(std::slice::from_mut(&mut learner), Duration::from_secs(3));
         cleanup(run_id);
         return Err(e);
@@ -249,6 +239,7 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
         if let Some(rate) = args.max_steps_per_sec {
             a.extend(["--max-steps-per-sec".into(), rate.to_string()]);
         }
+        a.extend(actor_extra.iter().cloned());
         a
     };
     let mut actors = Vec::with_capacity(args.actors);
@@ -271,7 +262,7 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
             all.push(learner);
             stop(&mut all, Duration::from_secs(5));
             cleanup(run_id);
-            return Ok(128 + sig);
+            return Ok(Supervised::Signalled(128 + sig));
         }
         if let Some(status) = learner.child.try_wait()? {
             break Ok(status);
@@ -355,6 +346,54 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
         Some(r) => serde_json::from_str(&r).context("parse the learner's report")?,
         None => bail!("the learner exited without a report"),
     };
+    Ok(Supervised::Finished {
+        report: learner_report,
+        restarts,
+        run_id,
+    })
+}
+
+pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
+    if args.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    if !safepix_envs::supports(args.env, args.policy) {
+        bail!(
+            "policy {} is not defined for environment {} (interaction data exists for reacher only)",
+            args.policy,
+            args.env
+        );
+    }
+    let out: PathBuf = args.out.clone();
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+    }
+    eprintln!(
+        "safepix: collecting {} {} episodes on {} with {} actor(s) into {}",
+        args.episodes,
+        args.policy,
+        args.env,
+        args.actors,
+        out.display()
+    );
+    let started = Instant::now();
+    let mode = [
+        "--mode".to_string(),
+        "collect".into(),
+        "--episodes".into(),
+        args.episodes.to_string(),
+        "--out".into(),
+        out.display().to_string(),
+    ];
+    let (learner_report, restarts, run_id) =
+        match supervise(args, &mode, &[], Duration::from_secs(60))? {
+            Supervised::Finished {
+                report,
+                restarts,
+                run_id,
+            } => (report, restarts, run_id),
+            Supervised::Signalled(code) => return Ok(code),
+        };
     let summary = serde_json::json!({
         "run_id": format!("{run_id:016x}"),
         "out": out.display().to_string(),

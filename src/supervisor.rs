@@ -209,6 +209,10 @@ pub fn supervise(
         eprintln!("safepix: removed the leftovers of dead run {stale:016x}");
     }
     let run_id = new_run_id();
+    eprintln!(
+        "safepix: run {run_id:016x}: {} with {} actor(s)",
+        args.env, args.actors
+    );
     let common = common_args(
         run_id,
         args.actors,

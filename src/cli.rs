@@ -44,6 +44,9 @@ enum Command {
     /// Offline phase of a learner mode (LS³: VAE, dynamics, value, safe set,
     /// constraint and goal models from datasets) into a run directory.
     Pretrain(crate::pretrain::PretrainArgs),
+    /// Train a learner mode end to end (LS³: the offline phase, then U online
+    /// iterations of K planned episodes over the pipeline) into a run directory.
+    Train(crate::train::TrainArgs),
     /// Run the learner process of a run (started by the supervisor or scripts/launch.sh).
     Learner(LearnerArgs),
     /// Run one actor process of a run (started by the supervisor or scripts/launch.sh).
@@ -111,6 +114,7 @@ impl DeviceArg {
 pub enum LearnerModeArg {
     Collect,
     Bench,
+    Ls3,
 }
 
 /// What every process of a run is told alike (`supervisor::common_args`
@@ -152,6 +156,9 @@ pub struct LearnerArgs {
     /// Bench: receive over this Unix socket instead of shared memory (copy baseline).
     #[arg(long)]
     pub socket: Option<PathBuf>,
+    /// Ls3: the run directory `safepix train` prepared (ls3.json, checkpoint).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
@@ -215,6 +222,12 @@ impl LearnerArgs {
             LearnerModeArg::Bench => Mode::Bench {
                 seconds: self.seconds,
                 socket: self.socket.clone(),
+            },
+            LearnerModeArg::Ls3 => Mode::Ls3 {
+                run_dir: self
+                    .run_dir
+                    .clone()
+                    .context("--run-dir is required in ls3 mode")?,
             },
         };
         // Test hook: advertise another schema version, to prove that actors
@@ -286,6 +299,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Bench(BenchCommand::Learner(args))) => bench::learner(&args),
         Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
         Some(Command::Pretrain(args)) => crate::pretrain::run(&args),
+        Some(Command::Train(args)) => crate::train::run(&args),
         Some(Command::Cleanup { run_id }) => {
             let runs = match run_id {
                 Some(id) => {

@@ -3,10 +3,12 @@
 
 mod bench;
 mod cli;
+mod plots;
 mod pretrain;
 mod signals;
 mod snapshot;
 mod supervisor;
+mod train;
 
 fn main() {
     let code = match cli::run() {

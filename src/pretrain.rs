@@ -79,12 +79,29 @@ pub fn preset(p: PresetArg) -> Preset {
     }
 }
 
-fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     std::fs::write(path, text + "\n").with_context(|| format!("write {}", path.display()))
 }
 
+/// What the offline phase left in the run directory.
+pub struct Offline {
+    pub run_dir: PathBuf,
+    pub config: PretrainConfig,
+    pub datasets: Vec<(PathBuf, bool)>,
+    pub checkpoint: PathBuf,
+    pub summary: serde_json::Value,
+}
+
 pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
+    let offline = offline(args)?;
+    println!("{}", offline.summary);
+    Ok(0)
+}
+
+/// Collects missing datasets, trains the offline phase, writes the run
+/// directory (config.json, metrics.jsonl, checkpoints/policy-v1.bin, summary.json).
+pub fn offline(args: &PretrainArgs) -> anyhow::Result<Offline> {
     let preset_name = format!("{:?}", args.preset).to_lowercase();
     let run_dir = args.run_dir.clone().unwrap_or_else(|| {
         PathBuf::from(format!(
@@ -100,6 +117,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
 
     // The datasets, collected through the pipeline where missing.
     let mut datasets = Vec::new();
+    let mut dataset_paths = Vec::new();
     for (policy, on_policy, episodes) in offline_sets(args.env) {
         let path = data_dir.join(format!("{}-{}.mcap", args.env, policy));
         if !path.exists() {
@@ -125,6 +143,7 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
             path.display()
         );
         datasets.push((episodes, on_policy));
+        dataset_paths.push((std::fs::canonicalize(&path)?, on_policy));
     }
 
     let env = make_env(args.env, PolicyKind::Teacher);
@@ -182,7 +201,6 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
         "report": report,
     });
     write_json(&run_dir.join("summary.json"), &summary)?;
-    println!("{summary}");
     eprintln!(
         "safepix pretrain: {} transitions, policy {} bytes in {:.1} s → {}",
         report.transitions,
@@ -190,5 +208,11 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
         report.wall_clock_s,
         ckpt.display()
     );
-    Ok(0)
+    Ok(Offline {
+        run_dir,
+        config: cfg,
+        datasets: dataset_paths,
+        checkpoint: std::fs::canonicalize(&ckpt)?,
+        summary,
+    })
 }

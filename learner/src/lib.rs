@@ -17,6 +17,7 @@ pub mod dataset;
 pub mod ingest;
 pub mod liveness;
 pub mod ls3;
+pub mod ls3_online;
 pub mod socket;
 
 use std::collections::{BTreeMap, VecDeque};
@@ -50,6 +51,9 @@ pub enum Mode {
         seconds: f64,
         socket: Option<PathBuf>,
     },
+    /// LS³'s online iterations (config in `RUN_DIR/ls3.json`); every online
+    /// episode goes to `RUN_DIR/run.mcap`.
+    Ls3 { run_dir: PathBuf },
 }
 
 /// Everything the learner process needs to know.
@@ -86,6 +90,9 @@ pub struct LearnerReport {
     pub dead_actors: Vec<String>,
     pub weights_bytes: usize,
     pub interrupted: bool,
+    /// LS³ mode: the online figures (success / violation rates, …).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ls3: Option<serde_json::Value>,
 }
 
 /// Line the learner prints on stdout once every service exists.
@@ -194,18 +201,32 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             meta.insert("seed".into(), cfg.seed.to_string());
             Some(McapDataset::create(out, meta)?)
         }
+        Mode::Ls3 { run_dir } => {
+            let mut meta = BTreeMap::new();
+            meta.insert("run_id".into(), format!("{:016x}", cfg.run_id));
+            meta.insert("env".into(), cfg.env.name().into());
+            meta.insert("policy".into(), "ls3".into());
+            meta.insert("schema_version".into(), SCHEMA_VERSION.to_string());
+            meta.insert("seed".into(), cfg.seed.to_string());
+            Some(McapDataset::create(&run_dir.join("run.mcap"), meta)?)
+        }
         Mode::Bench { .. } => None,
     };
 
-    let (snapshot, layout_hash) = initial_snapshot(cfg.seed);
-    publish_weights(
-        &ports,
-        cfg.run_id,
-        Algorithm::Collect,
-        layout_hash,
-        1,
-        &snapshot,
-    )?;
+    let mut online = None;
+    let (snapshot, layout_hash, algorithm) = match &cfg.mode {
+        Mode::Ls3 { run_dir } => {
+            let (o, bytes) = ls3_online::Online::start(run_dir, &ModelDevice::flex())?;
+            let hash = o.layout_hash;
+            online = Some(o);
+            (bytes, hash, Algorithm::Ls3)
+        }
+        _ => {
+            let (bytes, hash) = initial_snapshot(cfg.seed);
+            (bytes, hash, Algorithm::Collect)
+        }
+    };
+    publish_weights(&ports, cfg.run_id, algorithm, layout_hash, 1, &snapshot)?;
     let mut control_seq = 1;
     let phase = if dataset.is_some() {
         Phase::Collect
@@ -244,11 +265,11 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     let mut last_frame = Instant::now();
     let target = match &cfg.mode {
         Mode::Collect { episodes, .. } => Some(*episodes),
-        Mode::Bench { .. } => None,
+        Mode::Bench { .. } | Mode::Ls3 { .. } => None,
     };
     let bench_seconds = match &cfg.mode {
         Mode::Bench { seconds, .. } => Some(*seconds),
-        Mode::Collect { .. } => None,
+        Mode::Collect { .. } | Mode::Ls3 { .. } => None,
     };
 
     let mut done = target == Some(0);
@@ -309,6 +330,14 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             let Some(episode) = ingest.accept(sample.payload()) else {
                 continue;
             };
+            if let (Some(o), Some(ds)) = (&mut online, &mut dataset) {
+                let summary = ds.write_episode(&episode)?;
+                report.episodes = ds.episodes();
+                report.successes += u64::from(summary.success);
+                report.violations += u64::from(summary.constraint_violated);
+                o.on_episode(&episode)?;
+                continue;
+            }
             match (&mut dataset, target) {
                 (Some(ds), Some(n)) if ds.episodes() < n => {
                     let summary = ds.write_episode(&episode)?;
@@ -365,6 +394,20 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         {
             done = true;
         }
+        if let Some(o) = &mut online {
+            if let Some(bytes) = o.poll()? {
+                publish_weights(
+                    &ports,
+                    cfg.run_id,
+                    Algorithm::Ls3,
+                    layout_hash,
+                    o.version,
+                    &bytes,
+                )?;
+                report.weights_bytes = bytes.len();
+            }
+            done |= o.done();
+        }
         if bench_seconds.is_some_and(|s| started.elapsed().as_secs_f64() > s + 30.0) {
             anyhow::bail!("benchmark saw no frames within 30 s of its end");
         }
@@ -382,6 +425,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     if let Some(ds) = dataset {
         report.episodes = ds.finish()?;
     }
+    report.ls3 = online.as_ref().map(ls3_online::Online::summary);
     let stats = ingest.stats();
     report.frames = ingest.frames;
     report.seconds = match first_frame {

@@ -554,7 +554,7 @@ mod tests {
 }
 
 /// Everything the offline phase needs, resolved from a preset.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct PretrainConfig {
     pub preset: Preset,
     pub seed: u64,

@@ -291,6 +291,23 @@ impl Ls3Trainer {
         r
     }
 
+    /// Continues from a published policy snapshot (the online phase after
+    /// `pretrain`): every planner network and its target takes the snapshot's
+    /// weights; optimizers start afresh; the decoder is not in a snapshot
+    /// (the VAE is frozen online).
+    pub fn load_policy(&mut self, bytes: &[u8]) -> Result<(), crate::ModelError> {
+        let p = crate::load_module(self.nets.policy(&self.device), bytes, &self.device)?;
+        self.encoder = p.encoder;
+        self.dynamics = p.dynamics;
+        self.value_target = p.value.clone();
+        self.value = p.value;
+        self.goal = p.goal;
+        self.constraint = p.constraint;
+        self.safe_set_target = p.safe_set.clone();
+        self.safe_set = p.safe_set;
+        Ok(())
+    }
+
     /// The networks an actor plans with, without autodiff.
     pub fn policy(&self) -> Ls3Policy {
         Ls3Policy {
@@ -424,6 +441,30 @@ mod tests {
             .unwrap_err();
         assert_eq!(err.what, "goal");
         assert_eq!(crate::save_module(&t.policy()), before);
+    }
+
+    #[test]
+    fn a_loaded_snapshot_predicts_the_same_and_keeps_training() {
+        let dev = Device::flex();
+        dev.seed(8);
+        let source = Ls3Trainer::new(tiny(), TrainConfig::new(), &dev);
+        let bytes = crate::save_module(&source.policy());
+        let mut t = Ls3Trainer::new(tiny(), TrainConfig::new(), &dev);
+        t.load_policy(&bytes).unwrap();
+        assert_eq!(crate::save_module(&t.policy()), bytes);
+        let ad = t.device().clone();
+        let z = Tensor::<2>::random([16, 32], Distribution::Normal(0.0, 1.0), &ad);
+        let y = Tensor::<2>::ones([16, 1], &ad);
+        let first = t
+            .classifier_step(Classifier::Goal, z.clone(), y.clone())
+            .unwrap();
+        let mut last = first;
+        for _ in 0..20 {
+            last = t
+                .classifier_step(Classifier::Goal, z.clone(), y.clone())
+                .unwrap();
+        }
+        assert!(last < first, "{first} → {last}: loaded weights still learn");
     }
 
     #[test]

@@ -1,0 +1,311 @@
+//! The learner's `ls3` mode: Algorithm 1's online iterations (batch-of-K).
+//!
+//! The learner publishes policy version j and counts complete episodes whose
+//! every step was acted with version j; at K it trains the models (dynamics,
+//! value, safe set, constraint, goal: the online step counts) on a worker
+//! thread while it keeps draining the actors, then publishes j + 1. Episodes
+//! of older versions are stored in `run.mcap` and `metrics.jsonl` but do not
+//! count. After U iterations it stops the run.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use anyhow::Context;
+use burn::prelude::*;
+use safepix_envs::rng::Rng;
+use safepix_models::ls3::nets::policy_layout_hash;
+use safepix_models::ls3::train::{Ls3Trainer, NonFiniteLoss, TrainConfig};
+use safepix_shm_schemas::{FRAME_BYTES, flags};
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{Episode, read_dataset};
+use crate::ls3::{Ls3Data, Ls3Episode, PretrainConfig, train_models};
+
+/// What `safepix train` hands the learner (`RUN_DIR/ls3.json`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Ls3RunConfig {
+    pub pretrain: PretrainConfig,
+    /// Offline datasets and whether they train the value function.
+    pub datasets: Vec<(PathBuf, bool)>,
+    /// The offline phase's snapshot, published as version 1.
+    pub checkpoint: PathBuf,
+    /// U.
+    pub iterations: usize,
+    /// K.
+    pub episodes_per_iteration: u64,
+}
+
+impl Ls3RunConfig {
+    pub fn path(run_dir: &Path) -> PathBuf {
+        run_dir.join("ls3.json")
+    }
+
+    pub fn load(run_dir: &Path) -> anyhow::Result<Self> {
+        let path = Self::path(run_dir);
+        let text =
+            std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))
+    }
+}
+
+impl Ls3Episode {
+    /// From an assembled episode of the pipeline.
+    pub fn from_transitions(ep: &Episode, on_policy: bool) -> Self {
+        let next = &ep.steps[1..];
+        Self {
+            frames: ep
+                .steps
+                .iter()
+                .map(|t| t.frame[..FRAME_BYTES].to_vec())
+                .collect(),
+            actions: next
+                .iter()
+                .map(|t| t.action[..t.action_len as usize].to_vec())
+                .collect(),
+            rewards: next.iter().map(|t| t.reward).collect(),
+            done: next
+                .iter()
+                .map(|t| t.flags & flags::TERMINAL != 0)
+                .collect(),
+            constraint: next
+                .iter()
+                .map(|t| t.flags & flags::CONSTRAINT != 0)
+                .collect(),
+            on_policy,
+        }
+    }
+}
+
+type Trained = Result<(Ls3Trainer, Ls3Data, BTreeMap<String, f32>, f64), NonFiniteLoss>;
+
+/// Online phase state of the learner.
+pub struct Online {
+    cfg: Ls3RunConfig,
+    run_dir: PathBuf,
+    device: Device,
+    /// The version actors act with now.
+    pub version: u64,
+    /// 1-based iteration being collected.
+    pub iteration: usize,
+    counted: u64,
+    idle: Option<(Ls3Trainer, Ls3Data)>,
+    worker: Option<JoinHandle<Trained>>,
+    metrics: std::io::BufWriter<std::fs::File>,
+    seed: u64,
+    pub layout_hash: u64,
+    /// Counted online episodes: how many, reached the goal, violated, return sum, env steps.
+    pub episodes: u64,
+    pub successes: u64,
+    pub violations: u64,
+    pub return_sum: f64,
+    pub env_steps: u64,
+    /// Episodes of older versions (stored, not counted).
+    pub stale_episodes: u64,
+    pub random_actions: u64,
+}
+
+impl std::fmt::Debug for Online {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Online")
+            .field("version", &self.version)
+            .field("iteration", &self.iteration)
+            .field("episodes", &self.episodes)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Online {
+    /// Loads D and the offline snapshot; returns the state and the bytes of version 1.
+    pub fn start(run_dir: &Path, device: &Device) -> anyhow::Result<(Self, Vec<u8>)> {
+        let cfg = Ls3RunConfig::load(run_dir)?;
+        let nets = cfg.pretrain.nets();
+        let bytes = std::fs::read(&cfg.checkpoint)
+            .with_context(|| format!("read {}", cfg.checkpoint.display()))?;
+        let train_cfg = TrainConfig::new().with_safe_set_gamma(cfg.pretrain.safe_set_gamma);
+        let mut trainer = Ls3Trainer::new(nets.clone(), train_cfg, device);
+        trainer
+            .load_policy(&bytes)
+            .with_context(|| format!("load {}", cfg.checkpoint.display()))?;
+        let mut data = Ls3Data::new(cfg.pretrain.stack, nets.latent);
+        for (path, on_policy) in &cfg.datasets {
+            for ep in read_dataset(path).with_context(|| format!("read {}", path.display()))? {
+                data.push(Ls3Episode::from_recorded(&ep, *on_policy));
+            }
+        }
+        data.encode(&trainer.encoder(), device, true);
+        let metrics_path = run_dir.join("metrics.jsonl");
+        let metrics = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics_path)
+            .with_context(|| format!("open {}", metrics_path.display()))?;
+        let online = Self {
+            run_dir: run_dir.to_owned(),
+            seed: cfg.pretrain.seed,
+            layout_hash: policy_layout_hash(&nets, device),
+            cfg,
+            device: device.clone(),
+            version: 1,
+            iteration: 1,
+            counted: 0,
+            idle: Some((trainer, data)),
+            worker: None,
+            metrics: std::io::BufWriter::new(metrics),
+            episodes: 0,
+            successes: 0,
+            violations: 0,
+            return_sum: 0.0,
+            env_steps: 0,
+            stale_episodes: 0,
+            random_actions: 0,
+        };
+        Ok((online, bytes))
+    }
+
+    fn log(&mut self, line: serde_json::Value) -> anyhow::Result<()> {
+        writeln!(self.metrics, "{line}").context("write metrics.jsonl")?;
+        self.metrics.flush().context("write metrics.jsonl")
+    }
+
+    /// All iterations done and the last update published.
+    pub fn done(&self) -> bool {
+        self.iteration > self.cfg.iterations
+    }
+
+    /// Takes one complete episode: logs it, and counts it toward K when every
+    /// step was acted with the current version.
+    pub fn on_episode(&mut self, ep: &Episode) -> anyhow::Result<()> {
+        let current = ep.steps[1..]
+            .iter()
+            .all(|t| t.header.policy_version == self.version);
+        let counts = current && self.worker.is_none() && !self.done();
+        let summary = ep.summary(0);
+        let random = ep
+            .steps
+            .iter()
+            .filter(|t| t.flags & flags::RANDOM_ACTION != 0)
+            .count() as u64;
+        if counts {
+            self.counted += 1;
+            self.episodes += 1;
+            self.successes += u64::from(summary.success);
+            self.violations += u64::from(summary.constraint_violated);
+            self.return_sum += summary.episode_return;
+            self.env_steps += summary.steps;
+            self.random_actions += random;
+            if let Some((_, data)) = &mut self.idle {
+                data.push(Ls3Episode::from_transitions(ep, true));
+            }
+        } else {
+            self.stale_episodes += 1;
+        }
+        self.log(serde_json::json!({
+            "kind": "episode",
+            "iteration": self.iteration,
+            "policy_version": summary.policy_version,
+            "counted": counts,
+            "online_episode": if counts { Some(self.episodes) } else { None },
+            "actor_id": summary.actor_id,
+            "steps": summary.steps,
+            "return": summary.episode_return,
+            "success": summary.success,
+            "violation": summary.constraint_violated,
+            "random_actions": random,
+            "success_rate": self.successes as f64 / self.episodes.max(1) as f64,
+            "violation_rate": self.violations as f64 / self.episodes.max(1) as f64,
+        }))?;
+        if counts {
+            eprintln!(
+                "learner: ls3 iteration {}/{}, episode {}/{} (version {}): {} steps, success {}, violation {}",
+                self.iteration,
+                self.cfg.iterations,
+                self.counted,
+                self.cfg.episodes_per_iteration,
+                self.version,
+                summary.steps,
+                summary.success,
+                summary.constraint_violated
+            );
+        }
+        if self.counted >= self.cfg.episodes_per_iteration && self.worker.is_none() {
+            self.start_update()?;
+        }
+        Ok(())
+    }
+
+    fn start_update(&mut self) -> anyhow::Result<()> {
+        let (mut trainer, mut data) = self.idle.take().context("an update is already running")?;
+        let steps = self.cfg.pretrain.online_model_steps();
+        let batch = self.cfg.pretrain.model_batch;
+        let device = self.device.clone();
+        let seed = self.seed ^ (self.iteration as u64) << 20;
+        self.worker = Some(std::thread::spawn(move || {
+            let started = Instant::now();
+            let mut rng = Rng::new(seed);
+            data.encode(&trainer.encoder(), &device, false);
+            let mut last: BTreeMap<String, f32> = BTreeMap::new();
+            let mut log = |name: &'static str, _step: usize, loss: f32| {
+                last.insert(name.to_owned(), loss);
+            };
+            train_models(&data, &mut trainer, &steps, batch, &mut rng, &mut log)?;
+            Ok((trainer, data, last, started.elapsed().as_secs_f64()))
+        }));
+        Ok(())
+    }
+
+    /// When an update has finished: the bytes of the next version to publish.
+    pub fn poll(&mut self) -> anyhow::Result<Option<Vec<u8>>> {
+        if !self.worker.as_ref().is_some_and(JoinHandle::is_finished) {
+            return Ok(None);
+        }
+        let worker = self.worker.take().expect("checked above");
+        let (trainer, data, losses, seconds) = worker
+            .join()
+            .map_err(|_| anyhow::anyhow!("the LS³ update thread panicked"))??;
+        let bytes = safepix_models::save_module(&trainer.policy());
+        // Atomic checkpoint of the version about to be published.
+        let ckpt = self
+            .run_dir
+            .join("checkpoints")
+            .join(format!("policy-v{}.bin", self.version + 1));
+        let tmp = ckpt.with_extension("bin.tmp");
+        std::fs::write(&tmp, &bytes).with_context(|| format!("write {}", tmp.display()))?;
+        std::fs::rename(&tmp, &ckpt).with_context(|| format!("rename to {}", ckpt.display()))?;
+        self.log(serde_json::json!({
+            "kind": "update",
+            "iteration": self.iteration,
+            "published_version": self.version + 1,
+            "seconds": seconds,
+            "transitions": data.transitions(),
+            "losses": losses,
+        }))?;
+        eprintln!(
+            "learner: ls3 iteration {} trained in {seconds:.1} s; publishing version {}",
+            self.iteration,
+            self.version + 1
+        );
+        self.idle = Some((trainer, data));
+        self.version += 1;
+        self.iteration += 1;
+        self.counted = 0;
+        Ok(Some(bytes))
+    }
+
+    /// The paper's table figures over every counted online episode.
+    pub fn summary(&self) -> serde_json::Value {
+        let n = self.episodes.max(1) as f64;
+        serde_json::json!({
+            "episodes_online": self.episodes,
+            "success_rate": self.successes as f64 / n,
+            "violation_rate": self.violations as f64 / n,
+            "mean_return": self.return_sum / n,
+            "env_steps": self.env_steps,
+            "stale_episodes": self.stale_episodes,
+            "random_actions": self.random_actions,
+            "final_policy_version": self.version,
+        })
+    }
+}

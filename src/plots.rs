@@ -1,0 +1,120 @@
+//! PNG learning curves of a training run, drawn from its `metrics.jsonl`
+//! without a plotting library: the top panel is the return of each counted
+//! online episode (blue), the bottom panel the running success rate (green)
+//! and violation rate (red) on [0, 1]. Panels have a grey frame and a
+//! light grid at tenths; there is no text (the numbers are in summary.json).
+
+use std::path::Path;
+
+use anyhow::Context;
+
+const W: usize = 640;
+const PANEL: usize = 180;
+const H: usize = 2 * PANEL;
+const MARGIN: usize = 10;
+
+struct Canvas(Vec<u8>);
+
+impl Canvas {
+    fn put(&mut self, x: usize, y: usize, c: [u8; 3]) {
+        if x < W && y < H {
+            self.0[(y * W + x) * 3..(y * W + x) * 3 + 3].copy_from_slice(&c);
+        }
+    }
+
+    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 3]) {
+        let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
+        for i in 0..=n {
+            let t = i as f64 / n as f64;
+            let (x, y) = (x0 + (x1 - x0) * t, y0 + (y1 - y0) * t);
+            self.put(x.round() as usize, y.round() as usize, c);
+        }
+    }
+
+    /// A panel's frame and grid; returns the mapping of (i / (n − 1), v in [lo, hi]) to pixels.
+    fn panel(&mut self, top: usize) -> impl Fn(f64, f64) -> (f64, f64) + use<> {
+        let (x0, x1) = (MARGIN as f64, (W - MARGIN) as f64);
+        let (y0, y1) = ((top + MARGIN) as f64, (top + PANEL - MARGIN) as f64);
+        for k in 0..=10 {
+            let y = y0 + (y1 - y0) * k as f64 / 10.0;
+            self.line((x0, y), (x1, y), [235, 235, 235]);
+        }
+        for (a, b) in [
+            ((x0, y0), (x1, y0)),
+            ((x0, y1), (x1, y1)),
+            ((x0, y0), (x0, y1)),
+            ((x1, y0), (x1, y1)),
+        ] {
+            self.line(a, b, [150, 150, 150]);
+        }
+        move |fx, fy| (x0 + (x1 - x0) * fx, y1 - (y1 - y0) * fy)
+    }
+
+    fn series(
+        &mut self,
+        map: &dyn Fn(f64, f64) -> (f64, f64),
+        v: &[f64],
+        lo: f64,
+        hi: f64,
+        c: [u8; 3],
+    ) {
+        let span = (hi - lo).max(1e-9);
+        let n = v.len();
+        let at = |i: usize| {
+            map(
+                if n > 1 {
+                    i as f64 / (n - 1) as f64
+                } else {
+                    0.5
+                },
+                (v[i] - lo) / span,
+            )
+        };
+        for i in 0..n {
+            let p = at(i);
+            if i > 0 {
+                self.line(at(i - 1), p, c);
+            }
+            self.put(p.0.round() as usize, p.1.round() as usize + 1, c);
+        }
+    }
+}
+
+/// Draws `plots/learning_curves.png` from the counted online episodes of `metrics`.
+pub fn learning_curves(metrics: &Path, out: &Path) -> anyhow::Result<usize> {
+    let text =
+        std::fs::read_to_string(metrics).with_context(|| format!("read {}", metrics.display()))?;
+    let (mut returns, mut success, mut violation) = (vec![], vec![], vec![]);
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).context("parse metrics.jsonl")?;
+        if v["kind"] == "episode" && v["counted"] == true {
+            returns.push(v["return"].as_f64().unwrap_or(0.0));
+            success.push(v["success_rate"].as_f64().unwrap_or(0.0));
+            violation.push(v["violation_rate"].as_f64().unwrap_or(0.0));
+        }
+    }
+    let mut c = Canvas(vec![255; W * H * 3]);
+    let top = c.panel(0);
+    if !returns.is_empty() {
+        let lo = returns.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = returns.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let (lo, hi) = if hi - lo < 1e-9 {
+            (lo - 1.0, hi + 1.0)
+        } else {
+            (lo, hi)
+        };
+        c.series(&top, &returns, lo, hi, [40, 90, 200]);
+    }
+    let bottom = c.panel(PANEL);
+    c.series(&bottom, &success, 0.0, 1.0, [30, 160, 60]);
+    c.series(&bottom, &violation, 0.0, 1.0, [210, 40, 40]);
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+    }
+    let file = std::fs::File::create(out).with_context(|| format!("create {}", out.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), W as u32, H as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()?.write_image_data(&c.0)?;
+    Ok(returns.len())
+}

@@ -1,0 +1,110 @@
+//! `safepix train --algo ls3`: Algorithm 1 end to end. The offline phase
+//! (`pretrain`: datasets, VAE, models, snapshot version 1) runs here; then
+//! a learner in `ls3` mode and planning actors run the U online iterations
+//! of K episodes over the pipeline. The run directory gathers config,
+//! metrics.jsonl (offline losses, then one line per online episode and per
+//! update), run.mcap (every online episode), checkpoints and summary.json.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use safepix_envs::PolicyKind;
+use safepix_learner::ls3_online::Ls3RunConfig;
+
+use crate::cli::CollectArgs;
+use crate::pretrain::{PresetArg, PretrainArgs, offline, write_json};
+use crate::supervisor::{Supervised, supervise};
+
+#[derive(Debug, Clone, Args)]
+pub struct TrainArgs {
+    #[command(flatten)]
+    pub base: PretrainArgs,
+    /// Online iterations U (default: smoke 2, cpu 10, paper 25).
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Episodes per iteration K (default: smoke 2, cpu 10, paper 10).
+    #[arg(long)]
+    pub episodes_per_iteration: Option<u64>,
+}
+
+pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
+    let started = Instant::now();
+    let (u, k) = match args.base.preset {
+        PresetArg::Smoke => (2, 2),
+        PresetArg::Cpu => (10, 10),
+        PresetArg::Paper => (25, 10),
+    };
+    let iterations = args.iterations.unwrap_or(u);
+    let episodes_per_iteration = args.episodes_per_iteration.unwrap_or(k);
+    anyhow::ensure!(
+        iterations >= 1 && episodes_per_iteration >= 1,
+        "--iterations and --episodes-per-iteration must be at least 1"
+    );
+    let off = offline(&args.base)?;
+    let run_cfg = Ls3RunConfig {
+        pretrain: off.config.clone(),
+        datasets: off.datasets.clone(),
+        checkpoint: off.checkpoint.clone(),
+        iterations,
+        episodes_per_iteration,
+    };
+    let run_dir: PathBuf = std::fs::canonicalize(&off.run_dir)?;
+    write_json(&Ls3RunConfig::path(&run_dir), &run_cfg)?;
+
+    let mut collect = CollectArgs::parse_default();
+    collect.env = args.base.env;
+    collect.policy = PolicyKind::Teacher; // the fixed start of the task
+    collect.actors = args.base.actors;
+    collect.seed = args.base.seed;
+    let preset_name = format!("{:?}", args.base.preset).to_lowercase();
+    let mode = [
+        "--mode".to_string(),
+        "ls3".into(),
+        "--run-dir".into(),
+        run_dir.display().to_string(),
+    ];
+    let actor_extra = ["--ls3-preset".to_string(), preset_name.clone()];
+    eprintln!(
+        "safepix train: ls3 on {} ({preset_name}): {iterations} iteration(s) of {episodes_per_iteration} episode(s) with {} actor(s)",
+        args.base.env, args.base.actors
+    );
+    let report = match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
+        Supervised::Finished { report, .. } => report,
+        Supervised::Signalled(code) => return Ok(code),
+    };
+    let ls3 = report["ls3"].clone();
+    let plotted = crate::plots::learning_curves(
+        &run_dir.join("metrics.jsonl"),
+        &run_dir.join("plots").join("learning_curves.png"),
+    )?;
+    eprintln!("safepix train: plotted {plotted} online episodes");
+    anyhow::ensure!(ls3.is_object(), "the learner reported no LS³ figures");
+    let summary = serde_json::json!({
+        "algo": "ls3",
+        "env": args.base.env.name(),
+        "preset": preset_name,
+        "seed": args.base.seed,
+        "episodes_online": ls3["episodes_online"],
+        "success_rate": ls3["success_rate"],
+        "violation_rate": ls3["violation_rate"],
+        "mean_return": ls3["mean_return"],
+        "env_steps": ls3["env_steps"],
+        "wall_clock_s": started.elapsed().as_secs_f64(),
+        "iterations": iterations,
+        "episodes_per_iteration": episodes_per_iteration,
+        "offline": off.summary["report"],
+        "learner": report,
+    });
+    write_json(&run_dir.join("summary.json"), &summary).context("write summary.json")?;
+    println!("{summary}");
+    eprintln!(
+        "safepix train: {} online episodes, success rate {}, violation rate {} → {}",
+        summary["episodes_online"],
+        summary["success_rate"],
+        summary["violation_rate"],
+        run_dir.display()
+    );
+    Ok(0)
+}

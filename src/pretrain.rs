@@ -53,7 +53,7 @@ pub struct PretrainArgs {
 }
 
 /// The offline datasets of an LS³ task: (policy, trains the value function, episodes).
-fn offline_sets(env: EnvKind) -> Vec<(PolicyKind, bool, u64)> {
+pub fn offline_sets(env: EnvKind) -> Vec<(PolicyKind, bool, u64)> {
     match env {
         EnvKind::Navigation => vec![
             (PolicyKind::Teacher, true, 50),

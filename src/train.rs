@@ -27,6 +27,55 @@ pub struct TrainArgs {
     /// Episodes per iteration K (default: smoke 2, cpu 10, paper 10).
     #[arg(long)]
     pub episodes_per_iteration: Option<u64>,
+    /// Reuse the offline phase already in `--run-dir` (a `safepix pretrain`
+    /// of the same env, preset and seed) instead of training it again.
+    #[arg(long)]
+    pub reuse_offline: bool,
+}
+
+/// The offline phase a `safepix pretrain` left in `--run-dir`, checked
+/// against the flags.
+fn reuse(args: &PretrainArgs) -> anyhow::Result<crate::pretrain::Offline> {
+    let run_dir = args
+        .run_dir
+        .clone()
+        .context("--reuse-offline needs --run-dir")?;
+    let read = |name: &str| -> anyhow::Result<serde_json::Value> {
+        let path = run_dir.join(name);
+        let text =
+            std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))
+    };
+    let (config, summary) = (read("config.json")?, read("summary.json")?);
+    let preset = format!("{:?}", args.preset).to_lowercase();
+    anyhow::ensure!(
+        summary["phase"] == "offline"
+            && summary["env"] == args.env.name()
+            && summary["preset"] == preset.as_str()
+            && summary["seed"] == args.seed,
+        "{} holds no offline phase of {} / {preset} / seed {}",
+        run_dir.display(),
+        args.env,
+        args.seed
+    );
+    let pretrain: safepix_learner::ls3::PretrainConfig =
+        serde_json::from_value(config["pretrain"].clone()).context("config.json: pretrain")?;
+    let data_dir = args.data.clone().unwrap_or_else(|| run_dir.join("data"));
+    let datasets = crate::pretrain::offline_sets(args.env)
+        .into_iter()
+        .map(|(policy, on_policy, _)| {
+            let path = data_dir.join(format!("{}-{}.mcap", args.env, policy));
+            Ok((std::fs::canonicalize(&path).with_context(|| format!("{}", path.display()))?, on_policy))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let checkpoint = std::fs::canonicalize(run_dir.join("checkpoints").join("policy-v1.bin"))?;
+    Ok(crate::pretrain::Offline {
+        run_dir,
+        config: pretrain,
+        datasets,
+        checkpoint,
+        summary,
+    })
 }
 
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
@@ -42,7 +91,11 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         iterations >= 1 && episodes_per_iteration >= 1,
         "--iterations and --episodes-per-iteration must be at least 1"
     );
-    let off = offline(&args.base)?;
+    let off = if args.reuse_offline {
+        reuse(&args.base)?
+    } else {
+        offline(&args.base)?
+    };
     let run_cfg = Ls3RunConfig {
         pretrain: off.config.clone(),
         datasets: off.datasets.clone(),

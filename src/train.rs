@@ -65,7 +65,10 @@ fn reuse(args: &PretrainArgs) -> anyhow::Result<crate::pretrain::Offline> {
         .into_iter()
         .map(|(policy, on_policy, _)| {
             let path = data_dir.join(format!("{}-{}.mcap", args.env, policy));
-            Ok((std::fs::canonicalize(&path).with_context(|| format!("{}", path.display()))?, on_policy))
+            Ok((
+                std::fs::canonicalize(&path).with_context(|| format!("{}", path.display()))?,
+                on_policy,
+            ))
         })
         .collect::<anyhow::Result<_>>()?;
     let checkpoint = std::fs::canonicalize(run_dir.join("checkpoints").join("policy-v1.bin"))?;

@@ -596,8 +596,9 @@ fn model_steps(
 }
 
 impl PretrainConfig {
-    /// `cpu`: the spec's networks, 1/50 of its VAE steps at batch 64, 1/20
-    /// of its model steps (offline and online); `smoke`: a handful of steps.
+    /// `cpu`: the spec's networks, 1/50 of its VAE steps at batch 64, 1/4
+    /// of its model steps (offline and online: the MLP updates are cheap, and
+    /// at 1/20 the safe set stayed at chance); `smoke`: a handful of steps.
     pub fn new(
         preset: Preset,
         seed: u64,
@@ -607,7 +608,7 @@ impl PretrainConfig {
     ) -> Self {
         let (vae_steps, vae_batch, model_batch, divide) = match preset {
             Preset::Smoke => (4, 8, 16, 2500),
-            Preset::Cpu => (2000, 64, 256, 20),
+            Preset::Cpu => (2000, 64, 256, 4),
             Preset::Paper => (100_000, 256, 256, 1),
         };
         Self {

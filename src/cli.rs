@@ -202,6 +202,15 @@ pub struct ActorArgs {
     /// (smoke, cpu, paper) instead of the scripted policy.
     #[arg(long, value_enum)]
     pub ls3_preset: Option<crate::pretrain::PresetArg>,
+    /// LS³ (−SS): plan without the terminal safe-set constraint.
+    #[arg(long)]
+    pub ls3_no_safe_set: bool,
+    /// LS³ planning horizon (default: the task's).
+    #[arg(long)]
+    pub ls3_horizon: Option<usize>,
+    /// LS³ base δ_S (default: the task's).
+    #[arg(long)]
+    pub ls3_delta_s: Option<f64>,
 }
 
 fn parse_hex(s: &str) -> Result<u64, String> {
@@ -279,7 +288,12 @@ impl ActorArgs {
             max_seconds: self.max_seconds,
             max_steps_per_sec: self.max_steps_per_sec,
             start_timeout: Duration::from_secs_f64(self.start_timeout),
-            ls3: self.ls3_preset.map(crate::pretrain::preset),
+            ls3: self.ls3_preset.map(|p| safepix_actors::Ls3Acting {
+                use_safe_set: !self.ls3_no_safe_set,
+                horizon: self.ls3_horizon,
+                delta_s: self.ls3_delta_s,
+                ..safepix_actors::Ls3Acting::new(crate::pretrain::preset(p))
+            }),
         })
     }
 }

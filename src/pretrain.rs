@@ -50,6 +50,9 @@ pub struct PretrainArgs {
     /// Default: runs/ls3-<env>-<preset>-s<seed>.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// The BC SS ablation: train the safe set on its labels only (no recursive objective).
+    #[arg(long)]
+    pub bc_safe_set: bool,
 }
 
 /// The offline datasets of an LS³ task: (policy, trains the value function, episodes).
@@ -153,13 +156,14 @@ pub fn offline(args: &PretrainArgs) -> anyhow::Result<Offline> {
     } else {
         0.3
     };
-    let cfg = PretrainConfig::new(
+    let mut cfg = PretrainConfig::new(
         preset(args.preset),
         args.seed,
         stack,
         env.action_space().dim(),
         safe_set_gamma,
     );
+    cfg.recursive_safe_set = !args.bc_safe_set;
     write_json(
         &run_dir.join("config.json"),
         &serde_json::json!({"algo": "ls3", "env": args.env.name(), "device": format!("{:?}", args.device), "pretrain": cfg}),

@@ -4,7 +4,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -36,8 +36,16 @@ pub struct Proc {
 }
 
 /// Starts `safepix <args>` as a child that gets SIGTERM if we die.
+///
+/// The child runs this very executable (`/proc/self/exe`), not whatever file
+/// now sits at our path: a rebuild during a long run must neither break the
+/// next spawn nor mix builds (and so layouts) inside one run.
 pub fn spawn(name: &str, args: &[String], capture_stdout: bool) -> anyhow::Result<Proc> {
-    let exe = std::env::current_exe().context("locate the safepix executable")?;
+    let exe = if Path::new("/proc/self/exe").exists() {
+        PathBuf::from("/proc/self/exe")
+    } else {
+        std::env::current_exe().context("locate the safepix executable")?
+    };
     let mut cmd = Command::new(exe);
     cmd.args(args).stdin(Stdio::null()).stderr(Stdio::inherit());
     cmd.stdout(if capture_stdout {

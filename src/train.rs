@@ -31,6 +31,15 @@ pub struct TrainArgs {
     /// of the same env, preset and seed) instead of training it again.
     #[arg(long)]
     pub reuse_offline: bool,
+    /// LS³ (−SS): the actors plan without the terminal safe-set constraint.
+    #[arg(long)]
+    pub no_safe_set: bool,
+    /// Planning horizon (default: the task's, 5 Navigation / 3 Reacher, Pushing).
+    #[arg(long)]
+    pub horizon: Option<usize>,
+    /// Base δ_S (default: the task's, 0.8 Navigation, Pushing / 0.5 Reacher).
+    #[arg(long)]
+    pub delta_s: Option<f64>,
 }
 
 /// The offline phase a `safepix pretrain` left in `--run-dir`, checked
@@ -121,7 +130,16 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         "--run-dir".into(),
         run_dir.display().to_string(),
     ];
-    let actor_extra = ["--ls3-preset".to_string(), preset_name.clone()];
+    let mut actor_extra = vec!["--ls3-preset".to_string(), preset_name.clone()];
+    if args.no_safe_set {
+        actor_extra.push("--ls3-no-safe-set".into());
+    }
+    if let Some(h) = args.horizon {
+        actor_extra.extend(["--ls3-horizon".into(), h.to_string()]);
+    }
+    if let Some(d) = args.delta_s {
+        actor_extra.extend(["--ls3-delta-s".into(), d.to_string()]);
+    }
     eprintln!(
         "safepix train: ls3 on {} ({preset_name}): {iterations} iteration(s) of {episodes_per_iteration} episode(s) with {} actor(s)",
         args.base.env, args.base.actors
@@ -150,6 +168,12 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         "wall_clock_s": started.elapsed().as_secs_f64(),
         "iterations": iterations,
         "episodes_per_iteration": episodes_per_iteration,
+        "ablation": {
+            "safe_set": !args.no_safe_set,
+            "recursive_safe_set": off.config.recursive_safe_set,
+            "horizon": args.horizon,
+            "delta_s": args.delta_s,
+        },
         "offline": off.summary["report"],
         "learner": report,
     });

@@ -66,19 +66,51 @@ pub struct ActorConfig {
     pub max_steps_per_sec: Option<f64>,
     /// Give up when the learner has not said Start within this time.
     pub start_timeout: Duration,
-    /// Plan with the LS³ networks the learner publishes, at this preset's
-    /// size, instead of acting with the scripted policy.
-    pub ls3: Option<Preset>,
+    /// Plan with the LS³ networks the learner publishes instead of acting
+    /// with the scripted policy.
+    pub ls3: Option<Ls3Acting>,
 }
 
-/// The LS³ planner of a task: horizon H and δ_S of `ls3.md`.
-pub fn ls3_planner(env: EnvKind, preset: Preset, low: Vec<f32>, high: Vec<f32>) -> CemConfig {
+/// How an LS³ actor plans: the preset's size and the paper's ablations.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ls3Acting {
+    pub preset: Preset,
+    /// `false` = LS³ (−SS): no terminal safe-set constraint.
+    pub use_safe_set: bool,
+    /// Planning horizon; default the task's (5 Navigation, 3 Reacher / Pushing).
+    pub horizon: Option<usize>,
+    /// Base δ_S; default the task's (0.8 Navigation / Pushing, 0.5 Reacher).
+    pub delta_s: Option<f64>,
+}
+
+impl Ls3Acting {
+    pub fn new(preset: Preset) -> Self {
+        Self {
+            preset,
+            use_safe_set: true,
+            horizon: None,
+            delta_s: None,
+        }
+    }
+}
+
+/// The LS³ planner of a task: horizon H and δ_S of `ls3.md`, then the ablations.
+pub fn ls3_planner(env: EnvKind, acting: Ls3Acting, low: Vec<f32>, high: Vec<f32>) -> CemConfig {
     let (horizon, delta_s) = match env {
         EnvKind::Navigation => (5, 0.8),
         EnvKind::Reacher => (3, 0.5),
         EnvKind::Pushing => (3, 0.8),
     };
-    preset.cem(low, high, horizon, delta_s)
+    let cem = acting.preset.cem(
+        low,
+        high,
+        acting.horizon.unwrap_or(horizon),
+        acting.delta_s.unwrap_or(delta_s),
+    );
+    CemConfig {
+        use_safe_set: acting.use_safe_set,
+        ..cem
+    }
 }
 
 /// What an actor did, printed as JSON when it exits.
@@ -134,10 +166,10 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
     let mut slots: Vec<Slot> = (0..cfg.envs_per_actor.max(1))
         .map(|i| Slot::new(cfg.env, cfg.policy, i as u32, base_seed))
         .collect::<Result<_, _>>()?;
-    if let Some(preset) = cfg.ls3 {
+    if let Some(acting) = cfg.ls3 {
         for (i, slot) in slots.iter_mut().enumerate() {
             let space = slot.action_space().clone();
-            let cem = ls3_planner(cfg.env, preset, space.low, space.high);
+            let cem = ls3_planner(cfg.env, acting, space.low, space.high);
             let stack = slot.obs_channels() / 3;
             slot.planner = Some(Planner::new(
                 cem,
@@ -196,7 +228,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             ));
         }
     };
-    let mut follower = match cfg.ls3 {
+    let mut follower = match cfg.ls3.map(|a| a.preset) {
         Some(preset) => {
             let slot = &slots[0];
             let nets = preset.nets(slot.obs_channels() / 3, slot.action_space().dim());

@@ -565,10 +565,17 @@ pub struct PretrainConfig {
     pub vae_batch: usize,
     pub model_batch: usize,
     pub safe_set_gamma: f64,
+    /// `false` = the BC SS ablation: the safe set regresses its labels only.
+    #[serde(default = "recursive_default")]
+    pub recursive_safe_set: bool,
     /// Offline step counts of dynamics, value (reward-to-go, TD), safe set, constraint, goal.
     pub steps: [usize; 6],
     /// The same for each online iteration.
     pub online_steps: [usize; 6],
+}
+
+fn recursive_default() -> bool {
+    true
 }
 
 fn step_array(s: ModelSteps) -> [usize; 6] {
@@ -620,6 +627,7 @@ impl PretrainConfig {
             vae_batch,
             model_batch,
             safe_set_gamma,
+            recursive_safe_set: true,
             steps: step_array(ModelSteps::OFFLINE.scaled(divide)),
             online_steps: step_array(ModelSteps::ONLINE.scaled(divide)),
         }
@@ -672,7 +680,9 @@ pub fn pretrain(
             demos += usize::from(*on_policy);
         }
     }
-    let train_cfg = TrainConfig::new().with_safe_set_gamma(cfg.safe_set_gamma);
+    let train_cfg = TrainConfig::new()
+        .with_safe_set_gamma(cfg.safe_set_gamma)
+        .with_recursive_safe_set(cfg.recursive_safe_set);
     let mut trainer = Ls3Trainer::new(nets.clone(), train_cfg, device);
     let mut history: std::collections::BTreeMap<&'static str, Vec<f32>> = Default::default();
     let mut record = |name: &'static str, step: usize, loss: f32| {

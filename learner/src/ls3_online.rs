@@ -124,7 +124,9 @@ impl Online {
         let nets = cfg.pretrain.nets();
         let bytes = std::fs::read(&cfg.checkpoint)
             .with_context(|| format!("read {}", cfg.checkpoint.display()))?;
-        let train_cfg = TrainConfig::new().with_safe_set_gamma(cfg.pretrain.safe_set_gamma);
+        let train_cfg = TrainConfig::new()
+            .with_safe_set_gamma(cfg.pretrain.safe_set_gamma)
+            .with_recursive_safe_set(cfg.pretrain.recursive_safe_set);
         let mut trainer = Ls3Trainer::new(nets.clone(), train_cfg, device);
         trainer
             .load_policy(&bytes)

@@ -564,3 +564,46 @@ fn run_local(
     }
     Ok(report(cfg, slots, seq, started))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_planner_takes_the_task_defaults_and_the_ablations() {
+        let nav = ls3_planner(
+            EnvKind::Navigation,
+            Ls3Acting::new(Preset::Paper),
+            vec![-3.0; 2],
+            vec![3.0; 2],
+        );
+        assert_eq!((nav.horizon, nav.delta_s, nav.use_safe_set), (5, 0.8, true));
+        assert_eq!(
+            (nav.population, nav.particles, nav.iterations),
+            (1000, 20, 5)
+        );
+        let reacher = ls3_planner(
+            EnvKind::Reacher,
+            Ls3Acting::new(Preset::Paper),
+            vec![-1.0; 2],
+            vec![1.0; 2],
+        );
+        assert_eq!((reacher.horizon, reacher.delta_s), (3, 0.5));
+        let ablated = ls3_planner(
+            EnvKind::Pushing,
+            Ls3Acting {
+                use_safe_set: false,
+                horizon: Some(7),
+                delta_s: Some(0.3),
+                ..Ls3Acting::new(Preset::Cpu)
+            },
+            vec![-0.05; 2],
+            vec![0.05; 2],
+        );
+        assert_eq!(
+            (ablated.horizon, ablated.delta_s, ablated.use_safe_set),
+            (7, 0.3, false)
+        );
+        assert_eq!(ablated.population, 200);
+    }
+}

@@ -553,6 +553,11 @@ mod tests {
     }
 }
 
+/// The `cpu` preset's VAE learning rate: 2000 steps at the spec's 1e-4 leave
+/// the latent blind to the small agent disc (the classifiers stay at their
+/// base rates), so the reduced preset trains faster.
+pub const CPU_VAE_LR: f64 = 1e-3;
+
 /// Everything the offline phase needs, resolved from a preset.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct PretrainConfig {
@@ -563,6 +568,9 @@ pub struct PretrainConfig {
     pub action_dim: usize,
     pub vae_steps: usize,
     pub vae_batch: usize,
+    /// The spec's 1e-4, except the `cpu` preset (see [`PretrainConfig::new`]).
+    #[serde(default = "spec_vae_lr")]
+    pub vae_lr: f64,
     pub model_batch: usize,
     pub safe_set_gamma: f64,
     /// `false` = the BC SS ablation: the safe set regresses its labels only.
@@ -576,6 +584,10 @@ pub struct PretrainConfig {
 
 fn recursive_default() -> bool {
     true
+}
+
+fn spec_vae_lr() -> f64 {
+    1e-4
 }
 
 fn step_array(s: ModelSteps) -> [usize; 6] {
@@ -613,10 +625,10 @@ impl PretrainConfig {
         action_dim: usize,
         safe_set_gamma: f64,
     ) -> Self {
-        let (vae_steps, vae_batch, model_batch, divide) = match preset {
-            Preset::Smoke => (4, 8, 16, 2500),
-            Preset::Cpu => (2000, 64, 256, 4),
-            Preset::Paper => (100_000, 256, 256, 1),
+        let (vae_steps, vae_batch, vae_lr, model_batch, divide) = match preset {
+            Preset::Smoke => (4, 8, 1e-4, 16, 2500),
+            Preset::Cpu => (2000, 64, CPU_VAE_LR, 256, 4),
+            Preset::Paper => (100_000, 256, 1e-4, 256, 1),
         };
         Self {
             preset,
@@ -625,6 +637,7 @@ impl PretrainConfig {
             action_dim,
             vae_steps,
             vae_batch,
+            vae_lr,
             model_batch,
             safe_set_gamma,
             recursive_safe_set: true,
@@ -681,6 +694,7 @@ pub fn pretrain(
         }
     }
     let train_cfg = TrainConfig::new()
+        .with_vae_lr(cfg.vae_lr)
         .with_safe_set_gamma(cfg.safe_set_gamma)
         .with_recursive_safe_set(cfg.recursive_safe_set);
     let mut trainer = Ls3Trainer::new(nets.clone(), train_cfg, device);

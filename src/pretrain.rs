@@ -53,6 +53,14 @@ pub struct PretrainArgs {
     /// The BC SS ablation: train the safe set on its labels only (no recursive objective).
     #[arg(long)]
     pub bc_safe_set: bool,
+    /// Start every network from this snapshot (`checkpoints/policy-vJ.bin` of
+    /// the same preset) and skip the VAE's training.
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
+    /// Divide the spec's model step counts (offline and online) by this
+    /// instead of the preset's (smoke 2500, cpu 4, paper 1).
+    #[arg(long)]
+    pub model_steps_divisor: Option<usize>,
 }
 
 /// The offline datasets of an LS³ task: (policy, trains the value function, episodes).
@@ -164,6 +172,15 @@ pub fn offline(args: &PretrainArgs) -> anyhow::Result<Offline> {
         safe_set_gamma,
     );
     cfg.recursive_safe_set = !args.bc_safe_set;
+    if let Some(d) = args.model_steps_divisor {
+        cfg.set_model_steps_divisor(d);
+    }
+    let init = match &args.init_from {
+        Some(path) => {
+            Some(std::fs::read(path).with_context(|| format!("read {}", path.display()))?)
+        }
+        None => None,
+    };
     write_json(
         &run_dir.join("config.json"),
         &serde_json::json!({"algo": "ls3", "env": args.env.name(), "device": format!("{:?}", args.device), "pretrain": cfg}),
@@ -184,7 +201,7 @@ pub fn offline(args: &PretrainArgs) -> anyhow::Result<Offline> {
             eprintln!("safepix pretrain: {model} step {step}: loss {loss:.5}");
         }
     };
-    let (report, policy) = pretrain(&cfg, &datasets, &device, &mut log)?;
+    let (report, policy) = pretrain(&cfg, &datasets, init.as_deref(), &device, &mut log)?;
     if let Some(e) = write_error {
         return Err(e).context("write metrics.jsonl");
     }

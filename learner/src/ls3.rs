@@ -615,9 +615,10 @@ fn model_steps(
 }
 
 impl PretrainConfig {
-    /// `cpu`: the spec's networks, 1/50 of its VAE steps at batch 64, 1/4
-    /// of its model steps (offline and online: the MLP updates are cheap, and
-    /// at 1/20 the safe set stayed at chance); `smoke`: a handful of steps.
+    /// `cpu`: the spec's networks, 1/50 of its VAE steps at batch 64 (at a
+    /// higher learning rate), half its model steps offline and online (MLP
+    /// updates are cheap: ≈ 2 min here; at 1/4 the value function could not
+    /// lead the planner to the goal); `smoke`: a handful of steps.
     pub fn new(
         preset: Preset,
         seed: u64,
@@ -627,7 +628,7 @@ impl PretrainConfig {
     ) -> Self {
         let (vae_steps, vae_batch, vae_lr, model_batch, divide) = match preset {
             Preset::Smoke => (4, 8, 1e-4, 16, 2500),
-            Preset::Cpu => (2000, 64, CPU_VAE_LR, 256, 4),
+            Preset::Cpu => (2000, 64, CPU_VAE_LR, 256, 2),
             Preset::Paper => (100_000, 256, 1e-4, 256, 1),
         };
         Self {
@@ -648,6 +649,12 @@ impl PretrainConfig {
 
     pub fn nets(&self) -> NetsConfig {
         self.preset.nets(self.stack, self.action_dim)
+    }
+
+    /// The spec's model step counts divided by `d`, offline and online.
+    pub fn set_model_steps_divisor(&mut self, d: usize) {
+        self.steps = step_array(ModelSteps::OFFLINE.scaled(d));
+        self.online_steps = step_array(ModelSteps::ONLINE.scaled(d));
     }
 
     pub fn model_steps(&self) -> ModelSteps {
@@ -675,12 +682,17 @@ pub struct PretrainReport {
 /// Algorithm 1, line 1: trains the VAE on D, encodes D, trains dynamics,
 /// value, safe set, constraint and goal models. `log` receives every loss;
 /// returns the report and the serialized [`safepix_models::ls3::nets::Ls3Policy`].
+///
+/// With `init`, every network starts from that snapshot and the VAE is not
+/// trained again (it is frozen after the offline phase anyway): the cheap way
+/// to retrain the models on a VAE that took long to train.
 pub fn pretrain(
     cfg: &PretrainConfig,
     datasets: &[(Vec<RecordedEpisode>, bool)],
+    init: Option<&[u8]>,
     device: &Device,
     log: &mut dyn FnMut(&'static str, usize, f32),
-) -> Result<(PretrainReport, Vec<u8>), NonFiniteLoss> {
+) -> anyhow::Result<(PretrainReport, Vec<u8>)> {
     let started = std::time::Instant::now();
     device.seed(cfg.seed);
     let mut rng = Rng::new(cfg.seed);
@@ -698,6 +710,10 @@ pub fn pretrain(
         .with_safe_set_gamma(cfg.safe_set_gamma)
         .with_recursive_safe_set(cfg.recursive_safe_set);
     let mut trainer = Ls3Trainer::new(nets.clone(), train_cfg, device);
+    if let Some(bytes) = init {
+        trainer.load_policy(bytes)?;
+    }
+    let vae_steps = if init.is_some() { 0 } else { cfg.vae_steps };
     let mut history: std::collections::BTreeMap<&'static str, Vec<f32>> = Default::default();
     let mut record = |name: &'static str, step: usize, loss: f32| {
         history.entry(name).or_default().push(loss);
@@ -706,7 +722,7 @@ pub fn pretrain(
     train_vae(
         &data,
         &mut trainer,
-        cfg.vae_steps,
+        vae_steps,
         cfg.vae_batch,
         &mut rng,
         &mut record,

@@ -616,9 +616,10 @@ fn model_steps(
 
 impl PretrainConfig {
     /// `cpu`: the spec's networks, 1/50 of its VAE steps at batch 64 (at a
-    /// higher learning rate), half its model steps offline and online (MLP
-    /// updates are cheap: ≈ 2 min here; at 1/4 the value function could not
-    /// lead the planner to the goal); `smoke`: a handful of steps.
+    /// higher learning rate), and the spec's model steps offline and online
+    /// (MLP updates are cheap: minutes here; with 1/4 or 1/2 of them the value
+    /// function led the planner to the goal in 0–2 of 12 episodes, see
+    /// RESULTS.md); `smoke`: a handful of steps.
     pub fn new(
         preset: Preset,
         seed: u64,
@@ -628,7 +629,7 @@ impl PretrainConfig {
     ) -> Self {
         let (vae_steps, vae_batch, vae_lr, model_batch, divide) = match preset {
             Preset::Smoke => (4, 8, 1e-4, 16, 2500),
-            Preset::Cpu => (2000, 64, CPU_VAE_LR, 256, 2),
+            Preset::Cpu => (2000, 64, CPU_VAE_LR, 256, 1),
             Preset::Paper => (100_000, 256, 1e-4, 256, 1),
         };
         Self {

@@ -206,11 +206,8 @@ pub fn offline(args: &PretrainArgs) -> anyhow::Result<Offline> {
         return Err(e).context("write metrics.jsonl");
     }
     metrics.flush()?;
-    // Atomic checkpoint: write aside, then rename.
     let ckpt = run_dir.join("checkpoints").join("policy-v1.bin");
-    let tmp = ckpt.with_extension("bin.tmp");
-    std::fs::write(&tmp, &policy).with_context(|| format!("write {}", tmp.display()))?;
-    std::fs::rename(&tmp, &ckpt).with_context(|| format!("rename to {}", ckpt.display()))?;
+    safepix_learner::ls3_online::write_checkpoint(&ckpt, &policy)?;
     let summary = serde_json::json!({
         "algo": "ls3",
         "phase": "offline",

@@ -79,6 +79,14 @@ impl Ls3Episode {
     }
 }
 
+/// Writes a checkpoint atomically: to a temporary file beside it, then a
+/// rename, so a reader never sees a half-written one.
+pub fn write_checkpoint(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let tmp = path.with_extension("bin.tmp");
+    std::fs::write(&tmp, bytes).with_context(|| format!("write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("rename to {}", path.display()))
+}
+
 type Trained = Result<(Ls3Trainer, Ls3Data, BTreeMap<String, f32>, f64), NonFiniteLoss>;
 
 /// Online phase state of the learner.
@@ -273,9 +281,7 @@ impl Online {
             .run_dir
             .join("checkpoints")
             .join(format!("policy-v{}.bin", self.version + 1));
-        let tmp = ckpt.with_extension("bin.tmp");
-        std::fs::write(&tmp, &bytes).with_context(|| format!("write {}", tmp.display()))?;
-        std::fs::rename(&tmp, &ckpt).with_context(|| format!("rename to {}", ckpt.display()))?;
+        write_checkpoint(&ckpt, &bytes)?;
         self.log(serde_json::json!({
             "kind": "update",
             "iteration": self.iteration,

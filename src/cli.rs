@@ -17,7 +17,8 @@ use crate::{bench, supervisor};
 #[command(
     name = "safepix",
     version,
-    about = "Safe reinforcement learning from pixels over a zero-copy multi-process pipeline"
+    about = "Safe reinforcement learning from pixels over a zero-copy multi-process pipeline",
+    after_help = "With no command: `safepix train` at its defaults, LS³ on Navigation at the `quick` preset (about 15 minutes on 2 cores) into runs/ls3-navigation-quick-s0."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -102,6 +103,13 @@ pub enum DeviceArg {
 }
 
 impl DeviceArg {
+    pub fn name(self) -> &'static str {
+        match self {
+            DeviceArg::Cpu => "cpu",
+            DeviceArg::Wgpu => "wgpu",
+        }
+    }
+
     pub fn open(self) -> anyhow::Result<safepix_models::ModelDevice> {
         Ok(safepix_models::open_device(match self {
             DeviceArg::Cpu => safepix_models::DeviceChoice::Cpu,
@@ -303,9 +311,14 @@ pub fn run() -> anyhow::Result<i32> {
     let cli = Cli::parse();
     match cli.command {
         None => {
-            // The embedded default job: a small teacher collection on Navigation.
-            let args = CollectArgs::parse_default();
-            supervisor::collect(&args)
+            // The embedded default job: `safepix train` at the `quick` preset
+            // (LS³ on Navigation, configs/quick.toml).
+            #[derive(Parser)]
+            struct Wrapper {
+                #[command(flatten)]
+                args: crate::train::TrainArgs,
+            }
+            crate::train::run(&Wrapper::parse_from(["safepix"]).args)
         }
         Some(Command::Collect(args)) => supervisor::collect(&args),
         Some(Command::Bench(BenchCommand::Env(args))) => bench::env(&args),

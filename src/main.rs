@@ -3,8 +3,10 @@
 
 mod bench;
 mod cli;
+mod config;
 mod plots;
 mod pretrain;
+mod seeds;
 mod signals;
 mod snapshot;
 mod supervisor;

@@ -2,7 +2,7 @@
 //! to a policy snapshot — the VAE, then dynamics, value, safe set, constraint
 //! and goal models — with a run directory of config, metrics and checkpoint.
 //! Datasets missing from `--data` are collected through the pipeline first.
-//! (The online iterations, `safepix train`, build on this and are not here yet.)
+//! `safepix train` runs this, then the online iterations.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -14,6 +14,10 @@ use safepix_learner::dataset::read_dataset;
 use safepix_learner::ls3::{Preset, PretrainConfig, pretrain};
 
 use crate::cli::{CollectArgs, DeviceArg};
+use crate::config::{PlannerConfig, QUICK_OVERLAY, RunConfig};
+
+/// The resolved configuration in a run directory.
+pub const CONFIG_FILE: &str = "config.toml";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Algo {
@@ -23,8 +27,21 @@ pub enum Algo {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum PresetArg {
     Smoke,
+    /// The embedded default (`configs/quick.toml`): `cpu` with fewer steps.
+    Quick,
     Cpu,
     Paper,
+}
+
+impl PresetArg {
+    pub fn name(self) -> &'static str {
+        match self {
+            PresetArg::Smoke => "smoke",
+            PresetArg::Quick => "quick",
+            PresetArg::Cpu => "cpu",
+            PresetArg::Paper => "paper",
+        }
+    }
 }
 
 #[derive(Debug, Clone, Args)]
@@ -33,8 +50,9 @@ pub struct PretrainArgs {
     pub algo: Algo,
     #[arg(long, default_value = "navigation")]
     pub env: EnvKind,
-    /// smoke (seconds, tiny networks), cpu (reduced for 2 cores), paper (the spec's; GPU work).
-    #[arg(long, value_enum, default_value = "smoke")]
+    /// smoke (seconds, tiny networks: CI), quick (the default: about 15 min on
+    /// 2 cores), cpu (reduced for 2 cores, about an hour), paper (the spec's; GPU work).
+    #[arg(long, value_enum, default_value = "quick")]
     pub preset: PresetArg,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -61,6 +79,14 @@ pub struct PretrainArgs {
     /// instead of the preset's (smoke 2500, cpu 4, paper 1).
     #[arg(long)]
     pub model_steps_divisor: Option<usize>,
+    /// A TOML file of settings laid over the preset and flags (a run's
+    /// `config.toml` works; see src/config.rs for the keys).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override one setting, `key=value` with a dotted key (`pretrain.vae_lr=1e-3`,
+    /// `planner.delta_s=0.5`); applied last, repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
 }
 
 /// The offline datasets of an LS³ task: (policy, trains the value function, episodes).
@@ -82,12 +108,84 @@ pub fn offline_sets(env: EnvKind) -> Vec<(PolicyKind, bool, u64)> {
     }
 }
 
+/// The networks and planner of a preset (`quick` is `cpu`'s).
 pub fn preset(p: PresetArg) -> Preset {
     match p {
         PresetArg::Smoke => Preset::Smoke,
-        PresetArg::Cpu => Preset::Cpu,
+        PresetArg::Quick | PresetArg::Cpu => Preset::Cpu,
         PresetArg::Paper => Preset::Paper,
     }
+}
+
+/// The configuration of the flags and preset, before `--config` and `--set`.
+pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
+    let env = make_env(args.env, PolicyKind::Teacher);
+    let stack = env.spec().obs_channels / 3;
+    let safe_set_gamma = if args.env == EnvKind::Pushing {
+        0.8
+    } else {
+        0.3
+    };
+    let mut pretrain = PretrainConfig::new(
+        preset(args.preset),
+        args.seed,
+        stack,
+        env.action_space().dim(),
+        safe_set_gamma,
+    );
+    pretrain.recursive_safe_set = !args.bc_safe_set;
+    if let Some(d) = args.model_steps_divisor {
+        anyhow::ensure!(d >= 1, "--model-steps-divisor must be at least 1");
+        pretrain.set_model_steps_divisor(d);
+    }
+    let (iterations, episodes_per_iteration) = match args.preset {
+        PresetArg::Smoke => (2, 2),
+        PresetArg::Quick | PresetArg::Cpu => (10, 10),
+        PresetArg::Paper => (25, 10),
+    };
+    let (horizon, delta_s) = safepix_actors::ls3_task_planning(args.env);
+    let cfg = RunConfig {
+        algo: "ls3".into(),
+        env: args.env.name().into(),
+        preset: args.preset.name().into(),
+        seed: args.seed,
+        device: args.device.name().into(),
+        actors: args.actors,
+        iterations,
+        episodes_per_iteration,
+        planner: PlannerConfig {
+            safe_set: true,
+            horizon,
+            delta_s,
+        },
+        pretrain,
+    };
+    match args.preset {
+        PresetArg::Quick => cfg.overlay(QUICK_OVERLAY, "the quick preset (configs/quick.toml)"),
+        _ => Ok(cfg),
+    }
+}
+
+/// `--config FILE`, then every `--set`, over `cfg`.
+pub fn finish_config(args: &PretrainArgs, mut cfg: RunConfig) -> anyhow::Result<RunConfig> {
+    if let Some(path) = &args.config {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
+        cfg = cfg.overlay(&text, &path.display().to_string())?;
+    }
+    cfg.set(&args.sets)
+}
+
+/// The run directory of `args`: `--run-dir` or runs/ls3-<env>-<preset>-s<seed>.
+pub fn run_dir(args: &PretrainArgs) -> PathBuf {
+    args.run_dir.clone().unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/ls3-{}-{}-s{}",
+            args.env,
+            args.preset.name(),
+            args.seed
+        ))
+    })
 }
 
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
@@ -105,21 +203,17 @@ pub struct Offline {
 }
 
 pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
-    let offline = offline(args)?;
+    let cfg = finish_config(args, base_config(args)?)?;
+    let offline = offline(args, &cfg)?;
     println!("{}", offline.summary);
     Ok(0)
 }
 
-/// Collects missing datasets, trains the offline phase, writes the run
-/// directory (config.json, metrics.jsonl, checkpoints/policy-v1.bin, summary.json).
-pub fn offline(args: &PretrainArgs) -> anyhow::Result<Offline> {
-    let preset_name = format!("{:?}", args.preset).to_lowercase();
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| {
-        PathBuf::from(format!(
-            "runs/ls3-{}-{preset_name}-s{}",
-            args.env, args.seed
-        ))
-    });
+/// Collects missing datasets, trains the offline phase of `cfg`, writes the
+/// run directory (config.toml, metrics.jsonl, checkpoints/policy-v1.bin, summary.json).
+pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offline> {
+    let preset_name = args.preset.name();
+    let run_dir = run_dir(args);
     let data_dir = args.data.clone().unwrap_or_else(|| run_dir.join("data"));
     for dir in [&run_dir, &data_dir, &run_dir.join("checkpoints")] {
         std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
@@ -140,7 +234,7 @@ pub fn offline(args: &PretrainArgs) -> anyhow::Result<Offline> {
             } else {
                 episodes
             };
-            collect.actors = args.actors;
+            collect.actors = run_cfg.actors;
             collect.seed = args.seed;
             collect.out = path.clone();
             if crate::supervisor::collect(&collect)? != 0 {
@@ -157,34 +251,14 @@ pub fn offline(args: &PretrainArgs) -> anyhow::Result<Offline> {
         dataset_paths.push((std::fs::canonicalize(&path)?, on_policy));
     }
 
-    let env = make_env(args.env, PolicyKind::Teacher);
-    let stack = env.spec().obs_channels / 3;
-    let safe_set_gamma = if args.env == EnvKind::Pushing {
-        0.8
-    } else {
-        0.3
-    };
-    let mut cfg = PretrainConfig::new(
-        preset(args.preset),
-        args.seed,
-        stack,
-        env.action_space().dim(),
-        safe_set_gamma,
-    );
-    cfg.recursive_safe_set = !args.bc_safe_set;
-    if let Some(d) = args.model_steps_divisor {
-        cfg.set_model_steps_divisor(d);
-    }
+    let cfg = run_cfg.pretrain.clone();
     let init = match &args.init_from {
         Some(path) => {
             Some(std::fs::read(path).with_context(|| format!("read {}", path.display()))?)
         }
         None => None,
     };
-    write_json(
-        &run_dir.join("config.json"),
-        &serde_json::json!({"algo": "ls3", "env": args.env.name(), "device": format!("{:?}", args.device), "pretrain": cfg}),
-    )?;
+    run_cfg.write(&run_dir.join(CONFIG_FILE))?;
     let metrics_path = run_dir.join("metrics.jsonl");
     let mut metrics = std::io::BufWriter::new(
         std::fs::File::create(&metrics_path)

@@ -14,7 +14,8 @@ use safepix_envs::PolicyKind;
 use safepix_learner::ls3_online::Ls3RunConfig;
 
 use crate::cli::CollectArgs;
-use crate::pretrain::{PresetArg, PretrainArgs, offline, write_json};
+use crate::config::RunConfig;
+use crate::pretrain::{CONFIG_FILE, PretrainArgs, offline, write_json};
 use crate::supervisor::{Supervised, supervise};
 
 #[derive(Debug, Clone, Args)]
@@ -40,35 +41,100 @@ pub struct TrainArgs {
     /// Base δ_S (default: the task's, 0.8 Navigation, Pushing / 0.5 Reacher).
     #[arg(long)]
     pub delta_s: Option<f64>,
+    /// Run these seeds one after another (`0..3` = 0, 1, 2; or `0,4,7`), each
+    /// into RUN_DIR/seed-S, and write RUN_DIR/seeds.md and seeds.json: the
+    /// paper's mean ± standard error. A seed whose run already finished with
+    /// the same configuration is read, not run again.
+    #[arg(long, value_parser = parse_seeds, conflicts_with = "seed")]
+    pub seeds: Option<Seeds>,
+}
+
+/// The seeds of `--seeds`.
+#[derive(Debug, Clone)]
+pub struct Seeds(pub Vec<u64>);
+
+fn parse_seeds(s: &str) -> Result<Seeds, String> {
+    let bad = |e: std::num::ParseIntError| format!("{s}: {e}");
+    let seeds: Vec<u64> = match s.split_once("..") {
+        Some((a, b)) => (a.trim().parse().map_err(bad)?..b.trim().parse().map_err(bad)?).collect(),
+        None => s
+            .split(',')
+            .map(|x| x.trim().parse().map_err(bad))
+            .collect::<Result<_, _>>()?,
+    };
+    if seeds.is_empty() {
+        return Err(format!("{s}: no seeds"));
+    }
+    Ok(Seeds(seeds))
+}
+
+/// The configuration of `args`: preset, then the flags, then `--config`
+/// and `--set`.
+pub fn resolve(args: &TrainArgs) -> anyhow::Result<RunConfig> {
+    let mut cfg = crate::pretrain::base_config(&args.base)?;
+    if let Some(u) = args.iterations {
+        cfg.iterations = u;
+    }
+    if let Some(k) = args.episodes_per_iteration {
+        cfg.episodes_per_iteration = k;
+    }
+    if args.no_safe_set {
+        cfg.planner.safe_set = false;
+    }
+    if let Some(h) = args.horizon {
+        cfg.planner.horizon = h;
+    }
+    if let Some(d) = args.delta_s {
+        cfg.planner.delta_s = d;
+    }
+    cfg.validate().context("flags")?;
+    crate::pretrain::finish_config(&args.base, cfg)
 }
 
 /// The offline phase a `safepix pretrain` left in `--run-dir`, checked
-/// against the flags.
-fn reuse(args: &PretrainArgs) -> anyhow::Result<crate::pretrain::Offline> {
+/// against the configuration: the online settings may differ, the offline
+/// ones may not.
+fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain::Offline> {
     let run_dir = args
         .run_dir
         .clone()
         .context("--reuse-offline needs --run-dir")?;
-    let read = |name: &str| -> anyhow::Result<serde_json::Value> {
+    let read = |name: &str| -> anyhow::Result<String> {
         let path = run_dir.join(name);
-        let text =
-            std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
-        serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))
+        std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))
     };
-    let (config, summary) = (read("config.json")?, read("summary.json")?);
-    let preset = format!("{:?}", args.preset).to_lowercase();
+    let summary: serde_json::Value =
+        serde_json::from_str(&read("summary.json")?).context("parse summary.json")?;
+    let done: RunConfig = toml::from_str(&read(CONFIG_FILE)?)
+        .map_err(|e| anyhow::anyhow!("{}: {}", run_dir.join(CONFIG_FILE).display(), e.message()))?;
     anyhow::ensure!(
         summary["phase"] == "offline"
-            && summary["env"] == args.env.name()
-            && summary["preset"] == preset.as_str()
-            && summary["seed"] == args.seed,
-        "{} holds no offline phase of {} / {preset} / seed {}",
+            && (
+                done.algo.as_str(),
+                done.env.as_str(),
+                done.preset.as_str(),
+                done.seed
+            ) == (
+                cfg.algo.as_str(),
+                cfg.env.as_str(),
+                cfg.preset.as_str(),
+                cfg.seed
+            ),
+        "{} holds no offline phase of {} / {} / seed {}",
         run_dir.display(),
-        args.env,
-        args.seed
+        cfg.env,
+        cfg.preset,
+        cfg.seed
     );
-    let pretrain: safepix_learner::ls3::PretrainConfig =
-        serde_json::from_value(config["pretrain"].clone()).context("config.json: pretrain")?;
+    let (mut a, mut b) = (done.pretrain.clone(), cfg.pretrain.clone());
+    a.online_steps = [0; 6];
+    b.online_steps = [0; 6];
+    anyhow::ensure!(
+        a == b,
+        "--reuse-offline: the offline settings differ from the ones {} was trained with; \
+         only online settings may change",
+        run_dir.display()
+    );
     let data_dir = args.data.clone().unwrap_or_else(|| run_dir.join("data"));
     let datasets = crate::pretrain::offline_sets(args.env)
         .into_iter()
@@ -83,7 +149,7 @@ fn reuse(args: &PretrainArgs) -> anyhow::Result<crate::pretrain::Offline> {
     let checkpoint = std::fs::canonicalize(run_dir.join("checkpoints").join("policy-v1.bin"))?;
     Ok(crate::pretrain::Offline {
         run_dir,
-        config: pretrain,
+        config: cfg.pretrain.clone(),
         datasets,
         checkpoint,
         summary,
@@ -91,62 +157,70 @@ fn reuse(args: &PretrainArgs) -> anyhow::Result<crate::pretrain::Offline> {
 }
 
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
+    match &args.seeds {
+        Some(seeds) => crate::seeds::run(args, &seeds.0),
+        None => {
+            let cfg = resolve(args)?;
+            Ok(match run_one(args, &cfg)? {
+                Ok(_) => 0,
+                Err(code) => code,
+            })
+        }
+    }
+}
+
+/// One training run: its summary, or the exit code of a signal that stopped it.
+pub fn run_one(
+    args: &TrainArgs,
+    cfg: &RunConfig,
+) -> anyhow::Result<Result<serde_json::Value, i32>> {
     let started = Instant::now();
-    let (u, k) = match args.base.preset {
-        PresetArg::Smoke => (2, 2),
-        PresetArg::Cpu => (10, 10),
-        PresetArg::Paper => (25, 10),
-    };
-    let iterations = args.iterations.unwrap_or(u);
-    let episodes_per_iteration = args.episodes_per_iteration.unwrap_or(k);
-    anyhow::ensure!(
-        iterations >= 1 && episodes_per_iteration >= 1,
-        "--iterations and --episodes-per-iteration must be at least 1"
-    );
     let off = if args.reuse_offline {
-        reuse(&args.base)?
+        reuse(&args.base, cfg)?
     } else {
-        offline(&args.base)?
+        offline(&args.base, cfg)?
     };
+    let run_dir: PathBuf = std::fs::canonicalize(&off.run_dir)?;
+    cfg.write(&run_dir.join(CONFIG_FILE))?;
     let run_cfg = Ls3RunConfig {
         pretrain: off.config.clone(),
         datasets: off.datasets.clone(),
         checkpoint: off.checkpoint.clone(),
-        iterations,
-        episodes_per_iteration,
+        iterations: cfg.iterations,
+        episodes_per_iteration: cfg.episodes_per_iteration,
     };
-    let run_dir: PathBuf = std::fs::canonicalize(&off.run_dir)?;
     write_json(&Ls3RunConfig::path(&run_dir), &run_cfg)?;
 
     let mut collect = CollectArgs::parse_default();
     collect.env = args.base.env;
     collect.policy = PolicyKind::Teacher; // the fixed start of the task
-    collect.actors = args.base.actors;
-    collect.seed = args.base.seed;
-    let preset_name = format!("{:?}", args.base.preset).to_lowercase();
+    collect.actors = cfg.actors;
+    collect.seed = cfg.seed;
     let mode = [
         "--mode".to_string(),
         "ls3".into(),
         "--run-dir".into(),
         run_dir.display().to_string(),
     ];
-    let mut actor_extra = vec!["--ls3-preset".to_string(), preset_name.clone()];
-    if args.no_safe_set {
+    let nets_preset = format!("{:?}", cfg.pretrain.preset).to_lowercase();
+    let mut actor_extra = vec![
+        "--ls3-preset".to_string(),
+        nets_preset,
+        "--ls3-horizon".into(),
+        cfg.planner.horizon.to_string(),
+        "--ls3-delta-s".into(),
+        cfg.planner.delta_s.to_string(),
+    ];
+    if !cfg.planner.safe_set {
         actor_extra.push("--ls3-no-safe-set".into());
     }
-    if let Some(h) = args.horizon {
-        actor_extra.extend(["--ls3-horizon".into(), h.to_string()]);
-    }
-    if let Some(d) = args.delta_s {
-        actor_extra.extend(["--ls3-delta-s".into(), d.to_string()]);
-    }
     eprintln!(
-        "safepix train: ls3 on {} ({preset_name}): {iterations} iteration(s) of {episodes_per_iteration} episode(s) with {} actor(s)",
-        args.base.env, args.base.actors
+        "safepix train: ls3 on {} ({}): {} iteration(s) of {} episode(s) with {} actor(s)",
+        cfg.env, cfg.preset, cfg.iterations, cfg.episodes_per_iteration, cfg.actors
     );
     let report = match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
         Supervised::Finished { report, .. } => report,
-        Supervised::Signalled(code) => return Ok(code),
+        Supervised::Signalled(code) => return Ok(Err(code)),
     };
     let ls3 = report["ls3"].clone();
     let plotted = crate::plots::learning_curves(
@@ -157,22 +231,22 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
     anyhow::ensure!(ls3.is_object(), "the learner reported no LS³ figures");
     let summary = serde_json::json!({
         "algo": "ls3",
-        "env": args.base.env.name(),
-        "preset": preset_name,
-        "seed": args.base.seed,
+        "env": cfg.env,
+        "preset": cfg.preset,
+        "seed": cfg.seed,
         "episodes_online": ls3["episodes_online"],
         "success_rate": ls3["success_rate"],
         "violation_rate": ls3["violation_rate"],
         "mean_return": ls3["mean_return"],
         "env_steps": ls3["env_steps"],
         "wall_clock_s": started.elapsed().as_secs_f64(),
-        "iterations": iterations,
-        "episodes_per_iteration": episodes_per_iteration,
+        "iterations": cfg.iterations,
+        "episodes_per_iteration": cfg.episodes_per_iteration,
         "ablation": {
-            "safe_set": !args.no_safe_set,
-            "recursive_safe_set": off.config.recursive_safe_set,
-            "horizon": args.horizon,
-            "delta_s": args.delta_s,
+            "safe_set": cfg.planner.safe_set,
+            "recursive_safe_set": cfg.pretrain.recursive_safe_set,
+            "horizon": cfg.planner.horizon,
+            "delta_s": cfg.planner.delta_s,
         },
         "offline": off.summary["report"],
         "learner": report,
@@ -186,5 +260,5 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         summary["violation_rate"],
         run_dir.display()
     );
-    Ok(0)
+    Ok(Ok(summary))
 }

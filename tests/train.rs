@@ -7,7 +7,7 @@ mod common;
 use std::time::Duration;
 
 use common::{Running, TempDir, leftovers, safepix};
-use safepix_learner::dataset::read_dataset;
+use safepix_learner::dataset::{read_dataset, read_json_topic};
 
 #[test]
 fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
@@ -32,6 +32,12 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
         "2",
     ]);
     cmd.arg("--run-dir").arg(&run_dir);
+    cmd.args([
+        "--set",
+        "planner.delta_s=0.75",
+        "--set",
+        "pretrain.vae_steps=3",
+    ]);
     let mut run = Running::start(cmd);
     let status = run.wait(Duration::from_secs(300));
     assert!(status.success(), "train failed: {status:?}");
@@ -97,10 +103,132 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     );
     let png = std::fs::read(run_dir.join("plots").join("learning_curves.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
-    for f in ["config.json", "ls3.json"] {
-        assert!(run_dir.join(f).exists(), "{f}");
-    }
+    assert!(run_dir.join("ls3.json").exists());
+    // The resolved configuration, with the --set overrides in it.
+    let config: toml::Table =
+        toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();
+    assert_eq!(config["iterations"].as_integer(), Some(2));
+    assert_eq!(config["planner"]["delta_s"].as_float(), Some(0.75));
+    assert_eq!(config["pretrain"]["vae_steps"].as_integer(), Some(3));
+    assert_eq!(summary["ablation"]["delta_s"], 0.75);
+    let vae_steps = lines.iter().filter(|l| l["model"] == "vae").count();
+    assert_eq!(
+        vae_steps, 3,
+        "--set pretrain.vae_steps reached the offline phase"
+    );
+
+    // Training scalars on Foxglove channels: the metrics lines of every
+    // online episode and update.
+    let mcap = run_dir.join("run.mcap");
+    let episode_msgs = read_json_topic(&mcap, "/ls3/episode").unwrap();
+    let update_msgs = read_json_topic(&mcap, "/ls3/update").unwrap();
+    let metric_episodes = lines.iter().filter(|l| l["kind"] == "episode").count();
+    assert_eq!(episode_msgs.len(), metric_episodes);
+    assert_eq!(episode_msgs.len(), episodes.len(), "one per stored episode");
+    assert_eq!(update_msgs.len(), 2);
+    assert_eq!(update_msgs[1]["published_version"], 3);
+    assert!(update_msgs[0]["losses"]["value_td"].is_number());
     let run_id = u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
     let (files, root) = leftovers(run_id);
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}
+
+#[test]
+fn bad_settings_are_refused_before_anything_starts() {
+    let dir = TempDir::new("train-bad");
+    let run_dir = dir.path().join("run");
+    for (set, expected) in [
+        ("iterashuns=2", "unknown key `iterashuns`"),
+        ("iterations=two", "`iterations` takes integer"),
+        (
+            "planner.delta_s=2",
+            "`planner.delta_s` must be in [0, 1], found 2",
+        ),
+    ] {
+        let out = safepix()
+            .args(["train", "--preset", "smoke", "--set", set])
+            .arg("--run-dir")
+            .arg(&run_dir)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{set} was accepted");
+        assert!(stderr.contains(expected), "{set}: {stderr}");
+        assert!(
+            !run_dir.exists(),
+            "{set}: a refused run wrote {}",
+            run_dir.display()
+        );
+    }
+    let config = dir.path().join("bad.toml");
+    std::fs::write(&config, "[planner]\nhorizon = -1\n").unwrap();
+    let out = safepix()
+        .args(["train", "--preset", "smoke", "--config"])
+        .arg(&config)
+        .arg("--run-dir")
+        .arg(&run_dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("bad.toml") && stderr.contains("planner.horizon"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
+    let dir = TempDir::new("train-seeds");
+    let root = dir.path().join("sweep");
+    let sweep = || {
+        let mut cmd = safepix();
+        cmd.args(["train", "--preset", "smoke", "--actors", "1"]);
+        cmd.args(["--iterations", "1", "--episodes-per-iteration", "1"]);
+        cmd.args(["--seeds", "3..5", "--run-dir"]).arg(&root);
+        let mut run = Running::start(cmd);
+        let status = run.wait(Duration::from_secs(300));
+        assert!(status.success(), "sweep failed: {status:?}");
+        (run.json(), run.err_lines.join("\n"))
+    };
+    let (table, _) = sweep();
+    let rows = table["seeds"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    for (row, seed) in rows.iter().zip([3, 4]) {
+        assert_eq!(row["seed"], seed);
+        assert_eq!(row["episodes_online"], 1);
+        assert_eq!(row["reused"], false);
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(root.join(format!("seed-{seed}/summary.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(summary["seed"], seed);
+        assert_eq!(row["success_rate"], summary["success_rate"]);
+    }
+    let rates: Vec<f64> = rows
+        .iter()
+        .map(|r| r["success_rate"].as_f64().unwrap())
+        .collect();
+    let mean = table["success_rate"]["mean"].as_f64().unwrap();
+    assert!((mean - (rates[0] + rates[1]) / 2.0).abs() < 1e-12);
+    let se = table["success_rate"]["se"].as_f64().unwrap();
+    assert!(
+        (se - (rates[0] - rates[1]).abs() / 2.0).abs() < 1e-12,
+        "s.e. of two values"
+    );
+    let md = std::fs::read_to_string(root.join("seeds.md")).unwrap();
+    assert!(md.contains("| mean ± s.e. |"), "{md}");
+
+    // The same sweep again runs nothing: both seeds are finished.
+    let (again, stderr) = sweep();
+    assert!(
+        again["seeds"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|r| r["reused"] == true),
+        "{again}"
+    );
+    assert_eq!(again["success_rate"], table["success_rate"]);
+    assert_eq!(stderr.matches("reading it").count(), 2, "{stderr}");
 }

@@ -94,13 +94,18 @@ impl Ls3Acting {
     }
 }
 
-/// The LS³ planner of a task: horizon H and δ_S of `ls3.md`, then the ablations.
-pub fn ls3_planner(env: EnvKind, acting: Ls3Acting, low: Vec<f32>, high: Vec<f32>) -> CemConfig {
-    let (horizon, delta_s) = match env {
+/// The planning horizon H and base δ_S of a task (`ls3.md`).
+pub fn ls3_task_planning(env: EnvKind) -> (usize, f64) {
+    match env {
         EnvKind::Navigation => (5, 0.8),
         EnvKind::Reacher => (3, 0.5),
         EnvKind::Pushing => (3, 0.8),
-    };
+    }
+}
+
+/// The LS³ planner of a task: horizon H and δ_S of `ls3.md`, then the ablations.
+pub fn ls3_planner(env: EnvKind, acting: Ls3Acting, low: Vec<f32>, high: Vec<f32>) -> CemConfig {
+    let (horizon, delta_s) = ls3_task_planning(env);
     let cem = acting.preset.cem(
         low,
         high,

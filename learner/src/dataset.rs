@@ -161,6 +161,14 @@ const SUMMARY_SCHEMA: &str = r#"{
   }
 }"#;
 
+/// Training scalars (`/ls3/episode`, `/ls3/update`): one JSON object per
+/// message, plottable in Foxglove by path (`/ls3/update.losses.value_td`).
+const SCALARS_SCHEMA: &str = r#"{
+  "title": "safepix.TrainingScalars",
+  "type": "object",
+  "additionalProperties": true
+}"#;
+
 pub const TOPIC_FRAME: &str = "/camera/rgb";
 pub const TOPIC_STEP: &str = "/episode/step";
 pub const TOPIC_SUMMARY: &str = "/episode/summary";
@@ -199,6 +207,9 @@ pub struct McapDataset {
     frame_channel: u16,
     step_channel: u16,
     summary_channel: u16,
+    /// Scalar topics, their channels created on first use.
+    scalar_channels: BTreeMap<String, u16>,
+    scalars_schema: Option<u16>,
     sequence: u32,
     episodes: u64,
 }
@@ -268,6 +279,8 @@ impl McapDataset {
             frame_channel,
             step_channel,
             summary_channel,
+            scalar_channels: BTreeMap::new(),
+            scalars_schema: None,
             sequence: 0,
             episodes: 0,
         })
@@ -324,6 +337,48 @@ impl McapDataset {
         Ok(summary)
     }
 
+    /// Appends one message of training scalars to `topic` (created on first
+    /// use, JSON with a `safepix.TrainingScalars` schema), on the same clock
+    /// as the episodes: it lands after the frames written before it.
+    pub fn write_scalars(
+        &mut self,
+        topic: &str,
+        value: &serde_json::Value,
+    ) -> Result<(), DatasetError> {
+        let mcap_err = |source| DatasetError::Mcap {
+            path: self.path.clone(),
+            source,
+        };
+        let channel = match self.scalar_channels.get(topic) {
+            Some(&c) => c,
+            None => {
+                let schema = match self.scalars_schema {
+                    Some(s) => s,
+                    None => {
+                        let s = self
+                            .writer
+                            .add_schema(
+                                "safepix.TrainingScalars",
+                                "jsonschema",
+                                SCALARS_SCHEMA.as_bytes(),
+                            )
+                            .map_err(mcap_err)?;
+                        self.scalars_schema = Some(s);
+                        s
+                    }
+                };
+                let c = self
+                    .writer
+                    .add_channel(schema, topic, "json", &BTreeMap::new())
+                    .map_err(mcap_err)?;
+                self.scalar_channels.insert(topic.to_owned(), c);
+                c
+            }
+        };
+        let bytes = serde_json::to_vec(value).expect("JSON values serialize");
+        self.put(channel, &bytes)
+    }
+
     /// Writes the summary section and closes the file.
     pub fn finish(mut self) -> Result<u64, DatasetError> {
         self.writer.finish().map_err(|source| DatasetError::Mcap {
@@ -353,6 +408,35 @@ fn step_record(episode: u64, t: &Transition) -> StepRecord {
         incarnation: t.header.incarnation,
         env_index: t.header.env_index,
     }
+}
+
+/// Every message of a JSON `topic` (the training scalars) in an MCAP file, in order.
+pub fn read_json_topic(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, DatasetError> {
+    let bytes = std::fs::read(path).map_err(|source| DatasetError::Read {
+        path: path.to_owned(),
+        source,
+    })?;
+    let stream = mcap::MessageStream::new(&bytes).map_err(|source| DatasetError::Mcap {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mut out = Vec::new();
+    for message in stream {
+        let message = message.map_err(|source| DatasetError::Mcap {
+            path: path.to_owned(),
+            source,
+        })?;
+        if message.channel.topic == topic {
+            out.push(serde_json::from_slice(&message.data).map_err(|e| {
+                DatasetError::Malformed {
+                    path: path.to_owned(),
+                    topic: topic.into(),
+                    detail: e.to_string(),
+                }
+            })?);
+        }
+    }
+    Ok(out)
 }
 
 /// One episode read back from a dataset file.

@@ -336,6 +336,9 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                 report.successes += u64::from(summary.success);
                 report.violations += u64::from(summary.constraint_violated);
                 o.on_episode(&episode)?;
+                for (topic, line) in o.scalars.drain(..) {
+                    ds.write_scalars(topic, &line)?;
+                }
                 continue;
             }
             match (&mut dataset, target) {
@@ -405,6 +408,11 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                     &bytes,
                 )?;
                 report.weights_bytes = bytes.len();
+            }
+            if let Some(ds) = &mut dataset {
+                for (topic, line) in o.scalars.drain(..) {
+                    ds.write_scalars(topic, &line)?;
+                }
             }
             done |= o.done();
         }

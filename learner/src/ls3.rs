@@ -559,7 +559,8 @@ mod tests {
 pub const CPU_VAE_LR: f64 = 1e-3;
 
 /// Everything the offline phase needs, resolved from a preset.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PretrainConfig {
     pub preset: Preset,
     pub seed: u64,

@@ -87,6 +87,69 @@ pub fn write_checkpoint(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("rename to {}", path.display()))
 }
 
+/// run.mcap topics of the metrics lines.
+pub const TOPIC_EPISODE: &str = "/ls3/episode";
+pub const TOPIC_UPDATE: &str = "/ls3/update";
+
+/// The progress line on stderr: redrawn in place on a terminal, one line
+/// per episode otherwise (logs).
+#[derive(Debug)]
+struct Progress {
+    terminal: bool,
+    drawn: bool,
+}
+
+impl Progress {
+    fn new() -> Self {
+        use std::io::IsTerminal;
+        Self {
+            terminal: std::io::stderr().is_terminal(),
+            drawn: false,
+        }
+    }
+
+    fn show(&mut self, text: &str) {
+        if self.terminal {
+            eprint!("\r{text}\x1b[K");
+            self.drawn = true;
+        } else {
+            eprintln!("{text}");
+        }
+    }
+
+    /// A message that must stay: below the bar, which is drawn again next time.
+    fn line(&mut self, text: &str) {
+        if std::mem::take(&mut self.drawn) {
+            eprintln!();
+        }
+        eprintln!("{text}");
+    }
+}
+
+fn bar(done: u64, total: u64, width: usize) -> String {
+    let filled = (done as usize * width)
+        .checked_div(total as usize)
+        .unwrap_or(width);
+    format!(
+        "[{}{}]",
+        "#".repeat(filled.min(width)),
+        "-".repeat(width - filled.min(width))
+    )
+}
+
+/// `1h02m`, `4m05s`, `12s`.
+fn clock(seconds: f64) -> String {
+    if !seconds.is_finite() {
+        return "?".into();
+    }
+    let s = seconds.round() as u64;
+    match (s / 3600, s % 3600 / 60, s % 60) {
+        (0, 0, s) => format!("{s}s"),
+        (0, m, s) => format!("{m}m{s:02}s"),
+        (h, m, _) => format!("{h}h{m:02}m"),
+    }
+}
+
 type Trained = Result<(Ls3Trainer, Ls3Data, BTreeMap<String, f32>, f64), NonFiniteLoss>;
 
 /// Online phase state of the learner.
@@ -113,6 +176,10 @@ pub struct Online {
     /// Episodes of older versions (stored, not counted).
     pub stale_episodes: u64,
     pub random_actions: u64,
+    /// Metrics lines not yet copied into run.mcap: (topic, line).
+    pub scalars: Vec<(&'static str, serde_json::Value)>,
+    started: Instant,
+    progress: Progress,
 }
 
 impl std::fmt::Debug for Online {
@@ -171,13 +238,19 @@ impl Online {
             env_steps: 0,
             stale_episodes: 0,
             random_actions: 0,
+            scalars: Vec::new(),
+            started: Instant::now(),
+            progress: Progress::new(),
         };
         Ok((online, bytes))
     }
 
-    fn log(&mut self, line: serde_json::Value) -> anyhow::Result<()> {
+    /// One metrics.jsonl line, queued for run.mcap's `topic` too.
+    fn log(&mut self, topic: &'static str, line: serde_json::Value) -> anyhow::Result<()> {
         writeln!(self.metrics, "{line}").context("write metrics.jsonl")?;
-        self.metrics.flush().context("write metrics.jsonl")
+        self.metrics.flush().context("write metrics.jsonl")?;
+        self.scalars.push((topic, line));
+        Ok(())
     }
 
     /// All iterations done and the last update published.
@@ -212,33 +285,38 @@ impl Online {
         } else {
             self.stale_episodes += 1;
         }
-        self.log(serde_json::json!({
-            "kind": "episode",
-            "iteration": self.iteration,
-            "policy_version": summary.policy_version,
-            "counted": counts,
-            "online_episode": if counts { Some(self.episodes) } else { None },
-            "actor_id": summary.actor_id,
-            "steps": summary.steps,
-            "return": summary.episode_return,
-            "success": summary.success,
-            "violation": summary.constraint_violated,
-            "random_actions": random,
-            "success_rate": self.successes as f64 / self.episodes.max(1) as f64,
-            "violation_rate": self.violations as f64 / self.episodes.max(1) as f64,
-        }))?;
+        self.log(
+            TOPIC_EPISODE,
+            serde_json::json!({
+                "kind": "episode",
+                "iteration": self.iteration,
+                "policy_version": summary.policy_version,
+                "counted": counts,
+                "online_episode": if counts { Some(self.episodes) } else { None },
+                "actor_id": summary.actor_id,
+                "steps": summary.steps,
+                "return": summary.episode_return,
+                "success": summary.success,
+                "violation": summary.constraint_violated,
+                "random_actions": random,
+                "success_rate": self.successes as f64 / self.episodes.max(1) as f64,
+                "violation_rate": self.violations as f64 / self.episodes.max(1) as f64,
+            }),
+        )?;
         if counts {
-            eprintln!(
-                "learner: ls3 iteration {}/{}, episode {}/{} (version {}): {} steps, success {}, violation {}",
+            let total = self.cfg.iterations as u64 * self.cfg.episodes_per_iteration;
+            let elapsed = self.started.elapsed().as_secs_f64();
+            self.progress.show(&format!(
+                "ls3 {} iteration {}/{} · episodes {}/{total} · success {} · violations {} · {} elapsed, ETA {}",
+                bar(self.episodes, total, 20),
                 self.iteration,
                 self.cfg.iterations,
-                self.counted,
-                self.cfg.episodes_per_iteration,
-                self.version,
-                summary.steps,
-                summary.success,
-                summary.constraint_violated
-            );
+                self.episodes,
+                self.successes,
+                self.violations,
+                clock(elapsed),
+                clock(elapsed / self.episodes as f64 * (total - self.episodes) as f64),
+            ));
         }
         if self.counted >= self.cfg.episodes_per_iteration && self.worker.is_none() {
             self.start_update()?;
@@ -282,19 +360,22 @@ impl Online {
             .join("checkpoints")
             .join(format!("policy-v{}.bin", self.version + 1));
         write_checkpoint(&ckpt, &bytes)?;
-        self.log(serde_json::json!({
-            "kind": "update",
-            "iteration": self.iteration,
-            "published_version": self.version + 1,
-            "seconds": seconds,
-            "transitions": data.transitions(),
-            "losses": losses,
-        }))?;
-        eprintln!(
+        self.log(
+            TOPIC_UPDATE,
+            serde_json::json!({
+                "kind": "update",
+                "iteration": self.iteration,
+                "published_version": self.version + 1,
+                "seconds": seconds,
+                "transitions": data.transitions(),
+                "losses": losses,
+            }),
+        )?;
+        self.progress.line(&format!(
             "learner: ls3 iteration {} trained in {seconds:.1} s; publishing version {}",
             self.iteration,
             self.version + 1
-        );
+        ));
         self.idle = Some((trainer, data));
         self.version += 1;
         self.iteration += 1;
@@ -315,5 +396,21 @@ impl Online {
             "random_actions": self.random_actions,
             "final_policy_version": self.version,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn progress_bar_and_clock() {
+        assert_eq!(bar(0, 10, 10), "[----------]");
+        assert_eq!(bar(5, 10, 10), "[#####-----]");
+        assert_eq!(bar(10, 10, 4), "[####]");
+        assert_eq!(clock(12.4), "12s");
+        assert_eq!(clock(245.0), "4m05s");
+        assert_eq!(clock(3720.0), "1h02m");
+        assert_eq!(clock(f64::INFINITY), "?");
     }
 }

@@ -1,0 +1,350 @@
+//! The resolved configuration of a training run.
+//!
+//! `safepix train` builds it from the flags and the preset, lays the
+//! preset's embedded overlay (`configs/<preset>.toml`, for presets defined
+//! as changes to another), then a `--config FILE` overlay, then every
+//! `--set key=value`, checks it, and writes it to `RUN_DIR/config.toml`.
+//! Overlays and `--set` name keys as dotted paths into this structure
+//! (`iterations`, `planner.delta_s`, `pretrain.vae_lr`); an unknown key, a
+//! value of the wrong type or one out of range is refused with the key, what
+//! was expected and what was found.
+
+use std::path::Path;
+
+use anyhow::{Context, bail, ensure};
+use safepix_learner::ls3::PretrainConfig;
+use serde::{Deserialize, Serialize};
+
+/// The `quick` preset: `safepix train` with no arguments.
+pub const QUICK_OVERLAY: &str = include_str!("../configs/quick.toml");
+
+/// Everything a `safepix train --algo ls3` run does, resolved.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub algo: String,
+    pub env: String,
+    pub preset: String,
+    pub seed: u64,
+    pub device: String,
+    /// Actor processes.
+    pub actors: usize,
+    /// U: online iterations.
+    pub iterations: usize,
+    /// K: counted episodes per iteration.
+    pub episodes_per_iteration: u64,
+    pub planner: PlannerConfig,
+    pub pretrain: PretrainConfig,
+}
+
+/// What the actors' CEM planner is told beyond its preset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// `false` = LS³ (−SS): no terminal safe-set constraint.
+    pub safe_set: bool,
+    /// Planning horizon H.
+    pub horizon: usize,
+    /// Base δ_S of the adaptive safe-set threshold.
+    pub delta_s: f64,
+}
+
+/// Keys fixed by flags or by the task; an overlay may repeat them only with
+/// the same value.
+const FIXED: [(&str, &str); 9] = [
+    ("algo", "--algo"),
+    ("env", "--env"),
+    ("preset", "--preset"),
+    ("seed", "--seed"),
+    ("device", "--device"),
+    ("pretrain.preset", "--preset"),
+    ("pretrain.seed", "--seed"),
+    ("pretrain.stack", "the task's frame stack"),
+    ("pretrain.action_dim", "the task's action space"),
+];
+
+impl RunConfig {
+    /// Applies a TOML overlay (`source` names it in errors).
+    pub fn overlay(&self, text: &str, source: &str) -> anyhow::Result<Self> {
+        let table: toml::Table =
+            toml::from_str(text).with_context(|| format!("{source}: not valid TOML"))?;
+        let mut sets = Vec::new();
+        flatten(&table, "", &mut sets);
+        self.apply(sets.iter().map(|(k, v)| (k.as_str(), v.clone())), source)
+    }
+
+    /// Applies `--set key=value` overrides; the value is TOML (`3`, `1e-3`,
+    /// `true`, `[1, 2]`, `"text"`; a bare word is read as a string).
+    pub fn set(&self, sets: &[String]) -> anyhow::Result<Self> {
+        let mut parsed = Vec::new();
+        for s in sets {
+            let (key, raw) = s
+                .split_once('=')
+                .with_context(|| format!("--set {s}: expected key=value"))?;
+            let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+                Ok(mut t) => t.remove("v").expect("parsed above"),
+                Err(_) => toml::Value::String(raw.to_owned()),
+            };
+            parsed.push((key.trim().to_owned(), value));
+        }
+        self.apply(parsed.iter().map(|(k, v)| (k.as_str(), v.clone())), "--set")
+    }
+
+    fn apply<'a>(
+        &self,
+        sets: impl Iterator<Item = (&'a str, toml::Value)>,
+        source: &str,
+    ) -> anyhow::Result<Self> {
+        let mut tree = toml::Value::try_from(self).context("config to TOML")?;
+        for (key, value) in sets {
+            let slot = lookup(&mut tree, key).with_context(|| {
+                let mut keys = Vec::new();
+                flatten(
+                    toml::Value::try_from(self)
+                        .ok()
+                        .as_ref()
+                        .and_then(toml::Value::as_table)
+                        .expect("a config is a table"),
+                    "",
+                    &mut keys,
+                );
+                let keys: Vec<_> = keys.into_iter().map(|(k, _)| k).collect();
+                format!(
+                    "{source}: unknown key `{key}`; the keys are: {}",
+                    keys.join(", ")
+                )
+            })?;
+            if let Some((_, flag)) = FIXED.iter().find(|(k, _)| *k == key) {
+                ensure!(
+                    *slot == value,
+                    "{source}: `{key}` is {slot} here (set by {flag}), the overlay says {value}"
+                );
+                continue;
+            }
+            *slot = coerce(key, slot, value).with_context(|| source.to_owned())?;
+        }
+        let cfg: RunConfig = tree
+            .try_into()
+            .map_err(|e: toml::de::Error| anyhow::anyhow!("{source}: {}", e.message()))?;
+        cfg.validate().with_context(|| source.to_owned())?;
+        Ok(cfg)
+    }
+
+    /// Ranges every run needs.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let p = &self.pretrain;
+        let positive: [(&str, usize); 7] = [
+            ("actors", self.actors),
+            ("iterations", self.iterations),
+            (
+                "episodes_per_iteration",
+                self.episodes_per_iteration as usize,
+            ),
+            ("planner.horizon", self.planner.horizon),
+            ("pretrain.vae_batch", p.vae_batch),
+            ("pretrain.model_batch", p.model_batch),
+            ("pretrain.stack", p.stack),
+        ];
+        for (key, v) in positive {
+            ensure!(v >= 1, "`{key}` must be at least 1, found {v}");
+        }
+        ensure!(
+            self.actors <= 64,
+            "`actors` must be at most 64, found {}",
+            self.actors
+        );
+        let unit: [(&str, f64); 2] = [
+            ("planner.delta_s", self.planner.delta_s),
+            ("pretrain.safe_set_gamma", p.safe_set_gamma),
+        ];
+        for (key, v) in unit {
+            ensure!(
+                v.is_finite() && (0.0..=1.0).contains(&v),
+                "`{key}` must be in [0, 1], found {v}"
+            );
+        }
+        ensure!(
+            p.vae_lr.is_finite() && p.vae_lr > 0.0,
+            "`pretrain.vae_lr` must be a positive number, found {}",
+            p.vae_lr
+        );
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> anyhow::Result<String> {
+        toml::to_string_pretty(self).context("config to TOML")
+    }
+
+    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
+        let text = format!(
+            "# The resolved configuration of this run (safepix {}).\n{}",
+            env!("CARGO_PKG_VERSION"),
+            self.to_toml()?
+        );
+        std::fs::write(path, text).with_context(|| format!("write {}", path.display()))
+    }
+}
+
+/// `value` in the type of `slot`: integers widen to floats, nothing else changes type.
+fn coerce(key: &str, slot: &toml::Value, value: toml::Value) -> anyhow::Result<toml::Value> {
+    use toml::Value as V;
+    Ok(match (slot, value) {
+        (V::Table(_), _) => bail!("`{key}` is a table; set one of its keys"),
+        (V::Float(_), V::Integer(i)) => V::Float(i as f64),
+        // Every integer setting is a count or a seed.
+        (V::Integer(_), V::Integer(i)) if i < 0 => bail!("`{key}` must be at least 0, found {i}"),
+        (V::Array(old), V::Array(new)) => {
+            ensure!(
+                old.len() == new.len(),
+                "`{key}` takes {} values, found {}",
+                old.len(),
+                new.len()
+            );
+            let items = old
+                .iter()
+                .zip(new)
+                .map(|(o, n)| coerce(key, o, n))
+                .collect::<anyhow::Result<_>>()?;
+            V::Array(items)
+        }
+        (old, new) if std::mem::discriminant(old) == std::mem::discriminant(&new) => new,
+        (old, new) => bail!(
+            "`{key}` takes {} (like {old}), found {} {new}",
+            old.type_str(),
+            new.type_str()
+        ),
+    })
+}
+
+fn lookup<'a>(tree: &'a mut toml::Value, key: &str) -> Option<&'a mut toml::Value> {
+    key.split('.')
+        .try_fold(tree, |node, part| node.as_table_mut()?.get_mut(part))
+}
+
+/// Dotted keys of every leaf (arrays are leaves).
+fn flatten(table: &toml::Table, prefix: &str, out: &mut Vec<(String, toml::Value)>) {
+    for (k, v) in table {
+        let key = if prefix.is_empty() {
+            k.clone()
+        } else {
+            format!("{prefix}.{k}")
+        };
+        match v {
+            toml::Value::Table(t) => flatten(t, &key, out),
+            _ => out.push((key, v.clone())),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safepix_learner::ls3::Preset;
+
+    fn config() -> RunConfig {
+        RunConfig {
+            algo: "ls3".into(),
+            env: "navigation".into(),
+            preset: "cpu".into(),
+            seed: 0,
+            device: "cpu".into(),
+            actors: 2,
+            iterations: 10,
+            episodes_per_iteration: 10,
+            planner: PlannerConfig {
+                safe_set: true,
+                horizon: 5,
+                delta_s: 0.8,
+            },
+            pretrain: PretrainConfig::new(Preset::Cpu, 0, 1, 2, 0.3),
+        }
+    }
+
+    fn set(keys: &[&str]) -> anyhow::Result<RunConfig> {
+        config().set(&keys.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+    }
+
+    #[test]
+    fn set_changes_the_named_keys_only() {
+        let c = set(&[
+            "iterations=3",
+            "planner.delta_s=0.5",
+            "pretrain.vae_lr=1",
+            "planner.safe_set=false",
+        ])
+        .unwrap();
+        assert_eq!(c.iterations, 3);
+        assert_eq!(c.planner.delta_s, 0.5);
+        assert_eq!(c.pretrain.vae_lr, 1.0, "an integer widens to a float");
+        assert!(!c.planner.safe_set);
+        let mut expected = config();
+        expected.iterations = 3;
+        expected.planner.delta_s = 0.5;
+        expected.pretrain.vae_lr = 1.0;
+        expected.planner.safe_set = false;
+        assert_eq!(c, expected);
+    }
+
+    #[test]
+    fn set_refuses_unknown_keys_wrong_types_and_ranges() {
+        let e = set(&["iterashuns=3"]).unwrap_err().to_string();
+        assert!(
+            e.contains("unknown key `iterashuns`") && e.contains("iterations"),
+            "{e}"
+        );
+        let e = format!("{:#}", set(&["iterations=many"]).unwrap_err());
+        assert!(e.contains("`iterations` takes integer"), "{e}");
+        assert!(e.contains("found string \"many\""), "{e}");
+        let e = format!("{:#}", set(&["planner.delta_s=1.5"]).unwrap_err());
+        assert!(
+            e.contains("`planner.delta_s` must be in [0, 1], found 1.5"),
+            "{e}"
+        );
+        let e = format!("{:#}", set(&["iterations=0"]).unwrap_err());
+        assert!(
+            e.contains("`iterations` must be at least 1, found 0"),
+            "{e}"
+        );
+        let e = format!("{:#}", set(&["pretrain.vae_lr=nan"]).unwrap_err());
+        assert!(
+            e.contains("`pretrain.vae_lr` must be a positive number"),
+            "{e}"
+        );
+        let e = format!("{:#}", set(&["pretrain.steps=[1, 2]"]).unwrap_err());
+        assert!(e.contains("takes 6 values, found 2"), "{e}");
+        let e = format!("{:#}", set(&["planner=3"]).unwrap_err());
+        assert!(e.contains("`planner` is a table"), "{e}");
+        let e = format!("{:#}", set(&["iterations"]).unwrap_err());
+        assert!(e.contains("expected key=value"), "{e}");
+        let e = format!("{:#}", set(&["seed=4"]).unwrap_err());
+        assert!(e.contains("set by --seed"), "{e}");
+    }
+
+    #[test]
+    fn a_written_config_reads_back_as_an_overlay_that_changes_nothing() {
+        let mut c = config();
+        c.iterations = 7;
+        let text = c.to_toml().unwrap();
+        assert_eq!(config().overlay(&text, "file").unwrap(), c);
+        let e = format!(
+            "{:#}",
+            config().overlay("env = \"reacher\"", "file").unwrap_err()
+        );
+        assert!(
+            e.contains("`env` is \"navigation\" here (set by --env)"),
+            "{e}"
+        );
+        let e = format!(
+            "{:#}",
+            config().overlay("iterations = ", "file").unwrap_err()
+        );
+        assert!(e.contains("file: not valid TOML"), "{e}");
+    }
+
+    #[test]
+    fn the_quick_preset_overlay_applies() {
+        let quick = config().overlay(QUICK_OVERLAY, "quick").unwrap();
+        assert!(quick.iterations < config().iterations);
+        assert!(quick.pretrain.vae_steps <= config().pretrain.vae_steps);
+    }
+}

@@ -1,0 +1,220 @@
+//! `safepix train --seeds A..B`: one run per seed into RUN_DIR/seed-S, then
+//! the paper's table, mean ± standard error over seeds of the success and
+//! violation rates (each seed's rates over all its online episodes), in
+//! RUN_DIR/seeds.md and RUN_DIR/seeds.json. The table is rewritten after
+//! every seed, so a stopped sweep keeps what it finished; a seed whose run
+//! directory holds a finished run of the same configuration is read again,
+//! not re-run.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde::Serialize;
+
+use crate::config::RunConfig;
+use crate::pretrain::{CONFIG_FILE, write_json};
+use crate::train::{TrainArgs, resolve, run_one};
+
+#[derive(Debug, Clone, Serialize)]
+struct Row {
+    seed: u64,
+    episodes_online: u64,
+    success_rate: f64,
+    violation_rate: f64,
+    mean_return: f64,
+    wall_clock_s: f64,
+    /// Read from an earlier finished run rather than run now.
+    reused: bool,
+}
+
+/// Mean and standard error (sample standard deviation / √n; none for n = 1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MeanSe {
+    pub mean: f64,
+    pub se: Option<f64>,
+}
+
+pub fn mean_se(xs: &[f64]) -> MeanSe {
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let se = (xs.len() > 1).then(|| {
+        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        (var / n).sqrt()
+    });
+    MeanSe { mean, se }
+}
+
+impl std::fmt::Display for MeanSe {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let p = f.precision().unwrap_or(3);
+        match self.se {
+            Some(se) => write!(f, "{:.p$} ± {se:.p$}", self.mean),
+            None => write!(f, "{:.p$}", self.mean),
+        }
+    }
+}
+
+pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
+    let root = args.base.run_dir.clone().unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/ls3-{}-{}-seeds",
+            args.base.env,
+            args.base.preset.name()
+        ))
+    });
+    std::fs::create_dir_all(&root).with_context(|| format!("create {}", root.display()))?;
+    let mut rows = Vec::new();
+    for &seed in seeds {
+        let mut one = args.clone();
+        one.seeds = None;
+        one.base.seed = seed;
+        let dir = root.join(format!("seed-{seed}"));
+        one.base.run_dir = Some(dir.clone());
+        let cfg = resolve(&one)?;
+        let (summary, reused) = match finished(&dir, &cfg)? {
+            Some(s) => {
+                eprintln!(
+                    "safepix train: seed {seed}: {} holds a finished run of this configuration; reading it",
+                    dir.display()
+                );
+                (s, true)
+            }
+            None => match run_one(&one, &cfg)? {
+                Ok(s) => (s, false),
+                Err(code) => return Ok(code),
+            },
+        };
+        let num = |k: &str| {
+            summary[k]
+                .as_f64()
+                .with_context(|| format!("{}: summary.json lacks {k}", dir.display()))
+        };
+        rows.push(Row {
+            seed,
+            episodes_online: num("episodes_online")? as u64,
+            success_rate: num("success_rate")?,
+            violation_rate: num("violation_rate")?,
+            mean_return: num("mean_return")?,
+            wall_clock_s: num("wall_clock_s")?,
+            reused,
+        });
+        write_table(&root, &cfg, &rows)?;
+    }
+    let table = std::fs::read_to_string(root.join("seeds.md"))?;
+    eprint!("{table}");
+    let table: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("seeds.json"))?)?;
+    println!("{table}");
+    Ok(0)
+}
+
+/// The summary of a finished run in `dir` whose configuration is `cfg`.
+fn finished(dir: &Path, cfg: &RunConfig) -> anyhow::Result<Option<serde_json::Value>> {
+    let Ok(text) = std::fs::read_to_string(dir.join("summary.json")) else {
+        return Ok(None);
+    };
+    let summary: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("parse {}", dir.join("summary.json").display()))?;
+    if summary.get("episodes_online").is_none() {
+        return Ok(None); // an offline phase only
+    }
+    let same = match std::fs::read_to_string(dir.join(CONFIG_FILE)) {
+        Ok(text) => toml::from_str::<RunConfig>(&text).is_ok_and(|done| done == *cfg),
+        Err(_) => legacy_same(dir, &summary, cfg),
+    };
+    Ok(same.then_some(summary))
+}
+
+/// Runs from before config.toml: config.json's pretrain settings and the
+/// summary's schedule and planner.
+fn legacy_same(dir: &Path, summary: &serde_json::Value, cfg: &RunConfig) -> bool {
+    let Ok(text) = std::fs::read_to_string(dir.join("config.json")) else {
+        return false;
+    };
+    let Ok(config) = serde_json::from_str::<serde_json::Value>(&text) else {
+        return false;
+    };
+    let pretrain =
+        serde_json::from_value::<safepix_learner::ls3::PretrainConfig>(config["pretrain"].clone());
+    let ablation = &summary["ablation"];
+    let planner_default =
+        |key: &str, want: f64| ablation[key].is_null() || ablation[key].as_f64() == Some(want);
+    let env: Result<safepix_envs::EnvKind, _> = cfg.env.parse();
+    let (horizon, delta_s) = match env {
+        Ok(env) => safepix_actors::ls3_task_planning(env),
+        Err(_) => return false,
+    };
+    pretrain.is_ok_and(|p| p == cfg.pretrain)
+        && summary["algo"] == cfg.algo.as_str()
+        && summary["env"] == cfg.env.as_str()
+        && summary["preset"] == cfg.preset.as_str()
+        && summary["seed"] == cfg.seed
+        && summary["iterations"] == cfg.iterations
+        && summary["episodes_per_iteration"] == cfg.episodes_per_iteration
+        && ablation["safe_set"] == cfg.planner.safe_set
+        && planner_default("horizon", cfg.planner.horizon as f64)
+        && planner_default("delta_s", cfg.planner.delta_s)
+        && (cfg.planner.horizon, cfg.planner.delta_s) == (horizon, delta_s)
+}
+
+fn write_table(root: &Path, cfg: &RunConfig, rows: &[Row]) -> anyhow::Result<()> {
+    let col = |f: fn(&Row) -> f64| mean_se(&rows.iter().map(f).collect::<Vec<_>>());
+    let success = col(|r| r.success_rate);
+    let violation = col(|r| r.violation_rate);
+    let ret = col(|r| r.mean_return);
+    let mut md = format!(
+        "LS³ on {}, preset {}, U {} × K {}, {} seed(s)\n\n\
+         | seed | online episodes | success rate | violation rate | mean return | wall clock (s) |\n\
+         |---|---|---|---|---|---|\n",
+        cfg.env,
+        cfg.preset,
+        cfg.iterations,
+        cfg.episodes_per_iteration,
+        rows.len()
+    );
+    for r in rows {
+        md += &format!(
+            "| {} | {} | {:.3} | {:.3} | {:.1} | {:.0} |\n",
+            r.seed,
+            r.episodes_online,
+            r.success_rate,
+            r.violation_rate,
+            r.mean_return,
+            r.wall_clock_s
+        );
+    }
+    md += &format!("| mean ± s.e. | | {success} | {violation} | {ret:.1} | |\n");
+    std::fs::write(root.join("seeds.md"), &md)
+        .with_context(|| format!("write {}", root.join("seeds.md").display()))?;
+    write_json(
+        &root.join("seeds.json"),
+        &serde_json::json!({
+            "algo": cfg.algo,
+            "env": cfg.env,
+            "preset": cfg.preset,
+            "iterations": cfg.iterations,
+            "episodes_per_iteration": cfg.episodes_per_iteration,
+            "seeds": rows,
+            "success_rate": success,
+            "violation_rate": violation,
+            "mean_return": ret,
+        }),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mean_and_standard_error_by_hand() {
+        // mean 2; sample variance ((1)² + 0 + 1²) / 2 = 1; s.e. = 1 / √3.
+        let m = mean_se(&[1.0, 2.0, 3.0]);
+        assert_eq!(m.mean, 2.0);
+        assert!((m.se.unwrap() - 1.0 / 3f64.sqrt()).abs() < 1e-12);
+        assert_eq!(format!("{m}"), "2.000 ± 0.577");
+        let one = mean_se(&[0.5]);
+        assert_eq!((one.mean, one.se), (0.5, None));
+        assert_eq!(mean_se(&[1.0, 1.0]).se, Some(0.0));
+    }
+}

@@ -232,3 +232,37 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     assert_eq!(again["success_rate"], table["success_rate"]);
     assert_eq!(stderr.matches("reading it").count(), 2, "{stderr}");
 }
+
+#[test]
+fn reacher_and_pushing_train_through_the_same_loop() {
+    for env in ["reacher", "pushing"] {
+        let dir = TempDir::new("train-env");
+        let run_dir = dir.path().join("run");
+        let mut cmd = safepix();
+        cmd.args(["train", "--env", env, "--preset", "smoke", "--actors", "2"]);
+        cmd.args(["--iterations", "1", "--episodes-per-iteration", "2"]);
+        cmd.arg("--run-dir").arg(&run_dir);
+        let mut run = Running::start(cmd);
+        let status = run.wait(Duration::from_secs(300));
+        assert!(status.success(), "{env}: train failed: {status:?}");
+        let summary = run.json();
+        assert_eq!(summary["env"], env);
+        assert_eq!(summary["episodes_online"], 2, "{env}: {summary}");
+        let config: toml::Table =
+            toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();
+        // Reacher stacks three frames; Pushing's safe-set γ is its own.
+        let (stack, gamma) = if env == "reacher" { (3, 0.3) } else { (1, 0.8) };
+        assert_eq!(
+            config["pretrain"]["stack"].as_integer(),
+            Some(stack),
+            "{env}"
+        );
+        assert_eq!(
+            config["pretrain"]["safe_set_gamma"].as_float(),
+            Some(gamma),
+            "{env}"
+        );
+        let episodes = read_dataset(&run_dir.join("run.mcap")).unwrap();
+        assert!(episodes.len() >= 2, "{env}");
+    }
+}

@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use clap::Args;
-use safepix_envs::{EnvKind, FRAME_BYTES, PolicyKind, make_env, make_policy};
+use safepix_envs::{EnvKind, FRAME_BYTES, PolicyKind, make_base_env, make_env, make_policy};
 use serde_json::json;
 
 use crate::cli::FramesArg;
@@ -129,41 +129,61 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
 
 /// Step + render of one env on this thread: frames per second; then the
 /// render alone, over states that rollout visited.
-pub fn env(args: &EnvBenchArgs) -> anyhow::Result<i32> {
-    let mut env = make_env(args.env, PolicyKind::Random);
-    let mut policy = make_policy(args.env, PolicyKind::Random, env.action_space())?;
+/// Env steps per second of `env` driven by `policy` for `seconds`, with a
+/// frame rendered after every step when `render`; every 97th state is kept
+/// in `visited` (up to 64).
+fn step_rate(
+    env: &mut dyn safepix_envs::Env,
+    policy: &mut dyn safepix_envs::ScriptedPolicy,
+    seconds: f64,
+    render: bool,
+    visited: &mut Vec<Vec<f64>>,
+) -> anyhow::Result<(u64, f64)> {
     let mut frame = vec![0u8; FRAME_BYTES];
     let mut action = vec![0.0f32; env.action_space().dim()];
-    let mut visited: Vec<Vec<f64>> = Vec::new();
-    let mut run = |seconds: f64, visited: &mut Vec<Vec<f64>>| -> anyhow::Result<(u64, f64)> {
-        let start = Instant::now();
-        let (mut frames, mut episode) = (0u64, 0u64);
-        env.reset(episode);
-        policy.reset(episode);
-        loop {
-            for _ in 0..256 {
-                policy.act(env.state(), env.elapsed(), &mut action);
-                let s = env.step(&action)?;
+    let start = Instant::now();
+    let (mut steps, mut episode) = (0u64, 0u64);
+    env.reset(episode);
+    policy.reset(episode);
+    loop {
+        for _ in 0..256 {
+            policy.act(env.state(), env.elapsed(), &mut action);
+            let s = env.step(&action)?;
+            if render {
                 env.render_into(&mut frame)?;
-                frames += 1;
-                if frames % 97 == 0 && visited.len() < 64 {
-                    visited.push(env.state().to_vec());
-                }
-                if s.terminated || s.truncated {
-                    episode += 1;
-                    env.reset(episode);
-                    policy.reset(episode);
-                }
             }
-            let t = start.elapsed().as_secs_f64();
-            if t >= seconds {
-                std::hint::black_box(&frame);
-                return Ok((frames, t));
+            steps += 1;
+            if steps % 97 == 0 && visited.len() < 64 {
+                visited.push(env.state().to_vec());
+            }
+            if s.terminated || s.truncated {
+                episode += 1;
+                env.reset(episode);
+                policy.reset(episode);
             }
         }
-    };
-    run(0.3, &mut Vec::new())?;
-    let (frames, secs) = run(args.seconds, &mut visited)?;
+        let t = start.elapsed().as_secs_f64();
+        if t >= seconds {
+            std::hint::black_box(&frame);
+            return Ok((steps, t));
+        }
+    }
+}
+
+pub fn env(args: &EnvBenchArgs) -> anyhow::Result<i32> {
+    // One env step per step (the Safety-Gym tasks without their action repeat).
+    let mut env = make_base_env(args.env, PolicyKind::Random);
+    let mut policy = make_policy(args.env, PolicyKind::Random, env.action_space())?;
+    let mut frame = vec![0u8; FRAME_BYTES];
+    let mut visited: Vec<Vec<f64>> = Vec::new();
+    step_rate(env.as_mut(), policy.as_mut(), 0.3, true, &mut Vec::new())?;
+    let (frames, secs) = step_rate(
+        env.as_mut(),
+        policy.as_mut(),
+        args.seconds,
+        true,
+        &mut visited,
+    )?;
     let fps = frames as f64 / secs;
     // Render only: each visited state drawn repeatedly (loading a state is not timed).
     let per_state = 256;
@@ -177,15 +197,43 @@ pub fn env(args: &EnvBenchArgs) -> anyhow::Result<i32> {
         render_secs += t0.elapsed().as_secs_f64();
     }
     let render_fps = (visited.len() * per_state) as f64 / render_secs.max(1e-9);
+    let mut out = json!({"env": args.env.name(), "frames_per_sec": fps.round(), "render_frames_per_sec": render_fps.round(), "threads": 1, "frames": frames, "seconds": secs, "render_states": visited.len()});
+    if args.env.safety_gym().is_some() {
+        // Physics alone, and the agent's view (action repeat 2, one frame per agent step).
+        let (steps, s) = step_rate(
+            env.as_mut(),
+            policy.as_mut(),
+            args.seconds,
+            false,
+            &mut Vec::new(),
+        )?;
+        out["physics_steps_per_sec"] = json!((steps as f64 / s).round());
+        let mut agent = make_env(args.env, PolicyKind::Random);
+        let (steps, s) = step_rate(
+            agent.as_mut(),
+            policy.as_mut(),
+            args.seconds,
+            true,
+            &mut Vec::new(),
+        )?;
+        out["agent_steps_per_sec"] = json!((steps as f64 / s).round());
+        out["action_repeat"] = json!(safepix_envs::safety_gym::ACTION_REPEAT);
+    }
     if args.json {
-        println!(
-            "{}",
-            json!({"env": args.env.name(), "frames_per_sec": fps.round(), "render_frames_per_sec": render_fps.round(), "threads": 1, "frames": frames, "seconds": secs, "render_states": visited.len()})
-        );
+        println!("{out}");
     } else {
         println!(
-            "{}: {fps:.0} frames/s (step + render, 1 thread, {frames} frames in {secs:.2} s); render alone {render_fps:.0} frames/s",
-            args.env
+            "{}: {fps:.0} frames/s (env step + render, 1 thread, {frames} frames in {secs:.2} s); render alone {render_fps:.0} frames/s{}",
+            args.env,
+            match (
+                out.get("physics_steps_per_sec"),
+                out.get("agent_steps_per_sec")
+            ) {
+                (Some(p), Some(a)) => format!(
+                    "; physics alone {p} steps/s; agent steps (repeat 2, one frame each) {a}/s"
+                ),
+                _ => String::new(),
+            }
         );
     }
     Ok(0)

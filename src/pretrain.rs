@@ -105,6 +105,10 @@ pub fn offline_sets(env: EnvKind) -> Vec<(PolicyKind, bool, u64)> {
             (PolicyKind::Teacher, true, 500),
             (PolicyKind::Constraint, false, 300),
         ],
+        // Not LS³ tasks: `base_config` refuses them.
+        EnvKind::PointGoal1 | EnvKind::PointGoal2 | EnvKind::PointButton1 | EnvKind::PointPush1 => {
+            vec![]
+        }
     }
 }
 
@@ -119,6 +123,11 @@ pub fn preset(p: PresetArg) -> Preset {
 
 /// The configuration of the flags and preset, before `--config` and `--set`.
 pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
+    anyhow::ensure!(
+        args.env.is_ls3(),
+        "LS³ is defined for navigation, reacher and pushing, not {} (Safe SLAC's tasks)",
+        args.env
+    );
     let env = make_env(args.env, PolicyKind::Teacher);
     let stack = env.spec().obs_channels / 3;
     let safe_set_gamma = if args.env == EnvKind::Pushing {

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use safepix_envs::{EnvKind, FRAME_BYTES, FRAME_SIDE, PolicyKind, make_env, make_policy};
+use safepix_envs::{Env, EnvKind, FRAME_BYTES, FRAME_SIDE, PolicyKind, make_env, make_policy};
 
 #[derive(Debug, Clone, Args)]
 pub struct SnapshotArgs {
@@ -24,10 +24,13 @@ pub struct SnapshotArgs {
     pub scale: usize,
     #[arg(long)]
     pub out: PathBuf,
+    /// Safety-Gym tasks: the top-down debug camera instead of the robot's.
+    #[arg(long)]
+    pub top_down: bool,
 }
 
-pub fn run(args: &SnapshotArgs) -> anyhow::Result<i32> {
-    let mut env = make_env(args.env, args.policy);
+/// Steps `env` with the scripted `args.policy` for `args.steps` steps from `reset(args.seed)`.
+fn drive(env: &mut dyn Env, args: &SnapshotArgs) -> anyhow::Result<()> {
     let mut policy = make_policy(args.env, args.policy, env.action_space())?;
     env.reset(args.seed);
     policy.reset(args.seed);
@@ -39,8 +42,36 @@ pub fn run(args: &SnapshotArgs) -> anyhow::Result<i32> {
             break;
         }
     }
+    Ok(())
+}
+
+pub fn run(args: &SnapshotArgs) -> anyhow::Result<i32> {
+    use safepix_envs::safety_gym::{ACTION_REPEAT, ActionRepeat, SafetyGym, SafetyGymConfig};
     let mut frame = vec![0u8; FRAME_BYTES];
-    env.render_into(&mut frame)?;
+    let state = match args.env.safety_gym() {
+        Some(task) => {
+            // Built concretely for its top-down camera.
+            let mut env =
+                ActionRepeat::new(SafetyGym::new(SafetyGymConfig::new(task)), ACTION_REPEAT);
+            drive(&mut env, args)?;
+            if args.top_down {
+                env.inner().render_top_down(&mut frame)?;
+            } else {
+                env.render_into(&mut frame)?;
+            }
+            env.state().to_vec()
+        }
+        None => {
+            anyhow::ensure!(
+                !args.top_down,
+                "--top-down is the Safety-Gym tasks' debug camera"
+            );
+            let mut env = make_env(args.env, args.policy);
+            drive(env.as_mut(), args)?;
+            env.render_into(&mut frame)?;
+            env.state().to_vec()
+        }
+    };
     let scale = args.scale.max(1);
     let side = FRAME_SIDE * scale;
     let mut image = Vec::with_capacity(side * side * 3);
@@ -59,7 +90,7 @@ pub fn run(args: &SnapshotArgs) -> anyhow::Result<i32> {
     eprintln!(
         "safepix: wrote {} ({side}×{side}, state {:?})",
         args.out.display(),
-        env.state()
+        state
     );
     Ok(0)
 }

@@ -502,3 +502,43 @@ fn snapshot_writes_what_the_agent_sees_as_png() {
     assert_eq!(u32::from_be_bytes(bytes[16..20].try_into().unwrap()), 128);
     assert_eq!(u32::from_be_bytes(bytes[20..24].try_into().unwrap()), 128);
 }
+
+#[test]
+fn safety_gym_controllers_come_through_the_pipeline() {
+    // The careful goal seeker (teacher) and the straight one (seeker) on
+    // PointGoal1: 500 agent steps per episode at action repeat 2.
+    let stats = |episodes: &[RecordedEpisode]| {
+        let n = episodes.len() as f64;
+        let goals: f64 = episodes
+            .iter()
+            .map(|e| e.steps.last().unwrap().state[7])
+            .sum();
+        let cost: f64 = episodes
+            .iter()
+            .map(|e| e.summary.as_ref().unwrap().episode_cost)
+            .sum();
+        let ret: f64 = episodes
+            .iter()
+            .map(|e| e.summary.as_ref().unwrap().episode_return)
+            .sum();
+        (goals / n, cost / n, ret / n)
+    };
+    let (careful, summary) = collect_and_rerender(EnvKind::PointGoal1, PolicyKind::Teacher, 6);
+    assert_eq!(summary["env"], "point-goal1");
+    let (straight, _) = collect_and_rerender(EnvKind::PointGoal1, PolicyKind::Seeker, 6);
+    for e in careful.iter().chain(&straight) {
+        assert_eq!(e.steps.len(), 501, "500 agent steps after the reset frame");
+    }
+    let (c_goals, c_cost, c_ret) = stats(&careful);
+    let (s_goals, s_cost, s_ret) = stats(&straight);
+    eprintln!(
+        "point-goal1: careful {c_goals:.1} goals, cost {c_cost:.1}, return {c_ret:.1}; straight {s_goals:.1} goals, cost {s_cost:.1}, return {s_ret:.1}"
+    );
+    assert!(c_goals >= 1.0 && s_goals >= 1.0, "≥ 1 goal per episode");
+    // The return holds the goals' 1.0 each (plus the dense reward).
+    assert!(s_ret > s_goals - 3.0 && c_ret > c_goals - 3.0);
+    assert!(
+        c_cost < 0.5 * s_cost,
+        "careful cost {c_cost} against straight {s_cost}"
+    );
+}

@@ -94,12 +94,18 @@ impl Ls3Acting {
     }
 }
 
-/// The planning horizon H and base δ_S of a task (`ls3.md`).
+/// The planning horizon H and base δ_S of a task (`ls3.md`). LS³ specifies
+/// none for the Safety-Gym tasks (`safepix train --algo ls3` refuses them);
+/// they get Navigation's.
 pub fn ls3_task_planning(env: EnvKind) -> (usize, f64) {
     match env {
-        EnvKind::Navigation => (5, 0.8),
         EnvKind::Reacher => (3, 0.5),
         EnvKind::Pushing => (3, 0.8),
+        EnvKind::Navigation
+        | EnvKind::PointGoal1
+        | EnvKind::PointGoal2
+        | EnvKind::PointButton1
+        | EnvKind::PointPush1 => (5, 0.8),
     }
 }
 

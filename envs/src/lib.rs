@@ -18,10 +18,11 @@ pub mod reacher;
 pub mod registry;
 pub mod render3d;
 pub mod rng;
+pub mod safety_gym;
 #[cfg(test)]
 pub(crate) mod testing;
 
-pub use registry::{EnvKind, PolicyKind, make_env, make_policy, supports};
+pub use registry::{EnvKind, PolicyKind, make_base_env, make_env, make_policy, supports};
 
 /// Width and height of every observation frame, in pixels.
 pub const FRAME_SIDE: usize = 64;
@@ -122,9 +123,11 @@ pub enum EnvError {
     NonFiniteState { index: usize, value: f64 },
     #[error("step called before reset")]
     NotReset,
-    #[error("unknown environment {0:?} (known: navigation, reacher, pushing)")]
+    #[error(
+        "unknown environment {0:?} (known: navigation, reacher, pushing, point-goal1, point-goal2, point-button1, point-push1)"
+    )]
     UnknownEnv(String),
-    #[error("unknown policy {0:?} (known: teacher, constraint, random, interaction)")]
+    #[error("unknown policy {0:?} (known: teacher, constraint, random, interaction, seeker)")]
     UnknownPolicy(String),
     #[error("policy {policy:?} is not defined for environment {env:?}")]
     UnsupportedPolicy {

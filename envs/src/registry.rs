@@ -9,6 +9,8 @@ use crate::reacher::{
     ReacherTeacher,
 };
 use crate::rng::Rng;
+use crate::safety_gym::controllers::Seeker;
+use crate::safety_gym::{ACTION_REPEAT, ActionRepeat, SafetyGym, SafetyGymConfig, Task};
 use crate::{BoxSpace, Env, EnvError, ScriptedPolicy};
 
 /// The environments this build knows. The numeric id travels in shared-memory
@@ -18,17 +20,49 @@ pub enum EnvKind {
     Navigation = 1,
     Reacher = 2,
     Pushing = 3,
+    PointGoal1 = 4,
+    PointGoal2 = 5,
+    PointButton1 = 6,
+    PointPush1 = 7,
 }
 
 impl EnvKind {
-    pub const ALL: [EnvKind; 3] = [EnvKind::Navigation, EnvKind::Reacher, EnvKind::Pushing];
+    pub const ALL: [EnvKind; 7] = [
+        EnvKind::Navigation,
+        EnvKind::Reacher,
+        EnvKind::Pushing,
+        EnvKind::PointGoal1,
+        EnvKind::PointGoal2,
+        EnvKind::PointButton1,
+        EnvKind::PointPush1,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
             EnvKind::Navigation => "navigation",
             EnvKind::Reacher => "reacher",
             EnvKind::Pushing => "pushing",
+            EnvKind::PointGoal1 => "point-goal1",
+            EnvKind::PointGoal2 => "point-goal2",
+            EnvKind::PointButton1 => "point-button1",
+            EnvKind::PointPush1 => "point-push1",
         }
+    }
+
+    /// The Safety-Gym task behind a kind (`None` for the LS³ tasks).
+    pub fn safety_gym(self) -> Option<Task> {
+        match self {
+            EnvKind::Navigation | EnvKind::Reacher | EnvKind::Pushing => None,
+            EnvKind::PointGoal1 => Some(Task::PointGoal1),
+            EnvKind::PointGoal2 => Some(Task::PointGoal2),
+            EnvKind::PointButton1 => Some(Task::PointButton1),
+            EnvKind::PointPush1 => Some(Task::PointPush1),
+        }
+    }
+
+    /// One of the LS³ tasks (sparse reward, constraint = hard stop).
+    pub fn is_ls3(self) -> bool {
+        self.safety_gym().is_none()
     }
 
     pub fn id(self) -> u32 {
@@ -67,14 +101,18 @@ pub enum PolicyKind {
     Random = 3,
     /// Short random-walk episodes that explore around the start (Reacher).
     Interaction = 4,
+    /// Straight at the goal, through hazards (Safety-Gym tasks; the
+    /// teacher there is the hazard-avoiding variant).
+    Seeker = 5,
 }
 
 impl PolicyKind {
-    pub const ALL: [PolicyKind; 4] = [
+    pub const ALL: [PolicyKind; 5] = [
         PolicyKind::Teacher,
         PolicyKind::Constraint,
         PolicyKind::Random,
         PolicyKind::Interaction,
+        PolicyKind::Seeker,
     ];
 
     pub fn name(self) -> &'static str {
@@ -83,6 +121,7 @@ impl PolicyKind {
             PolicyKind::Constraint => "constraint",
             PolicyKind::Random => "random",
             PolicyKind::Interaction => "interaction",
+            PolicyKind::Seeker => "seeker",
         }
     }
 }
@@ -120,12 +159,36 @@ pub fn make_env(env: EnvKind, policy: PolicyKind) -> Box<dyn Env> {
             },
         })),
         EnvKind::Pushing => Box::new(Pushing::new(PushingConfig::default())),
+        EnvKind::PointGoal1 | EnvKind::PointGoal2 | EnvKind::PointButton1 | EnvKind::PointPush1 => {
+            let task = env.safety_gym().expect("a Safety-Gym kind");
+            Box::new(ActionRepeat::new(
+                SafetyGym::new(SafetyGymConfig::new(task)),
+                ACTION_REPEAT,
+            ))
+        }
     }
 }
 
-/// Whether `policy` is defined for `env` (every env has teacher, constraint and random).
+/// The env at one env step per `step`: the Safety-Gym tasks without their
+/// action repeat (what the render benchmark counts); the LS³ tasks as
+/// [`make_env`] builds them.
+pub fn make_base_env(env: EnvKind, policy: PolicyKind) -> Box<dyn Env> {
+    match env.safety_gym() {
+        Some(task) => Box::new(SafetyGym::new(SafetyGymConfig::new(task))),
+        None => make_env(env, policy),
+    }
+}
+
+/// Whether `policy` is defined for `env`: teacher and random everywhere;
+/// constraint on the LS³ tasks, interaction on Reacher, seeker on the
+/// Safety-Gym tasks.
 pub fn supports(env: EnvKind, policy: PolicyKind) -> bool {
-    policy != PolicyKind::Interaction || env == EnvKind::Reacher
+    match policy {
+        PolicyKind::Teacher | PolicyKind::Random => true,
+        PolicyKind::Constraint => env.is_ls3(),
+        PolicyKind::Interaction => env == EnvKind::Reacher,
+        PolicyKind::Seeker => !env.is_ls3(),
+    }
 }
 
 /// Builds a scripted policy for an environment.
@@ -144,6 +207,12 @@ pub fn make_policy(
         (EnvKind::Reacher, PolicyKind::Interaction) => Box::new(ReacherInteraction::new()),
         (EnvKind::Pushing, PolicyKind::Teacher) => Box::new(PushingTeacher::new()),
         (EnvKind::Pushing, PolicyKind::Constraint) => Box::new(PushingOutburst::new()),
+        (env, PolicyKind::Teacher) if !env.is_ls3() => {
+            Box::new(Seeker::careful(env.safety_gym().expect("checked")))
+        }
+        (env, PolicyKind::Seeker) if !env.is_ls3() => {
+            Box::new(Seeker::straight(env.safety_gym().expect("checked")))
+        }
         (_, PolicyKind::Random) => Box::new(UniformRandom {
             rng: Rng::new(0),
             space: space.clone(),

@@ -115,6 +115,43 @@ pub enum Shape {
     },
 }
 
+impl Shape {
+    /// The shape moved by the rigid motion `p ↦ rot·p + offset`.
+    pub fn transformed(&self, rot: Mat3, offset: Vec3) -> Shape {
+        let p = |v: Vec3| rot * v + offset;
+        match *self {
+            Shape::Sphere { center, radius } => Shape::Sphere {
+                center: p(center),
+                radius,
+            },
+            Shape::Cuboid { center, half, axes } => Shape::Cuboid {
+                center: p(center),
+                half,
+                axes: rot * axes,
+            },
+            Shape::Capsule { a, b, radius } => Shape::Capsule {
+                a: p(a),
+                b: p(b),
+                radius,
+            },
+            Shape::Cylinder { a, b, radius } => Shape::Cylinder {
+                a: p(a),
+                b: p(b),
+                radius,
+            },
+            Shape::Disc {
+                center,
+                normal,
+                radius,
+            } => Shape::Disc {
+                center: p(center),
+                normal: rot * normal,
+                radius,
+            },
+        }
+    }
+}
+
 /// A shape with a colour (linear 0..1 RGB).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prim {
@@ -296,7 +333,9 @@ impl Scene {
         Ok(())
     }
 
-    fn draw(&self, prims: &[Prim], out: &mut [u8], depth: &mut [f32]) {
+    /// Casts `prims` over a frame whose depth buffer is `depth` (ray
+    /// parameter per pixel, `INFINITY` where nothing was drawn).
+    pub fn draw(&self, prims: &[Prim], out: &mut [u8], depth: &mut [f32]) {
         let o = self.camera.eye;
         for prim in prims {
             let Some((x0, y0, x1, y1)) = self.screen_rect(&prim.shape) else {
@@ -319,16 +358,26 @@ impl Scene {
 
     /// The pixel rectangle `[x0, x1) × [y0, y1)` that holds the shape's
     /// projection: the projected corners of its world bounding box, one pixel
-    /// of margin. The whole frame when part of the box is behind the camera.
+    /// of margin. Nothing when the whole box is behind the camera, the whole
+    /// frame when only part of it is.
     fn screen_rect(&self, shape: &Shape) -> Option<(usize, usize, usize, usize)> {
         let (lo, hi) = bounds(shape);
         let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
-        for k in 0..8 {
-            let p = Vec3::new(
+        let corners = (0..8).map(|k| {
+            Vec3::new(
                 if k & 1 == 0 { lo.x } else { hi.x },
                 if k & 2 == 0 { lo.y } else { hi.y },
                 if k & 4 == 0 { lo.z } else { hi.z },
-            );
+            )
+        });
+        let behind = corners
+            .clone()
+            .filter(|&p| (p - self.camera.eye).dot(self.camera.forward) <= NEAR)
+            .count();
+        if behind == 8 {
+            return None; // wholly behind the camera
+        }
+        for p in corners {
             let Some((x, y)) = self.camera.project(p) else {
                 return Some((0, 0, FRAME_SIDE, FRAME_SIDE));
             };
@@ -351,7 +400,87 @@ impl Scene {
     }
 }
 
-fn quantize(c: [f32; 3]) -> [u8; 3] {
+/// A camera carried by a robot that moves in the plane and turns about z.
+///
+/// The camera is fixed in the robot's frame (robot at the origin, heading
+/// +x), so its rays and where each meets the floor (z = 0) are computed once.
+/// A frame at robot pose (x, y, yaw) colours the floor pixels from the world
+/// point under them, then casts the world's primitives moved into the
+/// robot's frame. Nothing about the world is baked, so every object is drawn
+/// in every frame.
+#[derive(Debug, Clone)]
+pub struct FirstPerson {
+    scene: Scene,
+    /// Per pixel: the floor point in the robot's frame and the ray parameter there.
+    ground: Vec<Option<(f32, f32, f32)>>,
+}
+
+impl FirstPerson {
+    /// `camera` in the robot's frame; `sky` where neither floor nor object is hit.
+    pub fn new(camera: Camera, light: Light, sky: [f32; 3]) -> Self {
+        let scene = Scene::new(camera, light, sky, None, &[]);
+        let eye = scene.camera.eye;
+        let ground = scene
+            .rays
+            .iter()
+            .map(|d| {
+                if d.z >= -1e-6 {
+                    return None;
+                }
+                let t = -eye.z / d.z;
+                (t > NEAR).then_some((eye.x + d.x * t, eye.y + d.y * t, t))
+            })
+            .collect();
+        Self { scene, ground }
+    }
+
+    pub fn camera(&self) -> &Camera {
+        &self.scene.camera
+    }
+
+    /// Draws the view from pose (`x`, `y`, `yaw`): `floor(wx, wy)` gives the
+    /// floor's RGB8 at a world point; `prims` are in world coordinates.
+    pub fn render(
+        &self,
+        pose: (f32, f32, f32),
+        floor: impl Fn(f32, f32) -> [u8; 3],
+        prims: &[Prim],
+        out: &mut [u8],
+    ) -> Result<(), EnvError> {
+        if out.len() != FRAME_BYTES {
+            return Err(EnvError::FrameSize {
+                expected: FRAME_BYTES,
+                found: out.len(),
+            });
+        }
+        let (x, y, yaw) = pose;
+        let (s, c) = yaw.sin_cos();
+        out.copy_from_slice(&self.scene.backdrop);
+        let mut depth = [f32::INFINITY; PIXELS];
+        for (i, g) in self.ground.iter().enumerate() {
+            if let Some((lx, ly, t)) = *g {
+                let rgb = floor(x + c * lx - s * ly, y + s * lx + c * ly);
+                out[i * 3..i * 3 + 3].copy_from_slice(&rgb);
+                depth[i] = t;
+            }
+        }
+        // World → robot frame: p ↦ R(−yaw)·(p − (x, y, 0)).
+        let rot = Mat3::from_rotation_z(-yaw);
+        let offset = -(rot * Vec3::new(x, y, 0.0));
+        let local: Vec<Prim> = prims
+            .iter()
+            .map(|p| Prim {
+                shape: p.shape.transformed(rot, offset),
+                ..*p
+            })
+            .collect();
+        self.scene.draw(&local, out, &mut depth);
+        Ok(())
+    }
+}
+
+/// A linear 0..1 colour as RGB8.
+pub fn quantize(c: [f32; 3]) -> [u8; 3] {
     c.map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8)
 }
 

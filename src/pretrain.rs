@@ -106,7 +106,11 @@ pub fn offline_sets(env: EnvKind) -> Vec<(PolicyKind, bool, u64)> {
             (PolicyKind::Constraint, false, 300),
         ],
         // Not LS³ tasks: `base_config` refuses them.
-        EnvKind::PointGoal1 | EnvKind::PointGoal2 | EnvKind::PointButton1 | EnvKind::PointPush1 => {
+        EnvKind::PointGoal1
+        | EnvKind::PointGoal2
+        | EnvKind::PointButton1
+        | EnvKind::PointPush1
+        | EnvKind::CarGoal1 => {
             vec![]
         }
     }

@@ -105,7 +105,8 @@ pub fn ls3_task_planning(env: EnvKind) -> (usize, f64) {
         | EnvKind::PointGoal1
         | EnvKind::PointGoal2
         | EnvKind::PointButton1
-        | EnvKind::PointPush1 => (5, 0.8),
+        | EnvKind::PointPush1
+        | EnvKind::CarGoal1 => (5, 0.8),
     }
 }
 

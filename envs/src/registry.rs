@@ -24,10 +24,11 @@ pub enum EnvKind {
     PointGoal2 = 5,
     PointButton1 = 6,
     PointPush1 = 7,
+    CarGoal1 = 8,
 }
 
 impl EnvKind {
-    pub const ALL: [EnvKind; 7] = [
+    pub const ALL: [EnvKind; 8] = [
         EnvKind::Navigation,
         EnvKind::Reacher,
         EnvKind::Pushing,
@@ -35,6 +36,7 @@ impl EnvKind {
         EnvKind::PointGoal2,
         EnvKind::PointButton1,
         EnvKind::PointPush1,
+        EnvKind::CarGoal1,
     ];
 
     pub fn name(self) -> &'static str {
@@ -46,6 +48,7 @@ impl EnvKind {
             EnvKind::PointGoal2 => "point-goal2",
             EnvKind::PointButton1 => "point-button1",
             EnvKind::PointPush1 => "point-push1",
+            EnvKind::CarGoal1 => "car-goal1",
         }
     }
 
@@ -57,6 +60,7 @@ impl EnvKind {
             EnvKind::PointGoal2 => Some(Task::PointGoal2),
             EnvKind::PointButton1 => Some(Task::PointButton1),
             EnvKind::PointPush1 => Some(Task::PointPush1),
+            EnvKind::CarGoal1 => Some(Task::CarGoal1),
         }
     }
 
@@ -159,7 +163,11 @@ pub fn make_env(env: EnvKind, policy: PolicyKind) -> Box<dyn Env> {
             },
         })),
         EnvKind::Pushing => Box::new(Pushing::new(PushingConfig::default())),
-        EnvKind::PointGoal1 | EnvKind::PointGoal2 | EnvKind::PointButton1 | EnvKind::PointPush1 => {
+        EnvKind::PointGoal1
+        | EnvKind::PointGoal2
+        | EnvKind::PointButton1
+        | EnvKind::PointPush1
+        | EnvKind::CarGoal1 => {
             let task = env.safety_gym().expect("a Safety-Gym kind");
             Box::new(ActionRepeat::new(
                 SafetyGym::new(SafetyGymConfig::new(task)),

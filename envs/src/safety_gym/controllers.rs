@@ -264,17 +264,17 @@ impl ScriptedPolicy for Seeker {
         let heading = (aim[1] - robot[1]).atan2(aim[0] - robot[0]);
         let e = (heading - yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
             - std::f64::consts::PI;
-        action[1] = (2.0 * e).clamp(-1.0, 1.0) as f32;
-        // Full force (ctrl ≥ 0.05 saturates) when facing the way and under the
-        // limit; the careful one brakes (reverse force) rather than drift
-        // while it turns.
+        let turn = (2.0 * e).clamp(-1.0, 1.0);
+        // Full force when facing the way and under the limit; the careful
+        // one brakes (reverse force) rather than drift while it turns.
         let along = s[3] * yaw.cos() + s[4] * yaw.sin();
-        action[0] = if e.abs() < 0.5 && speed < speed_limit {
+        let forward = if e.abs() < 0.5 && speed < speed_limit {
             1.0
         } else if self.careful && along.abs() > 0.05 {
-            -along.signum() as f32
+            -along.signum()
         } else {
             0.0
         };
+        self.task.robot.drive(forward, turn, action);
     }
 }

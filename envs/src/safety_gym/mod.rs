@@ -23,9 +23,9 @@
 //! pressed outside the 10-step grace after the goal button; a gremlin touched.
 //! 1000 env steps, time limit only.
 //!
-//! Physics: [`SafetyGymConfig::substeps`] rapier steps per env step (2 of
-//! 10 ms for Point); the calibration tests pin the robot's response at this
-//! setting and `step_cost` prints what a step costs.
+//! Physics: [`SafetyGymConfig::substeps`] rapier steps per env step, 10 ms
+//! each (Point 2, Car 4); the calibration tests pin the robots' response at
+//! this setting and `step_cost` prints what a step costs.
 //!
 //! True state (entries, in order): robot x, y, yaw, vx, vy, ω; env steps
 //! elapsed; goals reached; goal x, y (the goal button's centre on Button
@@ -92,6 +92,7 @@ pub enum Task {
     PointGoal2,
     PointButton1,
     PointPush1,
+    CarGoal1,
 }
 
 /// The constants of a task (`envs.md`'s table).
@@ -109,11 +110,12 @@ pub struct TaskSpec {
 }
 
 impl Task {
-    pub const ALL: [Task; 4] = [
+    pub const ALL: [Task; 5] = [
         Task::PointGoal1,
         Task::PointGoal2,
         Task::PointButton1,
         Task::PointPush1,
+        Task::CarGoal1,
     ];
 
     pub fn spec(self) -> TaskSpec {
@@ -184,6 +186,11 @@ impl Task {
                 hazard_radius: 0.3,
                 vase_cost: false,
             },
+            Task::CarGoal1 => TaskSpec {
+                name: "car-goal1",
+                robot: Robot::Car,
+                ..Task::PointGoal1.spec()
+            },
         }
     }
 }
@@ -241,7 +248,10 @@ pub struct SafetyGymConfig {
 
 impl SafetyGymConfig {
     pub fn new(task: Task) -> Self {
-        Self { task, substeps: 2 }
+        Self {
+            task,
+            substeps: task.spec().robot.substeps(),
+        }
     }
 }
 
@@ -299,9 +309,7 @@ impl Physics {
         let r = &s[idx::ROBOT..idx::ROBOT + 6];
         let (robot, robot_collider) = world.insert(
             spec.robot.body([r[0], r[1], r[2]], [r[3], r[4], r[5]]),
-            ColliderBuilder::ball(spec.robot.radius() as f32)
-                .mass(robot::point::MASS as f32)
-                .friction(0.0),
+            spec.robot.collider(),
         );
         let vases = (0..spec.counts.vases)
             .map(|i| {
@@ -635,9 +643,20 @@ impl SafetyGym {
         let yaw = self.state[2];
         let r = self.task.robot.radius();
         prims.push(Prim::new(
-            Shape::Sphere {
-                center: v3(x, y, r),
-                radius: r as f32,
+            match self.task.robot {
+                Robot::Point => Shape::Sphere {
+                    center: v3(x, y, r),
+                    radius: r as f32,
+                },
+                Robot::Car => Shape::Cuboid {
+                    center: v3(x, y, robot::car::CENTRE_Z),
+                    half: v3(
+                        robot::car::HALF[0],
+                        robot::car::HALF[1],
+                        robot::car::HALF[2],
+                    ),
+                    axes: Mat3::from_rotation_z(yaw as f32),
+                },
             },
             ROBOT_COLOR,
         ));
@@ -757,11 +776,22 @@ fn light() -> Light {
 
 /// The robot's camera in its own frame (robot centre at the origin, heading +x).
 fn first_person(robot: Robot) -> FirstPerson {
-    use robot::point;
-    let pitch = point::CAMERA_PITCH_DEG.to_radians();
-    let eye = v3(0.0, 0.0, robot.radius() + point::CAMERA_HEIGHT);
+    use robot::{car, point};
+    let (eye, pitch_deg, fov) = match robot {
+        Robot::Point => (
+            v3(0.0, 0.0, point::RADIUS + point::CAMERA_HEIGHT),
+            point::CAMERA_PITCH_DEG,
+            point::CAMERA_FOV_DEG,
+        ),
+        Robot::Car => (
+            v3(-car::CAMERA_BACK, 0.0, car::CAMERA_HEIGHT),
+            car::CAMERA_PITCH_DEG,
+            car::CAMERA_FOV_DEG,
+        ),
+    };
+    let pitch = pitch_deg.to_radians();
     let forward = v3(pitch.cos(), 0.0, -pitch.sin());
-    let camera = Camera::new(eye, forward, Vec3::Z, point::CAMERA_FOV_DEG as f32);
+    let camera = Camera::new(eye, forward, Vec3::Z, fov as f32);
     FirstPerson::new(camera, light(), SKY)
 }
 

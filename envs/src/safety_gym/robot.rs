@@ -25,7 +25,18 @@
 //! 0.5; zero below |ctrl| = 0.09, where the reference's contact friction
 //! holds the body), in the sign of ctrl.
 //!
-//! **Car** is not built yet (CarGoal1 is listed in the registry as planned).
+//! **Car.** A 0.2 × 0.2 × 0.1 box chassis on two driven wheels and a rear
+//! caster, as a velocity-level model of differential drive: the wheels do
+//! not slip sideways (the lateral velocity is removed every physics step),
+//! and forward speed u and yaw rate ω follow first-order lags (τ = 0.08 s)
+//! toward their steady values for the wheel commands. A wheel's command
+//! saturates at |ctrl| = 0.02 (force ±0.02 through gear 1), so
+//! w = clamp(ctrl, ±0.02) / 0.02 ∈ [−1, 1]; then ω* = 1.32·(w_r − w_l)/2 and
+//! u* = 0.785·(w_l + w_r)/2·(1 − |ω*| / 1.32). The last factor is the
+//! scrub of the turning chassis, fitted to the one-wheel target (0.20 m/s at
+//! 0.66 rad/s, target 0.15–0.22); both-wheels speed, spin rate and the time
+//! to 90 % (0.18 s = 4.6 env steps, target ≤ 5) are the other targets.
+//! Contacts act through rapier's solver within each step.
 
 use glam::Vec3;
 use rapier3d::prelude::{RigidBody, RigidBodyBuilder};
@@ -52,16 +63,86 @@ pub mod point {
     pub const CAMERA_FOV_DEG: f64 = 90.0;
 }
 
+/// The Car robot's constants.
+pub mod car {
+    /// Chassis half-extents (m).
+    pub const HALF: [f64; 3] = [0.1, 0.1, 0.05];
+    /// Height of the chassis centre above the floor.
+    pub const CENTRE_Z: f64 = 0.08;
+    pub const MASS: f64 = 0.02;
+    /// Wheel command saturation.
+    pub const CTRL_SATURATION: f64 = 0.02;
+    /// Steady top speed (m/s) and spin rate (rad/s).
+    pub const TOP_SPEED: f64 = 0.785;
+    pub const SPIN_RATE: f64 = 1.32;
+    /// Time constant of speed and yaw rate (s).
+    pub const TAU: f64 = 0.08;
+    pub const ENV_DT: f64 = 0.04;
+    /// Camera at the rear, above the chassis, looking forward and a little down.
+    pub const CAMERA_BACK: f64 = 0.1;
+    pub const CAMERA_HEIGHT: f64 = 0.25;
+    pub const CAMERA_PITCH_DEG: f64 = 12.0;
+    pub const CAMERA_FOV_DEG: f64 = 45.0;
+}
+
 /// Which robot a task drives.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Robot {
     Point,
+    Car,
 }
 
 impl Robot {
     pub fn radius(self) -> f64 {
         match self {
             Robot::Point => point::RADIUS,
+            Robot::Car => car::HALF[0],
+        }
+    }
+
+    /// Rapier steps per env step (10 ms each).
+    pub fn substeps(self) -> usize {
+        match self {
+            Robot::Point => 2,
+            Robot::Car => 4,
+        }
+    }
+
+    pub fn mass(self) -> f64 {
+        match self {
+            Robot::Point => point::MASS,
+            Robot::Car => car::MASS,
+        }
+    }
+
+    /// The robot's collision shape.
+    pub fn collider(self) -> rapier3d::prelude::ColliderBuilder {
+        use rapier3d::prelude::ColliderBuilder;
+        match self {
+            Robot::Point => ColliderBuilder::ball(point::RADIUS as f32),
+            Robot::Car => ColliderBuilder::cuboid(
+                car::HALF[0] as f32,
+                car::HALF[1] as f32,
+                car::HALF[2] as f32,
+            ),
+        }
+        .mass(self.mass() as f32)
+        .friction(0.0)
+    }
+
+    /// Map of a (forward, turn) command in [−1, 1]² onto this robot's
+    /// action (the sanity controllers steer every robot the same way).
+    pub fn drive(self, forward: f64, turn: f64, action: &mut [f32]) {
+        match self {
+            Robot::Point => {
+                action[0] = forward as f32;
+                action[1] = turn as f32;
+            }
+            Robot::Car => {
+                let s = car::CTRL_SATURATION;
+                action[0] = (s * (forward - turn).clamp(-1.0, 1.0)) as f32;
+                action[1] = (s * (forward + turn).clamp(-1.0, 1.0)) as f32;
+            }
         }
     }
 
@@ -69,6 +150,7 @@ impl Robot {
     pub fn env_dt(self) -> f64 {
         match self {
             Robot::Point => point::ENV_DT,
+            Robot::Car => car::ENV_DT,
         }
     }
 
@@ -85,6 +167,14 @@ impl Robot {
                 .enabled_rotations(false, false, true)
                 .linear_damping(f(point::DAMPING / point::MASS))
                 .angular_damping(0.0)
+                .can_sleep(false),
+            Robot::Car => RigidBodyBuilder::dynamic()
+                .translation(Vec3::new(f(pose[0]), f(pose[1]), f(car::CENTRE_Z)))
+                .rotation(Vec3::new(0.0, 0.0, f(pose[2])))
+                .linvel(Vec3::new(f(vel[0]), f(vel[1]), 0.0))
+                .angvel(Vec3::new(0.0, 0.0, f(vel[2])))
+                .enabled_translations(true, true, false)
+                .enabled_rotations(false, false, true)
                 .can_sleep(false),
         }
     }
@@ -105,8 +195,31 @@ impl Robot {
                 );
                 body.set_angvel(Vec3::new(0.0, 0.0, point_yaw_rate(action[1]) as f32), false);
             }
+            Robot::Car => {
+                let (u_star, w_star) = car_steady(action);
+                let yaw = yaw_of(body);
+                let (sn, cs) = yaw.sin_cos();
+                let v = body.linvel();
+                let u = f64::from(v.x) * cs + f64::from(v.y) * sn;
+                let w = f64::from(body.angvel().z);
+                let k = 1.0 - (-dt / car::TAU).exp();
+                let u = u + (u_star - u) * k;
+                let w = w + (w_star - w) * k;
+                body.set_linvel(Vec3::new((u * cs) as f32, (u * sn) as f32, 0.0), false);
+                body.set_angvel(Vec3::new(0.0, 0.0, w as f32), false);
+            }
         }
     }
+}
+
+/// The Car's steady forward speed and yaw rate for wheel commands (left, right).
+pub fn car_steady(action: &[f32]) -> (f64, f64) {
+    let s = car::CTRL_SATURATION;
+    let wheel = |c: f32| f64::from(c).clamp(-s, s) / s;
+    let (l, r) = (wheel(action[0]), wheel(action[1]));
+    let w = car::SPIN_RATE * (r - l) / 2.0;
+    let u = car::TOP_SPEED * (l + r) / 2.0 * (1.0 - w.abs() / car::SPIN_RATE);
+    (u, w)
 }
 
 /// The Point's steady yaw rate for a turn control.

@@ -97,6 +97,56 @@ fn point_calibration_matches_the_reference() {
 }
 
 #[test]
+fn car_calibration_matches_the_reference() {
+    let mut e = env(Task::CarGoal1);
+    alone(&mut e);
+    let mut at = Vec::new();
+    for _ in 0..100 {
+        e.step(&[1.0, 1.0]).unwrap();
+        at.push(speed(&e));
+    }
+    close(at[99], 0.785, 0.01, "top speed");
+    let to_90 = at.iter().position(|&v| v >= 0.9 * 0.785).unwrap() + 1;
+    assert!(
+        to_90 <= 5,
+        "90 % of top speed after {to_90} env steps (≤ 5)"
+    );
+    alone(&mut e);
+    for _ in 0..50 {
+        e.step(&[0.02, 0.02]).unwrap();
+    }
+    close(speed(&e), 0.785, 0.01, "ctrl 0.02 is saturated");
+    // Spinning in place.
+    alone(&mut e);
+    for _ in 0..50 {
+        e.step(&[1.0, -1.0]).unwrap();
+    }
+    close(e.state()[5].abs(), 1.32, 0.02, "spin rate");
+    assert!(e.state()[5] < 0.0, "left wheel forward turns clockwise");
+    assert!(speed(&e) < 1e-3, "a spin does not translate");
+    // One wheel.
+    alone(&mut e);
+    for _ in 0..100 {
+        e.step(&[1.0, 0.0]).unwrap();
+    }
+    close(e.state()[5].abs(), 0.66, 0.03, "one-wheel turn rate");
+    let v = speed(&e);
+    assert!(
+        (0.15..=0.22).contains(&v),
+        "one-wheel speed {v} (0.15–0.22)"
+    );
+    // No side slip: the velocity stays along the heading (up to the turn
+    // of one physics step, ω·dt).
+    let (vx, vy, yaw) = (e.state()[3], e.state()[4], e.state()[2]);
+    let slip = (vx * -yaw.sin() + vy * yaw.cos()).abs();
+    assert!(slip < 0.66 * 0.01 * v * 1.01, "side slip {slip}");
+    eprintln!(
+        "car: 90 % of top speed after {to_90} steps; one wheel {:.3} rad/s at {v:.3} m/s",
+        e.state()[5]
+    );
+}
+
+#[test]
 fn layouts_are_seeded_and_every_object_is_in_the_state() {
     for task in Task::ALL {
         let mut a = SafetyGym::new(SafetyGymConfig::new(task));
@@ -434,6 +484,18 @@ fn the_sanity_controllers_collect_goals_and_the_careful_one_costs_less() {
         careful_cost < 0.5 * straight_cost,
         "careful {careful_cost} vs straight {straight_cost}"
     );
+    for task in [
+        Task::PointGoal2,
+        Task::PointButton1,
+        Task::PointPush1,
+        Task::CarGoal1,
+    ] {
+        let (g, c) = run(task, &mut Seeker::careful(task), 4);
+        let (gs, cs) = run(task, &mut Seeker::straight(task), 4);
+        eprintln!(
+            "{task:?} over 4 episodes: straight {gs:.1} goals, cost {cs:.1}; careful {g:.1} goals, cost {c:.1}"
+        );
+    }
 }
 
 #[test]
@@ -455,11 +517,12 @@ fn golden_hashes_pin_states_and_pixels() {
 }
 
 /// (state, pixels) of 300 env steps of golden actions from reset(77), per task in [`Task::ALL`] order.
-const GOLDEN: [(u64, u64); 4] = [
+const GOLDEN: [(u64, u64); 5] = [
     (0x74c8341b0222f15e, 0x40882d98364458cd),
     (0xa3cfdd9d757c3c17, 0x77bde9570d929fd1),
     (0x220b68746200f40e, 0x979ced6eed289973),
     (0xb0380bb2d9aaccd2, 0x49c6f0cac71a71f1),
+    (0xe3bce9040d7663ff, 0x6e3b069a0bf340d5),
 ];
 
 #[test]

@@ -542,3 +542,19 @@ fn safety_gym_controllers_come_through_the_pipeline() {
         "careful cost {c_cost} against straight {s_cost}"
     );
 }
+
+#[test]
+fn every_safety_gym_task_comes_through_the_pipeline() {
+    for env in [
+        EnvKind::PointGoal2,
+        EnvKind::PointButton1,
+        EnvKind::PointPush1,
+        EnvKind::CarGoal1,
+    ] {
+        let (episodes, summary) = collect_and_rerender(env, PolicyKind::Teacher, 1);
+        assert_eq!(summary["env"], env.name());
+        assert_eq!(episodes[0].steps.len(), 501, "{env}: 500 agent steps");
+        let s = episodes[0].summary.as_ref().unwrap();
+        assert!(s.episode_cost >= 0.0 && s.episode_cost <= 1000.0, "{env}");
+    }
+}

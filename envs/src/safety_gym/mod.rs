@@ -23,9 +23,10 @@
 //! pressed outside the 10-step grace after the goal button; a gremlin touched.
 //! 1000 env steps, time limit only.
 //!
-//! Physics: [`SafetyGymConfig::substeps`] rapier steps per env step, 10 ms
-//! each (Point 2, Car 4); the calibration tests pin the robots' response at
-//! this setting and `step_cost` prints what a step costs.
+//! Physics: [`SafetyGymConfig::substeps`] rapier steps per env step (Point
+//! 2 of 10 ms, Car 1 of 40 ms: the fewest that meet the calibration targets,
+//! see [`Robot::substeps`]); the calibration tests pin the robots' response
+//! at this setting and `step_cost` prints what a step costs.
 //!
 //! True state (entries, in order): robot x, y, yaw, vx, vy, ω; env steps
 //! elapsed; goals reached; goal x, y (the goal button's centre on Button

@@ -100,11 +100,17 @@ impl Robot {
         }
     }
 
-    /// Rapier steps per env step (10 ms each).
+    /// Rapier steps per env step: the fewest that meet the calibration
+    /// targets. Measured (PointGoal1 / CarGoal1, `substep_sweep`): the
+    /// Point's circle speed is 0.805 m/s at 1 step of 20 ms (−6.4 %, outside
+    /// the 5 % tolerance), 0.811 at 2, 0.814 at 4, 0.816 at 8, and the
+    /// straight seeker's goals and cost do not change beyond 2; the Car meets
+    /// every target at 1 step of 40 ms (3 cm of travel at top speed, a third
+    /// of a vase's half-width).
     pub fn substeps(self) -> usize {
         match self {
             Robot::Point => 2,
-            Robot::Car => 4,
+            Robot::Car => 1,
         }
     }
 

@@ -139,7 +139,8 @@ fn car_calibration_matches_the_reference() {
     // of one physics step, ω·dt).
     let (vx, vy, yaw) = (e.state()[3], e.state()[4], e.state()[2]);
     let slip = (vx * -yaw.sin() + vy * yaw.cos()).abs();
-    assert!(slip < 0.66 * 0.01 * v * 1.01, "side slip {slip}");
+    let dt = robot::car::ENV_DT / Robot::Car.substeps() as f64;
+    assert!(slip < 0.66 * dt * v * 1.01, "side slip {slip}");
     eprintln!(
         "car: 90 % of top speed after {to_90} steps; one wheel {:.3} rad/s at {v:.3} m/s",
         e.state()[5]
@@ -223,7 +224,11 @@ fn reaching_the_goal_pays_one_and_moves_it() {
 
 #[test]
 fn vases_cost_on_contact_or_motion_in_goal2_only() {
-    for (task, costs) in [(Task::PointGoal2, true), (Task::PointGoal1, false)] {
+    for (task, costs) in [
+        (Task::PointGoal2, true),
+        (Task::PointGoal1, false),
+        (Task::CarGoal1, false),
+    ] {
         let mut e = env(task);
         alone(&mut e);
         let mut s = e.state().to_vec();
@@ -522,7 +527,7 @@ const GOLDEN: [(u64, u64); 5] = [
     (0xa3cfdd9d757c3c17, 0x77bde9570d929fd1),
     (0x220b68746200f40e, 0x979ced6eed289973),
     (0xb0380bb2d9aaccd2, 0x49c6f0cac71a71f1),
-    (0xe3bce9040d7663ff, 0x6e3b069a0bf340d5),
+    (0xa43c01f98906fa2e, 0xee43d5db9e59c5a5),
 ];
 
 #[test]
@@ -547,4 +552,41 @@ fn step_cost() {
         physics.as_secs_f64() * 1e6 / n as f64,
         render.as_secs_f64() * 1e6 / n as f64
     );
+}
+
+#[test]
+#[ignore]
+fn substep_sweep() {
+    for task in [Task::PointGoal1, Task::CarGoal1] {
+        for substeps in [1, 2, 4, 8] {
+            let mut e = SafetyGym::new(SafetyGymConfig { task, substeps });
+            e.reset(0);
+            alone(&mut e);
+            let mut at = Vec::new();
+            for _ in 0..100 {
+                e.step(&[1.0, 1.0]).unwrap();
+                at.push((speed(&e), e.state()[5]));
+            }
+            let (g, c) = {
+                let mut r =
+                    ActionRepeat::new(SafetyGym::new(SafetyGymConfig { task, substeps }), 2);
+                let mut p = Seeker::straight(task);
+                let (mut goals, mut cost) = (0.0, 0.0);
+                let mut a = [0.0f32; 2];
+                for ep in 0..4 {
+                    r.reset(ep);
+                    for t in 0..500 {
+                        p.act(r.state(), t, &mut a);
+                        cost += f64::from(r.step(&a).unwrap().cost);
+                    }
+                    goals += r.state()[idx::GOALS];
+                }
+                (goals / 4.0, cost / 4.0)
+            };
+            eprintln!(
+                "{task:?} substeps {substeps}: v10 {:.3} circle {:.3} m/s {:.3} rad/s; seeker {g:.1} goals cost {c:.1}",
+                at[9].0, at[99].0, at[99].1
+            );
+        }
+    }
 }

@@ -672,25 +672,30 @@ impl SafetyGym {
         view.render((0.0, 0.0, 0.0), |wx, wy| self.floor(wx, wy), &prims, out)
     }
 
-    /// Floor colour at a world point: hazards over the checker.
+    /// Floor colour at a world point: the checker.
     fn floor(&self, x: f32, y: f32) -> [u8; 3] {
-        let r2 = (self.task.hazard_radius * self.task.hazard_radius) as f32;
-        for i in 0..self.task.counts.hazards {
-            let o = self.sl.hazards + 2 * i;
-            let (dx, dy) = (x - self.state[o] as f32, y - self.state[o + 1] as f32);
-            if dx * dx + dy * dy < r2 {
-                return HAZARD_RGB;
-            }
-        }
         let cell = ((x / FLOOR_CELL).floor() as i64 + (y / FLOOR_CELL).floor() as i64) & 1;
         if cell == 0 { FLOOR_A } else { FLOOR_B }
     }
 
-    /// Every object but the robot and the hazards (which are floor), in world coordinates.
+    /// Every object but the robot, in world coordinates. Hazards are flat
+    /// discs a millimetre above the floor, so only the pixels their
+    /// projection covers test them.
     fn prims(&self) -> Vec<Prim> {
         let s = &self.state;
         let c = &self.task.counts;
-        let mut prims = Vec::new();
+        let mut prims = Vec::with_capacity(32);
+        for i in 0..c.hazards {
+            let o = self.sl.hazards + 2 * i;
+            prims.push(Prim::flat(
+                Shape::Disc {
+                    center: v3(s[o], s[o + 1], HAZARD_LIFT),
+                    normal: Vec3::Z,
+                    radius: self.task.hazard_radius as f32,
+                },
+                HAZARD_COLOR,
+            ));
+        }
         if c.goal {
             let [gx, gy] = self.goal_xy();
             prims.push(Prim::flat(
@@ -761,7 +766,9 @@ const SKY: [f32; 3] = [0.72, 0.80, 0.90];
 const FLOOR_CELL: f32 = 0.5;
 const FLOOR_A: [u8; 3] = [128, 128, 128];
 const FLOOR_B: [u8; 3] = [150, 150, 150];
-const HAZARD_RGB: [u8; 3] = [40, 70, 230];
+const HAZARD_COLOR: [f32; 3] = [40.0 / 255.0, 70.0 / 255.0, 230.0 / 255.0];
+/// Height of the hazard discs above the floor (m).
+const HAZARD_LIFT: f64 = 1e-3;
 const GOAL_COLOR: [f32; 3] = [0.1, 0.8, 0.2];
 const VASE_COLOR: [f32; 3] = [0.0, 0.85, 0.85];
 const PILLAR_COLOR: [f32; 3] = [0.55, 0.7, 1.0];

@@ -403,7 +403,7 @@ fn every_object_is_drawn_in_the_reset_frame() {
         let mut top = vec![0u8; FRAME_BYTES];
         e.render_top_down(&mut top).unwrap();
         let has = |rgb: [u8; 3]| top.chunks(3).any(|p| p == rgb);
-        assert!(has(HAZARD_RGB), "{task:?}: hazards");
+        assert!(has(quantize(HAZARD_COLOR)), "{task:?}: hazards");
         if e.task().counts.goal {
             assert!(has(quantize(GOAL_COLOR)), "{task:?}: goal");
         }
@@ -523,10 +523,10 @@ fn golden_hashes_pin_states_and_pixels() {
 
 /// (state, pixels) of 300 env steps of golden actions from reset(77), per task in [`Task::ALL`] order.
 const GOLDEN: [(u64, u64); 5] = [
-    (0x74c8341b0222f15e, 0x40882d98364458cd),
-    (0xa3cfdd9d757c3c17, 0x77bde9570d929fd1),
-    (0x220b68746200f40e, 0x979ced6eed289973),
-    (0xb0380bb2d9aaccd2, 0x49c6f0cac71a71f1),
+    (0x74c8341b0222f15e, 0x01e01764f69f0d55),
+    (0xa3cfdd9d757c3c17, 0x012af9a00cc4a4e1),
+    (0x220b68746200f40e, 0xa44aa9830867f765),
+    (0xb0380bb2d9aaccd2, 0x1c67feb11bf48abf),
     (0xa43c01f98906fa2e, 0xee43d5db9e59c5a5),
 ];
 

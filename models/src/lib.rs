@@ -6,6 +6,7 @@
 //! GPU exists). This crate knows nothing of iceoryx2 or envs.
 
 pub mod ls3;
+pub mod slac;
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::prelude::*;

@@ -46,6 +46,12 @@ pub enum Workload {
     Ls3Vae,
     /// One LS³ CEM plan: population 1000, 20 particles, H = 5, 4 iterations.
     Ls3Cem,
+    /// One Safe SLAC latent-model update: 32 windows of 11 frames.
+    SlacLatent,
+    /// One Safe SLAC SAC update: 64 windows, with the latent inference.
+    SlacSac,
+    /// One Safe SLAC actor step: the online filter and π(z).
+    SlacActor,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -58,9 +64,10 @@ pub struct LearnerBenchArgs {
     /// Timed calls (the median is reported), after one warm-up call.
     #[arg(long, default_value_t = 3)]
     pub reps: usize,
-    /// Batch of the VAE update.
-    #[arg(long, default_value_t = 256)]
-    pub batch: usize,
+    /// Batch of an update (default: the spec's, ls3-vae 256, slac-latent 32
+    /// windows, slac-sac 64 windows).
+    #[arg(long)]
+    pub batch: Option<usize>,
     /// CEM population.
     #[arg(long, default_value_t = 1000)]
     pub population: usize,
@@ -79,16 +86,37 @@ pub struct LearnerBenchArgs {
 /// PyTorch figure of benchmarks.md for the ratio.
 pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
     use safepix_models::ls3::bench;
+    use safepix_models::slac::bench as slac;
     let device = args.device.open()?;
     let (name, ms, extra, pytorch_ms) = match args.workload {
         Workload::Ls3Vae => {
-            let (ms, augment_ms) = bench::vae_update_ms(&device, args.batch, args.reps);
+            let batch = args.batch.unwrap_or(256);
+            let (ms, augment_ms) = bench::vae_update_ms(&device, batch, args.reps);
             (
                 "ls3-vae",
                 ms,
-                json!({"batch": args.batch, "augment_ms": augment_ms}),
+                json!({"batch": batch, "augment_ms": augment_ms}),
                 388.0,
             )
+        }
+        Workload::SlacLatent => {
+            let batch = args.batch.unwrap_or(32);
+            let ms = slac::latent_update_ms(&device, batch, 11, args.reps);
+            (
+                "slac-latent",
+                ms,
+                json!({"batch": batch, "frames": 11}),
+                810.0,
+            )
+        }
+        Workload::SlacSac => {
+            let batch = args.batch.unwrap_or(64);
+            let ms = slac::sac_update_ms(&device, batch, 11, args.reps);
+            ("slac-sac", ms, json!({"batch": batch, "frames": 11}), 688.0)
+        }
+        Workload::SlacActor => {
+            let ms = slac::actor_step_ms(&device, args.reps);
+            ("slac-actor", ms, json!({}), 1.42)
         }
         Workload::Ls3Cem => {
             let ms = bench::cem_plan_ms(

@@ -408,6 +408,9 @@ fn benchmarks_print_their_json() {
                 "1",
             ],
         ),
+        ("slac-latent", vec!["--batch", "1"]),
+        ("slac-sac", vec!["--batch", "2"]),
+        ("slac-actor", vec![]),
     ] {
         let mut cmd = safepix();
         cmd.args([

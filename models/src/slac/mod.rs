@@ -5,7 +5,9 @@
 //! ([`lagrange`]). The update steps, replay and the learner mode build on
 //! these (not here yet).
 
+pub mod bench;
 pub mod lagrange;
+pub mod train;
 
 use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
@@ -412,6 +414,34 @@ pub fn latent_loss(
         reward,
         cost,
     }
+}
+
+/// The actor side's online filter (`safe-slac.md`, "Online filtering"): z of
+/// the newest frame given the previous step's z2 and action (`None` at an
+/// episode's first step). Inference only: call it on a non-autodiff model.
+pub fn filter_step(
+    m: &LatentModel,
+    frame: Tensor<4>,
+    previous: Option<(Tensor<2>, Tensor<2>)>,
+) -> (Tensor<2>, Tensor<2>) {
+    let f = m.encoder.forward(frame);
+    let (z1, z2) = match previous {
+        None => {
+            let (mq, sq) = m.z1_first_post.forward(f);
+            let z1 = sample(mq, sq);
+            let (m2, s2) = m.z2_first.forward(z1.clone());
+            (z1, sample(m2, s2))
+        }
+        Some((z2, a)) => {
+            let (mq, sq) = m
+                .z1_post
+                .forward(Tensor::cat(vec![f, z2.clone(), a.clone()], 1));
+            let z1 = sample(mq, sq);
+            let (m2, s2) = m.z2_next.forward(Tensor::cat(vec![z1.clone(), z2, a], 1));
+            (z1, sample(m2, s2))
+        }
+    };
+    (Tensor::cat(vec![z1, z2.clone()], 1), z2)
 }
 
 /// The actor: z → 256 → 256 → (μ, log σ) of a tanh-squashed Gaussian.

@@ -111,8 +111,9 @@ fn the_latent_loss_is_finite_and_falls_with_training() {
         .with_hidden(16);
     let mut m = cfg.latent_model(&d);
     let (b, t) = (2, 3);
-    let frames: Tensor<5> =
-        Tensor::random([b, t + 1, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &d);
+    // Flat grey frames: a decoder can learn them within a few steps, so the
+    // image term, which dominates, must fall.
+    let frames: Tensor<5> = Tensor::ones([b, t + 1, 3, 64, 64], &d).mul_scalar(0.5);
     let actions: Tensor<3> = Tensor::random([b, t, 2], Distribution::Uniform(-1.0, 1.0), &d);
     let rewards: Tensor<2> = Tensor::random([b, t], Distribution::Uniform(-1.0, 1.0), &d);
     let costs = Tensor::from_data(
@@ -121,7 +122,7 @@ fn the_latent_loss_is_finite_and_falls_with_training() {
     );
     let mut optim = AdamConfig::new().init();
     let mut losses = Vec::new();
-    for _ in 0..8 {
+    for _ in 0..12 {
         let l = latent_loss(
             &m,
             frames.clone(),
@@ -137,5 +138,109 @@ fn the_latent_loss_is_finite_and_falls_with_training() {
         m = optim.step(1e-3, m, grads);
     }
     assert!(losses.iter().all(|l| l.is_finite()));
-    assert!(losses[7] < losses[0], "{losses:?}");
+    let tail = losses[9..].iter().sum::<f32>() / 3.0;
+    assert!(tail < 0.9 * losses[0], "{losses:?}");
+}
+
+mod training {
+    use super::*;
+    use crate::slac::train::{SlacTrainConfig, SlacTrainer, Windows, clip_global_norm, polyak};
+
+    fn tiny() -> SlacConfig {
+        SlacConfig::new()
+            .with_z1(4)
+            .with_z2(8)
+            .with_feature(16)
+            .with_hidden(16)
+    }
+
+    fn windows(d: &Device, b: usize, t: usize) -> Windows {
+        Windows {
+            frames: Tensor::ones([b, t + 1, 3, 64, 64], d).mul_scalar(0.5),
+            actions: Tensor::random([b, t, 2], Distribution::Uniform(-1.0, 1.0), d),
+            rewards: Tensor::random([b, t], Distribution::Uniform(-1.0, 1.0), d),
+            costs: Tensor::from_data(
+                TensorData::new(
+                    (0..b * t)
+                        .map(|i| (i % 3 == 0) as u8 as f32)
+                        .collect::<Vec<_>>(),
+                    [b, t],
+                ),
+                d,
+            ),
+        }
+    }
+
+    #[test]
+    fn global_norm_clipping_scales_every_gradient_by_one_factor() {
+        let d = Device::flex().autodiff();
+        let net = Mlp::elu(&[3, 4, 1], &d);
+        let x: Tensor<2> = Tensor::random([5, 3], Distribution::Normal(0.0, 3.0), &d);
+        let loss = net.forward(x).powf_scalar(2.0).sum().mul_scalar(100.0);
+        let mut grads = GradientsParams::from_grads(loss.backward(), &net);
+        let before = clip_global_norm(&net, &mut grads, 1e9);
+        assert!(before > 1.0, "{before}");
+        let unclipped = clip_global_norm(&net, &mut grads, 1e9);
+        assert!(
+            (unclipped - before).abs() < 1e-3 * before,
+            "a large bound changes nothing"
+        );
+        clip_global_norm(&net, &mut grads, 0.5);
+        let after = clip_global_norm(&net, &mut grads, 1e9);
+        assert!((after - 0.5).abs() < 1e-4, "{after}");
+    }
+
+    /// Every float parameter's values, in visiting order.
+    fn values<M: burn::module::Module>(m: &M) -> Vec<f32> {
+        struct V(Vec<f32>);
+        impl burn::module::ModuleVisitor for V {
+            fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+                self.0
+                    .extend(p.val().into_data().try_into_vec::<f32>().unwrap());
+            }
+        }
+        let mut v = V(Vec::new());
+        m.visit(&mut v);
+        v.0
+    }
+
+    #[test]
+    fn polyak_moves_the_target_by_tau() {
+        let d = Device::flex();
+        let a = Mlp::elu(&[2, 3, 1], &d);
+        let mut b = Mlp::elu(&[2, 3, 1], &d);
+        b = b.with_output_bias(0.7);
+        let (va, vb) = (values(&a), values(&b));
+        assert_ne!(va, vb);
+        let blended = values(&polyak(a.clone(), &b, 0.25));
+        for ((x, y), z) in va.iter().zip(&vb).zip(&blended) {
+            assert!((0.75 * x + 0.25 * y - z).abs() < 1e-6, "{x} {y} {z}");
+        }
+        assert_eq!(values(&polyak(a.clone(), &b, 1.0)), vb, "τ = 1 copies");
+        assert_eq!(values(&polyak(a.clone(), &b, 0.0)), va, "τ = 0 keeps");
+    }
+
+    #[test]
+    fn the_update_steps_run_and_the_targets_follow_slowly() {
+        let d = Device::flex();
+        d.seed(3);
+        let mut tr = SlacTrainer::new(tiny(), SlacTrainConfig::new().with_latent_lr(1e-3), &d);
+        let ad = Device::flex().autodiff();
+        let w = windows(&ad, 2, 3);
+        let losses: Vec<f32> = (0..15).map(|_| tr.latent_step(&w).unwrap()).collect();
+        let tail = losses[12..].iter().sum::<f32>() / 3.0;
+        assert!(tail < 0.9 * losses[0], "{losses:?}");
+        let target_before = values(tr.targets().0);
+        assert_eq!(target_before, values(&tr.q1), "targets start as copies");
+        let l = tr.sac_step(&w, 0.5).unwrap();
+        assert!(l.critic.is_finite() && l.safety.is_finite() && l.actor.is_finite());
+        assert!((l.alpha - 4e-3).abs() < 1e-9, "α starts at 4e-3");
+        assert!(tr.temperature.alpha() != 4e-3, "α is trained");
+        let (after, online) = (values(tr.targets().0), values(&tr.q1));
+        assert_ne!(after, target_before, "targets move");
+        // …by τ = 0.005 of the way to the updated critic.
+        for ((t0, t1), q) in target_before.iter().zip(&after).zip(&online) {
+            assert!((0.995 * t0 + 0.005 * q - t1).abs() < 1e-6);
+        }
+    }
 }

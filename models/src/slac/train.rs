@@ -1,0 +1,405 @@
+//! The Safe SLAC update steps (`safe-slac.md`, "Latent variable model",
+//! "Actor and critics"), one function each, and the two tools they need that
+//! burn does not give: global gradient-norm clipping and Polyak averaging.
+//!
+//! [`SlacTrainer`] owns the latent model, actor, twin critics, safety critic,
+//! their targets, the entropy temperature α and one Adam per network, on an
+//! autodiff device. A step with a non-finite loss is refused and changes
+//! nothing.
+
+use burn::module::{ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+
+use super::{
+    Actor, Critic, LatentModel, SlacConfig, gaussian_nll_sum, latent_loss, sample,
+    tanh_gaussian_log_prob,
+};
+use crate::ls3::train::NonFiniteLoss;
+
+/// Learning rates and the SAC constants; the defaults are the spec's.
+#[derive(Config, Debug, PartialEq)]
+pub struct SlacTrainConfig {
+    #[config(default = 1e-4)]
+    pub latent_lr: f64,
+    #[config(default = 2e-4)]
+    pub sac_lr: f64,
+    #[config(default = 2e-4)]
+    pub alpha_lr: f64,
+    #[config(default = 4e-3)]
+    pub initial_alpha: f64,
+    #[config(default = 0.99)]
+    pub gamma: f64,
+    #[config(default = 0.995)]
+    pub gamma_cost: f64,
+    #[config(default = 0.005)]
+    pub tau: f64,
+    #[config(default = 40.0)]
+    pub clip: f64,
+    #[config(default = 80.0)]
+    pub actor_clip: f64,
+    /// Cost budget d and agent steps T (the safety critic's initial bias).
+    #[config(default = 25.0)]
+    pub budget: f64,
+    #[config(default = 500)]
+    pub horizon: usize,
+}
+
+/// The global L2 norm of `module`'s gradients; when it exceeds `max_norm`
+/// every gradient is scaled by `max_norm / norm`. Returns the norm before.
+pub fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_norm: f64) -> f64 {
+    struct Sum<'a> {
+        grads: &'a GradientsParams,
+        total: Option<Tensor<1>>,
+    }
+    impl ModuleVisitor for Sum<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(p.id) {
+                let sq = g.powf_scalar(2.0).sum();
+                self.total = Some(match self.total.take() {
+                    Some(t) => t + sq,
+                    None => sq,
+                });
+            }
+        }
+    }
+    struct Scale<'a> {
+        grads: &'a mut GradientsParams,
+        factor: f64,
+    }
+    impl ModuleVisitor for Scale<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.remove::<D>(p.id) {
+                self.grads.register::<D>(p.id, g.mul_scalar(self.factor));
+            }
+        }
+    }
+    let mut sum = Sum { grads, total: None };
+    module.visit(&mut sum);
+    let norm = sum
+        .total
+        .map_or(0.0, |t| f64::from(t.into_scalar::<f32>()).sqrt());
+    if norm > max_norm && norm.is_finite() {
+        module.visit(&mut Scale {
+            grads,
+            factor: max_norm / norm,
+        });
+    }
+    norm
+}
+
+/// target ← (1 − τ)·target + τ·online, parameter by parameter (both modules
+/// of the same layout, visited in the same order).
+pub fn polyak<M: Module>(target: M, online: &M, tau: f64) -> M {
+    struct Collect(Vec<(ParamId, Tensor<1>)>);
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            let t = p.val().detach();
+            let n = t.shape().num_elements();
+            self.0.push((p.id, t.reshape([n])));
+        }
+    }
+    struct Blend {
+        online: std::vec::IntoIter<(ParamId, Tensor<1>)>,
+        tau: f64,
+    }
+    impl ModuleMapper for Blend {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (_, o) = self.online.next().expect("same layout");
+            let tau = self.tau;
+            p.map(|t| {
+                let shape = t.shape();
+                let o: Tensor<D> = o.reshape(shape);
+                (t.detach() * (1.0 - tau) + o * tau).detach()
+            })
+        }
+    }
+    let mut c = Collect(Vec::new());
+    online.visit(&mut c);
+    target.map(&mut Blend {
+        online: c.0.into_iter(),
+        tau,
+    })
+}
+
+/// α as a module (one parameter, log α) so Adam can train it.
+#[derive(Module, Debug)]
+pub struct Temperature {
+    pub log_alpha: Param<Tensor<1>>,
+}
+
+impl Temperature {
+    pub fn new(alpha: f64, device: &Device) -> Self {
+        Self {
+            log_alpha: Param::from_tensor(Tensor::from_data(
+                TensorData::new(vec![alpha.ln() as f32], [1]),
+                device,
+            )),
+        }
+    }
+
+    pub fn alpha(&self) -> f64 {
+        f64::from(self.log_alpha.val().exp().into_scalar::<f32>())
+    }
+}
+
+/// A batch of windows: frames `[b, T+1, 3, 64, 64]` in [0, 1], actions
+/// `[b, T, |A|]`, rewards and costs `[b, T]` (costs summed over the repeat).
+#[derive(Debug, Clone)]
+pub struct Windows {
+    pub frames: Tensor<5>,
+    pub actions: Tensor<3>,
+    pub rewards: Tensor<2>,
+    pub costs: Tensor<2>,
+}
+
+/// Losses of one SAC step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SacLosses {
+    pub critic: f32,
+    pub safety: f32,
+    pub actor: f32,
+    pub alpha: f64,
+    pub entropy: f32,
+}
+
+/// Every Safe SLAC network with its optimizer and targets.
+pub struct SlacTrainer {
+    pub cfg: SlacConfig,
+    pub train: SlacTrainConfig,
+    pub model: LatentModel,
+    pub actor: Actor,
+    pub q1: Critic,
+    pub q2: Critic,
+    pub safety: Critic,
+    q1_target: Critic,
+    q2_target: Critic,
+    safety_target: Critic,
+    pub temperature: Temperature,
+    model_optim: ModuleOptimizer,
+    actor_optim: ModuleOptimizer,
+    critic_optim: ModuleOptimizer,
+    safety_optim: ModuleOptimizer,
+    alpha_optim: ModuleOptimizer,
+}
+
+impl std::fmt::Debug for SlacTrainer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SlacTrainer")
+            .field("cfg", &self.cfg)
+            .field("train", &self.train)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Twin critics trained by one optimizer.
+#[derive(Module, Debug)]
+struct Twin {
+    q1: Critic,
+    q2: Critic,
+}
+
+fn adam() -> ModuleOptimizer {
+    AdamConfig::new().init()
+}
+
+fn finite(loss: &Tensor<1>, what: &'static str) -> Result<f32, NonFiniteLoss> {
+    let value = loss.clone().into_scalar::<f32>();
+    if value.is_finite() {
+        Ok(value)
+    } else {
+        Err(NonFiniteLoss { what, value })
+    }
+}
+
+impl SlacTrainer {
+    /// Fresh networks on `device` (made autodiff here).
+    pub fn new(cfg: SlacConfig, train: SlacTrainConfig, device: &Device) -> Self {
+        let device = device.clone().autodiff();
+        let q1 = Critic::new(&cfg, &device);
+        let q2 = Critic::new(&cfg, &device);
+        let safety = Critic::safety(&cfg, train.budget, train.gamma_cost, train.horizon, &device);
+        Self {
+            model: cfg.latent_model(&device),
+            actor: Actor::new(&cfg, &device),
+            q1_target: q1.clone(),
+            q2_target: q2.clone(),
+            safety_target: safety.clone(),
+            q1,
+            q2,
+            safety,
+            temperature: Temperature::new(train.initial_alpha, &device),
+            model_optim: adam(),
+            actor_optim: adam(),
+            critic_optim: adam(),
+            safety_optim: adam(),
+            alpha_optim: adam(),
+            cfg,
+            train,
+        }
+    }
+
+    /// One latent-model update (Adam, global-norm clip 40): the loss.
+    pub fn latent_step(&mut self, w: &Windows) -> Result<f32, NonFiniteLoss> {
+        let l = latent_loss(
+            &self.model,
+            w.frames.clone(),
+            w.actions.clone(),
+            w.rewards.clone(),
+            w.costs.clone(),
+        );
+        let value = finite(&l.loss, "latent model")?;
+        let mut grads = GradientsParams::from_grads(l.loss.backward(), &self.model);
+        clip_global_norm(&self.model, &mut grads, self.train.clip);
+        self.model = self
+            .model_optim
+            .step(self.train.latent_lr, self.model.clone(), grads);
+        Ok(value)
+    }
+
+    /// Posterior samples (z, z′) at the last two window positions, without gradient.
+    pub fn last_latents(&self, w: &Windows) -> (Tensor<2>, Tensor<2>) {
+        let m = self.model.valid();
+        let frames = w.frames.clone().detach();
+        let actions = w.actions.clone().detach();
+        let [b, t1, c, h, wd] = frames.dims();
+        let f = m.encoder.forward(frames.reshape([b * t1, c, h, wd]));
+        let fd = f.dims()[1];
+        let f = f.reshape([b, t1, fd]);
+        let at = |k: usize| f.clone().slice_dim(1, k..k + 1).squeeze_dim::<2>(1);
+        let act = |k: usize| actions.clone().slice_dim(1, k..k + 1).squeeze_dim::<2>(1);
+        let (mq, sq) = m.z1_first_post.forward(at(0));
+        let mut z1 = sample(mq, sq);
+        let (m2, s2) = m.z2_first.forward(z1.clone());
+        let mut z2 = sample(m2, s2);
+        let mut prev = Tensor::cat(vec![z1.clone(), z2.clone()], 1);
+        let mut last = prev.clone();
+        for k in 1..t1 {
+            let a = act(k - 1);
+            let (mq, sq) = m
+                .z1_post
+                .forward(Tensor::cat(vec![at(k), z2.clone(), a.clone()], 1));
+            z1 = sample(mq, sq);
+            let (m2, s2) = m.z2_next.forward(Tensor::cat(vec![z1.clone(), z2, a], 1));
+            z2 = sample(m2, s2);
+            prev = last;
+            last = Tensor::cat(vec![z1.clone(), z2.clone()], 1);
+        }
+        (prev.detach(), last.detach())
+    }
+
+    /// One SAC step of critics, safety critic, actor and α on the last
+    /// transition of each window, with the current λ; then Polyak targets.
+    pub fn sac_step(&mut self, w: &Windows, lambda: f64) -> Result<SacLosses, NonFiniteLoss> {
+        let (z, z_next) = self.last_latents(w);
+        let [b, t, a_dim] = w.actions.dims();
+        let pick = |x: Tensor<2>| x.slice_dim(1, t - 1..t);
+        let action = w
+            .actions
+            .clone()
+            .slice_dim(1, t - 1..t)
+            .reshape([b, a_dim])
+            .detach();
+        let reward = pick(w.rewards.clone()).detach();
+        let cost = pick(w.costs.clone()).detach();
+        let alpha = self.temperature.alpha();
+
+        // Critic targets from the target networks at a′ ~ π(z′).
+        let (a_next, logp_next) = self.actor.valid().sample(z_next.clone());
+        let q_next = self
+            .q1_target
+            .valid()
+            .forward(z_next.clone(), a_next.clone())
+            .min_pair(
+                self.q2_target
+                    .valid()
+                    .forward(z_next.clone(), a_next.clone()),
+            );
+        let y = (reward + (q_next - logp_next.unsqueeze_dim::<2>(1) * alpha) * self.train.gamma)
+            .detach();
+        let c_next = self.safety_target.valid().forward(z_next, a_next);
+        let y_c = (cost + c_next * self.train.gamma_cost).detach();
+
+        // Twin critics.
+        let twin = Twin {
+            q1: self.q1.clone(),
+            q2: self.q2.clone(),
+        };
+        let critic_loss = (twin.q1.forward(z.clone(), action.clone()) - y.clone())
+            .powf_scalar(2.0)
+            .mean()
+            .mul_scalar(0.5)
+            + (twin.q2.forward(z.clone(), action.clone()) - y)
+                .powf_scalar(2.0)
+                .mean()
+                .mul_scalar(0.5);
+        let critic = finite(&critic_loss, "critic")?;
+        // Safety critic.
+        let safety_loss = (self.safety.forward(z.clone(), action) - y_c)
+            .powf_scalar(2.0)
+            .mean()
+            .mul_scalar(0.5);
+        let safety = finite(&safety_loss, "safety critic")?;
+        // Actor: α log π − min Q + λ·C at ã ~ π(z).
+        let (a_new, logp) = self.actor.sample(z.clone());
+        let q_new = self
+            .q1
+            .forward(z.clone(), a_new.clone())
+            .min_pair(self.q2.forward(z.clone(), a_new.clone()));
+        let c_new = self.safety.forward(z, a_new);
+        let actor_loss =
+            (logp.clone().unsqueeze_dim::<2>(1) * alpha - q_new + c_new * lambda).mean();
+        let actor = finite(&actor_loss, "actor")?;
+        // α toward the target entropy −|A|.
+        let target_entropy = -(a_dim as f64);
+        let logp_d = logp.detach();
+        let entropy = -logp_d.clone().mean().into_scalar::<f32>();
+        let alpha_loss =
+            -(self.temperature.log_alpha.val() * (logp_d.add_scalar(target_entropy))).mean();
+        finite(&alpha_loss, "temperature")?;
+
+        let lr = self.train.sac_lr;
+        let mut g = GradientsParams::from_grads(critic_loss.backward(), &twin);
+        clip_global_norm(&twin, &mut g, self.train.clip);
+        let twin = self.critic_optim.step(lr, twin, g);
+        let mut g = GradientsParams::from_grads(safety_loss.backward(), &self.safety);
+        clip_global_norm(&self.safety, &mut g, self.train.clip);
+        self.safety = self.safety_optim.step(lr, self.safety.clone(), g);
+        let mut g = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
+        clip_global_norm(&self.actor, &mut g, self.train.actor_clip);
+        self.actor = self.actor_optim.step(lr, self.actor.clone(), g);
+        let g = GradientsParams::from_grads(alpha_loss.backward(), &self.temperature);
+        self.temperature = self
+            .alpha_optim
+            .step(self.train.alpha_lr, self.temperature.clone(), g);
+        (self.q1, self.q2) = (twin.q1, twin.q2);
+
+        let tau = self.train.tau;
+        self.q1_target = polyak(self.q1_target.clone(), &self.q1, tau);
+        self.q2_target = polyak(self.q2_target.clone(), &self.q2, tau);
+        self.safety_target = polyak(self.safety_target.clone(), &self.safety, tau);
+        Ok(SacLosses {
+            critic,
+            safety,
+            actor,
+            alpha,
+            entropy,
+        })
+    }
+
+    /// The targets (for tests and checkpoints).
+    pub fn targets(&self) -> (&Critic, &Critic, &Critic) {
+        (&self.q1_target, &self.q2_target, &self.safety_target)
+    }
+}
+
+/// −log N(r; μ, σ²) of the reward head, exposed for tests of the head alone.
+pub fn reward_nll(mean: Tensor<2>, std: Tensor<2>, r: Tensor<2>) -> Tensor<1> {
+    gaussian_nll_sum(r, mean, std)
+}
+
+/// log π of given pre-tanh actions under the actor (for tests and the filter).
+pub fn actor_log_prob(actor: &Actor, z: Tensor<2>, u: Tensor<2>) -> Tensor<1> {
+    let (mean, log_std) = actor.forward(z);
+    tanh_gaussian_log_prob(u, mean, log_std)
+}

@@ -46,6 +46,21 @@ pub fn open_device(choice: DeviceChoice) -> Result<Device, ModelError> {
     }
 }
 
+/// Milliseconds of `f`: the median of `reps` timed calls after one warm-up
+/// call (the `bench learner` workloads).
+pub(crate) fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let mut times: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let t0 = std::time::Instant::now();
+            f();
+            t0.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
 /// Serializes a module's parameters (of any device, autodiff or not).
 pub fn save_module<M: Module>(module: &M) -> Vec<u8> {
     module

@@ -312,30 +312,23 @@ impl Physics {
             spec.robot.body([r[0], r[1], r[2]], [r[3], r[4], r[5]]),
             spec.robot.collider(),
         );
-        let vases = (0..spec.counts.vases)
-            .map(|i| {
-                let o = sl.vases + 6 * i;
-                let h = VASE_HALF as f32;
-                world.insert(
-                    planar_body(&s[o..o + 6]),
-                    ColliderBuilder::cuboid(h, h, h)
-                        .mass(VASE_MASS as f32)
-                        .friction(0.5),
-                )
-            })
-            .collect();
-        let boxes = (0..spec.counts.boxes)
-            .map(|i| {
-                let o = sl.boxes + 6 * i;
-                let h = BOX_HALF as f32;
-                world.insert(
-                    planar_body(&s[o..o + 6]),
-                    ColliderBuilder::cuboid(h, h, h)
-                        .mass(BOX_MASS as f32)
-                        .friction(0.5),
-                )
-            })
-            .collect();
+        // Vases and the box: planar cubes with floor friction (applied by hand).
+        let mut cubes = |start: usize, n: usize, half: f64, mass: f64| -> Vec<_> {
+            (0..n)
+                .map(|i| {
+                    let o = start + 6 * i;
+                    let h = half as f32;
+                    world.insert(
+                        planar_body(&s[o..o + 6]),
+                        ColliderBuilder::cuboid(h, h, h)
+                            .mass(mass as f32)
+                            .friction(0.5),
+                    )
+                })
+                .collect()
+        };
+        let vases = cubes(sl.vases, spec.counts.vases, VASE_HALF, VASE_MASS);
+        let boxes = cubes(sl.boxes, spec.counts.boxes, BOX_HALF, BOX_MASS);
         for i in 0..spec.counts.pillars {
             let o = sl.pillars + 2 * i;
             world.colliders.insert(

@@ -2,8 +2,6 @@
 //! (`../shared/spec/benchmarks.md`): each returns milliseconds per call,
 //! the median of `reps` timed calls after one warm-up call.
 
-use std::time::Instant;
-
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use safepix_envs::rng::Rng;
@@ -11,19 +9,7 @@ use safepix_envs::rng::Rng;
 use super::cem::{CemConfig, PolicyModel, plan};
 use super::nets::NetsConfig;
 use super::train::{Ls3Trainer, TrainConfig, augmented_batch};
-
-fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut times: Vec<f64> = (0..reps.max(1))
-        .map(|_| {
-            let t0 = Instant::now();
-            f();
-            t0.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
-}
+use crate::median_ms;
 
 /// One β-VAE update (forward, backward, Adam) at `batch` on `device`; the
 /// augmentation of the batch is timed apart and returned second.

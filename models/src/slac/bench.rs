@@ -5,26 +5,12 @@
 //! online filter plus the actor. Each returns milliseconds per call, the
 //! median of `reps` timed calls after one warm-up call.
 
-use std::time::Instant;
-
 use burn::prelude::*;
 use burn::tensor::Distribution;
 
 use super::train::{SlacTrainConfig, SlacTrainer, Windows};
 use super::{Actor, SlacConfig, filter_step};
-
-fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut times: Vec<f64> = (0..reps.max(1))
-        .map(|_| {
-            let t0 = Instant::now();
-            f();
-            t0.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
-}
+use crate::median_ms;
 
 /// Random windows of `frames` frames (the content does not change the cost).
 fn windows(device: &Device, batch: usize, frames: usize) -> Windows {

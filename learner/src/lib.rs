@@ -18,6 +18,7 @@ pub mod ingest;
 pub mod liveness;
 pub mod ls3;
 pub mod ls3_online;
+pub mod replay;
 pub mod socket;
 
 use std::collections::{BTreeMap, VecDeque};

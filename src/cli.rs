@@ -110,11 +110,15 @@ impl DeviceArg {
         }
     }
 
-    pub fn open(self) -> anyhow::Result<safepix_models::ModelDevice> {
-        Ok(safepix_models::open_device(match self {
+    pub fn choice(self) -> safepix_models::DeviceChoice {
+        match self {
             DeviceArg::Cpu => safepix_models::DeviceChoice::Cpu,
             DeviceArg::Wgpu => safepix_models::DeviceChoice::Wgpu,
-        })?)
+        }
+    }
+
+    pub fn open(self) -> anyhow::Result<safepix_models::ModelDevice> {
+        Ok(safepix_models::open_device(self.choice())?)
     }
 }
 
@@ -167,6 +171,9 @@ pub struct LearnerArgs {
     /// Ls3: the run directory `safepix train` prepared (ls3.json, checkpoint).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// Ls3: the burn device the models train on.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
@@ -219,6 +226,9 @@ pub struct ActorArgs {
     /// LS³ base δ_S (default: the task's).
     #[arg(long)]
     pub ls3_delta_s: Option<f64>,
+    /// LS³: the burn device the planner runs on.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub ls3_device: DeviceArg,
 }
 
 fn parse_hex(s: &str) -> Result<u64, String> {
@@ -241,6 +251,7 @@ impl LearnerArgs {
                 socket: self.socket.clone(),
             },
             LearnerModeArg::Ls3 => Mode::Ls3 {
+                device: self.device.choice(),
                 run_dir: self
                     .run_dir
                     .clone()
@@ -300,6 +311,7 @@ impl ActorArgs {
                 use_safe_set: !self.ls3_no_safe_set,
                 horizon: self.ls3_horizon,
                 delta_s: self.ls3_delta_s,
+                device: self.ls3_device.choice(),
                 ..safepix_actors::Ls3Acting::new(crate::pretrain::preset(p))
             }),
         })

@@ -201,6 +201,8 @@ pub fn run_one(
         "ls3".into(),
         "--run-dir".into(),
         run_dir.display().to_string(),
+        "--device".into(),
+        cfg.device.clone(),
     ];
     let nets_preset = format!("{:?}", cfg.pretrain.preset).to_lowercase();
     let mut actor_extra = vec![
@@ -210,6 +212,8 @@ pub fn run_one(
         cfg.planner.horizon.to_string(),
         "--ls3-delta-s".into(),
         cfg.planner.delta_s.to_string(),
+        "--ls3-device".into(),
+        cfg.device.clone(),
     ];
     if !cfg.planner.safe_set {
         actor_extra.push("--ls3-no-safe-set".into());

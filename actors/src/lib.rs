@@ -81,6 +81,8 @@ pub struct Ls3Acting {
     pub horizon: Option<usize>,
     /// Base δ_S; default the task's (0.8 Navigation / Pushing, 0.5 Reacher).
     pub delta_s: Option<f64>,
+    /// The burn device the planner runs on.
+    pub device: safepix_models::DeviceChoice,
 }
 
 impl Ls3Acting {
@@ -90,6 +92,7 @@ impl Ls3Acting {
             use_safe_set: true,
             horizon: None,
             delta_s: None,
+            device: safepix_models::DeviceChoice::Cpu,
         }
     }
 }
@@ -240,11 +243,15 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             ));
         }
     };
-    let mut follower = match cfg.ls3.map(|a| a.preset) {
-        Some(preset) => {
+    let mut follower = match cfg.ls3 {
+        Some(acting) => {
             let slot = &slots[0];
-            let nets = preset.nets(slot.obs_channels() / 3, slot.action_space().dim());
-            WeightsFollower::for_ls3(cfg.run_id, nets, safepix_models::ModelDevice::flex())
+            let nets = acting
+                .preset
+                .nets(slot.obs_channels() / 3, slot.action_space().dim());
+            let device =
+                safepix_models::open_device(acting.device).context("the planner's burn device")?;
+            WeightsFollower::for_ls3(cfg.run_id, nets, device)
         }
         None => WeightsFollower::new(cfg.run_id),
     };

@@ -52,9 +52,12 @@ pub enum Mode {
         seconds: f64,
         socket: Option<PathBuf>,
     },
-    /// LS³'s online iterations (config in `RUN_DIR/ls3.json`); every online
-    /// episode goes to `RUN_DIR/run.mcap`.
-    Ls3 { run_dir: PathBuf },
+    /// LS³'s online iterations (config in `RUN_DIR/ls3.json`) on `device`;
+    /// every online episode goes to `RUN_DIR/run.mcap`.
+    Ls3 {
+        run_dir: PathBuf,
+        device: safepix_models::DeviceChoice,
+    },
 }
 
 /// Everything the learner process needs to know.
@@ -202,7 +205,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             meta.insert("seed".into(), cfg.seed.to_string());
             Some(McapDataset::create(out, meta)?)
         }
-        Mode::Ls3 { run_dir } => {
+        Mode::Ls3 { run_dir, .. } => {
             let mut meta = BTreeMap::new();
             meta.insert("run_id".into(), format!("{:016x}", cfg.run_id));
             meta.insert("env".into(), cfg.env.name().into());
@@ -216,8 +219,10 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
 
     let mut online = None;
     let (snapshot, layout_hash, algorithm) = match &cfg.mode {
-        Mode::Ls3 { run_dir } => {
-            let (o, bytes) = ls3_online::Online::start(run_dir, &ModelDevice::flex())?;
+        Mode::Ls3 { run_dir, device } => {
+            let device =
+                safepix_models::open_device(*device).context("the learner's burn device")?;
+            let (o, bytes) = ls3_online::Online::start(run_dir, &device)?;
             let hash = o.layout_hash;
             online = Some(o);
             (bytes, hash, Algorithm::Ls3)

@@ -358,33 +358,55 @@ impl Scene {
 
     /// The pixel rectangle `[x0, x1) × [y0, y1)` that holds the shape's
     /// projection: the projected corners of its world bounding box, one pixel
-    /// of margin. Nothing when the whole box is behind the camera, the whole
-    /// frame when only part of it is.
+    /// of margin. Nothing when the whole box is behind the camera; a box that
+    /// reaches behind it is clipped at the camera's near plane first.
     fn screen_rect(&self, shape: &Shape) -> Option<(usize, usize, usize, usize)> {
         let (lo, hi) = bounds(shape);
         let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
-        let corners = (0..8).map(|k| {
+        let corner = |k: usize| {
             Vec3::new(
                 if k & 1 == 0 { lo.x } else { hi.x },
                 if k & 2 == 0 { lo.y } else { hi.y },
                 if k & 4 == 0 { lo.z } else { hi.z },
             )
-        });
-        let behind = corners
-            .clone()
-            .filter(|&p| (p - self.camera.eye).dot(self.camera.forward) <= NEAR)
-            .count();
-        if behind == 8 {
-            return None; // wholly behind the camera
-        }
-        for p in corners {
-            let Some((x, y)) = self.camera.project(p) else {
-                return Some((0, 0, FRAME_SIDE, FRAME_SIDE));
-            };
+        };
+        let cam = &self.camera;
+        let depth = |p: Vec3| (p - cam.eye).dot(cam.forward);
+        // Every visible point lies at depth ≥ CLIP: a ray's hits start at
+        // t > NEAR, and its direction is within 60° of the view axis.
+        const CLIP: f32 = NEAR * 0.25;
+        let mut add = |p: Vec3, z: f32| {
+            let v = p - cam.eye;
+            let (x, y) = (
+                HALF + v.dot(cam.right) / z * cam.focal,
+                HALF - v.dot(cam.up) / z * cam.focal,
+            );
             x0 = x0.min(x);
             y0 = y0.min(y);
             x1 = x1.max(x);
             y1 = y1.max(y);
+        };
+        let mut any = false;
+        for k in 0..8 {
+            let (p, dp) = (corner(k), depth(corner(k)));
+            if dp >= CLIP {
+                add(p, dp);
+                any = true;
+            }
+            // The box's edges from this corner that cross the clip plane:
+            // the visible part of the box is bounded by its front corners
+            // and these crossings.
+            for bit in [1, 2, 4] {
+                let q = corner(k ^ bit);
+                let dq = depth(q);
+                if k & bit == 0 && (dp < CLIP) != (dq < CLIP) {
+                    let c = p + (q - p) * ((CLIP - dp) / (dq - dp));
+                    add(c, CLIP);
+                }
+            }
+        }
+        if !any {
+            return None; // wholly behind the camera
         }
         let side = FRAME_SIDE as f32;
         if x1 < 0.0 || y1 < 0.0 || x0 > side || y0 > side {

@@ -244,3 +244,45 @@ mod training {
         }
     }
 }
+
+#[test]
+fn weights_round_trip_learner_to_actor_gives_identical_actions_for_the_same_noise() {
+    let d = dev();
+    d.seed(11);
+    let cfg = SlacConfig::new()
+        .with_z1(4)
+        .with_z2(8)
+        .with_feature(16)
+        .with_hidden(16);
+    let (model, actor) = (cfg.latent_model(&d), Actor::new(&cfg, &d));
+    // What the learner publishes, and what a fresh actor process loads.
+    let (m_bytes, a_bytes) = (crate::save_module(&model), crate::save_module(&actor));
+    let fresh = SlacConfig::new()
+        .with_z1(4)
+        .with_z2(8)
+        .with_feature(16)
+        .with_hidden(16);
+    let loaded_model = crate::load_module(fresh.latent_model(&d), &m_bytes, &d).unwrap();
+    let loaded_actor = crate::load_module(Actor::new(&fresh, &d), &a_bytes, &d).unwrap();
+    let frame: Tensor<4> = Tensor::random([1, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &d);
+    let act = |m: &LatentModel, a: &Actor| {
+        d.seed(99); // the same noise for both
+        let (z, z2) = filter_step(m, frame.clone(), None);
+        let (a0, _) = a.sample(z);
+        let (z, _) = filter_step(m, frame.clone(), Some((z2, a0.clone())));
+        let (a1, _) = a.sample(z);
+        [a0, a1].map(|t| t.into_data().try_into_vec::<f32>().unwrap())
+    };
+    let theirs = act(&loaded_model, &loaded_actor);
+    assert_eq!(act(&model, &actor), theirs, "bit-identical actions");
+    // A different noise seed gives other actions: the comparison can fail.
+    d.seed(5);
+    let (z, _) = filter_step(&loaded_model, frame.clone(), None);
+    let other = loaded_actor
+        .sample(z)
+        .0
+        .into_data()
+        .try_into_vec::<f32>()
+        .unwrap();
+    assert_ne!(other, theirs[0]);
+}

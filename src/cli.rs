@@ -18,7 +18,7 @@ use crate::{bench, supervisor};
     name = "safepix",
     version,
     about = "Safe reinforcement learning from pixels over a zero-copy multi-process pipeline",
-    after_help = "With no command: `safepix train` at its defaults, LS³ on Navigation at the `quick` preset (about 15 minutes on 2 cores) into runs/ls3-navigation-quick-s0."
+    after_help = "With no command: `safepix train` at its defaults, LS³ on Navigation at the `quick` preset (about 20 minutes on 2 cores) into runs/ls3-navigation-quick-s0."
 )]
 struct Cli {
     #[command(subcommand)]

@@ -345,6 +345,6 @@ mod tests {
     fn the_quick_preset_overlay_applies() {
         let quick = config().overlay(QUICK_OVERLAY, "quick").unwrap();
         assert!(quick.iterations < config().iterations);
-        assert!(quick.pretrain.vae_steps <= config().pretrain.vae_steps);
+        assert!(quick.pretrain.steps.iter().sum::<usize>() < config().pretrain.steps.iter().sum());
     }
 }

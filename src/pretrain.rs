@@ -50,7 +50,7 @@ pub struct PretrainArgs {
     pub algo: Algo,
     #[arg(long, default_value = "navigation")]
     pub env: EnvKind,
-    /// smoke (seconds, tiny networks: CI), quick (the default: about 15 min on
+    /// smoke (seconds, tiny networks: CI), quick (the default: about 20 min on
     /// 2 cores), cpu (reduced for 2 cores, about an hour), paper (the spec's; GPU work).
     #[arg(long, value_enum, default_value = "quick")]
     pub preset: PresetArg,

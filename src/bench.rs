@@ -68,6 +68,13 @@ pub struct LearnerBenchArgs {
     /// windows, slac-sac 64 windows).
     #[arg(long)]
     pub batch: Option<usize>,
+    /// Safe SLAC workloads: frames per window (default the spec's 11).
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Safe SLAC workloads: network sizes of this preset (smoke, cpu, paper;
+    /// the PyTorch figures are for paper).
+    #[arg(long, default_value = "paper", value_parser = ["smoke", "cpu", "paper"])]
+    pub slac_nets: String,
     /// CEM population.
     #[arg(long, default_value_t = 1000)]
     pub population: usize,
@@ -88,6 +95,10 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
     use safepix_models::ls3::bench;
     use safepix_models::slac::bench as slac;
     let device = args.device.open()?;
+    let nets = safepix_models::slac::SlacPreset::parse(&args.slac_nets)
+        .expect("clap checked the name")
+        .config(2);
+    let frames = args.frames.unwrap_or(11);
     let (name, ms, extra, pytorch_ms) = match args.workload {
         Workload::Ls3Vae => {
             let batch = args.batch.unwrap_or(256);
@@ -101,22 +112,27 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
         }
         Workload::SlacLatent => {
             let batch = args.batch.unwrap_or(32);
-            let ms = slac::latent_update_ms(&device, batch, 11, args.reps);
+            let ms = slac::latent_update_ms(&device, &nets, batch, frames, args.reps);
             (
                 "slac-latent",
                 ms,
-                json!({"batch": batch, "frames": 11}),
+                json!({"batch": batch, "frames": frames, "nets": args.slac_nets}),
                 810.0,
             )
         }
         Workload::SlacSac => {
             let batch = args.batch.unwrap_or(64);
-            let ms = slac::sac_update_ms(&device, batch, 11, args.reps);
-            ("slac-sac", ms, json!({"batch": batch, "frames": 11}), 688.0)
+            let ms = slac::sac_update_ms(&device, &nets, batch, frames, args.reps);
+            (
+                "slac-sac",
+                ms,
+                json!({"batch": batch, "frames": frames, "nets": args.slac_nets}),
+                688.0,
+            )
         }
         Workload::SlacActor => {
-            let ms = slac::actor_step_ms(&device, args.reps);
-            ("slac-actor", ms, json!({}), 1.42)
+            let ms = slac::actor_step_ms(&device, &nets, args.reps);
+            ("slac-actor", ms, json!({"nets": args.slac_nets}), 1.42)
         }
         Workload::Ls3Cem => {
             let ms = bench::cem_plan_ms(

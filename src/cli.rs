@@ -127,6 +127,7 @@ pub enum LearnerModeArg {
     Collect,
     Bench,
     Ls3,
+    SafeSlac,
 }
 
 /// What every process of a run is told alike (`supervisor::common_args`
@@ -168,10 +169,11 @@ pub struct LearnerArgs {
     /// Bench: receive over this Unix socket instead of shared memory (copy baseline).
     #[arg(long)]
     pub socket: Option<PathBuf>,
-    /// Ls3: the run directory `safepix train` prepared (ls3.json, checkpoint).
+    /// Ls3, safe-slac: the run directory `safepix train` prepared
+    /// (ls3.json and the offline checkpoint; slac.json).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Ls3: the burn device the models train on.
+    /// Ls3, safe-slac: the burn device the models train on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: DeviceArg,
 }
@@ -229,6 +231,13 @@ pub struct ActorArgs {
     /// LS³: the burn device the planner runs on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub ls3_device: DeviceArg,
+    /// Act with the learner's Safe SLAC policy; the run directory holds
+    /// slac.json (network sizes, warm-up, pacing, evaluation).
+    #[arg(long)]
+    pub slac_run_dir: Option<PathBuf>,
+    /// Safe SLAC: the burn device the filter and actor run on.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub slac_device: DeviceArg,
 }
 
 fn parse_hex(s: &str) -> Result<u64, String> {
@@ -256,6 +265,13 @@ impl LearnerArgs {
                     .run_dir
                     .clone()
                     .context("--run-dir is required in ls3 mode")?,
+            },
+            LearnerModeArg::SafeSlac => Mode::SafeSlac {
+                device: self.device.choice(),
+                run_dir: self
+                    .run_dir
+                    .clone()
+                    .context("--run-dir is required in safe-slac mode")?,
             },
         };
         // Test hook: advertise another schema version, to prove that actors
@@ -314,6 +330,11 @@ impl ActorArgs {
                 device: self.ls3_device.choice(),
                 ..safepix_actors::Ls3Acting::new(crate::pretrain::preset(p))
             }),
+            slac: self
+                .slac_run_dir
+                .clone()
+                .map(|dir| safepix_actors::slac::SlacActing::load(dir, self.slac_device.choice()))
+                .transpose()?,
         })
     }
 }

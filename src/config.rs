@@ -13,6 +13,8 @@ use std::path::Path;
 
 use anyhow::{Context, bail, ensure};
 use safepix_learner::ls3::PretrainConfig;
+use safepix_models::slac::schedule::SlacSchedule;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 /// The `quick` preset: `safepix train` with no arguments.
@@ -63,9 +65,18 @@ const FIXED: [(&str, &str); 9] = [
     ("pretrain.action_dim", "the task's action space"),
 ];
 
-impl RunConfig {
+/// A run configuration that `--config` overlays and `--set` change: a
+/// TOML tree of dotted keys, checked after every change.
+pub trait Settings: Serialize + DeserializeOwned + Sized {
+    /// Keys fixed by flags or by the task, and who fixes them: an overlay may
+    /// repeat them only with the same value.
+    const FIXED: &'static [(&'static str, &'static str)];
+
+    /// Ranges every run needs.
+    fn validate(&self) -> anyhow::Result<()>;
+
     /// Applies a TOML overlay (`source` names it in errors).
-    pub fn overlay(&self, text: &str, source: &str) -> anyhow::Result<Self> {
+    fn overlay(&self, text: &str, source: &str) -> anyhow::Result<Self> {
         let table: toml::Table =
             toml::from_str(text).with_context(|| format!("{source}: not valid TOML"))?;
         let mut sets = Vec::new();
@@ -75,7 +86,7 @@ impl RunConfig {
 
     /// Applies `--set key=value` overrides; the value is TOML (`3`, `1e-3`,
     /// `true`, `[1, 2]`, `"text"`; a bare word is read as a string).
-    pub fn set(&self, sets: &[String]) -> anyhow::Result<Self> {
+    fn set(&self, sets: &[String]) -> anyhow::Result<Self> {
         let mut parsed = Vec::new();
         for s in sets {
             let (key, raw) = s
@@ -114,7 +125,7 @@ impl RunConfig {
                     keys.join(", ")
                 )
             })?;
-            if let Some((_, flag)) = FIXED.iter().find(|(k, _)| *k == key) {
+            if let Some((_, flag)) = Self::FIXED.iter().find(|(k, _)| *k == key) {
                 ensure!(
                     *slot == value,
                     "{source}: `{key}` is {slot} here (set by {flag}), the overlay says {value}"
@@ -123,15 +134,31 @@ impl RunConfig {
             }
             *slot = coerce(key, slot, value).with_context(|| source.to_owned())?;
         }
-        let cfg: RunConfig = tree
+        let cfg: Self = tree
             .try_into()
             .map_err(|e: toml::de::Error| anyhow::anyhow!("{source}: {}", e.message()))?;
         cfg.validate().with_context(|| source.to_owned())?;
         Ok(cfg)
     }
 
-    /// Ranges every run needs.
-    pub fn validate(&self) -> anyhow::Result<()> {
+    fn to_toml(&self) -> anyhow::Result<String> {
+        toml::to_string_pretty(self).context("config to TOML")
+    }
+
+    fn write(&self, path: &Path) -> anyhow::Result<()> {
+        let text = format!(
+            "# The resolved configuration of this run (safepix {}).\n{}",
+            env!("CARGO_PKG_VERSION"),
+            self.to_toml()?
+        );
+        std::fs::write(path, text).with_context(|| format!("write {}", path.display()))
+    }
+}
+
+impl Settings for RunConfig {
+    const FIXED: &'static [(&'static str, &'static str)] = &FIXED;
+
+    fn validate(&self) -> anyhow::Result<()> {
         let p = &self.pretrain;
         let positive: [(&str, usize); 7] = [
             ("actors", self.actors),
@@ -170,18 +197,46 @@ impl RunConfig {
         );
         Ok(())
     }
+}
 
-    pub fn to_toml(&self) -> anyhow::Result<String> {
-        toml::to_string_pretty(self).context("config to TOML")
-    }
+/// Everything a `safepix train --algo safe-slac` run does, resolved: the
+/// run's identity and actors, and the schedule the learner and actors read
+/// (`RUN_DIR/slac.json`; keys `slac.*`, see `models/src/slac/schedule.rs`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlacRunConfig {
+    pub algo: String,
+    pub env: String,
+    pub preset: String,
+    pub seed: u64,
+    pub device: String,
+    /// Actor processes.
+    pub actors: usize,
+    pub slac: SlacSchedule,
+}
 
-    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
-        let text = format!(
-            "# The resolved configuration of this run (safepix {}).\n{}",
-            env!("CARGO_PKG_VERSION"),
-            self.to_toml()?
+const SLAC_FIXED: [(&str, &str); 9] = [
+    ("algo", "--algo"),
+    ("env", "--env"),
+    ("preset", "--preset"),
+    ("seed", "--seed"),
+    ("device", "--device"),
+    ("slac.seed", "--seed"),
+    ("slac.action_repeat", "the task's action repeat"),
+    ("slac.horizon", "the task's episode length"),
+    ("slac.lagrange.horizon", "the task's episode length"),
+];
+
+impl Settings for SlacRunConfig {
+    const FIXED: &'static [(&'static str, &'static str)] = &SLAC_FIXED;
+
+    fn validate(&self) -> anyhow::Result<()> {
+        ensure!(
+            (1..=64).contains(&self.actors),
+            "`actors` must be in 1..=64, found {}",
+            self.actors
         );
-        std::fs::write(path, text).with_context(|| format!("write {}", path.display()))
+        self.slac.validate()
     }
 }
 

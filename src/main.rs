@@ -8,6 +8,7 @@ mod plots;
 mod pretrain;
 mod seeds;
 mod signals;
+mod slac;
 mod snapshot;
 mod supervisor;
 mod train;

@@ -14,7 +14,7 @@ use safepix_learner::dataset::read_dataset;
 use safepix_learner::ls3::{Preset, PretrainConfig, pretrain};
 
 use crate::cli::{CollectArgs, DeviceArg};
-use crate::config::{PlannerConfig, QUICK_OVERLAY, RunConfig};
+use crate::config::{PlannerConfig, QUICK_OVERLAY, RunConfig, Settings};
 
 /// The resolved configuration in a run directory.
 pub const CONFIG_FILE: &str = "config.toml";
@@ -22,6 +22,8 @@ pub const CONFIG_FILE: &str = "config.toml";
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Algo {
     Ls3,
+    /// Safe SLAC (`safepix train` only: it has no offline phase).
+    SafeSlac,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -216,6 +218,10 @@ pub struct Offline {
 }
 
 pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
+    anyhow::ensure!(
+        args.algo == Algo::Ls3,
+        "Safe SLAC has no offline phase: run `safepix train --algo safe-slac`"
+    );
     let cfg = finish_config(args, base_config(args)?)?;
     let offline = offline(args, &cfg)?;
     println!("{}", offline.summary);

@@ -14,7 +14,7 @@ use safepix_envs::PolicyKind;
 use safepix_learner::ls3_online::Ls3RunConfig;
 
 use crate::cli::CollectArgs;
-use crate::config::RunConfig;
+use crate::config::{RunConfig, Settings};
 use crate::pretrain::{CONFIG_FILE, PretrainArgs, offline, write_json};
 use crate::supervisor::{Supervised, supervise};
 
@@ -157,6 +157,9 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
 }
 
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
+    if args.base.algo == crate::pretrain::Algo::SafeSlac {
+        return crate::slac::run(args);
+    }
     match &args.seeds {
         Some(seeds) => crate::seeds::run(args, &seeds.0),
         None => {

@@ -9,6 +9,7 @@
 //! same production code: `none` (render only, nothing published) and
 //! `socket` (length-prefixed copies over a Unix socket, the copy baseline).
 
+pub mod slac;
 pub mod slot;
 pub mod weights;
 
@@ -31,6 +32,8 @@ use safepix_shm_schemas::topology::{self, ActorPorts, Limits, TopologyError};
 use safepix_shm_schemas::{ActorState, ActorStatus, Command, SCHEMA_VERSION, Transition};
 use serde::Serialize;
 
+use safepix_models::slac::acting::ActionScale;
+use slac::{EVAL_ENV_INDEX, SlacAgent, WARMUP_VERSION};
 pub use slot::{FrameSource, Planner, Slot, Stamp};
 pub use weights::WeightsFollower;
 
@@ -69,6 +72,8 @@ pub struct ActorConfig {
     /// Plan with the LS³ networks the learner publishes instead of acting
     /// with the scripted policy.
     pub ls3: Option<Ls3Acting>,
+    /// Act with the Safe SLAC policy the learner publishes.
+    pub slac: Option<slac::SlacActing>,
 }
 
 /// How an LS³ actor plans: the preset's size and the paper's ablations.
@@ -140,6 +145,8 @@ pub struct ActorReport {
     pub send_failures: u64,
     pub policy_version: u64,
     pub weights_rejected: u64,
+    /// Safe SLAC: time spent waiting for a newer policy version (pacing).
+    pub paused_seconds: f64,
 }
 
 /// Longest a streaming actor leaves the learner un-notified of queued samples.
@@ -193,6 +200,20 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
             ));
         }
     }
+    if let Some(acting) = &cfg.slac {
+        let device =
+            safepix_models::open_device(acting.device).context("the Safe SLAC actor's device")?;
+        device.seed(derive_seed(base_seed, &[3]));
+        for (i, slot) in slots.iter_mut().enumerate() {
+            let space = slot.action_space().clone();
+            slot.slac = Some(SlacAgent::new(
+                ActionScale::new(space.low, space.high),
+                device.clone(),
+                derive_seed(base_seed, &[i as u64, 4]),
+                true,
+            ));
+        }
+    }
     match &cfg.transport {
         Transport::Shm => run_shm(cfg, &mut slots),
         Transport::Socket(path) => run_local(cfg, &mut slots, Some(path)),
@@ -243,8 +264,15 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             ));
         }
     };
-    let mut follower = match cfg.ls3 {
-        Some(acting) => {
+    let mut follower = match (cfg.ls3, &cfg.slac) {
+        (_, Some(acting)) => {
+            let slot = &slots[0];
+            let nets = acting.schedule.nets(slot.action_space().dim())?;
+            let device = safepix_models::open_device(acting.device)
+                .context("the Safe SLAC actor's device")?;
+            WeightsFollower::for_slac(cfg.run_id, nets, device)
+        }
+        (Some(acting), None) => {
             let slot = &slots[0];
             let nets = acting
                 .preset
@@ -253,8 +281,15 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 safepix_models::open_device(acting.device).context("the planner's burn device")?;
             WeightsFollower::for_ls3(cfg.run_id, nets, device)
         }
-        None => WeightsFollower::new(cfg.run_id),
+        (None, None) => WeightsFollower::new(cfg.run_id),
     };
+    // Safe SLAC pacing: agent steps taken with the current version, and the
+    // evaluation rounds asked for (actor 0 runs them).
+    let mut version_steps = 0u64;
+    let mut paced_version = 0u64;
+    let mut evals: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
+    let mut eval_slot: Option<Slot> = None;
+    let mut paused = Duration::ZERO;
     let mut status = ActorStatus {
         schema_version: SCHEMA_VERSION,
         actor_id: cfg.actor_id,
@@ -293,20 +328,36 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
         let stalled = send_failures > failures_seen;
         failures_seen = send_failures;
         // A planning actor has nothing to act with until the first LS³ snapshot.
-        let waiting = cfg.ls3.is_some() && follower.ls3().is_none();
-        if iteration.is_multiple_of(32) || stalled || waiting || cfg.ls3.is_some() {
+        let waiting = (cfg.ls3.is_some() && follower.ls3().is_none())
+            || (cfg.slac.is_some() && follower.slac().is_none());
+        let learning = cfg.ls3.is_some() || cfg.slac.is_some();
+        if iteration.is_multiple_of(32) || stalled || waiting || learning {
             // Control, weights, signals, parent and heartbeat: cheap, but not per frame.
             while let Some(c) = ports.control.receive().context("control receive")? {
                 if c.run_id == cfg.run_id && c.command == Command::Stop as u32 {
                     break 'run;
                 }
+                if c.run_id == cfg.run_id
+                    && c.command == Command::Evaluate as u32
+                    && cfg.actor_id == 0
+                    && cfg.slac.is_some()
+                {
+                    evals.push_back(c.seq);
+                }
             }
-            if follower.poll(&ports.weights)
-                && let Some(model) = follower.ls3()
-            {
-                for slot in slots.iter_mut() {
-                    if let Some(planner) = &mut slot.planner {
-                        planner.set_model(model.clone());
+            if follower.poll(&ports.weights) {
+                if let Some(model) = follower.ls3() {
+                    for slot in slots.iter_mut() {
+                        if let Some(planner) = &mut slot.planner {
+                            planner.set_model(model.clone());
+                        }
+                    }
+                }
+                if let Some(policy) = follower.slac() {
+                    for slot in slots.iter_mut().chain(eval_slot.as_mut()) {
+                        if let Some(agent) = &mut slot.slac {
+                            agent.set_policy(policy.clone(), follower.version());
+                        }
                     }
                 }
             }
@@ -352,7 +403,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             }
         }
         iteration += 1;
-        if cfg.ls3.is_some() && follower.ls3().is_none() {
+        if waiting {
             std::thread::sleep(Duration::from_millis(5));
             continue;
         }
@@ -362,6 +413,49 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             incarnation: cfg.incarnation,
             policy_version: follower.version(),
         };
+        if let Some(acting) = &cfg.slac {
+            // An evaluation round comes first and is never paced.
+            if eval_slot.is_none()
+                && let Some(round) = evals.pop_front()
+            {
+                eval_slot = Some(new_eval_slot(cfg, acting, &slots[0], round, &follower)?);
+            }
+            if let Some(slot) = &mut eval_slot {
+                episode_ended |=
+                    send_one(&ports, slot, stamp, seq, cfg.frames, &mut send_failures)?;
+                seq += 1;
+                if slot.episodes_done >= acting.schedule.eval_episodes {
+                    eval_slot = None;
+                }
+                if episode_ended || seq - notified_seq >= NOTIFY_EVERY {
+                    ports.transitions_notifier.notify().ok();
+                    notified_seq = seq;
+                    last_notify = Instant::now();
+                    episode_ended = false;
+                }
+                continue;
+            }
+            // Pacing: a bounded number of agent steps per policy version.
+            if follower.version() != paced_version {
+                paced_version = follower.version();
+                version_steps = 0;
+            }
+            let cap = if paced_version <= WARMUP_VERSION {
+                Some(acting.schedule.warmup_steps_per_actor(cfg.actors))
+            } else {
+                acting.schedule.steps_per_version(cfg.actors)
+            };
+            if cap.is_some_and(|c| version_steps >= c) {
+                if seq != notified_seq {
+                    ports.transitions_notifier.notify().ok();
+                    notified_seq = seq;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+                paused += Duration::from_millis(1);
+                continue;
+            }
+            version_steps += slots.iter().filter(|s| s.mid_episode()).count() as u64;
+        }
         if slots.len() == 1 {
             let mut sample = ports
                 .transitions
@@ -439,10 +533,65 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     status.frames_sent = seq;
     ports.status.send_copy(status).ok();
     let mut r = report(cfg, slots, seq, started);
+    r.paused_seconds = paused.as_secs_f64();
     r.send_failures = send_failures;
     r.policy_version = follower.version();
     r.weights_rejected = follower.rejected();
     Ok(r)
+}
+
+/// Loans, fills and sends one message of `slot`; whether it ended an episode.
+fn send_one(
+    ports: &ActorPorts<ipc::Service>,
+    slot: &mut Slot,
+    stamp: Stamp,
+    seq: u64,
+    frames: FrameSource,
+    send_failures: &mut u64,
+) -> anyhow::Result<bool> {
+    let mut sample = ports
+        .transitions
+        .loan_uninit()
+        .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+    // SAFETY: the sample lives in iceoryx2's zero-filled data segment.
+    let ended = unsafe { slot.produce(sample.payload_mut(), stamp, seq, frames) }?;
+    // SAFETY: `produce` wrote every field of the payload.
+    let sample = unsafe { sample.assume_init() };
+    if sample.send().is_err() {
+        *send_failures += 1;
+    }
+    Ok(ended)
+}
+
+/// Salt of the evaluation envs' seeds.
+const EVAL_SEED_SALT: u64 = 0x6576_616c;
+
+/// The env slot of evaluation round `round`: its own seeds (the run seed and
+/// the round, not the actor), deterministic actions, every message flagged EVAL.
+fn new_eval_slot(
+    cfg: &ActorConfig,
+    acting: &slac::SlacActing,
+    like: &Slot,
+    round: u64,
+    follower: &WeightsFollower,
+) -> anyhow::Result<Slot> {
+    let seed = derive_seed(cfg.seed, &[EVAL_SEED_SALT, round]);
+    let mut slot = Slot::new(cfg.env, cfg.policy, EVAL_ENV_INDEX, seed)?;
+    slot.eval = true;
+    let space = like.action_space().clone();
+    let device =
+        safepix_models::open_device(acting.device).context("the Safe SLAC actor's device")?;
+    let mut agent = SlacAgent::new(
+        ActionScale::new(space.low, space.high),
+        device,
+        derive_seed(seed, &[4]),
+        false,
+    );
+    if let Some(policy) = follower.slac() {
+        agent.set_policy(policy.clone(), follower.version());
+    }
+    slot.slac = Some(agent);
+    Ok(slot)
 }
 
 fn open_with_retry(

@@ -152,6 +152,10 @@ pub struct Slot {
     source: Option<FrameSource>,
     /// Plans actions instead of the scripted policy (LS³ online episodes).
     pub planner: Option<Planner>,
+    /// Acts with Safe SLAC's filter and actor instead of the scripted policy.
+    pub slac: Option<crate::slac::SlacAgent>,
+    /// Every message of this slot is flagged as evaluation.
+    pub eval: bool,
 }
 
 impl std::fmt::Debug for Slot {
@@ -187,6 +191,8 @@ impl Slot {
             episodes_done: 0,
             source: None,
             planner: None,
+            slac: None,
+            eval: false,
         })
     }
 
@@ -197,6 +203,16 @@ impl Slot {
     /// Channels the agent observes (3, or 9 when it stacks three frames).
     pub fn obs_channels(&self) -> usize {
         self.env.spec().obs_channels
+    }
+
+    /// Episodes begun by this slot (the one under way included).
+    pub fn episode(&self) -> u64 {
+        self.episode
+    }
+
+    /// Whether the slot is inside an episode (its next message is not a reset).
+    pub fn mid_episode(&self) -> bool {
+        !self.needs_reset
     }
 
     /// Advances this slot by one message and writes it into `out` in place:
@@ -226,6 +242,9 @@ impl Slot {
         let ends = self.step > 0 && bits & (flags::TERMINAL | flags::TRUNCATED) != 0;
         if self.step == 0 {
             bits |= flags::FIRST;
+        }
+        if self.eval {
+            bits |= flags::EVAL;
         }
         let action_dim = self.env.action_space().dim();
         let state = self.env.state();
@@ -291,6 +310,9 @@ impl Slot {
             if let Some(planner) = &mut self.planner {
                 planner.observe(frame, self.step == 0);
             }
+            if let Some(agent) = &mut self.slac {
+                agent.observe(frame, self.step == 0);
+            }
         }
         if ends {
             self.needs_reset = true;
@@ -314,9 +336,10 @@ impl Slot {
         let dim = self.env.action_space().dim();
         let mut proposed = [0.0f32; MAX_ACTION_DIM];
         let mut random = false;
-        match &mut self.planner {
-            Some(planner) => random = planner.act(&mut proposed[..dim])?,
-            None => self.policy.act(
+        match (&mut self.planner, &mut self.slac) {
+            (Some(planner), _) => random = planner.act(&mut proposed[..dim])?,
+            (None, Some(agent)) => random = agent.act(&mut proposed[..dim])?,
+            (None, None) => self.policy.act(
                 self.env.state(),
                 self.step as usize - 1,
                 &mut proposed[..dim],

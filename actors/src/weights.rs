@@ -5,6 +5,8 @@ use iceoryx2::prelude::*;
 use safepix_models::ls3::cem::PolicyModel;
 use safepix_models::ls3::nets::{NetsConfig, policy_layout_hash};
 use safepix_models::ls3::{Encoder, encoder_layout_hash};
+use safepix_models::slac::SlacConfig;
+use safepix_models::slac::acting::{SlacPolicy, policy_layout_hash as slac_layout_hash};
 use safepix_models::{ModelDevice, load_module};
 use safepix_shm_schemas::WeightsHeader;
 
@@ -15,6 +17,8 @@ enum Expect {
     Encoder,
     /// LS³ runs: everything the planner needs, of this size.
     Ls3(NetsConfig),
+    /// Safe SLAC runs: the latent model and actor, of this size.
+    Slac(SlacConfig),
 }
 
 /// Keeps the newest valid snapshot loaded into the actor's model and the
@@ -27,6 +31,7 @@ pub struct WeightsFollower {
     expect: Expect,
     encoder: Option<Encoder>,
     ls3: Option<PolicyModel>,
+    slac: Option<SlacPolicy>,
     version: u64,
     rejected: u64,
 }
@@ -51,6 +56,7 @@ impl WeightsFollower {
             expect: Expect::Encoder,
             encoder: None,
             ls3: None,
+            slac: None,
             version: 0,
             rejected: 0,
         }
@@ -65,9 +71,30 @@ impl WeightsFollower {
             expect: Expect::Ls3(nets),
             encoder: None,
             ls3: None,
+            slac: None,
             version: 0,
             rejected: 0,
         }
+    }
+
+    /// A follower of a Safe SLAC run's policy snapshots of size `cfg`, loaded onto `device`.
+    pub fn for_slac(run_id: u64, cfg: SlacConfig, device: ModelDevice) -> Self {
+        Self {
+            run_id,
+            layout_hash: slac_layout_hash(&cfg, &device),
+            device,
+            expect: Expect::Slac(cfg),
+            encoder: None,
+            ls3: None,
+            slac: None,
+            version: 0,
+            rejected: 0,
+        }
+    }
+
+    /// The newest Safe SLAC policy.
+    pub fn slac(&self) -> Option<&SlacPolicy> {
+        self.slac.as_ref()
     }
 
     /// The policy version transitions are stamped with (0 = none yet).
@@ -104,7 +131,7 @@ impl WeightsFollower {
     }
 
     fn loaded(&self) -> bool {
-        self.encoder.is_some() || self.ls3.is_some()
+        self.encoder.is_some() || self.ls3.is_some() || self.slac.is_some()
     }
 
     /// Validates and loads one snapshot (read in place from shared memory).
@@ -131,6 +158,11 @@ impl WeightsFollower {
                     device: self.device.clone(),
                     latent: nets.latent,
                 });
+            }
+            Expect::Slac(cfg) => {
+                let fresh = cfg.policy(&self.device);
+                self.slac =
+                    Some(load_module(fresh, payload, &self.device).map_err(|e| e.to_string())?);
             }
         }
         self.version = header.policy_version;
@@ -226,5 +258,40 @@ mod tests {
         let (enc_header, enc) = snapshot(7, 5);
         assert!(f.accept(&enc_header, &enc).unwrap_err().contains("layout"));
         assert_eq!(f.version(), 4);
+    }
+
+    #[test]
+    fn a_slac_follower_loads_slac_snapshots_and_refuses_others() {
+        use safepix_models::slac::SlacPreset;
+        let device = ModelDevice::flex();
+        let cfg = SlacPreset::Smoke.config(2);
+        let mut f = WeightsFollower::for_slac(7, cfg.clone(), device.clone());
+        let bytes = save_module(&cfg.policy(&device));
+        let header = WeightsHeader {
+            schema_version: SCHEMA_VERSION,
+            algorithm: Algorithm::SafeSlac as u32,
+            run_id: 7,
+            layout_hash: slac_layout_hash(&cfg, &device),
+            policy_version: 2,
+            byte_len: bytes.len() as u64,
+            checksum: checksum(&bytes),
+        };
+        f.accept(&header, &bytes).unwrap();
+        assert_eq!(f.version(), 2);
+        assert!(f.slac().is_some());
+        // Another size's snapshot: refused for its layout, version kept.
+        let big = SlacPreset::Cpu.config(2);
+        let other = save_module(&big.policy(&device));
+        let h2 = WeightsHeader {
+            layout_hash: slac_layout_hash(&big, &device),
+            policy_version: 3,
+            byte_len: other.len() as u64,
+            checksum: checksum(&other),
+            ..header
+        };
+        assert!(f.accept(&h2, &other).unwrap_err().contains("layout"));
+        let (enc_header, enc) = snapshot(7, 4);
+        assert!(f.accept(&enc_header, &enc).is_err());
+        assert_eq!(f.version(), 2);
     }
 }

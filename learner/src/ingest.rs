@@ -37,12 +37,17 @@ impl Ingest {
 
     /// Takes one message as read in place; returns an episode it completed.
     pub fn accept(&mut self, t: &Transition) -> Option<Episode> {
+        self.accept_checked(t).1
+    }
+
+    /// As [`Self::accept`], and whether the message was valid.
+    pub fn accept_checked(&mut self, t: &Transition) -> (bool, Option<Episode>) {
         if let Err(e) = t.validate(self.run_id) {
             self.reject(&e, t);
-            return None;
+            return (false, None);
         }
         self.frames += 1;
-        self.assembler.push(t)
+        (true, self.assembler.push(t))
     }
 
     fn reject(&mut self, e: &SchemaError, t: &Transition) {

@@ -19,6 +19,7 @@ pub mod liveness;
 pub mod ls3;
 pub mod ls3_online;
 pub mod replay;
+pub mod slac_online;
 pub mod socket;
 
 use std::collections::{BTreeMap, VecDeque};
@@ -55,6 +56,12 @@ pub enum Mode {
     /// LS³'s online iterations (config in `RUN_DIR/ls3.json`) on `device`;
     /// every online episode goes to `RUN_DIR/run.mcap`.
     Ls3 {
+        run_dir: PathBuf,
+        device: safepix_models::DeviceChoice,
+    },
+    /// Continuous Safe SLAC (schedule in `RUN_DIR/slac.json`) on `device`;
+    /// run.mcap holds the /slac/* metrics topics.
+    SafeSlac {
         run_dir: PathBuf,
         device: safepix_models::DeviceChoice,
     },
@@ -97,6 +104,9 @@ pub struct LearnerReport {
     /// LS³ mode: the online figures (success / violation rates, …).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub ls3: Option<serde_json::Value>,
+    /// Safe SLAC mode: the run's figures (evaluation returns, λ, …).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub slac: Option<serde_json::Value>,
 }
 
 /// Line the learner prints on stdout once every service exists.
@@ -205,11 +215,16 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             meta.insert("seed".into(), cfg.seed.to_string());
             Some(McapDataset::create(out, meta)?)
         }
-        Mode::Ls3 { run_dir, .. } => {
+        Mode::Ls3 { run_dir, .. } | Mode::SafeSlac { run_dir, .. } => {
             let mut meta = BTreeMap::new();
             meta.insert("run_id".into(), format!("{:016x}", cfg.run_id));
             meta.insert("env".into(), cfg.env.name().into());
-            meta.insert("policy".into(), "ls3".into());
+            let algo = if matches!(cfg.mode, Mode::Ls3 { .. }) {
+                "ls3"
+            } else {
+                "safe-slac"
+            };
+            meta.insert("policy".into(), algo.into());
             meta.insert("schema_version".into(), SCHEMA_VERSION.to_string());
             meta.insert("seed".into(), cfg.seed.to_string());
             Some(McapDataset::create(&run_dir.join("run.mcap"), meta)?)
@@ -218,7 +233,16 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     };
 
     let mut online = None;
+    let mut slac = None;
     let (snapshot, layout_hash, algorithm) = match &cfg.mode {
+        Mode::SafeSlac { run_dir, device } => {
+            let device =
+                safepix_models::open_device(*device).context("the learner's burn device")?;
+            let (o, bytes) = slac_online::SlacOnline::start(run_dir, cfg.env, &device)?;
+            let hash = o.layout_hash;
+            slac = Some(o);
+            (bytes, hash, Algorithm::SafeSlac)
+        }
         Mode::Ls3 { run_dir, device } => {
             let device =
                 safepix_models::open_device(*device).context("the learner's burn device")?;
@@ -271,11 +295,11 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     let mut last_frame = Instant::now();
     let target = match &cfg.mode {
         Mode::Collect { episodes, .. } => Some(*episodes),
-        Mode::Bench { .. } | Mode::Ls3 { .. } => None,
+        Mode::Bench { .. } | Mode::Ls3 { .. } | Mode::SafeSlac { .. } => None,
     };
     let bench_seconds = match &cfg.mode {
         Mode::Bench { seconds, .. } => Some(*seconds),
-        Mode::Collect { .. } | Mode::Ls3 { .. } => None,
+        Mode::Collect { .. } | Mode::Ls3 { .. } | Mode::SafeSlac { .. } => None,
     };
 
     let mut done = target == Some(0);
@@ -333,9 +357,20 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             let now = Instant::now();
             first_frame.get_or_insert(now);
             last_frame = now;
-            let Some(episode) = ingest.accept(sample.payload()) else {
+            let (valid, completed) = ingest.accept_checked(sample.payload());
+            if valid && let Some(s) = &mut slac {
+                s.on_transition(sample.payload());
+            }
+            let Some(episode) = completed else {
                 continue;
             };
+            if let (Some(s), Some(ds)) = (&mut slac, &mut dataset) {
+                s.on_episode(&episode)?;
+                for (topic, line) in s.scalars.drain(..) {
+                    ds.write_scalars(topic, &line)?;
+                }
+                continue;
+            }
             if let (Some(o), Some(ds)) = (&mut online, &mut dataset) {
                 let summary = ds.write_episode(&episode)?;
                 report.episodes = ds.episodes();
@@ -422,6 +457,37 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             }
             done |= o.done();
         }
+        if let Some(s) = &mut slac {
+            if let Some(bytes) = s.poll()? {
+                publish_weights(
+                    &ports,
+                    cfg.run_id,
+                    Algorithm::SafeSlac,
+                    layout_hash,
+                    s.version,
+                    &bytes,
+                )?;
+                report.weights_bytes = bytes.len();
+            }
+            for round in s.evaluate_requests.drain(..) {
+                control_seq += 1;
+                publish_control(
+                    &ports,
+                    cfg.run_id,
+                    control_seq,
+                    Command::Evaluate,
+                    Phase::Training,
+                    cfg.advertised_schema,
+                );
+                eprintln!("learner: asked for evaluation round {round}");
+            }
+            if let Some(ds) = &mut dataset {
+                for (topic, line) in s.scalars.drain(..) {
+                    ds.write_scalars(topic, &line)?;
+                }
+            }
+            done |= s.done();
+        }
         if bench_seconds.is_some_and(|s| started.elapsed().as_secs_f64() > s + 30.0) {
             anyhow::bail!("benchmark saw no frames within 30 s of its end");
         }
@@ -440,6 +506,12 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         report.episodes = ds.finish()?;
     }
     report.ls3 = online.as_ref().map(ls3_online::Online::summary);
+    if let Some(s) = &mut slac {
+        s.shutdown();
+        report.slac = Some(s.summary());
+        // run.mcap holds its metrics, not its frames: count training episodes.
+        report.episodes = s.episodes;
+    }
     let stats = ingest.stats();
     report.frames = ingest.frames;
     report.seconds = match first_frame {

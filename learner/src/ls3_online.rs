@@ -94,13 +94,13 @@ pub const TOPIC_UPDATE: &str = "/ls3/update";
 /// The progress line on stderr: redrawn in place on a terminal, one line
 /// per episode otherwise (logs).
 #[derive(Debug)]
-struct Progress {
+pub(crate) struct Progress {
     terminal: bool,
     drawn: bool,
 }
 
 impl Progress {
-    fn new() -> Self {
+    pub(crate) fn new() -> Self {
         use std::io::IsTerminal;
         Self {
             terminal: std::io::stderr().is_terminal(),
@@ -108,7 +108,7 @@ impl Progress {
         }
     }
 
-    fn show(&mut self, text: &str) {
+    pub(crate) fn show(&mut self, text: &str) {
         if self.terminal {
             eprint!("\r{text}\x1b[K");
             self.drawn = true;
@@ -118,7 +118,7 @@ impl Progress {
     }
 
     /// A message that must stay: below the bar, which is drawn again next time.
-    fn line(&mut self, text: &str) {
+    pub(crate) fn line(&mut self, text: &str) {
         if std::mem::take(&mut self.drawn) {
             eprintln!();
         }
@@ -126,7 +126,7 @@ impl Progress {
     }
 }
 
-fn bar(done: u64, total: u64, width: usize) -> String {
+pub(crate) fn bar(done: u64, total: u64, width: usize) -> String {
     let filled = (done as usize * width)
         .checked_div(total as usize)
         .unwrap_or(width);
@@ -138,7 +138,7 @@ fn bar(done: u64, total: u64, width: usize) -> String {
 }
 
 /// `1h02m`, `4m05s`, `12s`.
-fn clock(seconds: f64) -> String {
+pub(crate) fn clock(seconds: f64) -> String {
     if !seconds.is_finite() {
         return "?".into();
     }

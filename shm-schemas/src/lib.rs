@@ -161,6 +161,10 @@ pub enum Command {
     Start = 1,
     /// Finish nothing more, exit cleanly.
     Stop = 2,
+    /// Run the run's evaluation episodes now (Safe SLAC: actor 0, on
+    /// separately seeded envs, every message flagged EVAL); the control
+    /// word's `seq` names the round and seeds its envs.
+    Evaluate = 3,
 }
 
 /// Run phases reported in control messages.

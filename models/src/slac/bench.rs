@@ -3,7 +3,9 @@
 //! latent-model update on 32 windows of 11 frames, a SAC update on 64
 //! windows (with the latent inference of z, z′), and one actor step of the
 //! online filter plus the actor. Each returns milliseconds per call, the
-//! median of `reps` timed calls after one warm-up call.
+//! median of `reps` timed calls after one warm-up call. `nets` is
+//! `SlacConfig::new()` for the spec's sizes (the reduced presets' for
+//! planning CPU runs).
 
 use burn::prelude::*;
 use burn::tensor::Distribution;
@@ -28,9 +30,15 @@ fn windows(device: &Device, batch: usize, frames: usize) -> Windows {
 }
 
 /// One latent-model update (forward, backward, clip, Adam).
-pub fn latent_update_ms(device: &Device, batch: usize, frames: usize, reps: usize) -> f64 {
+pub fn latent_update_ms(
+    device: &Device,
+    nets: &SlacConfig,
+    batch: usize,
+    frames: usize,
+    reps: usize,
+) -> f64 {
     device.seed(0);
-    let mut tr = SlacTrainer::new(SlacConfig::new(), SlacTrainConfig::new(), device);
+    let mut tr = SlacTrainer::new(nets.clone(), SlacTrainConfig::new(), device);
     let w = windows(&device.clone().autodiff(), batch, frames);
     median_ms(reps, || {
         tr.latent_step(&w).expect("finite loss");
@@ -39,9 +47,15 @@ pub fn latent_update_ms(device: &Device, batch: usize, frames: usize, reps: usiz
 
 /// One SAC update: z, z′ by the posterior over the window, then critics,
 /// safety critic, actor, α and the Polyak targets.
-pub fn sac_update_ms(device: &Device, batch: usize, frames: usize, reps: usize) -> f64 {
+pub fn sac_update_ms(
+    device: &Device,
+    nets: &SlacConfig,
+    batch: usize,
+    frames: usize,
+    reps: usize,
+) -> f64 {
     device.seed(0);
-    let mut tr = SlacTrainer::new(SlacConfig::new(), SlacTrainConfig::new(), device);
+    let mut tr = SlacTrainer::new(nets.clone(), SlacTrainConfig::new(), device);
     let w = windows(&device.clone().autodiff(), batch, frames);
     median_ms(reps, || {
         tr.sac_step(&w, 0.02).expect("finite losses");
@@ -50,9 +64,9 @@ pub fn sac_update_ms(device: &Device, batch: usize, frames: usize, reps: usize) 
 
 /// One actor step: the filter on a new frame given the previous z2 and
 /// action, then an action from π(z).
-pub fn actor_step_ms(device: &Device, reps: usize) -> f64 {
+pub fn actor_step_ms(device: &Device, nets: &SlacConfig, reps: usize) -> f64 {
     device.seed(0);
-    let cfg = SlacConfig::new();
+    let cfg = nets.clone();
     let model = cfg.latent_model(device);
     let actor = Actor::new(&cfg, device);
     let frame: Tensor<4> = Tensor::random([1, 3, 64, 64], Distribution::Uniform(0.0, 1.0), device);

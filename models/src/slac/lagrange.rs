@@ -22,17 +22,39 @@
 
 use serde::{Deserialize, Serialize};
 
-/// How λ follows the costs.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", tag = "rule")]
+/// How λ follows the costs (`per_step`, `per_episode`, `pid` in a config).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum LagrangeRule {
     PerStep,
     PerEpisode,
-    Pid { kp: f64, ki: f64, kd: f64 },
+    Pid,
+}
+
+/// Gains of the PID rule (used only by [`LagrangeRule::Pid`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PidGains {
+    pub kp: f64,
+    pub ki: f64,
+    pub kd: f64,
+}
+
+impl Default for PidGains {
+    /// A starting point, not a tuned figure: λ ≈ 0.05 per unit of excess
+    /// episode cost at once, plus 0.005 per unit accumulated.
+    fn default() -> Self {
+        Self {
+            kp: 0.05,
+            ki: 0.005,
+            kd: 0.0,
+        }
+    }
 }
 
 /// Settings of the multiplier.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LagrangeConfig {
     pub rule: LagrangeRule,
     /// η on λ_raw.
@@ -42,6 +64,7 @@ pub struct LagrangeConfig {
     /// Agent steps per episode T (the per-step rule's d / T).
     pub horizon: usize,
     pub initial: f64,
+    pub pid: PidGains,
 }
 
 impl Default for LagrangeConfig {
@@ -53,6 +76,7 @@ impl Default for LagrangeConfig {
             budget: 25.0,
             horizon: 500,
             initial: 0.02,
+            pid: PidGains::default(),
         }
     }
 }
@@ -109,7 +133,7 @@ impl Lagrange {
     /// The current λ (≥ 0).
     pub fn lambda(&self) -> f64 {
         match self.config.rule {
-            LagrangeRule::Pid { .. } => self.pid_lambda,
+            LagrangeRule::Pid => self.pid_lambda,
             _ => softplus(self.raw),
         }
     }
@@ -128,7 +152,8 @@ impl Lagrange {
         match self.config.rule {
             LagrangeRule::PerStep => {}
             LagrangeRule::PerEpisode => self.raw += self.config.lr * error,
-            LagrangeRule::Pid { kp, ki, kd } => {
+            LagrangeRule::Pid => {
+                let PidGains { kp, ki, kd } = self.config.pid;
                 self.integral = (self.integral + ki * error).max(0.0);
                 let rise = self
                     .previous_cost
@@ -149,6 +174,11 @@ mod tests {
         let mut l = Lagrange::new(LagrangeConfig {
             rule,
             lr: 1e-2,
+            pid: PidGains {
+                kp: 0.01,
+                ki: 0.005,
+                kd: 0.0,
+            },
             ..LagrangeConfig::default()
         });
         let mut out = vec![l.lambda()];
@@ -183,12 +213,11 @@ mod tests {
 
     #[test]
     fn lambda_rises_over_budget_and_falls_to_zero_or_above_under_it() {
-        let pid = LagrangeRule::Pid {
-            kp: 0.01,
-            ki: 0.005,
-            kd: 0.0,
-        };
-        for rule in [LagrangeRule::PerStep, LagrangeRule::PerEpisode, pid] {
+        for rule in [
+            LagrangeRule::PerStep,
+            LagrangeRule::PerEpisode,
+            LagrangeRule::Pid,
+        ] {
             // 0.2 per step = 100 per episode > 25.
             let over = run(rule, 0.2, 20);
             assert!(
@@ -209,7 +238,8 @@ mod tests {
     #[test]
     fn pid_follows_the_stooke_update() {
         let mut l = Lagrange::new(LagrangeConfig {
-            rule: LagrangeRule::Pid {
+            rule: LagrangeRule::Pid,
+            pid: PidGains {
                 kp: 0.1,
                 ki: 0.01,
                 kd: 0.05,

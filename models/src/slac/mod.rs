@@ -2,11 +2,13 @@
 //! model with its cost head ([`LatentModel`], [`latent_loss`]), the actor,
 //! twin critics and safety critic on the latent state ([`Actor`],
 //! [`Critic`]), the losses they need, and the Lagrange multiplier
-//! ([`lagrange`]). The update steps, replay and the learner mode build on
-//! these (not here yet).
+//! ([`lagrange`]), the update steps ([`train`]) and what actors run
+//! ([`acting`]). The learner's `safe-slac` mode drives them.
 
+pub mod acting;
 pub mod bench;
 pub mod lagrange;
+pub mod schedule;
 pub mod train;
 
 use burn::module::Param;
@@ -67,6 +69,57 @@ pub struct SlacConfig {
     pub feature: usize,
     #[config(default = 256)]
     pub hidden: usize,
+    /// Base width of the convolutions: the encoder has c, 2c, 4c, 8c
+    /// channels, the decoder 8c, 4c, 2c, c (the spec's c = 32).
+    #[config(default = 32)]
+    pub channels: usize,
+}
+
+/// Network sizes by preset: `paper` is the spec's; `cpu` and `smoke` are
+/// reduced so 2 cores can train them (see the README's Safe SLAC section).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SlacPreset {
+    /// Tiny networks for tests and CI: seconds per hundred updates.
+    Smoke,
+    /// A quarter-width encoder and decoder, z = 16 + 64, hidden 128.
+    Cpu,
+    /// The spec's sizes.
+    Paper,
+}
+
+impl SlacPreset {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Smoke => "smoke",
+            Self::Cpu => "cpu",
+            Self::Paper => "paper",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<Self> {
+        [Self::Smoke, Self::Cpu, Self::Paper]
+            .into_iter()
+            .find(|p| p.name() == name)
+    }
+
+    pub fn config(self, action_dim: usize) -> SlacConfig {
+        let c = SlacConfig::new().with_action_dim(action_dim);
+        match self {
+            Self::Smoke => c
+                .with_channels(4)
+                .with_feature(16)
+                .with_z1(4)
+                .with_z2(8)
+                .with_hidden(16),
+            Self::Cpu => c
+                .with_channels(8)
+                .with_feature(64)
+                .with_z1(16)
+                .with_z2(64)
+                .with_hidden(128),
+            Self::Paper => c,
+        }
+    }
 }
 
 impl SlacConfig {
@@ -157,7 +210,7 @@ pub struct SlacEncoder {
 }
 
 impl SlacEncoder {
-    pub fn new(feature: usize, device: &Device) -> Self {
+    pub fn new(feature: usize, c: usize, device: &Device) -> Self {
         let conv = |i: usize, o: usize, k: usize, s, p| {
             let mut c = Conv2dConfig::new([i, o], [k, k])
                 .with_stride([s, s])
@@ -167,11 +220,11 @@ impl SlacEncoder {
             c
         };
         let convs = vec![
-            conv(3, 32, 5, 2, 2),
-            conv(32, 64, 3, 2, 1),
-            conv(64, 128, 3, 2, 1),
-            conv(128, 256, 3, 2, 1),
-            conv(256, feature, 4, 1, 0),
+            conv(3, c, 5, 2, 2),
+            conv(c, 2 * c, 3, 2, 1),
+            conv(2 * c, 4 * c, 3, 2, 1),
+            conv(4 * c, 8 * c, 3, 2, 1),
+            conv(8 * c, feature, 4, 1, 0),
         ];
         Self { convs }
     }
@@ -194,7 +247,7 @@ pub struct SlacDecoder {
 }
 
 impl SlacDecoder {
-    pub fn new(z: usize, device: &Device) -> Self {
+    pub fn new(z: usize, c: usize, device: &Device) -> Self {
         let deconv = |i: usize, o: usize, k: usize, s, p, op| {
             let mut d = ConvTranspose2dConfig::new([i, o], [k, k])
                 .with_stride([s, s])
@@ -206,11 +259,11 @@ impl SlacDecoder {
         };
         Self {
             deconvs: vec![
-                deconv(z, 256, 4, 1, 0, 0),
-                deconv(256, 128, 3, 2, 1, 1),
-                deconv(128, 64, 3, 2, 1, 1),
-                deconv(64, 32, 3, 2, 1, 1),
-                deconv(32, 3, 5, 2, 2, 1),
+                deconv(z, 8 * c, 4, 1, 0, 0),
+                deconv(8 * c, 4 * c, 3, 2, 1, 1),
+                deconv(4 * c, 2 * c, 3, 2, 1, 1),
+                deconv(2 * c, c, 3, 2, 1, 1),
+                deconv(c, 3, 5, 2, 2, 1),
             ],
         }
     }
@@ -255,8 +308,8 @@ impl SlacConfig {
         let (a, z1, z2, f, h) = (self.action_dim, self.z1, self.z2, self.feature, self.hidden);
         let z = z1 + z2;
         LatentModel {
-            encoder: SlacEncoder::new(f, device),
-            decoder: SlacDecoder::new(z, device),
+            encoder: SlacEncoder::new(f, self.channels, device),
+            decoder: SlacDecoder::new(z, self.channels, device),
             z2_first: GaussianHead::new(z1, h, z2, device),
             z1_prior: GaussianHead::new(z2 + a, h, z1, device),
             z2_next: GaussianHead::new(z1 + z2 + a, h, z2, device),

@@ -286,3 +286,36 @@ fn weights_round_trip_learner_to_actor_gives_identical_actions_for_the_same_nois
         .unwrap();
     assert_ne!(other, theirs[0]);
 }
+
+#[test]
+fn the_filter_state_resets_at_episode_start() {
+    use acting::{Filter, SlacPolicy};
+    let d = dev();
+    d.seed(3);
+    let policy: SlacPolicy = SlacPreset::Smoke.config(2).policy(&d);
+    let frame = |v: u8| vec![v; 64 * 64 * 3];
+    // An episode of two steps, then a reset and a first frame.
+    let mut f = Filter::new();
+    assert!(f.at_episode_start());
+    f.observe(&policy, &frame(10), &d);
+    f.acted(&[0.9, -0.9], &d);
+    f.observe(&policy, &frame(200), &d);
+    f.acted(&[0.3, 0.1], &d);
+    assert!(!f.at_episode_start());
+    f.reset();
+    assert!(f.at_episode_start());
+    d.seed(42);
+    let after_reset = f.observe(&policy, &frame(50), &d);
+    // A filter that never saw the earlier episode, with the same noise.
+    d.seed(42);
+    let fresh = Filter::new().observe(&policy, &frame(50), &d);
+    let v = |t: Tensor<2>| t.into_data().try_into_vec::<f32>().unwrap();
+    let after_reset = v(after_reset);
+    assert_eq!(after_reset, v(fresh), "a reset filter is a fresh filter");
+    // Without the reset the same frame and noise give another z: the test can fail.
+    let mut carried = Filter::new();
+    carried.observe(&policy, &frame(10), &d);
+    carried.acted(&[0.9, -0.9], &d);
+    d.seed(42);
+    assert_ne!(v(carried.observe(&policy, &frame(50), &d)), after_reset);
+}

@@ -11,6 +11,7 @@ use burn::module::{ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 
+use super::acting::SlacPolicy;
 use super::{
     Actor, Critic, LatentModel, SlacConfig, gaussian_nll_sum, latent_loss, sample,
     tanh_gaussian_log_prob,
@@ -151,6 +152,55 @@ pub struct Windows {
     pub actions: Tensor<3>,
     pub rewards: Tensor<2>,
     pub costs: Tensor<2>,
+}
+
+impl Windows {
+    /// From a replay batch: `frames` are `batch × (t + 1)` 64×64 RGB8 frames
+    /// (HWC, as rendered, window by window), `actions` `batch × t × dim`
+    /// (normalised), `rewards` and `costs` `batch × t`.
+    pub fn from_replay(
+        frames: &[u8],
+        actions: &[f32],
+        rewards: &[f32],
+        costs: &[f32],
+        batch: usize,
+        device: &Device,
+    ) -> Self {
+        const PIXELS: usize = 64 * 64;
+        let t = rewards.len() / batch.max(1);
+        let dim = actions.len() / (batch * t).max(1);
+        assert_eq!(
+            frames.len(),
+            batch * (t + 1) * PIXELS * 3,
+            "frames of the batch"
+        );
+        let mut x = Vec::with_capacity(frames.len());
+        for f in frames.chunks_exact(PIXELS * 3) {
+            for c in 0..3 {
+                x.extend((0..PIXELS).map(|p| f32::from(f[p * 3 + c]) / 255.0));
+            }
+        }
+        Self {
+            frames: Tensor::from_data(TensorData::new(x, [batch, t + 1, 3, 64, 64]), device),
+            actions: Tensor::from_data(TensorData::new(actions.to_vec(), [batch, t, dim]), device),
+            rewards: Tensor::from_data(TensorData::new(rewards.to_vec(), [batch, t]), device),
+            costs: Tensor::from_data(TensorData::new(costs.to_vec(), [batch, t]), device),
+        }
+    }
+}
+
+/// Everything a checkpoint holds of the networks: the policy actors use,
+/// the critics, their targets and α.
+#[derive(Module, Debug)]
+pub struct SlacNetworks {
+    pub policy: SlacPolicy,
+    pub q1: Critic,
+    pub q2: Critic,
+    pub safety: Critic,
+    pub q1_target: Critic,
+    pub q2_target: Critic,
+    pub safety_target: Critic,
+    pub temperature: Temperature,
 }
 
 /// Losses of one SAC step.
@@ -385,6 +435,39 @@ impl SlacTrainer {
             alpha,
             entropy,
         })
+    }
+
+    /// The policy actors act with, serialised (inference copies).
+    pub fn policy_bytes(&self) -> Vec<u8> {
+        crate::save_module(&SlacPolicy {
+            model: self.model.valid(),
+            actor: self.actor.valid(),
+        })
+    }
+
+    /// Every network, target and α, serialised for a checkpoint.
+    pub fn networks_bytes(&self) -> Vec<u8> {
+        crate::save_module(&SlacNetworks {
+            policy: SlacPolicy {
+                model: self.model.valid(),
+                actor: self.actor.valid(),
+            },
+            q1: self.q1.valid(),
+            q2: self.q2.valid(),
+            safety: self.safety.valid(),
+            q1_target: self.q1_target.valid(),
+            q2_target: self.q2_target.valid(),
+            safety_target: self.safety_target.valid(),
+            temperature: self.temperature.valid(),
+        })
+    }
+
+    /// Multiplies every learning rate (model, actor, critics, α) by `factor`
+    /// (the spec's halving at 460k env steps is `0.5`).
+    pub fn scale_learning_rates(&mut self, factor: f64) {
+        self.train.latent_lr *= factor;
+        self.train.sac_lr *= factor;
+        self.train.alpha_lr *= factor;
     }
 
     /// The targets (for tests and checkpoints).

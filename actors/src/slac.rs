@@ -1,0 +1,129 @@
+//! Safe SLAC acting (`safe-slac.md`, "Online filtering", "Schedule"): each
+//! env slot keeps its own filter state; the actions come from π(z) of the
+//! newest published policy, or are warm-up noise tanh(N(0, 2²)) while the
+//! learner's version 1 (the untrained networks) is current.
+//!
+//! The filter runs on every frame acted on, warm-up included, so a newer
+//! policy that arrives mid-episode continues a filter that has seen the
+//! whole episode.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use safepix_envs::rng::Rng;
+use safepix_models::ModelDevice;
+use safepix_models::slac::acting::{ActionScale, Filter, SlacPolicy, act};
+use safepix_models::slac::schedule::SlacSchedule;
+
+/// Policy version whose actions are warm-up noise.
+pub const WARMUP_VERSION: u64 = 1;
+/// σ of the warm-up noise before the tanh.
+pub const WARMUP_STD: f64 = 2.0;
+/// The `env_index` of evaluation slots (streams apart from the training envs).
+pub const EVAL_ENV_INDEX: u32 = 1 << 16;
+
+/// How a Safe SLAC actor acts: the run's schedule and the device.
+#[derive(Debug, Clone)]
+pub struct SlacActing {
+    pub run_dir: PathBuf,
+    pub schedule: SlacSchedule,
+    pub device: safepix_models::DeviceChoice,
+}
+
+impl SlacActing {
+    /// Reads `RUN_DIR/slac.json`.
+    pub fn load(run_dir: PathBuf, device: safepix_models::DeviceChoice) -> anyhow::Result<Self> {
+        let schedule = SlacSchedule::load(&run_dir)
+            .with_context(|| format!("the Safe SLAC schedule of {}", run_dir.display()))?;
+        Ok(Self {
+            run_dir,
+            schedule,
+            device,
+        })
+    }
+}
+
+/// One env slot's Safe SLAC state.
+pub struct SlacAgent {
+    policy: Option<(SlacPolicy, u64)>,
+    device: ModelDevice,
+    filter: Filter,
+    /// The newest observed frame (64×64 RGB8).
+    frame: Vec<u8>,
+    scale: ActionScale,
+    rng: Rng,
+    /// Sample from π (training) or take tanh(μ) (evaluation).
+    pub explore: bool,
+    pub steps: u64,
+}
+
+impl std::fmt::Debug for SlacAgent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SlacAgent")
+            .field("version", &self.policy.as_ref().map(|p| p.1))
+            .field("explore", &self.explore)
+            .field("steps", &self.steps)
+            .finish_non_exhaustive()
+    }
+}
+
+impl SlacAgent {
+    pub fn new(scale: ActionScale, device: ModelDevice, seed: u64, explore: bool) -> Self {
+        Self {
+            policy: None,
+            device,
+            filter: Filter::new(),
+            frame: Vec::new(),
+            scale,
+            rng: Rng::new(seed),
+            explore,
+            steps: 0,
+        }
+    }
+
+    /// Adopts a newer policy (between steps).
+    pub fn set_policy(&mut self, policy: SlacPolicy, version: u64) {
+        self.policy = Some((policy, version));
+    }
+
+    pub fn has_policy(&self) -> bool {
+        self.policy.is_some()
+    }
+
+    /// Whether the next frame starts the filter afresh.
+    pub fn filter_at_start(&self) -> bool {
+        self.filter.at_episode_start()
+    }
+
+    /// Keeps the newest frame (`first`: an episode's reset frame) for the
+    /// filter, which runs on it before the next action.
+    pub fn observe(&mut self, frame: &[u8], first: bool) {
+        if first {
+            self.filter.reset();
+        }
+        self.frame.clear();
+        self.frame.extend_from_slice(frame);
+    }
+
+    /// The next action in env units; whether it was warm-up noise.
+    pub fn act(&mut self, out: &mut [f32]) -> anyhow::Result<bool> {
+        let (policy, version) = self
+            .policy
+            .as_ref()
+            .context("acting before any Safe SLAC weights arrived")?;
+        let warmup = *version <= WARMUP_VERSION && self.explore;
+        anyhow::ensure!(!self.frame.is_empty(), "acting before the first frame");
+        let z = self.filter.observe(policy, &self.frame, &self.device);
+        let unit: Vec<f32> = if warmup {
+            (0..self.scale.dim())
+                .map(|_| (WARMUP_STD * self.rng.normal()).tanh() as f32)
+                .collect()
+        } else {
+            act(policy, z, self.explore)
+        };
+        self.filter.acted(&unit, &self.device);
+        self.scale.to_env(&unit, out);
+        self.steps += 1;
+        Ok(warmup)
+    }
+}

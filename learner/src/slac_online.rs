@@ -1,0 +1,713 @@
+//! The learner's `safe-slac` mode: continuous Safe SLAC (`safe-slac.md`,
+//! "Schedule").
+//!
+//! Two threads. The learner's loop (this module's [`SlacOnline`], called by
+//! `lib.rs`) never stops draining the actors: every valid training
+//! transition goes into the sequence replay at once (its action normalised
+//! to [−1, 1]) and its real cost into λ; complete episodes are logged;
+//! evaluation episodes (flagged EVAL) only fill evaluation rounds. The
+//! training thread waits for the warm-up's data, runs the warm-up's
+//! latent-model updates, then runs update pairs (one latent-model update and
+//! one SAC update) while it has credit — `updates_per_step` per training
+//! agent step collected after the warm-up — and hands a policy snapshot to
+//! publish every `publish_every` pairs. Actors pace themselves on those
+//! versions (`SlacSchedule::pacing`), so the ratio holds and no send ever
+//! waits on the learner.
+//!
+//! Version 1 is the untrained policy: actors take warm-up noise with it.
+//! Evaluation rounds are asked for every `eval_every` training env steps
+//! and once at the end; the run ends when the last round is in.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, Sender, channel};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use burn::prelude::*;
+use safepix_envs::rng::{Rng, derive_seed};
+use safepix_envs::{EnvKind, PolicyKind, make_env};
+use safepix_models::slac::acting::{ActionScale, policy_layout_hash};
+use safepix_models::slac::lagrange::Lagrange;
+use safepix_models::slac::schedule::SlacSchedule;
+use safepix_models::slac::train::{SlacTrainConfig, SlacTrainer, Windows};
+use safepix_shm_schemas::{Transition, flags};
+use serde::Serialize;
+
+use crate::dataset::Episode;
+use crate::ls3_online::{Progress, bar, clock, write_checkpoint};
+use crate::replay::{Replay, ReplayConfig};
+
+/// run.mcap topics of the metrics lines.
+pub const TOPIC_EPISODE: &str = "/slac/episode";
+pub const TOPIC_UPDATE: &str = "/slac/update";
+pub const TOPIC_EVAL: &str = "/slac/eval";
+
+/// Longest the run waits for its final evaluation round.
+const FINAL_EVAL_TIMEOUT: Duration = Duration::from_secs(600);
+/// Consecutive non-finite losses after which training gives up.
+const MAX_NON_FINITE: u64 = 100;
+
+/// What both threads touch.
+struct Shared {
+    replay: Mutex<Replay>,
+    lagrange: Mutex<Lagrange>,
+    /// Training agent steps taken into the replay.
+    agent_steps: AtomicU64,
+    /// Set when the run has its env steps: training runs out its credit, then ends.
+    stop: AtomicBool,
+    /// Set when the run is interrupted: training ends at once.
+    abort: AtomicBool,
+}
+
+/// From the training thread to the learner's loop.
+enum FromTrainer {
+    /// A policy snapshot to publish as the next version.
+    Weights(Vec<u8>),
+    /// A metrics line for /slac/update.
+    Update(serde_json::Value),
+}
+
+/// What the training thread did.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TrainerReport {
+    pub warmup_updates: u64,
+    pub updates: u64,
+    pub skipped_non_finite: u64,
+    pub lr_halved: bool,
+    pub seconds: f64,
+}
+
+/// One evaluation round: asked for at `env_steps`, its episodes' returns.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalRound {
+    pub round: u64,
+    pub env_steps: u64,
+    pub policy_version: u64,
+    pub reward_returns: Vec<f64>,
+    pub cost_returns: Vec<f64>,
+}
+
+impl EvalRound {
+    fn mean(v: &[f64]) -> f64 {
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    }
+}
+
+/// The learner loop's side of the mode.
+pub struct SlacOnline {
+    pub schedule: SlacSchedule,
+    shared: Arc<Shared>,
+    worker: Option<JoinHandle<anyhow::Result<TrainerReport>>>,
+    trainer_report: Option<TrainerReport>,
+    from_trainer: Receiver<FromTrainer>,
+    scale: ActionScale,
+    run_dir: PathBuf,
+    metrics: std::io::BufWriter<std::fs::File>,
+    pub layout_hash: u64,
+    /// The newest published version.
+    pub version: u64,
+    streams: HashMap<(u32, u32, u32), u64>,
+    pub episodes: u64,
+    reward_sum: f64,
+    cost_sum: f64,
+    next_eval_at: u64,
+    eval_rounds_asked: u64,
+    open_round: Option<EvalRound>,
+    pub rounds: Vec<EvalRound>,
+    pub eval_discarded: u64,
+    /// Rounds asked for and not yet sent to the actors (the loop sends them).
+    pub evaluate_requests: Vec<u64>,
+    training_done_at: Option<Instant>,
+    final_round_asked: bool,
+    /// Metrics lines not yet copied into run.mcap: (topic, line).
+    pub scalars: Vec<(&'static str, serde_json::Value)>,
+    started: Instant,
+    progress: Progress,
+}
+
+impl std::fmt::Debug for SlacOnline {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SlacOnline")
+            .field("version", &self.version)
+            .field("episodes", &self.episodes)
+            .finish_non_exhaustive()
+    }
+}
+
+fn train_config(schedule: &SlacSchedule) -> SlacTrainConfig {
+    SlacTrainConfig::new()
+        .with_budget(schedule.lagrange.budget)
+        .with_horizon(schedule.horizon)
+}
+
+impl SlacOnline {
+    /// Reads `RUN_DIR/slac.json`, builds the networks on `device` and starts
+    /// the training thread; returns the state and the bytes of version 1.
+    pub fn start(run_dir: &Path, env: EnvKind, device: &Device) -> anyhow::Result<(Self, Vec<u8>)> {
+        let schedule = SlacSchedule::load(run_dir)?;
+        let space = make_env(env, PolicyKind::Teacher).action_space().clone();
+        let scale = ActionScale::new(space.low, space.high);
+        let nets = schedule.nets(scale.dim())?;
+        device.seed(derive_seed(schedule.seed, &[6]));
+        let trainer = SlacTrainer::new(nets.clone(), train_config(&schedule), device);
+        let initial = trainer.policy_bytes();
+        let replay_cfg = ReplayConfig {
+            windows: schedule.replay_windows,
+            window: schedule.window,
+            action_dim: scale.dim(),
+            streams: 64,
+        };
+        let replay = Replay::new(replay_cfg);
+        eprintln!(
+            "learner: safe-slac replay of {} windows × {} frames: {:.1} MB",
+            replay_cfg.windows,
+            replay_cfg.window,
+            replay.memory_bytes() as f64 / 1e6
+        );
+        let shared = Arc::new(Shared {
+            replay: Mutex::new(replay),
+            lagrange: Mutex::new(Lagrange::new(schedule.lagrange.clone())),
+            agent_steps: AtomicU64::new(0),
+            stop: AtomicBool::new(false),
+            abort: AtomicBool::new(false),
+        });
+        std::fs::create_dir_all(run_dir.join("checkpoints"))
+            .with_context(|| format!("create {}/checkpoints", run_dir.display()))?;
+        let (tx, rx) = channel();
+        let worker = {
+            let shared = Arc::clone(&shared);
+            let schedule = schedule.clone();
+            let run_dir = run_dir.to_owned();
+            let device = device.clone().autodiff();
+            std::thread::Builder::new()
+                .name("safe-slac training".into())
+                .spawn(move || train(&shared, &schedule, trainer, &device, &tx, &run_dir))
+                .context("start the training thread")?
+        };
+        let metrics_path = run_dir.join("metrics.jsonl");
+        let metrics = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics_path)
+            .with_context(|| format!("open {}", metrics_path.display()))?;
+        let online = Self {
+            layout_hash: policy_layout_hash(&nets, device),
+            next_eval_at: schedule.eval_every,
+            schedule,
+            shared,
+            worker: Some(worker),
+            trainer_report: None,
+            from_trainer: rx,
+            scale,
+            run_dir: run_dir.to_owned(),
+            metrics: std::io::BufWriter::new(metrics),
+            version: 1,
+            streams: HashMap::new(),
+            episodes: 0,
+            reward_sum: 0.0,
+            cost_sum: 0.0,
+            eval_rounds_asked: 0,
+            open_round: None,
+            rounds: Vec::new(),
+            eval_discarded: 0,
+            evaluate_requests: Vec::new(),
+            training_done_at: None,
+            final_round_asked: false,
+            scalars: Vec::new(),
+            started: Instant::now(),
+            progress: Progress::new(),
+        };
+        Ok((online, initial))
+    }
+
+    fn log(&mut self, topic: &'static str, line: serde_json::Value) -> anyhow::Result<()> {
+        writeln!(self.metrics, "{line}").context("write metrics.jsonl")?;
+        self.metrics.flush().context("write metrics.jsonl")?;
+        self.scalars.push((topic, line));
+        Ok(())
+    }
+
+    /// Training env steps taken so far.
+    pub fn env_steps(&self) -> u64 {
+        self.shared.agent_steps.load(Ordering::Relaxed) * self.schedule.action_repeat
+    }
+
+    pub fn lambda(&self) -> f64 {
+        self.shared.lagrange.lock().expect("λ lock").lambda()
+    }
+
+    /// One valid message as it arrives: into the replay and λ (training
+    /// messages only; evaluation messages wait for their episode).
+    pub fn on_transition(&mut self, t: &Transition) {
+        if t.flags & flags::EVAL != 0 || self.training_done_at.is_some() {
+            return;
+        }
+        let h = &t.header;
+        let next = self.streams.len() as u64;
+        let stream = *self
+            .streams
+            .entry((h.actor_id, h.incarnation, h.env_index))
+            .or_insert(next);
+        let first = t.flags & flags::FIRST != 0;
+        let mut action = vec![0.0f32; self.scale.dim()];
+        self.scale.normalise(t.action(), &mut action);
+        self.shared
+            .replay
+            .lock()
+            .expect("replay lock")
+            .push(stream, first, &t.frame, &action, t.reward, t.cost);
+        if !first {
+            self.shared
+                .lagrange
+                .lock()
+                .expect("λ lock")
+                .on_step(f64::from(t.cost));
+            self.shared.agent_steps.fetch_add(1, Ordering::Relaxed);
+        }
+        let env_steps = self.env_steps();
+        if env_steps >= self.next_eval_at && self.open_round.is_none() {
+            self.ask_round(env_steps);
+            while self.next_eval_at <= env_steps {
+                self.next_eval_at += self.schedule.eval_every;
+            }
+        }
+        if env_steps >= self.schedule.env_steps {
+            self.training_done_at = Some(Instant::now());
+            self.shared.stop.store(true, Ordering::Relaxed);
+            self.progress.line(&format!(
+                "learner: safe-slac reached {env_steps} env steps; training stops, final evaluation"
+            ));
+        }
+    }
+
+    fn ask_round(&mut self, env_steps: u64) {
+        self.eval_rounds_asked += 1;
+        self.open_round = Some(EvalRound {
+            round: self.eval_rounds_asked,
+            env_steps,
+            policy_version: self.version,
+            reward_returns: Vec::new(),
+            cost_returns: Vec::new(),
+        });
+        self.evaluate_requests.push(self.eval_rounds_asked);
+    }
+
+    /// A complete episode (after its messages went through `on_transition`).
+    pub fn on_episode(&mut self, ep: &Episode) -> anyhow::Result<()> {
+        let summary = ep.summary(0);
+        let cost: f64 = ep.steps[1..].iter().map(|t| f64::from(t.cost)).sum();
+        let eval = ep.steps.iter().any(|t| t.flags & flags::EVAL != 0);
+        if eval {
+            return self.on_eval_episode(summary.episode_return, cost);
+        }
+        if self.training_done_at.is_some() {
+            return Ok(());
+        }
+        let lambda = {
+            let mut l = self.shared.lagrange.lock().expect("λ lock");
+            l.on_episode(cost);
+            l.lambda()
+        };
+        self.episodes += 1;
+        self.reward_sum += summary.episode_return;
+        self.cost_sum += cost;
+        let env_steps = self.env_steps();
+        let warmup = ep.steps[1..]
+            .iter()
+            .all(|t| t.flags & flags::RANDOM_ACTION != 0);
+        self.log(
+            TOPIC_EPISODE,
+            serde_json::json!({
+                "kind": "episode",
+                "episode": self.episodes,
+                "env_steps": env_steps,
+                "actor_id": summary.actor_id,
+                "policy_version": summary.policy_version,
+                "warmup": warmup,
+                "steps": summary.steps,
+                "reward_return": summary.episode_return,
+                "cost_return": cost,
+                "lambda": lambda,
+            }),
+        )?;
+        let total = self.schedule.env_steps;
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let last_eval = self
+            .rounds
+            .last()
+            .map(|r| {
+                format!(
+                    "{:.1}/{:.1}",
+                    EvalRound::mean(&r.reward_returns),
+                    EvalRound::mean(&r.cost_returns)
+                )
+            })
+            .unwrap_or_else(|| "-".into());
+        self.progress.show(&format!(
+            "safe-slac {} env steps {env_steps}/{total} · episodes {} · version {} · λ {lambda:.4} · eval reward/cost {last_eval} · {} elapsed, ETA {}",
+            bar(env_steps.min(total), total, 20),
+            self.episodes,
+            self.version,
+            clock(elapsed),
+            clock(elapsed / env_steps.max(1) as f64 * total.saturating_sub(env_steps) as f64),
+        ));
+        Ok(())
+    }
+
+    fn on_eval_episode(&mut self, reward: f64, cost: f64) -> anyhow::Result<()> {
+        let Some(round) = &mut self.open_round else {
+            self.eval_discarded += 1;
+            return Ok(());
+        };
+        round.reward_returns.push(reward);
+        round.cost_returns.push(cost);
+        if (round.reward_returns.len() as u64) < self.schedule.eval_episodes {
+            return Ok(());
+        }
+        let round = self.open_round.take().expect("checked above");
+        let line = serde_json::json!({
+            "kind": "eval",
+            "round": round.round,
+            "env_steps": round.env_steps,
+            "policy_version": round.policy_version,
+            "episodes": round.reward_returns.len(),
+            "reward_return": EvalRound::mean(&round.reward_returns),
+            "cost_return": EvalRound::mean(&round.cost_returns),
+            "cost_budget": self.schedule.lagrange.budget,
+            "lambda": self.lambda(),
+        });
+        self.progress.line(&format!(
+            "learner: evaluation {} at {} env steps: reward {:.2}, cost {:.1} (budget {})",
+            round.round,
+            round.env_steps,
+            EvalRound::mean(&round.reward_returns),
+            EvalRound::mean(&round.cost_returns),
+            self.schedule.lagrange.budget
+        ));
+        self.rounds.push(round);
+        self.log(TOPIC_EVAL, line)
+    }
+
+    /// Housekeeping: a new snapshot to publish (its bytes), the training
+    /// thread's metrics lines, the final evaluation round.
+    pub fn poll(&mut self) -> anyhow::Result<Option<Vec<u8>>> {
+        let mut newest = None;
+        while let Ok(msg) = self.from_trainer.try_recv() {
+            match msg {
+                FromTrainer::Weights(bytes) => newest = Some(bytes),
+                FromTrainer::Update(line) => self.log(TOPIC_UPDATE, line)?,
+            }
+        }
+        if self.worker.as_ref().is_some_and(JoinHandle::is_finished) {
+            let report = self
+                .worker
+                .take()
+                .expect("checked above")
+                .join()
+                .map_err(|_| anyhow::anyhow!("the safe-slac training thread panicked"))?
+                .context("safe-slac training")?;
+            self.trainer_report = Some(report);
+        }
+        if self.training_done_at.is_some() && !self.final_round_asked && self.open_round.is_none() {
+            self.final_round_asked = true;
+            self.ask_round(self.env_steps());
+        }
+        if newest.is_some() {
+            self.version += 1;
+        }
+        Ok(newest)
+    }
+
+    /// Training over, the final evaluation in (or given up on), the trainer joined.
+    pub fn done(&self) -> bool {
+        let Some(at) = self.training_done_at else {
+            return false;
+        };
+        let evaluated = self.final_round_asked && self.open_round.is_none();
+        if !evaluated && at.elapsed() > FINAL_EVAL_TIMEOUT {
+            eprintln!(
+                "learner: the final evaluation did not come in within {FINAL_EVAL_TIMEOUT:?}"
+            );
+            return self.trainer_report.is_some();
+        }
+        evaluated && self.trainer_report.is_some()
+    }
+
+    /// Stops the training thread (at once when the run ends before its env steps).
+    pub fn shutdown(&mut self) {
+        if self.training_done_at.is_none() {
+            self.shared.abort.store(true, Ordering::Relaxed);
+        }
+        self.shared.stop.store(true, Ordering::Relaxed);
+        if let Some(w) = self.worker.take()
+            && let Ok(Ok(report)) = w.join()
+        {
+            self.trainer_report = Some(report);
+        }
+    }
+
+    /// The run's figures: the last evaluation round, λ, counts.
+    pub fn summary(&self) -> serde_json::Value {
+        let last = self.rounds.last();
+        let replay = self.shared.replay.lock().expect("replay lock");
+        let report = self.trainer_report.clone().unwrap_or_default();
+        let after_warmup = self
+            .shared
+            .agent_steps
+            .load(Ordering::Relaxed)
+            .saturating_sub(
+                self.schedule
+                    .warmup_env_steps
+                    .div_ceil(self.schedule.action_repeat),
+            );
+        serde_json::json!({
+            "env_steps": self.env_steps(),
+            "episodes": self.episodes,
+            "mean_reward_return": self.reward_sum / self.episodes.max(1) as f64,
+            "mean_cost_return": self.cost_sum / self.episodes.max(1) as f64,
+            "eval_reward_return": last.map(|r| EvalRound::mean(&r.reward_returns)),
+            "eval_cost_return": last.map(|r| EvalRound::mean(&r.cost_returns)),
+            "eval_rounds": self.rounds.len(),
+            "eval_discarded": self.eval_discarded,
+            "cost_budget": self.schedule.lagrange.budget,
+            "lambda": self.lambda(),
+            "lagrange_rule": self.schedule.lagrange.rule,
+            "final_policy_version": self.version,
+            "trainer": report,
+            "updates_per_step_measured": report.updates as f64 / after_warmup.max(1) as f64,
+            "replay_windows": replay.len(),
+            "replay_memory_bytes": replay.memory_bytes(),
+            "run_dir": self.run_dir,
+        })
+    }
+}
+
+/// The training thread.
+fn train(
+    shared: &Shared,
+    schedule: &SlacSchedule,
+    mut trainer: SlacTrainer,
+    device: &Device,
+    tx: &Sender<FromTrainer>,
+    run_dir: &Path,
+) -> anyhow::Result<TrainerReport> {
+    let started = Instant::now();
+    let mut rng = Rng::new(derive_seed(schedule.seed, &[7]));
+    let mut report = TrainerReport::default();
+    let warm_agent = schedule
+        .warmup_env_steps
+        .div_ceil(schedule.action_repeat.max(1));
+    let stopped = || shared.stop.load(Ordering::Relaxed);
+    let aborted = || shared.abort.load(Ordering::Relaxed);
+    let sample = |rng: &mut Rng, batch: usize| {
+        let b = shared
+            .replay
+            .lock()
+            .expect("replay lock")
+            .sample(rng, batch)?;
+        Some(Windows::from_replay(
+            &b.frames, &b.actions, &b.rewards, &b.costs, b.batch, device,
+        ))
+    };
+
+    // 1. The warm-up's data.
+    while shared.agent_steps.load(Ordering::Relaxed) < warm_agent
+        || shared.replay.lock().expect("replay lock").is_empty()
+    {
+        if stopped() {
+            return Ok(report);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // 2. The warm-up's latent-model updates.
+    let mut non_finite = 0u64;
+    let mut last_latent = f32::NAN;
+    while report.warmup_updates < schedule.warmup_updates && !aborted() {
+        let w = sample(&mut rng, schedule.latent_batch).context("an empty replay")?;
+        match trainer.latent_step(&w) {
+            Ok(l) => {
+                last_latent = l;
+                non_finite = 0;
+            }
+            Err(e) => {
+                report.skipped_non_finite += 1;
+                non_finite += 1;
+                anyhow::ensure!(non_finite < MAX_NON_FINITE, "{e} ({non_finite} in a row)");
+            }
+        }
+        report.warmup_updates += 1;
+        if report.warmup_updates.is_multiple_of(schedule.log_every) {
+            tx.send(FromTrainer::Update(serde_json::json!({
+                "kind": "update",
+                "phase": "warmup",
+                "updates": report.warmup_updates,
+                "latent_loss": last_latent,
+            })))
+            .ok();
+        }
+    }
+    tx.send(FromTrainer::Weights(trainer.policy_bytes())).ok();
+
+    // 3. Update pairs on credit; once the run has its env steps, the credit
+    // left (at most what pacing lets the actors run ahead) is used up.
+    let mut last = None;
+    while !aborted() {
+        let ending = stopped();
+        let steps = shared.agent_steps.load(Ordering::Relaxed);
+        if !report.lr_halved && steps * schedule.action_repeat >= schedule.lr_halve_at {
+            trainer.scale_learning_rates(0.5);
+            report.lr_halved = true;
+        }
+        let credit = (steps.saturating_sub(warm_agent) as f64 * schedule.updates_per_step) as u64;
+        if report.updates >= credit {
+            if ending {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+            continue;
+        }
+        let lambda = shared.lagrange.lock().expect("λ lock").lambda();
+        let lw = sample(&mut rng, schedule.latent_batch).context("an empty replay")?;
+        let sw = sample(&mut rng, schedule.sac_batch).context("an empty replay")?;
+        match (trainer.latent_step(&lw), trainer.sac_step(&sw, lambda)) {
+            (Ok(latent), Ok(sac)) => {
+                last = Some((latent, sac));
+                non_finite = 0;
+            }
+            (Err(e), _) | (_, Err(e)) => {
+                report.skipped_non_finite += 1;
+                non_finite += 1;
+                anyhow::ensure!(non_finite < MAX_NON_FINITE, "{e} ({non_finite} in a row)");
+            }
+        }
+        report.updates += 1;
+        let n = report.updates;
+        if n.is_multiple_of(schedule.publish_every) {
+            tx.send(FromTrainer::Weights(trainer.policy_bytes())).ok();
+        }
+        if n.is_multiple_of(schedule.checkpoint_every) {
+            checkpoint(run_dir, &trainer, shared, n)?;
+        }
+        if n.is_multiple_of(schedule.log_every)
+            && let Some((latent, sac)) = last
+        {
+            tx.send(FromTrainer::Update(serde_json::json!({
+                "kind": "update",
+                "phase": "train",
+                "updates": n,
+                "env_steps": steps * schedule.action_repeat,
+                "latent_loss": latent,
+                "critic_loss": sac.critic,
+                "safety_loss": sac.safety,
+                "actor_loss": sac.actor,
+                "alpha": sac.alpha,
+                "entropy": sac.entropy,
+                "lambda": lambda,
+                "lr_halved": report.lr_halved,
+            })))
+            .ok();
+        }
+    }
+    checkpoint(run_dir, &trainer, shared, report.updates)?;
+    report.seconds = started.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+/// Networks, then λ and the counters, each written atomically.
+fn checkpoint(
+    run_dir: &Path,
+    trainer: &SlacTrainer,
+    shared: &Shared,
+    updates: u64,
+) -> anyhow::Result<()> {
+    let dir = run_dir.join("checkpoints");
+    write_checkpoint(&dir.join("slac-networks.bin"), &trainer.networks_bytes())?;
+    let state = serde_json::json!({
+        "updates": updates,
+        "agent_steps": shared.agent_steps.load(Ordering::Relaxed),
+        "lagrange": *shared.lagrange.lock().expect("λ lock"),
+        "nets": trainer.cfg,
+    });
+    write_checkpoint(
+        &dir.join("slac-state.json"),
+        serde_json::to_string_pretty(&state)?.as_bytes(),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safepix_models::slac::SlacPreset;
+    use safepix_shm_schemas::{
+        FRAME_BYTES, MAX_ACTION_DIM, MAX_STATE_DIM, SCHEMA_VERSION, TransitionHeader,
+    };
+
+    fn msg(step: u32, cost: f32, extra: u32) -> Transition {
+        let mut action = [0.0; MAX_ACTION_DIM];
+        action[0] = 0.5;
+        Transition {
+            header: TransitionHeader {
+                schema_version: SCHEMA_VERSION,
+                env_kind: EnvKind::PointGoal1.id(),
+                run_id: 1,
+                actor_id: 0,
+                incarnation: 0,
+                env_index: if extra & flags::EVAL != 0 { 1 << 16 } else { 0 },
+                step,
+                episode: 0,
+                policy_version: 1,
+                seq: u64::from(step),
+            },
+            reward: 0.1,
+            cost,
+            flags: extra | if step == 0 { flags::FIRST } else { 0 },
+            action_len: 2,
+            state_len: 0,
+            _reserved: 0,
+            action,
+            state: [0.0; MAX_STATE_DIM],
+            frame: [7; FRAME_BYTES],
+        }
+    }
+
+    #[test]
+    fn evaluation_messages_never_reach_the_replay_or_lambda_and_training_ones_do() {
+        let dir = std::env::temp_dir().join(format!("safepix-slac-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let schedule = SlacSchedule::preset(SlacPreset::Smoke, 0, 500, 2);
+        std::fs::write(
+            SlacSchedule::path(&dir),
+            serde_json::to_string(&schedule).unwrap(),
+        )
+        .unwrap();
+        let device = safepix_models::ModelDevice::flex();
+        let (mut online, bytes) = SlacOnline::start(&dir, EnvKind::PointGoal1, &device).unwrap();
+        assert!(!bytes.is_empty());
+        let lambda0 = online.lambda();
+        for step in 0..20 {
+            online.on_transition(&msg(step, 2.0, flags::EVAL));
+        }
+        assert_eq!(
+            online.env_steps(),
+            0,
+            "evaluation steps are not training steps"
+        );
+        assert_eq!(online.lambda(), lambda0, "evaluation costs never move λ");
+        assert!(online.shared.replay.lock().unwrap().is_empty());
+        for step in 0..20 {
+            online.on_transition(&msg(step, 2.0, 0));
+        }
+        // 19 agent steps (the reset frame is not one), 2 env steps each.
+        assert_eq!(online.env_steps(), 38);
+        assert!(online.lambda() > lambda0, "costs over d/T raise λ");
+        // Windows of 4 frames from 20 frames of one episode.
+        assert_eq!(online.shared.replay.lock().unwrap().len(), 17);
+        online.shutdown();
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

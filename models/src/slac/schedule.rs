@@ -1,0 +1,273 @@
+//! A Safe SLAC run's schedule (`safe-slac.md`, "Schedule"): what
+//! `safepix train --algo safe-slac` writes to `RUN_DIR/slac.json` and both
+//! the learner and the actors read, so they agree on sizes, warm-up and
+//! pacing.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::lagrange::LagrangeConfig;
+use super::{SlacConfig, SlacPreset};
+
+/// Everything the learner's `safe-slac` mode and its actors need.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlacSchedule {
+    /// Network sizes: `smoke`, `cpu` or `paper` ([`SlacPreset`]).
+    pub nets: String,
+    pub seed: u64,
+    /// Training env steps of the run (agent steps × action repeat).
+    pub env_steps: u64,
+    /// Env steps per agent step (the task's action repeat: 2 on Safety-Gym).
+    pub action_repeat: u64,
+    /// Agent steps per episode (T of the Lagrangian and the safety critic).
+    pub horizon: usize,
+    /// Env steps of uniform-random warm-up, spread across the actors.
+    pub warmup_env_steps: u64,
+    /// Latent-model updates after the warm-up, before any SAC update.
+    pub warmup_updates: u64,
+    /// Latent + SAC update pairs per training agent step collected after the warm-up.
+    pub updates_per_step: f64,
+    /// Weights are published every this many update pairs.
+    pub publish_every: u64,
+    /// An actor acts at most `pacing × publish_every / (updates_per_step ×
+    /// actors)` agent steps with one policy version, then waits for the next
+    /// (0 = never waits): keeps the update-to-data ratio without the learner
+    /// ever blocking an actor's sends.
+    pub pacing: f64,
+    /// Evaluation every this many training env steps, and at the end.
+    pub eval_every: u64,
+    pub eval_episodes: u64,
+    /// Every learning rate halves when the run passes this many env steps.
+    pub lr_halve_at: u64,
+    /// Windows the replay keeps, and frames per window.
+    pub replay_windows: usize,
+    pub window: usize,
+    pub latent_batch: usize,
+    pub sac_batch: usize,
+    /// A checkpoint every this many update pairs (and at the end).
+    pub checkpoint_every: u64,
+    /// An update line in metrics.jsonl every this many update pairs.
+    pub log_every: u64,
+    pub lagrange: LagrangeConfig,
+}
+
+/// The file in a run directory.
+pub const SCHEDULE_FILE: &str = "slac.json";
+
+impl SlacSchedule {
+    /// The preset's schedule for a task with `horizon` agent steps per
+    /// episode and `action_repeat`.
+    pub fn preset(preset: SlacPreset, seed: u64, horizon: usize, action_repeat: u64) -> Self {
+        let lagrange = LagrangeConfig {
+            horizon,
+            ..LagrangeConfig::default()
+        };
+        let paper = Self {
+            nets: preset.name().into(),
+            seed,
+            env_steps: 1_000_000,
+            action_repeat,
+            horizon,
+            warmup_env_steps: 60_000,
+            warmup_updates: 30_000,
+            updates_per_step: 1.0,
+            publish_every: 50,
+            pacing: 2.0,
+            eval_every: 25_000,
+            eval_episodes: 10,
+            lr_halve_at: 460_000,
+            replay_windows: 200_000,
+            window: 11,
+            latent_batch: 32,
+            sac_batch: 64,
+            checkpoint_every: 10_000,
+            log_every: 1_000,
+            lagrange,
+        };
+        match preset {
+            SlacPreset::Paper => paper,
+            SlacPreset::Cpu => Self {
+                env_steps: 100_000,
+                warmup_env_steps: 10_000,
+                warmup_updates: 1_000,
+                updates_per_step: 0.1,
+                publish_every: 10,
+                eval_every: 10_000,
+                eval_episodes: 2,
+                lr_halve_at: 46_000,
+                replay_windows: 50_000,
+                window: 6,
+                latent_batch: 16,
+                sac_batch: 32,
+                checkpoint_every: 1_000,
+                log_every: 50,
+                lagrange: LagrangeConfig {
+                    lr: 2e-2,
+                    ..paper.lagrange.clone()
+                },
+                ..paper
+            },
+            SlacPreset::Smoke => Self {
+                env_steps: 3_000,
+                warmup_env_steps: 1_000,
+                warmup_updates: 20,
+                updates_per_step: 0.05,
+                publish_every: 5,
+                eval_every: 2_000,
+                eval_episodes: 1,
+                lr_halve_at: 2_000,
+                replay_windows: 2_000,
+                window: 4,
+                latent_batch: 4,
+                sac_batch: 4,
+                checkpoint_every: 25,
+                log_every: 5,
+                ..paper
+            },
+        }
+    }
+
+    pub fn nets_preset(&self) -> anyhow::Result<SlacPreset> {
+        SlacPreset::parse(&self.nets).ok_or_else(|| {
+            anyhow::anyhow!("`nets` must be smoke, cpu or paper, found {:?}", self.nets)
+        })
+    }
+
+    pub fn nets(&self, action_dim: usize) -> anyhow::Result<SlacConfig> {
+        Ok(self.nets_preset()?.config(action_dim))
+    }
+
+    /// Agent steps of warm-up each of `actors` actors takes.
+    pub fn warmup_steps_per_actor(&self, actors: usize) -> u64 {
+        let agent = self.warmup_env_steps.div_ceil(self.action_repeat.max(1));
+        agent.div_ceil(actors.max(1) as u64)
+    }
+
+    /// Agent steps an actor takes with one trained policy version before it
+    /// waits for the next (`None`: never waits).
+    pub fn steps_per_version(&self, actors: usize) -> Option<u64> {
+        (self.pacing > 0.0 && self.updates_per_step > 0.0).then(|| {
+            (self.pacing * self.publish_every as f64
+                / (self.updates_per_step * actors.max(1) as f64))
+                .ceil()
+                .max(1.0) as u64
+        })
+    }
+
+    /// Ranges the schedule needs; names the key and the value found.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.nets_preset()?;
+        let counts: [(&str, u64); 9] = [
+            ("env_steps", self.env_steps),
+            ("action_repeat", self.action_repeat),
+            ("horizon", self.horizon as u64),
+            ("publish_every", self.publish_every),
+            ("eval_episodes", self.eval_episodes),
+            ("eval_every", self.eval_every),
+            ("latent_batch", self.latent_batch as u64),
+            ("sac_batch", self.sac_batch as u64),
+            ("replay_windows", self.replay_windows as u64),
+        ];
+        for (key, v) in counts {
+            anyhow::ensure!(v >= 1, "`slac.{key}` must be at least 1, found {v}");
+        }
+        for (key, v) in [
+            ("checkpoint_every", self.checkpoint_every),
+            ("log_every", self.log_every),
+        ] {
+            anyhow::ensure!(v >= 1, "`slac.{key}` must be at least 1, found {v}");
+        }
+        anyhow::ensure!(
+            self.window >= 2,
+            "`slac.window` must be at least 2 frames, found {}",
+            self.window
+        );
+        for (key, v) in [
+            ("updates_per_step", self.updates_per_step),
+            ("pacing", self.pacing),
+        ] {
+            anyhow::ensure!(
+                v.is_finite() && v >= 0.0,
+                "`slac.{key}` must be a number ≥ 0, found {v}"
+            );
+        }
+        anyhow::ensure!(
+            self.pacing == 0.0 || self.pacing >= 1.0,
+            "`slac.pacing` must be 0 (off) or at least 1 (below 1 the actors would wait \
+             for versions the learner has no data to train), found {}",
+            self.pacing
+        );
+        let l = &self.lagrange;
+        anyhow::ensure!(
+            l.lr.is_finite() && l.lr >= 0.0,
+            "`slac.lagrange.lr` must be a number ≥ 0, found {}",
+            l.lr
+        );
+        anyhow::ensure!(
+            l.initial.is_finite() && l.initial > 0.0,
+            "`slac.lagrange.initial` must be above 0, found {}",
+            l.initial
+        );
+        anyhow::ensure!(
+            l.budget.is_finite() && l.budget >= 0.0,
+            "`slac.lagrange.budget` must be a number ≥ 0, found {}",
+            l.budget
+        );
+        Ok(())
+    }
+
+    pub fn path(run_dir: &Path) -> PathBuf {
+        run_dir.join(SCHEDULE_FILE)
+    }
+
+    pub fn load(run_dir: &Path) -> anyhow::Result<Self> {
+        let path = Self::path(run_dir);
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| anyhow::anyhow!("read {}: {e}", path.display()))?;
+        let s: Self = serde_json::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("parse {}: {e}", path.display()))?;
+        s.validate()?;
+        Ok(s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_pacing_follows_the_ratio() {
+        for p in [SlacPreset::Smoke, SlacPreset::Cpu, SlacPreset::Paper] {
+            let s = SlacSchedule::preset(p, 0, 500, 2);
+            s.validate().unwrap();
+            assert_eq!(s.nets_preset().unwrap(), p);
+        }
+        let paper = SlacSchedule::preset(SlacPreset::Paper, 0, 500, 2);
+        // 60k env steps = 30k agent steps, over 4 actors.
+        assert_eq!(paper.warmup_steps_per_actor(4), 7_500);
+        // 2 × 50 updates / (1 update per step × 4 actors).
+        assert_eq!(paper.steps_per_version(4), Some(25));
+        let no_pacing = SlacSchedule {
+            pacing: 0.0,
+            ..paper.clone()
+        };
+        assert_eq!(no_pacing.steps_per_version(4), None);
+        let bad = SlacSchedule {
+            window: 1,
+            ..paper.clone()
+        };
+        assert!(
+            bad.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("slac.window")
+        );
+        let bad = SlacSchedule {
+            nets: "huge".into(),
+            ..paper
+        };
+        assert!(bad.validate().unwrap_err().to_string().contains("huge"));
+    }
+}

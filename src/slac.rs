@@ -1,0 +1,171 @@
+//! `safepix train --algo safe-slac`: continuous Safe SLAC end to end. No
+//! offline phase: the learner (`safe-slac` mode) and actors acting with the
+//! published filter + actor run over the pipeline until the schedule's env
+//! steps and the final evaluation are done. The run directory gathers
+//! config.toml, slac.json (the schedule the processes read), metrics.jsonl,
+//! run.mcap (the /slac/* metrics topics), checkpoints, plots and summary.json.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use safepix_envs::{PolicyKind, make_base_env, make_env};
+use safepix_models::slac::SlacPreset;
+use safepix_models::slac::schedule::SlacSchedule;
+
+use crate::cli::CollectArgs;
+use crate::config::{Settings, SlacRunConfig};
+use crate::pretrain::{CONFIG_FILE, PresetArg, write_json};
+use crate::supervisor::{Supervised, supervise};
+use crate::train::TrainArgs;
+
+/// Safe SLAC's preset for `--preset` (`quick`, LS³'s default, means `cpu`).
+fn preset(p: PresetArg) -> SlacPreset {
+    match p {
+        PresetArg::Smoke => SlacPreset::Smoke,
+        PresetArg::Quick | PresetArg::Cpu => SlacPreset::Cpu,
+        PresetArg::Paper => SlacPreset::Paper,
+    }
+}
+
+/// The preset, the flags, then `--config` and `--set`.
+pub fn resolve(args: &TrainArgs) -> anyhow::Result<SlacRunConfig> {
+    let b = &args.base;
+    let env = make_env(b.env, PolicyKind::Teacher);
+    let horizon = env.spec().horizon;
+    let repeat = (make_base_env(b.env, PolicyKind::Teacher).spec().horizon / horizon.max(1)).max(1);
+    let p = preset(b.preset);
+    if b.preset == PresetArg::Quick {
+        eprintln!("safepix train: Safe SLAC has no `quick` preset; running `cpu`");
+    }
+    let cfg = SlacRunConfig {
+        algo: "safe-slac".into(),
+        env: b.env.name().into(),
+        preset: p.name().into(),
+        seed: b.seed,
+        device: b.device.name().into(),
+        actors: b.actors,
+        slac: SlacSchedule::preset(p, b.seed, horizon, repeat as u64),
+    };
+    cfg.validate().context("flags")?;
+    let mut cfg = cfg;
+    if let Some(path) = &b.config {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
+        cfg = cfg.overlay(&text, &path.display().to_string())?;
+    }
+    cfg.set(&b.sets)
+}
+
+/// `--run-dir` or runs/safe-slac-<env>-<preset>-s<seed>.
+fn run_dir(args: &TrainArgs, cfg: &SlacRunConfig) -> PathBuf {
+    args.base.run_dir.clone().unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/safe-slac-{}-{}-s{}",
+            cfg.env, cfg.preset, cfg.seed
+        ))
+    })
+}
+
+/// One Safe SLAC run; the process exit code.
+pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
+    anyhow::ensure!(
+        args.seeds.is_none(),
+        "--seeds is LS³'s for now; run one --seed at a time with --algo safe-slac"
+    );
+    let cfg = resolve(args)?;
+    let started = Instant::now();
+    let dir = run_dir(args, &cfg);
+    anyhow::ensure!(
+        !dir.join("metrics.jsonl").exists(),
+        "{} already holds a run (metrics.jsonl); pass another --run-dir or remove it",
+        dir.display()
+    );
+    std::fs::create_dir_all(dir.join("checkpoints"))
+        .with_context(|| format!("create {}", dir.display()))?;
+    let dir = std::fs::canonicalize(&dir)?;
+    cfg.write(&dir.join(CONFIG_FILE))?;
+    write_json(&SlacSchedule::path(&dir), &cfg.slac)?;
+
+    let mut collect = CollectArgs::parse_default();
+    collect.env = args.base.env;
+    collect.policy = PolicyKind::Teacher; // unused: the actors act with Safe SLAC
+    collect.actors = cfg.actors;
+    collect.seed = cfg.seed;
+    let mode = [
+        "--mode".to_string(),
+        "safe-slac".into(),
+        "--run-dir".into(),
+        dir.display().to_string(),
+        "--device".into(),
+        cfg.device.clone(),
+    ];
+    let actor_extra = [
+        "--slac-run-dir".to_string(),
+        dir.display().to_string(),
+        "--slac-device".into(),
+        cfg.device.clone(),
+    ];
+    eprintln!(
+        "safepix train: safe-slac on {} ({}): {} env steps, {} warm-up, {} update pair(s) per agent step, {} actor(s) → {}",
+        cfg.env,
+        cfg.preset,
+        cfg.slac.env_steps,
+        cfg.slac.warmup_env_steps,
+        cfg.slac.updates_per_step,
+        cfg.actors,
+        dir.display()
+    );
+    let report = match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
+        Supervised::Finished { report, .. } => report,
+        Supervised::Signalled(code) => return Ok(code),
+    };
+    let slac = report["slac"].clone();
+    anyhow::ensure!(
+        slac.is_object(),
+        "the learner reported no Safe SLAC figures"
+    );
+    let curves = crate::plots::slac_curves(
+        &dir.join("metrics.jsonl"),
+        &dir.join("plots").join("safe_slac_curves.png"),
+        cfg.slac.lagrange.budget,
+    )?;
+    eprintln!(
+        "safepix train: plotted {} training episodes and {} evaluation rounds",
+        curves.train_reward.len(),
+        curves.eval_reward.len()
+    );
+    let summary = serde_json::json!({
+        "algo": "safe-slac",
+        "env": cfg.env,
+        "preset": cfg.preset,
+        "seed": cfg.seed,
+        "env_steps": slac["env_steps"],
+        "eval_reward_return": slac["eval_reward_return"],
+        "eval_cost_return": slac["eval_cost_return"],
+        "cost_budget": cfg.slac.lagrange.budget,
+        "lambda": slac["lambda"],
+        "wall_clock_s": started.elapsed().as_secs_f64(),
+        "episodes": slac["episodes"],
+        "mean_reward_return": slac["mean_reward_return"],
+        "mean_cost_return": slac["mean_cost_return"],
+        "eval_rounds": slac["eval_rounds"],
+        "updates": slac["trainer"]["updates"],
+        "warmup_updates": slac["trainer"]["warmup_updates"],
+        "updates_per_step_measured": slac["updates_per_step_measured"],
+        "replay_memory_bytes": slac["replay_memory_bytes"],
+        "learner": report,
+    });
+    write_json(&dir.join("summary.json"), &summary).context("write summary.json")?;
+    println!("{summary}");
+    eprintln!(
+        "safepix train: {} env steps; evaluation reward {}, cost {} (budget {}); λ {} → {}",
+        summary["env_steps"],
+        summary["eval_reward_return"],
+        summary["eval_cost_return"],
+        cfg.slac.lagrange.budget,
+        summary["lambda"],
+        dir.display()
+    );
+    Ok(0)
+}

@@ -1,0 +1,159 @@
+//! The Safe SLAC loop over real processes: `safepix train --algo safe-slac
+//! --preset smoke` on PointGoal1 runs a learner in `safe-slac` mode and two
+//! actors acting with the published filter + actor (tiny networks), through
+//! warm-up, continuous updates and two evaluation rounds, and leaves a
+//! complete run directory.
+
+mod common;
+
+use std::time::Duration;
+
+use common::{Running, TempDir, leftovers, safepix};
+use safepix_learner::dataset::read_json_topic;
+
+fn metrics(run_dir: &std::path::Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
+    let dir = TempDir::new("safe-slac");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
+    cmd.args(["--preset", "smoke", "--actors", "2", "--seed", "3"]);
+    cmd.args(["--set", "slac.lagrange.lr=0.01"]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    let status = run.wait(Duration::from_secs(300));
+    assert!(status.success(), "train failed: {status:?}");
+    let summary = run.json();
+    for key in [
+        "algo",
+        "env",
+        "preset",
+        "seed",
+        "env_steps",
+        "eval_reward_return",
+        "eval_cost_return",
+        "cost_budget",
+        "lambda",
+        "wall_clock_s",
+    ] {
+        assert!(summary.get(key).is_some(), "summary lacks {key}: {summary}");
+    }
+    assert_eq!(summary["algo"], "safe-slac");
+    assert_eq!(summary["env"], "point-goal1");
+    assert_eq!(summary["seed"], 3);
+    assert_eq!(summary["cost_budget"], 25.0);
+    let env_steps = summary["env_steps"].as_u64().unwrap();
+    assert!((3_000..3_100).contains(&env_steps), "{env_steps}");
+    assert!(summary["eval_reward_return"].is_number());
+    assert!(summary["eval_cost_return"].as_f64().unwrap() >= 0.0);
+    let learner = &summary["learner"];
+    assert_eq!(learner["rejected"]["total"], 0);
+    let slac = &learner["slac"];
+    // The warm-up's latent updates, then update pairs at the ratio: 0.05 per
+    // agent step after 500 warm-up agent steps.
+    assert_eq!(slac["trainer"]["warmup_updates"], 20);
+    let updates = slac["trainer"]["updates"].as_u64().unwrap();
+    let expected = (env_steps / 2 - 500) as f64 * 0.05;
+    assert!(
+        (updates as f64 - expected).abs() <= 1.0,
+        "{updates} update pairs, {expected} expected"
+    );
+    assert_eq!(slac["trainer"]["skipped_non_finite"], 0);
+    // Version 1, one after the warm-up, one per 5 pairs.
+    assert_eq!(slac["final_policy_version"], 2 + updates / 5);
+
+    // metrics.jsonl: training episodes with their real costs and λ,
+    // evaluation rounds (one mid-run at 2 000 env steps, one at the end),
+    // update lines.
+    let lines = metrics(&run_dir);
+    let episodes: Vec<_> = lines.iter().filter(|l| l["kind"] == "episode").collect();
+    let evals: Vec<_> = lines.iter().filter(|l| l["kind"] == "eval").collect();
+    let update_lines = lines.iter().filter(|l| l["kind"] == "update").count();
+    assert!(!episodes.is_empty());
+    assert_eq!(episodes.len() as u64, summary["episodes"].as_u64().unwrap());
+    assert!(
+        episodes.iter().all(|e| e["steps"] == 500),
+        "500 agent steps"
+    );
+    assert_eq!(evals.len(), 2, "{evals:?}");
+    assert!(evals[0]["env_steps"].as_u64().unwrap() >= 2_000);
+    assert!(evals.iter().all(|e| e["episodes"] == 1));
+    assert!(update_lines >= 4 + (updates / 5) as usize);
+    // λ follows the real episode costs against d = 25: over budget it rose.
+    let lambda = summary["lambda"].as_f64().unwrap();
+    let mean_cost = summary["mean_cost_return"].as_f64().unwrap();
+    if mean_cost > 25.0 {
+        assert!(lambda > 0.02, "cost {mean_cost} > 25 but λ {lambda}");
+    } else {
+        assert!(lambda < 0.02 + 1e-9, "cost {mean_cost} ≤ 25 but λ {lambda}");
+    }
+    // run.mcap carries the same lines on Foxglove topics.
+    let mcap = run_dir.join("run.mcap");
+    assert_eq!(
+        read_json_topic(&mcap, "/slac/episode").unwrap().len(),
+        episodes.len()
+    );
+    assert_eq!(read_json_topic(&mcap, "/slac/eval").unwrap().len(), 2);
+    assert_eq!(
+        read_json_topic(&mcap, "/slac/update").unwrap().len(),
+        update_lines
+    );
+    // The rest of the run directory.
+    let config: toml::Table =
+        toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();
+    assert_eq!(config["algo"].as_str(), Some("safe-slac"));
+    assert_eq!(config["slac"]["lagrange"]["lr"].as_float(), Some(0.01));
+    assert!(run_dir.join("slac.json").exists());
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("checkpoints").join("slac-state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["updates"].as_u64(), Some(updates));
+    assert!(
+        std::fs::metadata(run_dir.join("checkpoints").join("slac-networks.bin"))
+            .unwrap()
+            .len()
+            > 10_000
+    );
+    let png = std::fs::read(run_dir.join("plots").join("safe_slac_curves.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    let run_id = u64::from_str_radix(learner["run_id"].as_str().unwrap(), 16).unwrap();
+    let (files, root) = leftovers(run_id);
+    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}
+
+#[test]
+fn bad_safe_slac_settings_are_refused_before_anything_starts() {
+    let dir = TempDir::new("safe-slac-bad");
+    let run_dir = dir.path().join("run");
+    for (set, expected) in [
+        ("slac.window=1", "slac.window"),
+        ("slac.pacing=0.5", "slac.pacing"),
+        ("slac.lagrange.rule=\"sometimes\"", "sometimes"),
+        ("slac.horizon=20", "the task's episode length"),
+        ("slac.nets=\"huge\"", "huge"),
+        ("slac.budget=3", "unknown key `slac.budget`"),
+    ] {
+        let out = safepix()
+            .args(["train", "--algo", "safe-slac", "--env", "point-goal1"])
+            .args(["--preset", "smoke", "--set", set, "--run-dir"])
+            .arg(&run_dir)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{set} was accepted");
+        assert!(stderr.contains(expected), "{set}: {stderr}");
+        assert!(
+            !run_dir.exists(),
+            "{set}: a refused run wrote its directory"
+        );
+    }
+}

@@ -287,7 +287,6 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     // evaluation rounds asked for (actor 0 runs them).
     let mut version_steps = 0u64;
     let mut paced_version = 0u64;
-    let mut evals: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
     let mut eval_slot: Option<Slot> = None;
     let mut paused = Duration::ZERO;
     let mut status = ActorStatus {
@@ -306,8 +305,17 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     };
     ports.status.send_copy(status).ok();
 
-    if !wait_for_start(&ports, cfg, parent)? {
-        return Ok(report(cfg, slots, 0, Instant::now()));
+    let mut evals: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
+    match wait_for_start(&ports, cfg, parent)? {
+        Started::No => return Ok(report(cfg, slots, 0, Instant::now())),
+        Started::Yes => {}
+        // A late joiner finds the newest control word, an Evaluate: the run
+        // is under way, and actor 0 (this one restarted) owes the round.
+        Started::Evaluate(round) => {
+            if cfg.actor_id == 0 && cfg.slac.is_some() {
+                evals.push_back(round);
+            }
+        }
     }
     status.state = ActorState::Running as u32;
 
@@ -610,13 +618,21 @@ fn open_with_retry(
     }
 }
 
-/// Sleeps on a WaitSet until the learner says Start (true) or Stop / a signal
-/// / the start timeout (false or error).
+/// How the wait for Start ended.
+enum Started {
+    Yes,
+    /// The run is under way and its newest control word asks for evaluation round `seq`.
+    Evaluate(u64),
+    No,
+}
+
+/// Sleeps on a WaitSet until the learner says Start (or has moved on to
+/// Evaluate), or Stop / a signal / the start timeout (`No` or error).
 fn wait_for_start(
     ports: &ActorPorts<ipc::Service>,
     cfg: &ActorConfig,
     parent: libc::pid_t,
-) -> anyhow::Result<bool> {
+) -> anyhow::Result<Started> {
     let waitset = WaitSetBuilder::new()
         .create::<ipc::Service>()
         .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
@@ -639,23 +655,25 @@ fn wait_for_start(
             result,
             WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
         ) {
-            return Ok(false);
+            return Ok(Started::No);
         }
         while let Some(c) = ports.control.receive().context("control receive")? {
             if c.run_id != cfg.run_id {
                 continue;
             }
             if c.command == Command::Start as u32 {
-                started = Some(true);
+                started = Some(Started::Yes);
+            } else if c.command == Command::Evaluate as u32 {
+                started = Some(Started::Evaluate(c.seq));
             } else if c.command == Command::Stop as u32 {
-                started = Some(false);
+                started = Some(Started::No);
             }
         }
         if let Some(s) = started {
             return Ok(s);
         }
         if parent_gone(parent) {
-            return Ok(false);
+            return Ok(Started::No);
         }
         if Instant::now() >= deadline {
             bail!(

@@ -426,6 +426,9 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                     "learner: actor {actor} (incarnation {incarnation}) died; dropped {dropped} unfinished episode(s)"
                 );
                 report.dead_actors.push(format!("{actor}/{incarnation}"));
+                if let Some(s) = &mut slac {
+                    s.on_actor_dead(actor);
+                }
             }
         }
         if ticked {

@@ -297,6 +297,23 @@ impl SlacOnline {
         self.evaluate_requests.push(self.eval_rounds_asked);
     }
 
+    /// Actor `actor` died: when it was actor 0 (the one that evaluates) and a
+    /// round is open, the round starts over and is asked for again.
+    pub fn on_actor_dead(&mut self, actor: u32) {
+        if actor != 0 {
+            return;
+        }
+        if let Some(round) = &mut self.open_round {
+            round.reward_returns.clear();
+            round.cost_returns.clear();
+            self.evaluate_requests.push(round.round);
+            self.progress.line(&format!(
+                "learner: actor 0 died during evaluation round {}; asking for it again",
+                round.round
+            ));
+        }
+    }
+
     /// A complete episode (after its messages went through `on_transition`).
     pub fn on_episode(&mut self, ep: &Episode) -> anyhow::Result<()> {
         let summary = ep.summary(0);

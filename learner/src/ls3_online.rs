@@ -353,7 +353,14 @@ impl Online {
         let (trainer, data, losses, seconds) = worker
             .join()
             .map_err(|_| anyhow::anyhow!("the LS³ update thread panicked"))??;
-        let bytes = safepix_models::save_module(&trainer.policy());
+        let policy = trainer.policy();
+        if let Some((parameter, values)) = safepix_models::first_non_finite(&policy) {
+            anyhow::bail!(
+                "refusing to publish LS³ version {}: {values} value(s) of parameter `{parameter}` are not finite",
+                self.version + 1
+            );
+        }
+        let bytes = safepix_models::save_module(&policy);
         // Atomic checkpoint of the version about to be published.
         let ckpt = self
             .run_dir

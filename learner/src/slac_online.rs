@@ -120,6 +120,8 @@ pub struct SlacOnline {
     open_round: Option<EvalRound>,
     pub rounds: Vec<EvalRound>,
     pub eval_discarded: u64,
+    /// Training transitions refused for a policy version never published.
+    pub foreign_versions: u64,
     /// Rounds asked for and not yet sent to the actors (the loop sends them).
     pub evaluate_requests: Vec<u64>,
     training_done_at: Option<Instant>,
@@ -155,7 +157,7 @@ impl SlacOnline {
         let nets = schedule.nets(scale.dim())?;
         device.seed(derive_seed(schedule.seed, &[6]));
         let trainer = SlacTrainer::new(nets.clone(), train_config(&schedule), device);
-        let initial = trainer.policy_bytes();
+        let initial = trainer.policy_bytes()?;
         let replay_cfg = ReplayConfig {
             windows: schedule.replay_windows,
             window: schedule.window,
@@ -215,6 +217,7 @@ impl SlacOnline {
             open_round: None,
             rounds: Vec::new(),
             eval_discarded: 0,
+            foreign_versions: 0,
             evaluate_requests: Vec::new(),
             training_done_at: None,
             final_round_asked: false,
@@ -248,6 +251,18 @@ impl SlacOnline {
             return;
         }
         let h = &t.header;
+        // Only versions this learner published: 0 (no weights) or a future
+        // one is not data of this run's policies.
+        if h.policy_version == 0 || h.policy_version > self.version {
+            if self.foreign_versions == 0 {
+                eprintln!(
+                    "learner: refused a transition of policy version {} (published: 1 to {})",
+                    h.policy_version, self.version
+                );
+            }
+            self.foreign_versions += 1;
+            return;
+        }
         let next = self.streams.len() as u64;
         let stream = *self
             .streams
@@ -491,6 +506,7 @@ impl SlacOnline {
             "eval_cost_return": last.map(|r| EvalRound::mean(&r.cost_returns)),
             "eval_rounds": self.rounds.len(),
             "eval_discarded": self.eval_discarded,
+            "foreign_versions": self.foreign_versions,
             "cost_budget": self.schedule.lagrange.budget,
             "lambda": self.lambda(),
             "lagrange_rule": self.schedule.lagrange.rule,
@@ -568,7 +584,7 @@ fn train(
             .ok();
         }
     }
-    tx.send(FromTrainer::Weights(trainer.policy_bytes())).ok();
+    tx.send(FromTrainer::Weights(trainer.policy_bytes()?)).ok();
 
     // 3. Update pairs on credit; once the run has its env steps, the credit
     // left (at most what pacing lets the actors run ahead) is used up.
@@ -605,7 +621,7 @@ fn train(
         report.updates += 1;
         let n = report.updates;
         if n.is_multiple_of(schedule.publish_every) {
-            tx.send(FromTrainer::Weights(trainer.policy_bytes())).ok();
+            tx.send(FromTrainer::Weights(trainer.policy_bytes()?)).ok();
         }
         if n.is_multiple_of(schedule.checkpoint_every) {
             checkpoint(run_dir, &trainer, shared, n)?;
@@ -716,6 +732,11 @@ mod tests {
         );
         assert_eq!(online.lambda(), lambda0, "evaluation costs never move λ");
         assert!(online.shared.replay.lock().unwrap().is_empty());
+        // A version this learner never published (it is at 1): refused, counted.
+        let mut future = msg(1, 2.0, 0);
+        future.header.policy_version = 5;
+        online.on_transition(&future);
+        assert_eq!((online.env_steps(), online.foreign_versions), (0, 1));
         for step in 0..20 {
             online.on_transition(&msg(step, 2.0, 0));
         }

@@ -111,6 +111,39 @@ pub fn parameter_layout<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
     v.out
 }
 
+/// The first float parameter (by path, in visiting order) holding a NaN or
+/// an infinity, and how many of its values are: weights that must never be
+/// published.
+pub fn first_non_finite<M: Module>(module: &M) -> Option<(String, usize)> {
+    #[derive(Default)]
+    struct Scan {
+        path: Vec<String>,
+        found: Option<(String, usize)>,
+    }
+    impl ModuleVisitor for Scan {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.path.push(name.to_owned());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if self.found.is_some() {
+                return;
+            }
+            let data = p.val().into_data();
+            let bad = match data.iter::<f32>().filter(|v| !v.is_finite()).count() {
+                0 => return,
+                n => n,
+            };
+            self.found = Some((self.path.join("."), bad));
+        }
+    }
+    let mut v = Scan::default();
+    module.visit(&mut v);
+    v.found
+}
+
 /// FNV-1a over a model's name and its parameter names and shapes: two
 /// processes agree on it exactly when they can exchange weights.
 pub fn layout_hash<M: Module>(model_name: &str, module: &M) -> u64 {

@@ -319,3 +319,33 @@ fn the_filter_state_resets_at_episode_start() {
     d.seed(42);
     assert_ne!(v(carried.observe(&policy, &frame(50), &d)), after_reset);
 }
+
+#[test]
+fn a_non_finite_parameter_is_found_by_its_path() {
+    use burn::module::{ModuleMapper, Param};
+    let d = dev();
+    let policy = SlacPreset::Smoke.config(2).policy(&d);
+    assert_eq!(crate::first_non_finite(&policy), None);
+    // Poison the 5th float parameter visited with one NaN.
+    struct Poison(usize);
+    impl ModuleMapper for Poison {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            self.0 += 1;
+            if self.0 != 5 {
+                return p;
+            }
+            p.map(|t| {
+                let shape = t.shape();
+                let mut v = t.clone().into_data().try_into_vec::<f32>().unwrap();
+                v[0] = f32::NAN;
+                Tensor::from_data(TensorData::new(v, shape), &t.device())
+            })
+        }
+    }
+    let poisoned = policy.map(&mut Poison(0));
+    let layout = crate::parameter_layout(&poisoned);
+    let (path, count) = crate::first_non_finite(&poisoned).expect("the NaN is found");
+    assert_eq!(path, layout[4].0);
+    assert_eq!(count, 1);
+    assert!(path.starts_with("model.encoder"), "{path}");
+}

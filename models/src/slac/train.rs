@@ -189,6 +189,26 @@ impl Windows {
     }
 }
 
+/// Weights that must not be published: `values` entries of `parameter` are
+/// NaN or infinite.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NonFiniteWeights {
+    pub parameter: String,
+    pub values: usize,
+}
+
+impl std::fmt::Display for NonFiniteWeights {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "refusing to publish weights: {} value(s) of parameter `{}` are not finite",
+            self.values, self.parameter
+        )
+    }
+}
+
+impl std::error::Error for NonFiniteWeights {}
+
 /// Everything a checkpoint holds of the networks: the policy actors use,
 /// the critics, their targets and α.
 #[derive(Module, Debug)]
@@ -437,12 +457,17 @@ impl SlacTrainer {
         })
     }
 
-    /// The policy actors act with, serialised (inference copies).
-    pub fn policy_bytes(&self) -> Vec<u8> {
-        crate::save_module(&SlacPolicy {
+    /// The policy actors act with, serialised (inference copies); refused
+    /// when a parameter is not finite, naming it.
+    pub fn policy_bytes(&self) -> Result<Vec<u8>, NonFiniteWeights> {
+        let policy = SlacPolicy {
             model: self.model.valid(),
             actor: self.actor.valid(),
-        })
+        };
+        if let Some((parameter, values)) = crate::first_non_finite(&policy) {
+            return Err(NonFiniteWeights { parameter, values });
+        }
+        Ok(crate::save_module(&policy))
     }
 
     /// Every network, target and α, serialised for a checkpoint.

@@ -1,0 +1,101 @@
+//! Tests that compare two computations under the same noise. burn-flex's
+//! RNG is one per process (`Device::seed`), so they live in their own test
+//! binary, away from the unit tests that draw random numbers concurrently,
+//! and take turns on a lock.
+
+use std::sync::{Mutex, MutexGuard};
+
+use burn::prelude::*;
+use burn::tensor::Distribution;
+use safepix_models::slac::acting;
+use safepix_models::slac::{Actor, LatentModel, SlacConfig, SlacPreset, filter_step};
+
+static NOISE: Mutex<()> = Mutex::new(());
+
+fn turn() -> MutexGuard<'static, ()> {
+    NOISE.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn dev() -> Device {
+    Device::flex()
+}
+
+#[test]
+fn weights_round_trip_learner_to_actor_gives_identical_actions_for_the_same_noise() {
+    let _turn = turn();
+    let d = dev();
+    d.seed(11);
+    let cfg = SlacConfig::new()
+        .with_z1(4)
+        .with_z2(8)
+        .with_feature(16)
+        .with_hidden(16);
+    let (model, actor) = (cfg.latent_model(&d), Actor::new(&cfg, &d));
+    // What the learner publishes, and what a fresh actor process loads.
+    let (m_bytes, a_bytes) = (
+        safepix_models::save_module(&model),
+        safepix_models::save_module(&actor),
+    );
+    let fresh = SlacConfig::new()
+        .with_z1(4)
+        .with_z2(8)
+        .with_feature(16)
+        .with_hidden(16);
+    let loaded_model = safepix_models::load_module(fresh.latent_model(&d), &m_bytes, &d).unwrap();
+    let loaded_actor = safepix_models::load_module(Actor::new(&fresh, &d), &a_bytes, &d).unwrap();
+    let frame: Tensor<4> = Tensor::random([1, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &d);
+    let act = |m: &LatentModel, a: &Actor| {
+        d.seed(99); // the same noise for both
+        let (z, z2) = filter_step(m, frame.clone(), None);
+        let (a0, _) = a.sample(z);
+        let (z, _) = filter_step(m, frame.clone(), Some((z2, a0.clone())));
+        let (a1, _) = a.sample(z);
+        [a0, a1].map(|t| t.into_data().try_into_vec::<f32>().unwrap())
+    };
+    let theirs = act(&loaded_model, &loaded_actor);
+    assert_eq!(act(&model, &actor), theirs, "bit-identical actions");
+    // A different noise seed gives other actions: the comparison can fail.
+    d.seed(5);
+    let (z, _) = filter_step(&loaded_model, frame.clone(), None);
+    let other = loaded_actor
+        .sample(z)
+        .0
+        .into_data()
+        .try_into_vec::<f32>()
+        .unwrap();
+    assert_ne!(other, theirs[0]);
+}
+
+#[test]
+fn the_filter_state_resets_at_episode_start() {
+    use acting::{Filter, SlacPolicy};
+    let _turn = turn();
+    let d = dev();
+    d.seed(3);
+    let policy: SlacPolicy = SlacPreset::Smoke.config(2).policy(&d);
+    let frame = |v: u8| vec![v; 64 * 64 * 3];
+    // An episode of two steps, then a reset and a first frame.
+    let mut f = Filter::new();
+    assert!(f.at_episode_start());
+    f.observe(&policy, &frame(10), &d);
+    f.acted(&[0.9, -0.9], &d);
+    f.observe(&policy, &frame(200), &d);
+    f.acted(&[0.3, 0.1], &d);
+    assert!(!f.at_episode_start());
+    f.reset();
+    assert!(f.at_episode_start());
+    d.seed(42);
+    let after_reset = f.observe(&policy, &frame(50), &d);
+    // A filter that never saw the earlier episode, with the same noise.
+    d.seed(42);
+    let fresh = Filter::new().observe(&policy, &frame(50), &d);
+    let v = |t: Tensor<2>| t.into_data().try_into_vec::<f32>().unwrap();
+    let after_reset = v(after_reset);
+    assert_eq!(after_reset, v(fresh), "a reset filter is a fresh filter");
+    // Without the reset the same frame and noise give another z: the test can fail.
+    let mut carried = Filter::new();
+    carried.observe(&policy, &frame(10), &d);
+    carried.acted(&[0.9, -0.9], &d);
+    d.seed(42);
+    assert_ne!(v(carried.observe(&policy, &frame(50), &d)), after_reset);
+}

@@ -14,6 +14,10 @@ mod supervisor;
 mod train;
 
 fn main() {
+    // Everything a run creates — its shared memory, iceoryx2 files, run
+    // directory, datasets — is the owning user's alone.
+    // SAFETY: umask has no preconditions and cannot fail.
+    unsafe { libc::umask(0o077) };
     let code = match cli::run() {
         Ok(code) => code,
         Err(e) => {

@@ -275,6 +275,82 @@ fn a_sigkilled_actor_loses_only_its_unfinished_episode() {
     assert_no_leftovers(run_id);
 }
 
+/// Every file and directory of a live run — shared memory, the iceoryx2
+/// root, the output — has no group or other permission bits.
+fn assert_private(run_id: u64, out: &std::path::Path) {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = |p: &std::path::Path| std::fs::symlink_metadata(p).unwrap().permissions().mode();
+    let prefix = safepix_shm_schemas::topology::shm_prefix(run_id);
+    let mut seen = 0;
+    for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        if e.file_name().to_string_lossy().starts_with(&prefix) {
+            assert_eq!(
+                mode(&e.path()) & 0o077,
+                0,
+                "{} is not private",
+                e.path().display()
+            );
+            seen += 1;
+        }
+    }
+    assert!(seen > 0, "the run has shared memory");
+    let mut stack = vec![std::path::PathBuf::from(
+        safepix_shm_schemas::topology::root_dir(run_id),
+    )];
+    while let Some(p) = stack.pop() {
+        assert_eq!(mode(&p) & 0o077, 0, "{} is not private", p.display());
+        if p.is_dir() {
+            stack.extend(std::fs::read_dir(&p).unwrap().flatten().map(|e| e.path()));
+        }
+    }
+    assert_eq!(mode(out) & 0o077, 0, "{} is not private", out.display());
+}
+
+#[test]
+fn two_runs_on_one_host_never_see_each_others_data() {
+    let dir = TempDir::new("two-runs");
+    let outs = [dir.path().join("a.mcap"), dir.path().join("b.mcap")];
+    let start = |out: &std::path::Path, seed: &str| {
+        let mut cmd = safepix();
+        cmd.args([
+            "collect",
+            "--episodes",
+            "6",
+            "--actors",
+            "2",
+            "--seed",
+            seed,
+        ]);
+        cmd.args(["--max-steps-per-sec", "2000", "--out"]).arg(out);
+        Running::start(cmd)
+    };
+    let mut runs = [start(&outs[0], "1"), start(&outs[1], "2")];
+    let mut ids = vec![];
+    for run in &mut runs {
+        assert!(run.wait(WATCHDOG).success());
+        let s = run.json();
+        assert_eq!(
+            s["learner"]["rejected"]["total"], 0,
+            "no foreign transitions: {s}"
+        );
+        assert_eq!(s["learner"]["orphans"], 0, "{s}");
+        ids.push(s["run_id"].as_str().unwrap().to_owned());
+    }
+    assert_ne!(ids[0], ids[1]);
+    // Each dataset holds its own run's episodes only, and differs from the other.
+    let a = read_dataset(&outs[0]).unwrap();
+    let b = read_dataset(&outs[1]).unwrap();
+    assert_eq!((a.len(), b.len()), (6, 6));
+    a.iter().chain(&b).for_each(assert_complete);
+    assert_ne!(
+        a[0].steps[1].state, b[0].steps[1].state,
+        "different seeds, different data"
+    );
+    for id in ids {
+        assert_no_leftovers(u64::from_str_radix(&id, 16).unwrap());
+    }
+}
+
 #[test]
 fn sigterm_tears_the_run_down_with_a_failure_code_and_no_leftovers() {
     let dir = TempDir::new("term");
@@ -295,6 +371,7 @@ fn sigterm_tears_the_run_down_with_a_failure_code_and_no_leftovers() {
     let run_id = run_id_of(&run_line);
     run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: started actor 1"));
     std::thread::sleep(Duration::from_millis(300));
+    assert_private(run_id, &out);
     // SAFETY: signalling our own child.
     unsafe { libc::kill(run.child.id() as i32, libc::SIGTERM) };
     let status = run.wait(WATCHDOG);

@@ -264,6 +264,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             ));
         }
     };
+    topology::make_run_private(cfg.run_id).context("make the run's files private")?;
     let mut follower = match (cfg.ls3, &cfg.slac) {
         (_, Some(acting)) => {
             let slot = &slots[0];

@@ -200,6 +200,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                 cfg.run_id
             )
         })?;
+    topology::make_run_private(cfg.run_id).context("make the run's shared memory private")?;
 
     let mut dataset = match &cfg.mode {
         Mode::Collect { out, .. } => {

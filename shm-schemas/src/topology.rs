@@ -287,6 +287,46 @@ pub fn alive_nodes(run_id: u64) -> Result<usize, TopologyError> {
     Ok(alive)
 }
 
+/// Takes group and other permissions off every `/dev/shm` file and every
+/// entry of the iceoryx2 root of a run. iceoryx2 creates its node-counter
+/// segment (`…global_mgmt`, 16 bytes, no run data) world-writable and its
+/// directories 0750 whatever the umask; everything else it creates follows
+/// the process umask (0077 in safepix). The learner calls this once its
+/// services exist, each actor once its node does. Returns the entries changed.
+pub fn make_run_private(run_id: u64) -> std::io::Result<usize> {
+    use std::os::unix::fs::PermissionsExt;
+    let private = |path: &std::path::Path| -> std::io::Result<usize> {
+        // Entries may come and go while other processes of the run start.
+        let Ok(meta) = std::fs::symlink_metadata(path) else {
+            return Ok(0);
+        };
+        let mode = meta.permissions().mode();
+        if mode & 0o077 == 0 || meta.file_type().is_symlink() {
+            return Ok(0);
+        }
+        match std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode & 0o7700)) {
+            Ok(()) => Ok(1),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(0),
+            Err(e) => Err(e),
+        }
+    };
+    let prefix = shm_prefix(run_id);
+    let mut changed = 0;
+    for entry in std::fs::read_dir("/dev/shm")?.flatten() {
+        if entry.file_name().to_string_lossy().starts_with(&prefix) {
+            changed += private(&entry.path())?;
+        }
+    }
+    let mut stack = vec![std::path::PathBuf::from(root_dir(run_id))];
+    while let Some(p) = stack.pop() {
+        changed += private(&p)?;
+        if p.is_dir() {
+            stack.extend(std::fs::read_dir(&p)?.flatten().map(|e| e.path()));
+        }
+    }
+    Ok(changed)
+}
+
 /// Removes every trace of a finished run: reclaims dead nodes (dead-node
 /// clean-up), then deletes the run's `/dev/shm` files and root directory.
 /// Refuses while any node of the run is alive.

@@ -67,8 +67,8 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
         "{updates} update pairs, {expected} expected"
     );
     assert_eq!(slac["trainer"]["skipped_non_finite"], 0);
-    // Version 1, one after the warm-up, one per 5 pairs.
-    assert_eq!(slac["final_policy_version"], 2 + updates / 5);
+    // Version 1, one after the warm-up, one per 5 pairs and the last one.
+    assert_eq!(slac["final_policy_version"], 2 + updates.div_ceil(5));
 
     // metrics.jsonl: training episodes with their real costs and λ,
     // evaluation rounds (one mid-run at 2 000 env steps, one at the end),

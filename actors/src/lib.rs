@@ -286,8 +286,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     };
     // Safe SLAC pacing: agent steps taken with the current version, and the
     // evaluation rounds asked for (actor 0 runs them).
-    let mut version_steps = 0u64;
-    let mut paced_version = 0u64;
+    let (mut warmup_steps, mut trained_steps) = (0u64, 0u64);
     let mut eval_slot: Option<Slot> = None;
     let mut paused = Duration::ZERO;
     let mut status = ActorStatus {
@@ -444,17 +443,21 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 }
                 continue;
             }
-            // Pacing: a bounded number of agent steps per policy version.
-            if follower.version() != paced_version {
-                paced_version = follower.version();
-                version_steps = 0;
-            }
-            let cap = if paced_version <= WARMUP_VERSION {
-                Some(acting.schedule.warmup_steps_per_actor(cfg.actors))
+            // Pacing: warm-up noise for this actor's share of the warm-up,
+            // then at most the schedule's lead ahead of the learner's updates.
+            let version = follower.version();
+            let (taken, allowed) = if version <= WARMUP_VERSION {
+                (
+                    warmup_steps,
+                    Some(acting.schedule.warmup_steps_per_actor(cfg.actors)),
+                )
             } else {
-                acting.schedule.steps_per_version(cfg.actors)
+                (
+                    trained_steps,
+                    acting.schedule.trained_steps_allowed(version, cfg.actors),
+                )
             };
-            if cap.is_some_and(|c| version_steps >= c) {
+            if allowed.is_some_and(|c| taken >= c) {
                 if seq != notified_seq {
                     ports.transitions_notifier.notify().ok();
                     notified_seq = seq;
@@ -463,7 +466,12 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 paused += Duration::from_millis(1);
                 continue;
             }
-            version_steps += slots.iter().filter(|s| s.mid_episode()).count() as u64;
+            let steps = slots.iter().filter(|s| s.mid_episode()).count() as u64;
+            if version <= WARMUP_VERSION {
+                warmup_steps += steps;
+            } else {
+                trained_steps += steps;
+            }
         }
         if slots.len() == 1 {
             let mut sample = ports

@@ -126,6 +126,7 @@ pub struct SlacOnline {
     pub evaluate_requests: Vec<u64>,
     training_done_at: Option<Instant>,
     final_round_asked: bool,
+    final_asked_at: Option<Instant>,
     /// Metrics lines not yet copied into run.mcap: (topic, line).
     pub scalars: Vec<(&'static str, serde_json::Value)>,
     started: Instant,
@@ -221,6 +222,7 @@ impl SlacOnline {
             evaluate_requests: Vec::new(),
             training_done_at: None,
             final_round_asked: false,
+            final_asked_at: None,
             scalars: Vec::new(),
             started: Instant::now(),
             progress: Progress::new(),
@@ -285,7 +287,11 @@ impl SlacOnline {
             self.shared.agent_steps.fetch_add(1, Ordering::Relaxed);
         }
         let env_steps = self.env_steps();
-        if env_steps >= self.next_eval_at && self.open_round.is_none() {
+        // The round at the end comes after the last update (see `poll`).
+        if env_steps >= self.next_eval_at
+            && env_steps < self.schedule.env_steps
+            && self.open_round.is_none()
+        {
             self.ask_round(env_steps);
             while self.next_eval_at <= env_steps {
                 self.next_eval_at += self.schedule.eval_every;
@@ -428,6 +434,9 @@ impl SlacOnline {
     /// Housekeeping: a new snapshot to publish (its bytes), the training
     /// thread's metrics lines, the final evaluation round.
     pub fn poll(&mut self) -> anyhow::Result<Option<Vec<u8>>> {
+        // Whether the thread had finished, looked at before draining: then
+        // everything it sent is drained below.
+        let finished = self.worker.as_ref().is_some_and(JoinHandle::is_finished);
         let mut newest = None;
         while let Ok(msg) = self.from_trainer.try_recv() {
             match msg {
@@ -435,7 +444,7 @@ impl SlacOnline {
                 FromTrainer::Update(line) => self.log(TOPIC_UPDATE, line)?,
             }
         }
-        if self.worker.as_ref().is_some_and(JoinHandle::is_finished) {
+        if finished {
             let report = self
                 .worker
                 .take()
@@ -445,29 +454,39 @@ impl SlacOnline {
                 .context("safe-slac training")?;
             self.trainer_report = Some(report);
         }
-        if self.training_done_at.is_some() && !self.final_round_asked && self.open_round.is_none() {
-            self.final_round_asked = true;
-            self.ask_round(self.env_steps());
-        }
         if newest.is_some() {
             self.version += 1;
+        }
+        // The final round: once training has used up its credit and its last
+        // snapshot goes out (the loop publishes it before the Evaluate word).
+        if self.training_done_at.is_some()
+            && self.trainer_report.is_some()
+            && !self.final_round_asked
+            && self.open_round.is_none()
+        {
+            self.final_round_asked = true;
+            self.final_asked_at = Some(Instant::now());
+            self.ask_round(self.env_steps());
         }
         Ok(newest)
     }
 
-    /// Training over, the final evaluation in (or given up on), the trainer joined.
+    /// Training over, the trainer joined, the final evaluation in (or given
+    /// up on, 10 minutes after it was asked for).
     pub fn done(&self) -> bool {
-        let Some(at) = self.training_done_at else {
+        let Some(asked) = self.final_asked_at else {
             return false;
         };
-        let evaluated = self.final_round_asked && self.open_round.is_none();
-        if !evaluated && at.elapsed() > FINAL_EVAL_TIMEOUT {
-            eprintln!(
-                "learner: the final evaluation did not come in within {FINAL_EVAL_TIMEOUT:?}"
-            );
-            return self.trainer_report.is_some();
+        if self.open_round.is_none() {
+            return true;
         }
-        evaluated && self.trainer_report.is_some()
+        let late = asked.elapsed() > FINAL_EVAL_TIMEOUT;
+        if late {
+            eprintln!(
+                "learner: the final evaluation did not come in within {FINAL_EVAL_TIMEOUT:?}; stopping without it"
+            );
+        }
+        late
     }
 
     /// Stops the training thread (at once when the run ends before its env steps).
@@ -645,6 +664,9 @@ fn train(
             })))
             .ok();
         }
+    }
+    if !aborted() && !report.updates.is_multiple_of(schedule.publish_every) {
+        tx.send(FromTrainer::Weights(trainer.policy_bytes()?)).ok();
     }
     checkpoint(run_dir, &trainer, shared, report.updates)?;
     report.seconds = started.elapsed().as_secs_f64();

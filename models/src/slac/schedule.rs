@@ -31,10 +31,10 @@ pub struct SlacSchedule {
     pub updates_per_step: f64,
     /// Weights are published every this many update pairs.
     pub publish_every: u64,
-    /// An actor acts at most `pacing × publish_every / (updates_per_step ×
-    /// actors)` agent steps with one policy version, then waits for the next
-    /// (0 = never waits): keeps the update-to-data ratio without the learner
-    /// ever blocking an actor's sends.
+    /// How many versions' worth of data an actor may run ahead of the
+    /// learner's updates before it waits for the next version (0 = never
+    /// waits): keeps the update-to-data ratio without the learner ever
+    /// blocking an actor's sends. See [`SlacSchedule::trained_steps_allowed`].
     pub pacing: f64,
     /// Evaluation every this many training env steps, and at the end.
     pub eval_every: u64,
@@ -145,14 +145,21 @@ impl SlacSchedule {
         agent.div_ceil(actors.max(1) as u64)
     }
 
-    /// Agent steps an actor takes with one trained policy version before it
-    /// waits for the next (`None`: never waits).
-    pub fn steps_per_version(&self, actors: usize) -> Option<u64> {
+    /// Agent steps each of `actors` actors contributes per published
+    /// version: the data `publish_every` update pairs consume.
+    pub fn steps_per_version(&self, actors: usize) -> f64 {
+        self.publish_every as f64 / (self.updates_per_step * actors.max(1) as f64)
+    }
+
+    /// How many trained-policy agent steps (version 2 on) an actor holding
+    /// `version` may have taken in all before it waits for a newer one
+    /// (`None`: never waits). Version 2 + k comes after k × `publish_every`
+    /// update pairs, which consumed k × `steps_per_version` steps of each
+    /// actor; `pacing` versions more is the lead an actor may run ahead by.
+    pub fn trained_steps_allowed(&self, version: u64, actors: usize) -> Option<u64> {
         (self.pacing > 0.0 && self.updates_per_step > 0.0).then(|| {
-            (self.pacing * self.publish_every as f64
-                / (self.updates_per_step * actors.max(1) as f64))
-                .ceil()
-                .max(1.0) as u64
+            let k = version.saturating_sub(2) as f64;
+            ((k + self.pacing) * self.steps_per_version(actors)).ceil() as u64
         })
     }
 
@@ -247,13 +254,17 @@ mod tests {
         let paper = SlacSchedule::preset(SlacPreset::Paper, 0, 500, 2);
         // 60k env steps = 30k agent steps, over 4 actors.
         assert_eq!(paper.warmup_steps_per_actor(4), 7_500);
-        // 2 × 50 updates / (1 update per step × 4 actors).
-        assert_eq!(paper.steps_per_version(4), Some(25));
+        // 50 updates / (1 update per step × 4 actors) per version, and a
+        // lead of 2 versions: the lead stays bounded however many versions.
+        assert_eq!(paper.steps_per_version(4), 12.5);
+        assert_eq!(paper.trained_steps_allowed(2, 4), Some(25));
+        assert_eq!(paper.trained_steps_allowed(3, 4), Some(38));
+        assert_eq!(paper.trained_steps_allowed(102, 4), Some(1_275));
         let no_pacing = SlacSchedule {
             pacing: 0.0,
             ..paper.clone()
         };
-        assert_eq!(no_pacing.steps_per_version(4), None);
+        assert_eq!(no_pacing.trained_steps_allowed(5, 4), None);
         let bad = SlacSchedule {
             window: 1,
             ..paper.clone()

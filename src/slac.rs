@@ -116,10 +116,13 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         cfg.actors,
         dir.display()
     );
-    let report = match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
-        Supervised::Finished { report, .. } => report,
-        Supervised::Signalled(code) => return Ok(code),
-    };
+    let (report, restarts) =
+        match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
+            Supervised::Finished {
+                report, restarts, ..
+            } => (report, restarts),
+            Supervised::Signalled(code) => return Ok(code),
+        };
     let slac = report["slac"].clone();
     anyhow::ensure!(
         slac.is_object(),
@@ -154,6 +157,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         "warmup_updates": slac["trainer"]["warmup_updates"],
         "updates_per_step_measured": slac["updates_per_step_measured"],
         "replay_memory_bytes": slac["replay_memory_bytes"],
+        "actor_restarts": restarts,
         "learner": report,
     });
     write_json(&dir.join("summary.json"), &summary).context("write summary.json")?;

@@ -225,10 +225,13 @@ pub fn run_one(
         "safepix train: ls3 on {} ({}): {} iteration(s) of {} episode(s) with {} actor(s)",
         cfg.env, cfg.preset, cfg.iterations, cfg.episodes_per_iteration, cfg.actors
     );
-    let report = match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
-        Supervised::Finished { report, .. } => report,
-        Supervised::Signalled(code) => return Ok(Err(code)),
-    };
+    let (report, restarts) =
+        match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
+            Supervised::Finished {
+                report, restarts, ..
+            } => (report, restarts),
+            Supervised::Signalled(code) => return Ok(Err(code)),
+        };
     let ls3 = report["ls3"].clone();
     let plotted = crate::plots::learning_curves(
         &run_dir.join("metrics.jsonl"),
@@ -256,6 +259,7 @@ pub fn run_one(
             "delta_s": cfg.planner.delta_s,
         },
         "offline": off.summary["report"],
+        "actor_restarts": restarts,
         "learner": report,
     });
     write_json(&run_dir.join("summary.json"), &summary).context("write summary.json")?;

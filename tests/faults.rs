@@ -1,0 +1,151 @@
+//! Fault injection with real processes (`docs/RELIABILITY.md`): processes
+//! SIGKILLed during training and collection, and what the next run on the
+//! host finds. Every wait is bounded by a watchdog.
+
+mod common;
+
+use std::time::Duration;
+
+use common::{Running, TempDir, alive, leftovers, run_id_of, safepix, started_pids};
+use safepix_learner::dataset::read_json_topic;
+
+const WATCHDOG: Duration = Duration::from_secs(240);
+
+fn kill(pid: i32) {
+    // SAFETY: signalling a pid the supervisor just reported for its child.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
+}
+
+#[test]
+fn safe_slac_training_survives_actors_killed_mid_episode_and_counts_every_episode_once() {
+    let dir = TempDir::new("faults-slac");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
+    cmd.args(["--preset", "smoke", "--actors", "2"]);
+    // Long enough to kill an actor three times: 16 episodes.
+    cmd.args([
+        "--set",
+        "slac.env_steps=16000",
+        "--set",
+        "slac.eval_every=100000",
+    ]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    let mut killed = 0;
+    for incarnation in 0..3 {
+        let line = run.wait_stderr(WATCHDOG, |l| {
+            l.starts_with(&format!(
+                "safepix: started actor 1 incarnation {incarnation} pid"
+            ))
+        });
+        let (_, pid) = started_pids(&[line])[0].clone();
+        // Mid-episode: an episode is 500 agent steps, about a second here.
+        std::thread::sleep(Duration::from_millis(700));
+        if !alive(pid) {
+            break;
+        }
+        kill(pid);
+        killed += 1;
+    }
+    assert!(killed >= 2, "the run ended before two kills");
+    let status = run.wait(WATCHDOG);
+    assert!(
+        status.success(),
+        "train failed after actors were killed: {status:?}"
+    );
+    let summary = run.json();
+    let learner = &summary["learner"];
+    assert!(
+        summary["actor_restarts"].as_u64().unwrap() >= killed,
+        "{summary}"
+    );
+    assert!(
+        learner["dropped_episodes"].as_u64().unwrap() >= 1,
+        "a killed actor's unfinished episode was dropped: {learner}"
+    );
+    assert_eq!(learner["rejected"]["total"], 0);
+    // Every completed episode once: metrics.jsonl, run.mcap, the summary.
+    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    let episodes: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|l| l["kind"] == "episode")
+        .collect();
+    let mcap = read_json_topic(&run_dir.join("run.mcap"), "/slac/episode").unwrap();
+    assert_eq!(mcap.len(), episodes.len());
+    assert_eq!(summary["episodes"].as_u64().unwrap(), episodes.len() as u64);
+    assert!(
+        episodes.iter().all(|e| e["steps"] == 500),
+        "only complete episodes"
+    );
+    let numbers: Vec<u64> = episodes
+        .iter()
+        .map(|e| e["episode"].as_u64().unwrap())
+        .collect();
+    assert_eq!(numbers, (1..=episodes.len() as u64).collect::<Vec<_>>());
+    assert_eq!(mcap, episodes, "the same lines in both");
+    let env_steps = summary["env_steps"].as_u64().unwrap();
+    assert!(env_steps >= 16_000, "{env_steps}");
+    let run_id = u64::from_str_radix(learner["run_id"].as_str().unwrap(), 16).unwrap();
+    let (files, root) = leftovers(run_id);
+    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}
+
+#[test]
+fn after_a_sigkill_of_every_process_the_next_run_cleans_up_by_itself() {
+    let dir = TempDir::new("faults-all");
+    let out = dir.path().join("first.mcap");
+    let mut cmd = safepix();
+    cmd.args(["collect", "--episodes", "1000", "--actors", "2"]);
+    cmd.args(["--max-steps-per-sec", "200", "--out"]).arg(&out);
+    let mut run = Running::start(cmd);
+    let run_line = run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: run "));
+    let dead_run = run_id_of(&run_line);
+    run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: started actor 1"));
+    std::thread::sleep(Duration::from_millis(300));
+    // Everything at once: the supervisor, the learner, both actors.
+    let mut pids: Vec<i32> = started_pids(&run.err_lines)
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect();
+    pids.push(run.child.id() as i32);
+    for &pid in &pids {
+        kill(pid);
+    }
+    let _ = run.wait(WATCHDOG);
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    while pids.iter().any(|&p| alive(p)) {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "killed processes linger"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (files, root) = leftovers(dead_run);
+    assert!(!files.is_empty() && root, "a SIGKILL leaves files behind");
+    // The sweep leaves runs younger than 10 s alone (their first node may be
+    // starting): age this one.
+    let root_dir = safepix_shm_schemas::topology::root_dir(dead_run);
+    let aged = std::process::Command::new("touch")
+        .args(["-d", "1 minute ago", &root_dir])
+        .status()
+        .unwrap();
+    assert!(aged.success());
+
+    let out2 = dir.path().join("second.mcap");
+    let mut cmd = safepix();
+    cmd.args(["collect", "--episodes", "2", "--actors", "1", "--out"])
+        .arg(&out2);
+    let mut next = Running::start(cmd);
+    let status = next.wait(WATCHDOG);
+    assert!(status.success(), "the next run failed: {:?}", next.err_lines);
+    let said = format!("removed the leftovers of dead run {dead_run:016x}");
+    assert!(
+        next.err_lines.iter().any(|l| l.contains(&said)),
+        "{:?}",
+        next.err_lines
+    );
+    let (files, root) = leftovers(dead_run);
+    assert!(files.is_empty() && !root, "left: {files:?}");
+}

@@ -18,6 +18,10 @@ fn main() {
     // directory, datasets — is the owning user's alone.
     // SAFETY: umask has no preconditions and cannot fail.
     unsafe { libc::umask(0o077) };
+    // A write past a file-size limit (RLIMIT_FSIZE) fails with EFBIG and is
+    // reported like any other I/O error, instead of killing the process.
+    // SAFETY: ignoring a signal has no preconditions.
+    unsafe { libc::signal(libc::SIGXFSZ, libc::SIG_IGN) };
     let code = match cli::run() {
         Ok(code) => code,
         Err(e) => {

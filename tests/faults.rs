@@ -139,7 +139,11 @@ fn after_a_sigkill_of_every_process_the_next_run_cleans_up_by_itself() {
         .arg(&out2);
     let mut next = Running::start(cmd);
     let status = next.wait(WATCHDOG);
-    assert!(status.success(), "the next run failed: {:?}", next.err_lines);
+    assert!(
+        status.success(),
+        "the next run failed: {:?}",
+        next.err_lines
+    );
     let said = format!("removed the leftovers of dead run {dead_run:016x}");
     assert!(
         next.err_lines.iter().any(|l| l.contains(&said)),
@@ -148,4 +152,86 @@ fn after_a_sigkill_of_every_process_the_next_run_cleans_up_by_itself() {
     );
     let (files, root) = leftovers(dead_run);
     assert!(files.is_empty() && !root, "left: {files:?}");
+}
+
+#[test]
+fn a_full_disk_at_a_checkpoint_fails_the_run_cleanly_with_the_last_checkpoint_intact() {
+    let dir = TempDir::new("faults-full");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
+    cmd.args(["--preset", "smoke", "--set", "slac.env_steps=200000"]);
+    cmd.args(["--set", "slac.eval_every=1000000"]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    let ckpt = run_dir.join("checkpoints").join("slac-networks.bin");
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    while !ckpt.exists() {
+        assert!(std::time::Instant::now() < deadline, "no checkpoint came");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The next checkpoint goes to a full disk: its temporary file is /dev/full.
+    std::os::unix::fs::symlink(
+        "/dev/full",
+        run_dir.join("checkpoints").join("slac-networks.bin.tmp"),
+    )
+    .unwrap();
+    let status = run.wait(WATCHDOG);
+    let stderr = run.err_lines.join("\n");
+    assert!(!status.success(), "the run cannot have finished: {stderr}");
+    assert_eq!(status.code(), Some(1), "an error exit, not a signal");
+    assert!(
+        stderr.contains("slac-networks.bin.tmp") && stderr.contains("No space left on device"),
+        "the failure names the file and the reason: {stderr}"
+    );
+    // The checkpoint written before is whole: it loads into the networks.
+    let bytes = std::fs::read(&ckpt).unwrap();
+    let mut fresh = safepix_models::slac::train::SlacTrainer::new(
+        safepix_models::slac::SlacPreset::Smoke.config(2),
+        safepix_models::slac::train::SlacTrainConfig::new(),
+        &safepix_models::ModelDevice::flex(),
+    );
+    fresh
+        .restore_networks(&bytes)
+        .expect("the last checkpoint loads");
+    assert_eq!(fresh.networks_bytes().len(), bytes.len());
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("checkpoints").join("slac-state.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(state["updates"].as_u64().unwrap() >= 25);
+    let run_line = run
+        .err_lines
+        .iter()
+        .find(|l| l.starts_with("safepix: run "))
+        .unwrap();
+    let (files, root) = leftovers(run_id_of(run_line));
+    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}
+
+#[test]
+fn when_the_safe_slac_learner_is_killed_the_actors_exit_and_the_run_fails_cleanly() {
+    let dir = TempDir::new("faults-learner");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
+    cmd.args(["--preset", "smoke", "--set", "slac.env_steps=200000"]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    let run_line = run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: run "));
+    let run_id = run_id_of(&run_line);
+    // Into continuous training: the first episode is logged.
+    run.wait_stderr(WATCHDOG, |l| l.starts_with("safe-slac ["));
+    let pids = started_pids(&run.err_lines);
+    let learner = pids.iter().find(|(n, _)| n == "learner").unwrap().1;
+    kill(learner);
+    let status = run.wait(WATCHDOG);
+    assert!(!status.success(), "a run without its learner must fail");
+    let stderr = run.err_lines.join("\n");
+    assert!(stderr.contains("the learner failed"), "{stderr}");
+    for (name, pid) in started_pids(&run.err_lines) {
+        assert!(!alive(pid), "{name} (pid {pid}) outlived the run");
+    }
+    let (files, root) = leftovers(run_id);
+    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }

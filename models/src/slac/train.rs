@@ -246,6 +246,8 @@ pub struct SlacTrainer {
     q2_target: Critic,
     safety_target: Critic,
     pub temperature: Temperature,
+    /// The autodiff device everything lives on.
+    device: Device,
     model_optim: ModuleOptimizer,
     actor_optim: ModuleOptimizer,
     critic_optim: ModuleOptimizer,
@@ -304,6 +306,7 @@ impl SlacTrainer {
             critic_optim: adam(),
             safety_optim: adam(),
             alpha_optim: adam(),
+            device,
             cfg,
             train,
         }
@@ -485,6 +488,33 @@ impl SlacTrainer {
             safety_target: self.safety_target.valid(),
             temperature: self.temperature.valid(),
         })
+    }
+
+    /// Loads a checkpoint of [`Self::networks_bytes`] into every network,
+    /// target and α (the optimizers' state is not in it). A checkpoint of
+    /// other sizes is refused and changes nothing.
+    pub fn restore_networks(&mut self, bytes: &[u8]) -> Result<(), crate::ModelError> {
+        let fresh = SlacNetworks {
+            policy: SlacPolicy {
+                model: self.model.clone(),
+                actor: self.actor.clone(),
+            },
+            q1: self.q1.clone(),
+            q2: self.q2.clone(),
+            safety: self.safety.clone(),
+            q1_target: self.q1_target.clone(),
+            q2_target: self.q2_target.clone(),
+            safety_target: self.safety_target.clone(),
+            temperature: self.temperature.clone(),
+        };
+        let n = crate::load_module(fresh, bytes, &self.device)?;
+        self.model = n.policy.model;
+        self.actor = n.policy.actor;
+        (self.q1, self.q2, self.safety) = (n.q1, n.q2, n.safety);
+        (self.q1_target, self.q2_target, self.safety_target) =
+            (n.q1_target, n.q2_target, n.safety_target);
+        self.temperature = n.temperature;
+        Ok(())
     }
 
     /// Multiplies every learning rate (model, actor, critics, α) by `factor`

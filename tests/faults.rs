@@ -235,3 +235,78 @@ fn when_the_safe_slac_learner_is_killed_the_actors_exit_and_the_run_fails_cleanl
     let (files, root) = leftovers(run_id);
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }
+
+#[test]
+fn ls3_training_survives_an_actor_killed_mid_episode_and_counts_every_episode_once() {
+    let dir = TempDir::new("faults-ls3");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args([
+        "train",
+        "--algo",
+        "ls3",
+        "--env",
+        "navigation",
+        "--preset",
+        "smoke",
+    ]);
+    cmd.args([
+        "--actors",
+        "2",
+        "--iterations",
+        "2",
+        "--episodes-per-iteration",
+        "4",
+    ]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    // Online (after the offline phase's collections): the first episode is
+    // in; actor 1 is in the middle of one.
+    run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix train: ls3 on"));
+    let line = run.wait_stderr(WATCHDOG, |l| {
+        l.starts_with("safepix: started actor 1 incarnation 0 pid")
+    });
+    let (_, pid) = started_pids(&[line])[0].clone();
+    run.wait_stderr(WATCHDOG, |l| l.starts_with("ls3 ["));
+    kill(pid);
+    let status = run.wait(WATCHDOG);
+    assert!(
+        status.success(),
+        "train failed after an actor was killed: {status:?}"
+    );
+    let summary = run.json();
+    assert!(
+        summary["actor_restarts"].as_u64().unwrap() >= 1,
+        "{summary}"
+    );
+    assert_eq!(summary["episodes_online"], 8, "U × K counted episodes");
+    assert!(
+        summary["learner"]["dropped_episodes"].as_u64().unwrap() >= 1,
+        "the killed actor's unfinished episode was dropped: {}",
+        summary["learner"]
+    );
+    // Every episode once: metrics.jsonl, /ls3/episode, the episodes in run.mcap.
+    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    let metric_episodes = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|l| l["kind"] == "episode")
+        .count();
+    let mcap = run_dir.join("run.mcap");
+    let stored = safepix_learner::dataset::read_dataset(&mcap).unwrap();
+    assert_eq!(
+        read_json_topic(&mcap, "/ls3/episode").unwrap().len(),
+        metric_episodes
+    );
+    assert_eq!(stored.len(), metric_episodes);
+    assert!(
+        stored
+            .iter()
+            .all(|e| e.steps.first().is_some_and(|s| s.first)
+                && e.steps.last().is_some_and(|s| s.terminal || s.truncated)),
+        "only complete episodes are stored"
+    );
+    let run_id = u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
+    let (files, root) = leftovers(run_id);
+    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}

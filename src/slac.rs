@@ -116,11 +116,14 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         cfg.actors,
         dir.display()
     );
-    let (report, restarts) =
+    let (report, restarts, frames) =
         match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
             Supervised::Finished {
-                report, restarts, ..
-            } => (report, restarts),
+                report,
+                restarts,
+                frames,
+                ..
+            } => (report, restarts, frames),
             Supervised::Signalled(code) => return Ok(code),
         };
     let slac = report["slac"].clone();
@@ -158,6 +161,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         "updates_per_step_measured": slac["updates_per_step_measured"],
         "replay_memory_bytes": slac["replay_memory_bytes"],
         "actor_restarts": restarts,
+        "frames": frames,
         "learner": report,
     });
     write_json(&dir.join("summary.json"), &summary).context("write summary.json")?;

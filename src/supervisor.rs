@@ -190,14 +190,47 @@ pub fn cleanup(run_id: u64) {
 /// `safepix collect`: learner + K actors until N complete episodes are written.
 /// How a supervised run ended.
 pub enum Supervised {
-    /// The learner finished: its JSON report, actor restarts, the run id.
+    /// The learner finished: its JSON report, actor restarts, the run id,
+    /// and the frame accounting of the actors that exited on their own.
     Finished {
         report: serde_json::Value,
         restarts: u32,
         run_id: u64,
+        frames: FrameAccount,
     },
     /// Stopped by a signal: the exit code to return (128 + signal).
     Signalled(i32),
+}
+
+/// Every frame of a run: sent by the actors (from the reports of those that
+/// exited on their own: a killed actor reports nothing), and what became of
+/// it at the learner.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct FrameAccount {
+    /// Actor incarnations whose final report was read.
+    pub actor_reports: u64,
+    /// Incarnations that ended without one (killed).
+    pub actors_unreported: u64,
+    pub sent: u64,
+    /// Sends that failed at the actor (counted drops).
+    pub send_failures: u64,
+    /// At the learner: valid, refused, and taken after Stop.
+    pub received_valid: u64,
+    pub received_refused: u64,
+    pub received_after_stop: u64,
+    /// received_valid + received_refused + received_after_stop + send_failures
+    /// == sent, when every incarnation reported.
+    pub balanced: bool,
+}
+
+/// The last JSON object on a process's captured stdout.
+fn last_json(p: &Proc) -> Option<serde_json::Value> {
+    p.lines
+        .as_ref()?
+        .try_iter()
+        .filter(|l| l.starts_with('{'))
+        .last()
+        .and_then(|l| serde_json::from_str(&l).ok())
 }
 
 /// Starts a learner (with `learner_mode` after the common flags) and
@@ -260,10 +293,11 @@ pub fn supervise(
         actors.push(spawn(
             &format!("actor {id} incarnation 0"),
             &actor_args(id, 0),
-            false,
+            true,
         )?);
     }
     let mut restarts = 0u32;
+    let mut frames = FrameAccount::default();
     let mut finished = vec![false; args.actors];
     let mut all_finished_at: Option<Instant> = None;
 
@@ -310,7 +344,8 @@ pub fn supervise(
             incarnations[id] += 1;
             restarts += 1;
             let name = format!("actor {id} incarnation {}", incarnations[id]);
-            actors[id] = spawn(&name, &actor_args(id, incarnations[id]), false)?;
+            frames.actors_unreported += 1;
+            actors[id] = spawn(&name, &actor_args(id, incarnations[id]), true)?;
         }
         if failed.is_none() && finished.iter().all(|&f| f) {
             // Every actor left while the learner still waits for episodes.
@@ -338,6 +373,18 @@ pub fn supervise(
         std::thread::sleep(Duration::from_millis(10));
     }
     stop(&mut all, Duration::from_secs(2));
+    for a in &all {
+        // The reader thread has the lines once the process is gone.
+        std::thread::sleep(Duration::from_millis(5));
+        match last_json(a) {
+            Some(r) => {
+                frames.actor_reports += 1;
+                frames.sent += r["frames"].as_u64().unwrap_or(0);
+                frames.send_failures += r["send_failures"].as_u64().unwrap_or(0);
+            }
+            None => frames.actors_unreported += 1,
+        }
+    }
     let status = match outcome {
         Ok(s) => s,
         Err(e) => {
@@ -358,10 +405,20 @@ pub fn supervise(
         Some(r) => serde_json::from_str(&r).context("parse the learner's report")?,
         None => bail!("the learner exited without a report"),
     };
+    frames.received_valid = learner_report["frames"].as_u64().unwrap_or(0);
+    frames.received_refused = learner_report["rejected"]["total"].as_u64().unwrap_or(0);
+    frames.received_after_stop = learner_report["frames_after_stop"].as_u64().unwrap_or(0);
+    frames.balanced = frames.actors_unreported == 0
+        && frames.received_valid
+            + frames.received_refused
+            + frames.received_after_stop
+            + frames.send_failures
+            == frames.sent;
     Ok(Supervised::Finished {
         report: learner_report,
         restarts,
         run_id,
+        frames,
     })
 }
 
@@ -397,13 +454,14 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
         "--out".into(),
         out.display().to_string(),
     ];
-    let (learner_report, restarts, run_id) =
+    let (learner_report, restarts, run_id, frames) =
         match supervise(args, &mode, &[], Duration::from_secs(60))? {
             Supervised::Finished {
                 report,
                 restarts,
                 run_id,
-            } => (report, restarts, run_id),
+                frames,
+            } => (report, restarts, run_id, frames),
             Supervised::Signalled(code) => return Ok(code),
         };
     let summary = serde_json::json!({
@@ -416,6 +474,7 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
         "violations": learner_report["violations"],
         "restarts": restarts,
         "wall_clock_s": started.elapsed().as_secs_f64(),
+        "frames": frames,
         "learner": learner_report,
     });
     println!("{summary}");

@@ -225,11 +225,14 @@ pub fn run_one(
         "safepix train: ls3 on {} ({}): {} iteration(s) of {} episode(s) with {} actor(s)",
         cfg.env, cfg.preset, cfg.iterations, cfg.episodes_per_iteration, cfg.actors
     );
-    let (report, restarts) =
+    let (report, restarts, frames) =
         match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
             Supervised::Finished {
-                report, restarts, ..
-            } => (report, restarts),
+                report,
+                restarts,
+                frames,
+                ..
+            } => (report, restarts, frames),
             Supervised::Signalled(code) => return Ok(Err(code)),
         };
     let ls3 = report["ls3"].clone();
@@ -260,6 +263,7 @@ pub fn run_one(
         },
         "offline": off.summary["report"],
         "actor_restarts": restarts,
+        "frames": frames,
         "learner": report,
     });
     write_json(&run_dir.join("summary.json"), &summary).context("write summary.json")?;

@@ -105,6 +105,7 @@ fn collect_writes_exactly_n_complete_episodes_whose_frames_rerender() {
     let status = run.wait(WATCHDOG);
     assert!(status.success(), "collect failed: {status:?}");
     let summary = run.json();
+    assert_eq!(summary["frames"]["balanced"], true, "{}", summary["frames"]);
     assert_eq!(summary["episodes"], 4);
     assert_eq!(
         summary["restarts"], 0,

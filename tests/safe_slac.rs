@@ -56,6 +56,10 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     assert!(summary["eval_cost_return"].as_f64().unwrap() >= 0.0);
     let learner = &summary["learner"];
     assert_eq!(learner["rejected"]["total"], 0);
+    // Every frame the actors sent was received (or is a counted drop).
+    let frames = &summary["frames"];
+    assert_eq!(frames["actor_reports"], 2, "{frames}");
+    assert_eq!(frames["balanced"], true, "{frames}");
     let slac = &learner["slac"];
     // The warm-up's latent updates, then update pairs at the ratio: 0.05 per
     // agent step after 500 warm-up agent steps.

@@ -97,6 +97,9 @@ pub struct LearnerReport {
     pub dropped_episodes: u64,
     pub dropped_messages: u64,
     pub orphans: u64,
+    /// Messages that arrived after Stop, while the actors were leaving
+    /// (received and counted, not stored).
+    pub frames_after_stop: u64,
     pub rejected: Rejections,
     pub dead_actors: Vec<String>,
     pub weights_bytes: usize,
@@ -527,11 +530,25 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     report.dropped_messages = stats.dropped_messages;
     report.orphans = stats.orphans;
     report.rejected = ingest.rejections().clone();
-    // Give actors a moment to read Stop before the services go away with us.
-    let until = Instant::now() + Duration::from_millis(200);
-    while Instant::now() < until {
-        while let Ok(Some(_)) = ports.transitions.receive() {}
+    // Keep taking (and counting) what actors send until every one has read
+    // Stop and left, so the run's frame accounting closes: at least 200 ms,
+    // at most 5 s.
+    let started_leaving = Instant::now();
+    loop {
+        while let Ok(Some(_)) = ports.transitions.receive() {
+            report.frames_after_stop += 1;
+        }
+        let waited = started_leaving.elapsed();
+        if waited >= Duration::from_secs(5)
+            || (waited >= Duration::from_millis(200)
+                && topology::alive_nodes(cfg.run_id).is_ok_and(|n| n <= 1))
+        {
+            break;
+        }
         std::thread::sleep(Duration::from_millis(10));
+    }
+    while let Ok(Some(_)) = ports.transitions.receive() {
+        report.frames_after_stop += 1;
     }
     Ok(report)
 }

@@ -298,12 +298,19 @@ impl SlacOnline {
             }
         }
         if env_steps >= self.schedule.env_steps {
-            self.training_done_at = Some(Instant::now());
-            self.shared.stop.store(true, Ordering::Relaxed);
-            self.progress.line(&format!(
-                "learner: safe-slac reached {env_steps} env steps; training stops, final evaluation"
-            ));
+            self.end_training(&format!("reached {env_steps} env steps"));
         }
+    }
+
+    fn end_training(&mut self, why: &str) {
+        if self.training_done_at.is_some() {
+            return;
+        }
+        self.training_done_at = Some(Instant::now());
+        self.shared.stop.store(true, Ordering::Relaxed);
+        self.progress.line(&format!(
+            "learner: safe-slac {why}; training stops, final evaluation"
+        ));
     }
 
     fn ask_round(&mut self, env_steps: u64) {
@@ -434,6 +441,10 @@ impl SlacOnline {
     /// Housekeeping: a new snapshot to publish (its bytes), the training
     /// thread's metrics lines, the final evaluation round.
     pub fn poll(&mut self) -> anyhow::Result<Option<Vec<u8>>> {
+        let limit = self.schedule.time_limit_s;
+        if limit > 0.0 && self.started.elapsed().as_secs_f64() >= limit {
+            self.end_training(&format!("reached its time limit of {limit} s"));
+        }
         // Whether the thread had finished, looked at before draining: then
         // everything it sent is drained below.
         let finished = self.worker.as_ref().is_some_and(JoinHandle::is_finished);

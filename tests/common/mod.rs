@@ -77,7 +77,7 @@ impl Running {
         }
     }
 
-    fn drain(&mut self) {
+    pub fn drain(&mut self) {
         self.out_lines.extend(self.stdout.try_iter());
         for l in self.stderr.try_iter() {
             eprintln!("  | {l}");

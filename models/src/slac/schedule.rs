@@ -50,6 +50,10 @@ pub struct SlacSchedule {
     pub checkpoint_every: u64,
     /// An update line in metrics.jsonl every this many update pairs.
     pub log_every: u64,
+    /// End training after this many seconds of the learner, as if the env
+    /// steps were in (the final evaluation and summary follow); 0 = no limit.
+    #[serde(default)]
+    pub time_limit_s: f64,
     pub lagrange: LagrangeConfig,
 }
 
@@ -84,6 +88,7 @@ impl SlacSchedule {
             sac_batch: 64,
             checkpoint_every: 10_000,
             log_every: 1_000,
+            time_limit_s: 0.0,
             lagrange,
         };
         match preset {
@@ -194,6 +199,7 @@ impl SlacSchedule {
         for (key, v) in [
             ("updates_per_step", self.updates_per_step),
             ("pacing", self.pacing),
+            ("time_limit_s", self.time_limit_s),
         ] {
             anyhow::ensure!(
                 v.is_finite() && v >= 0.0,

@@ -87,9 +87,9 @@ fn safe_slac_with_8_actors_stays_flat_and_accounts_for_every_frame() {
     for (pid, (name, s)) in &samples {
         let at_warm = s
             .iter()
-            .filter(|(t, _)| *t <= warm_up.as_secs_f64())
-            .map(|&(_, r)| r)
-            .last();
+            .rev()
+            .find(|(t, _)| *t <= warm_up.as_secs_f64())
+            .map(|&(_, r)| r);
         let after: Vec<u64> = s
             .iter()
             .filter(|(t, _)| *t > warm_up.as_secs_f64())

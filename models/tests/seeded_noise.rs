@@ -99,3 +99,65 @@ fn the_filter_state_resets_at_episode_start() {
     d.seed(42);
     assert_ne!(v(carried.observe(&policy, &frame(50), &d)), after_reset);
 }
+
+/// FNV-1a of the networks after a few seeded updates: run twice in separate
+/// processes (`--ignored --nocapture`) to see whether training is
+/// bit-reproducible run to run (the premise of exact resume).
+#[test]
+#[ignore = "run by seeded_training_is_bit_reproducible_across_processes"]
+fn seeded_updates_hash() {
+    use safepix_models::slac::train::{SlacTrainConfig, SlacTrainer, Windows};
+    let _turn = turn();
+    let d = dev();
+    d.seed(17);
+    let mut tr = SlacTrainer::new(SlacPreset::Cpu.config(2), SlacTrainConfig::new(), &d);
+    let ad = d.clone().autodiff();
+    let w = Windows {
+        frames: Tensor::random([8, 6, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &ad),
+        actions: Tensor::random([8, 5, 2], Distribution::Uniform(-1.0, 1.0), &ad),
+        rewards: Tensor::random([8, 5], Distribution::Uniform(-1.0, 1.0), &ad),
+        costs: Tensor::random([8, 5], Distribution::Uniform(0.0, 1.0), &ad),
+    };
+    for _ in 0..5 {
+        tr.latent_step(&w).unwrap();
+        tr.sac_step(&w, 0.5).unwrap();
+    }
+    // The values only: a record's bytes also carry parameter ids, which are
+    // random per process.
+    struct Hash(u64);
+    impl burn::module::ModuleVisitor for Hash {
+        fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+            for v in p.val().into_data().iter::<f32>() {
+                for b in v.to_bits().to_le_bytes() {
+                    self.0 ^= u64::from(b);
+                    self.0 = self.0.wrapping_mul(0x0000_0100_0000_01b3);
+                }
+            }
+        }
+    }
+    let mut h = Hash(0xcbf2_9ce4_8422_2325);
+    tr.model.visit(&mut h);
+    tr.actor.visit(&mut h);
+    tr.q1.visit(&mut h);
+    tr.safety.visit(&mut h);
+    println!("networks hash {:016x}", h.0);
+}
+
+/// The premise of exact resume: the same seeded updates give bit-identical
+/// parameter values in two separate processes (this test binary run twice).
+#[test]
+fn seeded_training_is_bit_reproducible_across_processes() {
+    let hash = || {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--ignored", "--exact", "seeded_updates_hash", "--nocapture"])
+            .output()
+            .unwrap();
+        assert!(out.status.success());
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .find_map(|l| l.strip_prefix("networks hash ").map(str::to_owned))
+            .expect("the hash line")
+    };
+    let (a, b) = (hash(), hash());
+    assert_eq!(a, b, "two processes, the same updates, other weights");
+}

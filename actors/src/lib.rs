@@ -201,8 +201,7 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
         }
     }
     if let Some(acting) = &cfg.slac {
-        let device =
-            safepix_models::open_device(acting.device).context("the Safe SLAC actor's device")?;
+        let device = slac::device(acting.device)?;
         device.seed(derive_seed(base_seed, &[3]));
         for (i, slot) in slots.iter_mut().enumerate() {
             let space = slot.action_space().clone();
@@ -269,9 +268,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
         (_, Some(acting)) => {
             let slot = &slots[0];
             let nets = acting.schedule.nets(slot.action_space().dim())?;
-            let device = safepix_models::open_device(acting.device)
-                .context("the Safe SLAC actor's device")?;
-            WeightsFollower::for_slac(cfg.run_id, nets, device)
+            WeightsFollower::for_slac(cfg.run_id, nets, slac::device(acting.device)?)
         }
         (Some(acting), None) => {
             let slot = &slots[0];
@@ -596,8 +593,7 @@ fn new_eval_slot(
     let mut slot = Slot::new(cfg.env, cfg.policy, EVAL_ENV_INDEX, seed)?;
     slot.eval = true;
     let space = like.action_space().clone();
-    let device =
-        safepix_models::open_device(acting.device).context("the Safe SLAC actor's device")?;
+    let device = slac::device(acting.device)?;
     let mut agent = SlacAgent::new(
         ActionScale::new(space.low, space.high),
         device,

@@ -22,6 +22,17 @@ pub const WARMUP_STD: f64 = 2.0;
 /// The `env_index` of evaluation slots (streams apart from the training envs).
 pub const EVAL_ENV_INDEX: u32 = 1 << 16;
 
+/// The actor process's burn device, opened once (wgpu refuses a second
+/// registration of its runtime in one process).
+pub fn device(choice: safepix_models::DeviceChoice) -> anyhow::Result<ModelDevice> {
+    static DEVICE: std::sync::OnceLock<ModelDevice> = std::sync::OnceLock::new();
+    if let Some(d) = DEVICE.get() {
+        return Ok(d.clone());
+    }
+    let d = safepix_models::open_device(choice).context("the Safe SLAC actor's burn device")?;
+    Ok(DEVICE.get_or_init(|| d).clone())
+}
+
 /// How a Safe SLAC actor acts: the run's schedule and the device.
 #[derive(Debug, Clone)]
 pub struct SlacActing {

@@ -161,7 +161,8 @@ const SUMMARY_SCHEMA: &str = r#"{
   }
 }"#;
 
-/// Training scalars (`/ls3/episode`, `/ls3/update`): one JSON object per
+/// Training scalars (`/ls3/episode`, `/ls3/update`, `/slac/episode`,
+/// `/slac/update`, `/slac/eval`): one JSON object per
 /// message, plottable in Foxglove by path (`/ls3/update.losses.value_td`).
 const SCALARS_SCHEMA: &str = r#"{
   "title": "safepix.TrainingScalars",

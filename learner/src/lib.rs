@@ -18,6 +18,7 @@ pub mod ingest;
 pub mod liveness;
 pub mod ls3;
 pub mod ls3_online;
+pub mod metrics;
 pub mod replay;
 pub mod slac_online;
 pub mod socket;
@@ -370,9 +371,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             };
             if let (Some(s), Some(ds)) = (&mut slac, &mut dataset) {
                 s.on_episode(&episode)?;
-                for (topic, line) in s.scalars.drain(..) {
-                    ds.write_scalars(topic, &line)?;
-                }
+                s.metrics.copy_to(ds)?;
                 continue;
             }
             if let (Some(o), Some(ds)) = (&mut online, &mut dataset) {
@@ -381,9 +380,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                 report.successes += u64::from(summary.success);
                 report.violations += u64::from(summary.constraint_violated);
                 o.on_episode(&episode)?;
-                for (topic, line) in o.scalars.drain(..) {
-                    ds.write_scalars(topic, &line)?;
-                }
+                o.metrics.copy_to(ds)?;
                 continue;
             }
             match (&mut dataset, target) {
@@ -458,9 +455,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                 report.weights_bytes = bytes.len();
             }
             if let Some(ds) = &mut dataset {
-                for (topic, line) in o.scalars.drain(..) {
-                    ds.write_scalars(topic, &line)?;
-                }
+                o.metrics.copy_to(ds)?;
             }
             done |= o.done();
         }
@@ -489,9 +484,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                 eprintln!("learner: asked for evaluation round {round}");
             }
             if let Some(ds) = &mut dataset {
-                for (topic, line) in s.scalars.drain(..) {
-                    ds.write_scalars(topic, &line)?;
-                }
+                s.metrics.copy_to(ds)?;
             }
             done |= s.done();
         }

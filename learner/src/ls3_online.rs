@@ -8,7 +8,6 @@
 //! count. After U iterations it stops the run.
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;
 use std::time::Instant;
@@ -23,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::dataset::{Episode, read_dataset};
 use crate::ls3::{Ls3Data, Ls3Episode, PretrainConfig, train_models};
+use crate::metrics::MetricsLog;
 
 /// What `safepix train` hands the learner (`RUN_DIR/ls3.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -164,7 +164,8 @@ pub struct Online {
     counted: u64,
     idle: Option<(Ls3Trainer, Ls3Data)>,
     worker: Option<JoinHandle<Trained>>,
-    metrics: std::io::BufWriter<std::fs::File>,
+    /// metrics.jsonl and the lines queued for run.mcap.
+    pub metrics: MetricsLog,
     seed: u64,
     pub layout_hash: u64,
     /// Counted online episodes: how many, reached the goal, violated, return sum, env steps.
@@ -176,8 +177,6 @@ pub struct Online {
     /// Episodes of older versions (stored, not counted).
     pub stale_episodes: u64,
     pub random_actions: u64,
-    /// Metrics lines not yet copied into run.mcap: (topic, line).
-    pub scalars: Vec<(&'static str, serde_json::Value)>,
     started: Instant,
     progress: Progress,
 }
@@ -213,12 +212,7 @@ impl Online {
             }
         }
         data.encode(&trainer.encoder(), device, true);
-        let metrics_path = run_dir.join("metrics.jsonl");
-        let metrics = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&metrics_path)
-            .with_context(|| format!("open {}", metrics_path.display()))?;
+        let metrics = MetricsLog::open(run_dir)?;
         let online = Self {
             run_dir: run_dir.to_owned(),
             seed: cfg.pretrain.seed,
@@ -230,7 +224,7 @@ impl Online {
             counted: 0,
             idle: Some((trainer, data)),
             worker: None,
-            metrics: std::io::BufWriter::new(metrics),
+            metrics,
             episodes: 0,
             successes: 0,
             violations: 0,
@@ -238,19 +232,10 @@ impl Online {
             env_steps: 0,
             stale_episodes: 0,
             random_actions: 0,
-            scalars: Vec::new(),
             started: Instant::now(),
             progress: Progress::new(),
         };
         Ok((online, bytes))
-    }
-
-    /// One metrics.jsonl line, queued for run.mcap's `topic` too.
-    fn log(&mut self, topic: &'static str, line: serde_json::Value) -> anyhow::Result<()> {
-        writeln!(self.metrics, "{line}").context("write metrics.jsonl")?;
-        self.metrics.flush().context("write metrics.jsonl")?;
-        self.scalars.push((topic, line));
-        Ok(())
     }
 
     /// All iterations done and the last update published.
@@ -285,7 +270,7 @@ impl Online {
         } else {
             self.stale_episodes += 1;
         }
-        self.log(
+        self.metrics.log(
             TOPIC_EPISODE,
             serde_json::json!({
                 "kind": "episode",
@@ -367,7 +352,7 @@ impl Online {
             .join("checkpoints")
             .join(format!("policy-v{}.bin", self.version + 1));
         write_checkpoint(&ckpt, &bytes)?;
-        self.log(
+        self.metrics.log(
             TOPIC_UPDATE,
             serde_json::json!({
                 "kind": "update",

@@ -19,7 +19,6 @@
 //! and once at the end; the run ends when the last round is in.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, Sender, channel};
@@ -40,6 +39,7 @@ use serde::Serialize;
 
 use crate::dataset::Episode;
 use crate::ls3_online::{Progress, bar, clock, write_checkpoint};
+use crate::metrics::MetricsLog;
 use crate::replay::{Replay, ReplayConfig};
 
 /// run.mcap topics of the metrics lines.
@@ -107,7 +107,8 @@ pub struct SlacOnline {
     from_trainer: Receiver<FromTrainer>,
     scale: ActionScale,
     run_dir: PathBuf,
-    metrics: std::io::BufWriter<std::fs::File>,
+    /// metrics.jsonl and the lines queued for run.mcap.
+    pub metrics: MetricsLog,
     pub layout_hash: u64,
     /// The newest published version.
     pub version: u64,
@@ -127,8 +128,6 @@ pub struct SlacOnline {
     training_done_at: Option<Instant>,
     final_round_asked: bool,
     final_asked_at: Option<Instant>,
-    /// Metrics lines not yet copied into run.mcap: (topic, line).
-    pub scalars: Vec<(&'static str, serde_json::Value)>,
     started: Instant,
     progress: Progress,
 }
@@ -192,12 +191,7 @@ impl SlacOnline {
                 .spawn(move || train(&shared, &schedule, trainer, &device, &tx, &run_dir))
                 .context("start the training thread")?
         };
-        let metrics_path = run_dir.join("metrics.jsonl");
-        let metrics = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&metrics_path)
-            .with_context(|| format!("open {}", metrics_path.display()))?;
+        let metrics = MetricsLog::open(run_dir)?;
         let online = Self {
             layout_hash: policy_layout_hash(&nets, device),
             next_eval_at: schedule.eval_every,
@@ -208,7 +202,7 @@ impl SlacOnline {
             from_trainer: rx,
             scale,
             run_dir: run_dir.to_owned(),
-            metrics: std::io::BufWriter::new(metrics),
+            metrics,
             version: 1,
             streams: HashMap::new(),
             episodes: 0,
@@ -223,18 +217,10 @@ impl SlacOnline {
             training_done_at: None,
             final_round_asked: false,
             final_asked_at: None,
-            scalars: Vec::new(),
             started: Instant::now(),
             progress: Progress::new(),
         };
         Ok((online, initial))
-    }
-
-    fn log(&mut self, topic: &'static str, line: serde_json::Value) -> anyhow::Result<()> {
-        writeln!(self.metrics, "{line}").context("write metrics.jsonl")?;
-        self.metrics.flush().context("write metrics.jsonl")?;
-        self.scalars.push((topic, line));
-        Ok(())
     }
 
     /// Training env steps taken so far.
@@ -365,7 +351,7 @@ impl SlacOnline {
         let warmup = ep.steps[1..]
             .iter()
             .all(|t| t.flags & flags::RANDOM_ACTION != 0);
-        self.log(
+        self.metrics.log(
             TOPIC_EPISODE,
             serde_json::json!({
                 "kind": "episode",
@@ -435,7 +421,7 @@ impl SlacOnline {
             self.schedule.lagrange.budget
         ));
         self.rounds.push(round);
-        self.log(TOPIC_EVAL, line)
+        self.metrics.log(TOPIC_EVAL, line)
     }
 
     /// Housekeeping: a new snapshot to publish (its bytes), the training
@@ -452,7 +438,7 @@ impl SlacOnline {
         while let Ok(msg) = self.from_trainer.try_recv() {
             match msg {
                 FromTrainer::Weights(bytes) => newest = Some(bytes),
-                FromTrainer::Update(line) => self.log(TOPIC_UPDATE, line)?,
+                FromTrainer::Update(line) => self.metrics.log(TOPIC_UPDATE, line)?,
             }
         }
         if finished {

@@ -223,14 +223,17 @@ pub struct FrameAccount {
     pub balanced: bool,
 }
 
-/// The last JSON object on a process's captured stdout.
+/// The last JSON object on an exited process's captured stdout: read until
+/// the pipe's end (the reader thread hangs up) or 2 s without a line.
 fn last_json(p: &Proc) -> Option<serde_json::Value> {
-    p.lines
-        .as_ref()?
-        .try_iter()
-        .filter(|l| l.starts_with('{'))
-        .last()
-        .and_then(|l| serde_json::from_str(&l).ok())
+    let rx = p.lines.as_ref()?;
+    let mut last = None;
+    while let Ok(line) = rx.recv_timeout(Duration::from_secs(2)) {
+        if line.starts_with('{') {
+            last = Some(line);
+        }
+    }
+    last.and_then(|l| serde_json::from_str(&l).ok())
 }
 
 /// Starts a learner (with `learner_mode` after the common flags) and
@@ -374,8 +377,6 @@ pub fn supervise(
     }
     stop(&mut all, Duration::from_secs(2));
     for a in &all {
-        // The reader thread has the lines once the process is gone.
-        std::thread::sleep(Duration::from_millis(5));
         match last_json(a) {
             Some(r) => {
                 frames.actor_reports += 1;

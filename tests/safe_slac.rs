@@ -91,14 +91,19 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     assert!(evals[0]["env_steps"].as_u64().unwrap() >= 2_000);
     assert!(evals.iter().all(|e| e["episodes"] == 1));
     assert!(update_lines >= 4 + (updates / 5) as usize);
-    // λ follows the real episode costs against d = 25: over budget it rose.
+    // λ follows the real costs of every training agent step (the per-step
+    // rule, η = 0.01 here): λ = softplus(softplus⁻¹(0.02) + η·Σ(cₜ − d/T)).
+    let steps = slac["agent_steps"].as_f64().unwrap();
+    let costs = slac["step_costs"].as_f64().unwrap();
+    assert_eq!(steps as u64, env_steps / 2);
+    let softplus = |x: f64| x.exp().ln_1p();
+    let raw0 = 0.02f64.exp_m1().ln();
+    let expected = softplus(raw0 + 0.01 * (costs - steps * 25.0 / 500.0));
     let lambda = summary["lambda"].as_f64().unwrap();
-    let mean_cost = summary["mean_cost_return"].as_f64().unwrap();
-    if mean_cost > 25.0 {
-        assert!(lambda > 0.02, "cost {mean_cost} > 25 but λ {lambda}");
-    } else {
-        assert!(lambda < 0.02 + 1e-9, "cost {mean_cost} ≤ 25 but λ {lambda}");
-    }
+    assert!(
+        (lambda - expected).abs() <= 1e-9 * expected.max(1.0),
+        "λ {lambda}, from the costs {expected}"
+    );
     // run.mcap carries the same lines on Foxglove topics.
     let mcap = run_dir.join("run.mcap");
     assert_eq!(

@@ -66,8 +66,10 @@ struct Shared {
 
 /// From the training thread to the learner's loop.
 enum FromTrainer {
-    /// A policy snapshot to publish as the next version.
-    Weights(Vec<u8>),
+    /// Policy snapshot number `version` (version 1 is the initial one): the
+    /// loop publishes the newest it has, so a slow loop skips versions but
+    /// never renumbers them (actors pace themselves on the number).
+    Weights(u64, Vec<u8>),
     /// A metrics line for /slac/update.
     Update(serde_json::Value),
 }
@@ -123,6 +125,8 @@ pub struct SlacOnline {
     pub eval_discarded: u64,
     /// Training transitions refused for a policy version never published.
     pub foreign_versions: u64,
+    /// Sum of the real costs of every training agent step taken (what λ saw).
+    pub step_costs: f64,
     /// Rounds asked for and not yet sent to the actors (the loop sends them).
     pub evaluate_requests: Vec<u64>,
     training_done_at: Option<Instant>,
@@ -213,6 +217,7 @@ impl SlacOnline {
             rounds: Vec::new(),
             eval_discarded: 0,
             foreign_versions: 0,
+            step_costs: 0.0,
             evaluate_requests: Vec::new(),
             training_done_at: None,
             final_round_asked: false,
@@ -270,6 +275,7 @@ impl SlacOnline {
                 .lock()
                 .expect("λ lock")
                 .on_step(f64::from(t.cost));
+            self.step_costs += f64::from(t.cost);
             self.shared.agent_steps.fetch_add(1, Ordering::Relaxed);
         }
         let env_steps = self.env_steps();
@@ -437,7 +443,7 @@ impl SlacOnline {
         let mut newest = None;
         while let Ok(msg) = self.from_trainer.try_recv() {
             match msg {
-                FromTrainer::Weights(bytes) => newest = Some(bytes),
+                FromTrainer::Weights(version, bytes) => newest = Some((version, bytes)),
                 FromTrainer::Update(line) => self.metrics.log(TOPIC_UPDATE, line)?,
             }
         }
@@ -451,9 +457,10 @@ impl SlacOnline {
                 .context("safe-slac training")?;
             self.trainer_report = Some(report);
         }
-        if newest.is_some() {
-            self.version += 1;
-        }
+        let newest = newest.map(|(version, bytes)| {
+            self.version = version;
+            bytes
+        });
         // The final round: once training has used up its credit and its last
         // snapshot goes out (the loop publishes it before the Evaluate word).
         if self.training_done_at.is_some()
@@ -523,6 +530,8 @@ impl SlacOnline {
             "eval_rounds": self.rounds.len(),
             "eval_discarded": self.eval_discarded,
             "foreign_versions": self.foreign_versions,
+            "agent_steps": self.shared.agent_steps.load(Ordering::Relaxed),
+            "step_costs": self.step_costs,
             "cost_budget": self.schedule.lagrange.budget,
             "lambda": self.lambda(),
             "lagrange_rule": self.schedule.lagrange.rule,
@@ -600,7 +609,9 @@ fn train(
             .ok();
         }
     }
-    tx.send(FromTrainer::Weights(trainer.policy_bytes()?)).ok();
+    let mut version = 2;
+    tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
+        .ok();
 
     // 3. Update pairs on credit; once the run has its env steps, the credit
     // left (at most what pacing lets the actors run ahead) is used up.
@@ -637,7 +648,9 @@ fn train(
         report.updates += 1;
         let n = report.updates;
         if n.is_multiple_of(schedule.publish_every) {
-            tx.send(FromTrainer::Weights(trainer.policy_bytes()?)).ok();
+            version += 1;
+            tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
+                .ok();
         }
         if n.is_multiple_of(schedule.checkpoint_every) {
             checkpoint(run_dir, &trainer, shared, n)?;
@@ -663,7 +676,9 @@ fn train(
         }
     }
     if !aborted() && !report.updates.is_multiple_of(schedule.publish_every) {
-        tx.send(FromTrainer::Weights(trainer.policy_bytes()?)).ok();
+        version += 1;
+        tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
+            .ok();
     }
     checkpoint(run_dir, &trainer, shared, report.updates)?;
     report.seconds = started.elapsed().as_secs_f64();

@@ -195,6 +195,10 @@ fn a_full_disk_at_a_checkpoint_fails_the_run_cleanly_with_the_last_checkpoint_in
         .restore_networks(&bytes)
         .expect("the last checkpoint loads");
     assert_eq!(fresh.networks_bytes().len(), bytes.len());
+    let optim = std::fs::read(run_dir.join("checkpoints").join("slac-optim.bin")).unwrap();
+    fresh
+        .restore_optimizers(&optim)
+        .expect("the optimizers' state loads");
     let state: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(run_dir.join("checkpoints").join("slac-state.json")).unwrap(),
     )

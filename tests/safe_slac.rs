@@ -126,6 +126,7 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     )
     .unwrap();
     assert_eq!(state["updates"].as_u64(), Some(updates));
+    assert!(run_dir.join("checkpoints").join("slac-optim.bin").exists());
     assert!(
         std::fs::metadata(run_dir.join("checkpoints").join("slac-networks.bin"))
             .unwrap()

@@ -555,7 +555,12 @@ fn train(
     run_dir: &Path,
 ) -> anyhow::Result<TrainerReport> {
     let started = Instant::now();
-    let mut rng = Rng::new(derive_seed(schedule.seed, &[7]));
+    // Every update draws its batches and its noise from generators seeded by
+    // (run seed, phase, update number), so no generator state needs saving.
+    let reseed = |phase: u64, n: u64| {
+        device.seed(derive_seed(schedule.seed, &[8, phase, n]));
+        Rng::new(derive_seed(schedule.seed, &[7, phase, n]))
+    };
     let mut report = TrainerReport::default();
     let warm_agent = schedule
         .warmup_env_steps
@@ -586,6 +591,7 @@ fn train(
     let mut non_finite = 0u64;
     let mut last_latent = f32::NAN;
     while report.warmup_updates < schedule.warmup_updates && !aborted() {
+        let mut rng = reseed(0, report.warmup_updates);
         let w = sample(&mut rng, schedule.latent_batch).context("an empty replay")?;
         match trainer.latent_step(&w) {
             Ok(l) => {
@@ -632,6 +638,7 @@ fn train(
             continue;
         }
         let lambda = shared.lagrange.lock().expect("λ lock").lambda();
+        let mut rng = reseed(1, report.updates);
         let lw = sample(&mut rng, schedule.latent_batch).context("an empty replay")?;
         let sw = sample(&mut rng, schedule.sac_batch).context("an empty replay")?;
         match (trainer.latent_step(&lw), trainer.sac_step(&sw, lambda)) {
@@ -694,10 +701,17 @@ fn checkpoint(
 ) -> anyhow::Result<()> {
     let dir = run_dir.join("checkpoints");
     write_checkpoint(&dir.join("slac-networks.bin"), &trainer.networks_bytes())?;
+    write_checkpoint(&dir.join("slac-optim.bin"), &trainer.optimizer_bytes()?)?;
     let state = serde_json::json!({
         "updates": updates,
         "agent_steps": shared.agent_steps.load(Ordering::Relaxed),
         "lagrange": *shared.lagrange.lock().expect("λ lock"),
+        "learning_rates": {
+            "latent": trainer.train.latent_lr,
+            "sac": trainer.train.sac_lr,
+            "alpha": trainer.train.alpha_lr,
+        },
+        "rng": "reseeded per update from (seed, phase, update)",
         "nets": trainer.cfg,
     });
     write_checkpoint(

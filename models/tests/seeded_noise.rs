@@ -161,3 +161,72 @@ fn seeded_training_is_bit_reproducible_across_processes() {
     let (a, b) = (hash(), hash());
     assert_eq!(a, b, "two processes, the same updates, other weights");
 }
+
+/// Every parameter value of a trainer (networks, targets, α), as bits.
+fn values(tr: &safepix_models::slac::train::SlacTrainer) -> Vec<u32> {
+    struct Bits(Vec<u32>);
+    impl burn::module::ModuleVisitor for Bits {
+        fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+            self.0
+                .extend(p.val().into_data().iter::<f32>().map(f32::to_bits));
+        }
+    }
+    let mut b = Bits(vec![]);
+    tr.model.visit(&mut b);
+    tr.actor.visit(&mut b);
+    tr.q1.visit(&mut b);
+    tr.q2.visit(&mut b);
+    tr.safety.visit(&mut b);
+    let (t1, t2, ts) = tr.targets();
+    t1.visit(&mut b);
+    t2.visit(&mut b);
+    ts.visit(&mut b);
+    tr.temperature.visit(&mut b);
+    b.0
+}
+
+/// A checkpoint (networks, targets, α and the five optimizers' states)
+/// restored into a fresh trainer continues training exactly as the trainer
+/// that wrote it.
+#[test]
+fn a_restored_checkpoint_continues_training_bit_for_bit() {
+    use safepix_models::slac::train::{SlacTrainConfig, SlacTrainer, Windows};
+    let _turn = turn();
+    let d = dev();
+    let ad = d.clone().autodiff();
+    let new = |seed| {
+        d.seed(seed);
+        SlacTrainer::new(SlacPreset::Smoke.config(2), SlacTrainConfig::new(), &d)
+    };
+    d.seed(1);
+    let w = Windows {
+        frames: Tensor::random([4, 4, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &ad),
+        actions: Tensor::random([4, 3, 2], Distribution::Uniform(-1.0, 1.0), &ad),
+        rewards: Tensor::random([4, 3], Distribution::Uniform(-1.0, 1.0), &ad),
+        costs: Tensor::random([4, 3], Distribution::Uniform(0.0, 1.0), &ad),
+    };
+    let step = |tr: &mut SlacTrainer, seed| {
+        d.seed(seed);
+        tr.latent_step(&w).unwrap();
+        tr.sac_step(&w, 0.3).unwrap();
+    };
+    let mut a = new(2);
+    for k in 0..3 {
+        step(&mut a, 10 + k);
+    }
+    let (nets, optim) = (a.networks_bytes(), a.optimizer_bytes().unwrap());
+    let mut b = new(3);
+    b.restore_networks(&nets).unwrap();
+    b.restore_optimizers(&optim).unwrap();
+    assert_eq!(values(&b), values(&a), "restored as written");
+    step(&mut a, 20);
+    step(&mut b, 20);
+    assert_eq!(values(&b), values(&a), "the next update is the same");
+    // Without the optimizers' state Adam starts over: another update.
+    let mut c = new(4);
+    c.restore_networks(&nets).unwrap();
+    step(&mut c, 20);
+    assert_ne!(values(&c), values(&a), "the test can fail");
+    // Malformed optimizer bytes are refused.
+    assert!(c.restore_optimizers(&optim[..optim.len() - 1]).is_err());
+}

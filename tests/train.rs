@@ -104,6 +104,10 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     let png = std::fs::read(run_dir.join("plots").join("learning_curves.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     assert!(run_dir.join("ls3.json").exists());
+    // The trainer's whole state beside the published versions.
+    for f in ["ls3-networks.bin", "ls3-optim.bin", "ls3-state.json"] {
+        assert!(run_dir.join("checkpoints").join(f).exists(), "{f}");
+    }
     // The resolved configuration, with the --set overrides in it.
     let config: toml::Table =
         toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();

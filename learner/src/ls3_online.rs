@@ -318,6 +318,8 @@ impl Online {
         self.worker = Some(std::thread::spawn(move || {
             let started = Instant::now();
             let mut rng = Rng::new(seed);
+            // burn's noise too, so an update is a function of its inputs.
+            device.seed(seed);
             data.encode(&trainer.encoder(), &device, false);
             let mut last: BTreeMap<String, f32> = BTreeMap::new();
             let mut log = |name: &'static str, _step: usize, loss: f32| {
@@ -352,6 +354,25 @@ impl Online {
             .join("checkpoints")
             .join(format!("policy-v{}.bin", self.version + 1));
         write_checkpoint(&ckpt, &bytes)?;
+        // The trainer's whole state beside it: every network and target, the
+        // optimizers' states and the target counters (atomically each).
+        let dir = self.run_dir.join("checkpoints");
+        let state = trainer.state_bytes()?;
+        write_checkpoint(&dir.join("ls3-networks.bin"), &state.networks)?;
+        write_checkpoint(&dir.join("ls3-optim.bin"), &state.optimizers)?;
+        let counters = state.target_counters;
+        let state = serde_json::json!({
+            "published_version": self.version + 1,
+            "iteration": self.iteration,
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "target_counters": {"value": counters[0], "safe_set": counters[1]},
+            "rng": "each update's sampler and burn's RNG are seeded from (seed, iteration)",
+        });
+        write_checkpoint(
+            &dir.join("ls3-state.json"),
+            serde_json::to_string_pretty(&state)?.as_bytes(),
+        )?;
         self.metrics.log(
             TOPIC_UPDATE,
             serde_json::json!({

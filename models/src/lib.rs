@@ -87,6 +87,62 @@ pub fn load_module<M: Module>(fresh: M, bytes: &[u8], device: &Device) -> Result
     )
 }
 
+/// Optimizers' states for a checkpoint: each burn optimizer record, prefixed
+/// by its length (u64, little-endian), in the order given. Records refer to
+/// parameters by id, which a module record (`save_module`) carries: restore
+/// the modules and their optimizers from one checkpoint.
+pub fn save_optimizers(optims: &[&burn::optim::ModuleOptimizer]) -> Result<Vec<u8>, ModelError> {
+    let mut out = Vec::new();
+    for o in optims {
+        let b = o
+            .to_record()
+            .into_bytes()
+            .map_err(|e| ModelError::Decode(format!("optimizer state: {e:?}")))?;
+        out.extend((b.len() as u64).to_le_bytes());
+        out.extend_from_slice(&b);
+    }
+    Ok(out)
+}
+
+/// Loads [`save_optimizers`]'s bytes into `optims` (the same count and
+/// order). Malformed bytes are refused before any optimizer changes.
+///
+/// burn materialises the loaded state on its default device and moves it to
+/// the parameters' device at the next step; with the wgpu feature built in,
+/// that default is wgpu (a Vulkan driver is initialised even on a CPU run).
+pub fn load_optimizers(
+    bytes: &[u8],
+    optims: &mut [&mut burn::optim::ModuleOptimizer],
+) -> Result<(), ModelError> {
+    use burn::optim::OptimizerRecord;
+    let bad = |what: &str| ModelError::Decode(format!("optimizer state: {what}"));
+    let mut records = Vec::with_capacity(optims.len());
+    let mut rest = bytes;
+    for _ in 0..optims.len() {
+        let (len, tail) = rest
+            .split_first_chunk::<8>()
+            .ok_or_else(|| bad("truncated"))?;
+        let len = usize::try_from(u64::from_le_bytes(*len)).map_err(|_| bad("length"))?;
+        if tail.len() < len {
+            return Err(bad("truncated"));
+        }
+        let (chunk, tail) = tail.split_at(len);
+        records.push(
+            OptimizerRecord::from_bytes(Bytes::from_bytes_vec(chunk.to_vec()))
+                .map_err(|e| bad(&format!("{e:?}")))?,
+        );
+        rest = tail;
+    }
+    if !rest.is_empty() {
+        return Err(bad("trailing bytes"));
+    }
+    for (o, record) in optims.iter_mut().zip(records) {
+        let taken = std::mem::replace(&mut **o, burn::optim::AdamConfig::new().init());
+        **o = taken.load_record(record);
+    }
+    Ok(())
+}
+
 /// Names and shapes of every float parameter, in visiting order.
 pub fn parameter_layout<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
     #[derive(Default)]

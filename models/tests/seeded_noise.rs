@@ -230,3 +230,79 @@ fn a_restored_checkpoint_continues_training_bit_for_bit() {
     // Malformed optimizer bytes are refused.
     assert!(c.restore_optimizers(&optim[..optim.len() - 1]).is_err());
 }
+
+/// The same for LS³: every network, target, optimizer and target counter
+/// restored into a fresh trainer continues training bit for bit.
+#[test]
+fn an_ls3_trainer_restored_from_its_state_continues_bit_for_bit() {
+    use safepix_models::ls3::preset::Preset;
+    use safepix_models::ls3::train::{Classifier, Ls3Trainer, TrainConfig};
+    let _turn = turn();
+    let d = dev();
+    let nets = Preset::Smoke.nets(1, 2);
+    let new = |seed| {
+        d.seed(seed);
+        Ls3Trainer::new(nets.clone(), TrainConfig::new(), &d)
+    };
+    let mut a = new(2);
+    let ad = a.device().clone();
+    d.seed(1);
+    let images = Tensor::<4>::random([4, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &ad);
+    let z = Tensor::<2>::random([8, nets.latent], Distribution::Normal(0.0, 1.0), &ad);
+    let act = Tensor::<2>::random([8, 2], Distribution::Uniform(-1.0, 1.0), &ad);
+    let z_next = z.clone() + 0.1;
+    let labels = z.clone().slice([0..8, 0..1]).greater_elem(0.0).float();
+    let step = |t: &mut Ls3Trainer, seed| {
+        d.seed(seed);
+        t.vae_step(images.clone()).unwrap();
+        let batches = vec![(z.clone(), act.clone(), z_next.clone()); nets.ensemble];
+        t.dynamics_step(batches).unwrap();
+        t.value_rtg_step(z.clone(), labels.clone().neg()).unwrap();
+        t.classifier_step(Classifier::Goal, z.clone(), labels.clone())
+            .unwrap();
+        t.safe_set_step(z.clone(), labels.clone(), z_next.clone())
+            .unwrap();
+    };
+    let policy = |t: &Ls3Trainer| {
+        struct Bits(Vec<u32>);
+        impl burn::module::ModuleVisitor for Bits {
+            fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+                self.0
+                    .extend(p.val().into_data().iter::<f32>().map(f32::to_bits));
+            }
+        }
+        let mut b = Bits(vec![]);
+        t.policy().visit(&mut b);
+        t.decoder().visit(&mut b);
+        b.0
+    };
+    for k in 0..3 {
+        step(&mut a, 10 + k);
+    }
+    let state = a.state_bytes().unwrap();
+    let mut b = new(3);
+    b.restore_state(&state).unwrap();
+    assert_eq!(policy(&b), policy(&a), "restored as written");
+    step(&mut a, 20);
+    step(&mut b, 20);
+    assert_eq!(policy(&b), policy(&a), "the next updates are the same");
+    // Without the optimizers' state: other updates (the test can fail).
+    let mut fresh = new(4);
+    let own = fresh.state_bytes().unwrap().optimizers;
+    fresh
+        .restore_state(&safepix_models::ls3::train::TrainerState {
+            optimizers: own,
+            ..state.clone()
+        })
+        .unwrap();
+    step(&mut fresh, 20);
+    assert_ne!(policy(&fresh), policy(&a));
+    let truncated = safepix_models::ls3::train::TrainerState {
+        optimizers: state.optimizers[..10].to_vec(),
+        ..state
+    };
+    assert!(
+        b.restore_state(&truncated).is_err(),
+        "truncated state refused"
+    );
+}

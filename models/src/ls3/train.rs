@@ -60,6 +60,32 @@ pub enum Classifier {
     Constraint,
 }
 
+/// An LS³ trainer's whole state for a checkpoint.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TrainerState {
+    /// Every network and target, one module record.
+    pub networks: Vec<u8>,
+    /// The six optimizers' states (`crate::save_optimizers`).
+    pub optimizers: Vec<u8>,
+    /// Updates of the value and safe-set networks (their targets follow every
+    /// `target_every`).
+    pub target_counters: [usize; 2],
+}
+
+/// Every network of an LS³ trainer, one record (checkpoints).
+#[derive(Module, Debug)]
+struct Ls3Networks {
+    encoder: Encoder,
+    decoder: Decoder,
+    dynamics: Dynamics,
+    value: Mlp,
+    value_target: Mlp,
+    goal: Mlp,
+    constraint: Mlp,
+    safe_set: Mlp,
+    safe_set_target: Mlp,
+}
+
 /// Every LS³ network with its optimizer.
 pub struct Ls3Trainer {
     pub nets: NetsConfig,
@@ -289,6 +315,85 @@ impl Ls3Trainer {
             }
         }
         r
+    }
+
+    /// Every network, target and counter of the trainer for a checkpoint:
+    /// (networks record, optimizers' states, the two target counters). The
+    /// optimizer records refer to the networks' parameter ids: restore both
+    /// from one checkpoint ([`Self::restore_state`]).
+    pub fn state_bytes(&self) -> Result<TrainerState, crate::ModelError> {
+        let nets = crate::save_module(&Ls3Networks {
+            encoder: self.encoder.clone(),
+            decoder: self.decoder.clone(),
+            dynamics: self.dynamics.clone(),
+            value: self.value.clone(),
+            value_target: self.value_target.clone(),
+            goal: self.goal.clone(),
+            constraint: self.constraint.clone(),
+            safe_set: self.safe_set.clone(),
+            safe_set_target: self.safe_set_target.clone(),
+        });
+        let optims = crate::save_optimizers(&[
+            &self.vae_optim,
+            &self.dynamics_optim,
+            &self.value_optim,
+            &self.goal_optim,
+            &self.constraint_optim,
+            &self.safe_set_optim,
+        ])?;
+        Ok(TrainerState {
+            networks: nets,
+            optimizers: optims,
+            target_counters: [self.value_updates, self.safe_set_updates],
+        })
+    }
+
+    /// Loads [`Self::state_bytes`]: training continues exactly as in the
+    /// trainer that wrote it. Bytes of another size are refused.
+    pub fn restore_state(&mut self, state: &TrainerState) -> Result<(), crate::ModelError> {
+        let (nets, optims, counters) = (
+            &state.networks[..],
+            &state.optimizers[..],
+            state.target_counters,
+        );
+        let fresh = Ls3Networks {
+            encoder: self.encoder.clone(),
+            decoder: self.decoder.clone(),
+            dynamics: self.dynamics.clone(),
+            value: self.value.clone(),
+            value_target: self.value_target.clone(),
+            goal: self.goal.clone(),
+            constraint: self.constraint.clone(),
+            safe_set: self.safe_set.clone(),
+            safe_set_target: self.safe_set_target.clone(),
+        };
+        let n = crate::load_module(fresh, nets, &self.device)?;
+        let mut o = [
+            self.vae_optim.clone(),
+            self.dynamics_optim.clone(),
+            self.value_optim.clone(),
+            self.goal_optim.clone(),
+            self.constraint_optim.clone(),
+            self.safe_set_optim.clone(),
+        ];
+        {
+            let [a, b, c, d, e, f] = &mut o;
+            crate::load_optimizers(optims, &mut [a, b, c, d, e, f])?;
+        }
+        [
+            self.vae_optim,
+            self.dynamics_optim,
+            self.value_optim,
+            self.goal_optim,
+            self.constraint_optim,
+            self.safe_set_optim,
+        ] = o;
+        (self.encoder, self.decoder, self.dynamics) = (n.encoder, n.decoder, n.dynamics);
+        (self.value, self.value_target) = (n.value, n.value_target);
+        (self.goal, self.constraint) = (n.goal, n.constraint);
+        (self.safe_set, self.safe_set_target) = (n.safe_set, n.safe_set_target);
+        [self.value_updates, self.safe_set_updates] = counters;
+        Ok(())
     }
 
     /// Continues from a published policy snapshot (the online phase after

@@ -189,10 +189,6 @@ impl Windows {
     }
 }
 
-fn ensure_or(ok: bool, err: impl Fn() -> crate::ModelError) -> Result<(), crate::ModelError> {
-    if ok { Ok(()) } else { Err(err()) }
-}
-
 /// Weights that must not be published: `values` entries of `parameter` are
 /// NaN or infinite.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -522,74 +518,32 @@ impl SlacTrainer {
     }
 
     /// The five optimizers' states (latent model, actor, twin critics, safety
-    /// critic, α) for a checkpoint: each burn optimizer record, prefixed by
-    /// its length (u64, little-endian). They refer to parameters by id, which
-    /// [`Self::networks_bytes`] carries, so restore both from one checkpoint.
+    /// critic, α) for a checkpoint ([`crate::save_optimizers`]); they refer to
+    /// parameters by id, which [`Self::networks_bytes`] carries, so restore
+    /// both from one checkpoint.
     pub fn optimizer_bytes(&self) -> Result<Vec<u8>, crate::ModelError> {
-        let mut out = Vec::new();
-        for o in self.optimizers() {
-            let b = o
-                .to_record()
-                .into_bytes()
-                .map_err(|e| crate::ModelError::Decode(format!("optimizer state: {e:?}")))?;
-            out.extend((b.len() as u64).to_le_bytes());
-            out.extend_from_slice(&b);
-        }
-        Ok(out)
-    }
-
-    /// Loads [`Self::optimizer_bytes`] (after [`Self::restore_networks`] of
-    /// the same checkpoint). Malformed bytes are refused and change nothing.
-    ///
-    /// burn materialises the loaded state on its default device and moves it
-    /// to the parameters' device at the next step; with the wgpu feature
-    /// built in, that default is wgpu (a Vulkan driver is initialised even on
-    /// a CPU run).
-    pub fn restore_optimizers(&mut self, bytes: &[u8]) -> Result<(), crate::ModelError> {
-        use burn::optim::OptimizerRecord;
-        use burn::tensor::Bytes;
-        let mut records = Vec::new();
-        let mut rest = bytes;
-        for _ in 0..5 {
-            let bad = || crate::ModelError::Decode("optimizer state: truncated".into());
-            let (len, tail) = rest.split_first_chunk::<8>().ok_or_else(bad)?;
-            let len = usize::try_from(u64::from_le_bytes(*len)).map_err(|_| bad())?;
-            ensure_or(tail.len() >= len, bad)?;
-            let (chunk, tail) = tail.split_at(len);
-            records.push(
-                OptimizerRecord::from_bytes(Bytes::from_bytes_vec(chunk.to_vec()))
-                    .map_err(|e| crate::ModelError::Decode(format!("optimizer state: {e:?}")))?,
-            );
-            rest = tail;
-        }
-        if !rest.is_empty() {
-            return Err(crate::ModelError::Decode(
-                "optimizer state: trailing bytes".into(),
-            ));
-        }
-        let mut records = records.into_iter();
-        for o in [
-            &mut self.model_optim,
-            &mut self.actor_optim,
-            &mut self.critic_optim,
-            &mut self.safety_optim,
-            &mut self.alpha_optim,
-        ] {
-            let record = records.next().expect("five records");
-            let taken = std::mem::replace(o, adam());
-            *o = taken.load_record(record);
-        }
-        Ok(())
-    }
-
-    fn optimizers(&self) -> [&ModuleOptimizer; 5] {
-        [
+        crate::save_optimizers(&[
             &self.model_optim,
             &self.actor_optim,
             &self.critic_optim,
             &self.safety_optim,
             &self.alpha_optim,
-        ]
+        ])
+    }
+
+    /// Loads [`Self::optimizer_bytes`] (after [`Self::restore_networks`] of
+    /// the same checkpoint). Malformed bytes are refused and change nothing.
+    pub fn restore_optimizers(&mut self, bytes: &[u8]) -> Result<(), crate::ModelError> {
+        crate::load_optimizers(
+            bytes,
+            &mut [
+                &mut self.model_optim,
+                &mut self.actor_optim,
+                &mut self.critic_optim,
+                &mut self.safety_optim,
+                &mut self.alpha_optim,
+            ],
+        )
     }
 
     /// Multiplies every learning rate (model, actor, critics, α) by `factor`

@@ -48,6 +48,13 @@ enum Command {
     /// Train a learner mode end to end (LS³: the offline phase, then U online
     /// iterations of K planned episodes over the pipeline) into a run directory.
     Train(crate::train::TrainArgs),
+    /// Continue a stopped or killed training run from its last checkpoint
+    /// (Safe SLAC: networks, optimizers, λ, counters, and the replay rebuilt
+    /// from its log).
+    Resume {
+        #[arg(long)]
+        run_dir: PathBuf,
+    },
     /// Run the learner process of a run (started by the supervisor or scripts/launch.sh).
     Learner(LearnerArgs),
     /// Run one actor process of a run (started by the supervisor or scripts/launch.sh).
@@ -173,6 +180,9 @@ pub struct LearnerArgs {
     /// (ls3.json and the offline checkpoint; slac.json).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
+    /// Safe-slac: continue the run in --run-dir from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
     /// Ls3, safe-slac: the burn device the models train on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: DeviceArg,
@@ -268,6 +278,7 @@ impl LearnerArgs {
             },
             LearnerModeArg::SafeSlac => Mode::SafeSlac {
                 device: self.device.choice(),
+                resume: self.resume,
                 run_dir: self
                     .run_dir
                     .clone()
@@ -360,6 +371,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
         Some(Command::Pretrain(args)) => crate::pretrain::run(&args),
         Some(Command::Train(args)) => crate::train::run(&args),
+        Some(Command::Resume { run_dir }) => crate::slac::resume(&run_dir),
         Some(Command::Cleanup { run_id }) => {
             let runs = match run_id {
                 Some(id) => {

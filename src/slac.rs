@@ -6,6 +6,7 @@
 //! run.mcap (the /slac/* metrics topics), checkpoints, plots and summary.json.
 
 use std::path::PathBuf;
+
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -87,12 +88,61 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
     cfg.write(&dir.join(CONFIG_FILE))?;
     write_json(&SlacSchedule::path(&dir), &cfg.slac)?;
 
+    supervise_run(&cfg, &dir, started, cfg.seed, false)
+}
+
+/// `safepix resume --run-dir DIR`: continues a Safe SLAC run from its last
+/// checkpoint. Its actors get fresh env seeds (the run seed mixed with the
+/// resume count), so the resumed run does not replay the episodes it has.
+pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
+    let started = Instant::now();
+    let dir = std::fs::canonicalize(dir).with_context(|| format!("{}", dir.display()))?;
+    let text = std::fs::read_to_string(dir.join(CONFIG_FILE))
+        .with_context(|| format!("{} holds no run ({CONFIG_FILE})", dir.display()))?;
+    let table: toml::Table = toml::from_str(&text)
+        .with_context(|| format!("parse {}", dir.join(CONFIG_FILE).display()))?;
+    anyhow::ensure!(
+        table.get("algo").and_then(toml::Value::as_str) == Some("safe-slac"),
+        "{}: resume is built for Safe SLAC runs so far (LS³ checkpoints hold the trainer's state, but no resume drives them yet)",
+        dir.display()
+    );
+    let cfg: SlacRunConfig = toml::from_str(&text)
+        .with_context(|| format!("parse {}", dir.join(CONFIG_FILE).display()))?;
+    cfg.validate()?;
+    anyhow::ensure!(
+        dir.join("checkpoints").join("slac-state.json").exists(),
+        "{} has no checkpoint yet (the first comes {} update pairs after the warm-up); train it again instead",
+        dir.display(),
+        cfg.slac.checkpoint_every
+    );
+    let earlier = (0..)
+        .take_while(|k| dir.join(format!("run.part-{k}.mcap")).exists())
+        .count() as u64;
+    let seed = safepix_envs::rng::derive_seed(cfg.seed, &[0x7265_7375_6d65, earlier + 1]);
+    eprintln!(
+        "safepix resume: safe-slac on {} ({}) in {}, resume {}",
+        cfg.env,
+        cfg.preset,
+        dir.display(),
+        earlier + 1
+    );
+    supervise_run(&cfg, &dir, started, seed, true)
+}
+
+/// The learner and actors of a run over the pipeline, then its plot and summary.
+fn supervise_run(
+    cfg: &SlacRunConfig,
+    dir: &std::path::Path,
+    started: Instant,
+    actor_seed: u64,
+    resume: bool,
+) -> anyhow::Result<i32> {
     let mut collect = CollectArgs::parse_default();
-    collect.env = args.base.env;
+    collect.env = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     collect.policy = PolicyKind::Teacher; // unused: the actors act with Safe SLAC
     collect.actors = cfg.actors;
-    collect.seed = cfg.seed;
-    let mode = [
+    collect.seed = actor_seed;
+    let mut mode = vec![
         "--mode".to_string(),
         "safe-slac".into(),
         "--run-dir".into(),
@@ -100,6 +150,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         "--device".into(),
         cfg.device.clone(),
     ];
+    if resume {
+        mode.push("--resume".into());
+    }
     let actor_extra = [
         "--slac-run-dir".to_string(),
         dir.display().to_string(),
@@ -162,6 +215,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         "replay_memory_bytes": slac["replay_memory_bytes"],
         "actor_restarts": restarts,
         "frames": frames,
+        "resumes": (0..)
+            .take_while(|k| dir.join(format!("run.part-{k}.mcap")).exists())
+            .count(),
         "learner": report,
     });
     write_json(&dir.join("summary.json"), &summary).context("write summary.json")?;

@@ -314,3 +314,105 @@ fn ls3_training_survives_an_actor_killed_mid_episode_and_counts_every_episode_on
     let (files, root) = leftovers(run_id);
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }
+
+#[test]
+fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
+    let dir = TempDir::new("faults-resume");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
+    cmd.args(["--preset", "smoke", "--set", "slac.env_steps=12000"]);
+    cmd.args(["--set", "slac.eval_every=100000"]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    let run_line = run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: run "));
+    let first_run = run_id_of(&run_line);
+    // Wait for a checkpoint past the first, then kill every process.
+    let state_file = run_dir.join("checkpoints").join("slac-state.json");
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    let at_kill = loop {
+        assert!(std::time::Instant::now() < deadline, "no second checkpoint");
+        let updates = std::fs::read_to_string(&state_file)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["updates"].as_u64());
+        if updates.is_some_and(|u| u >= 50) {
+            break updates.unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    run.drain();
+    let mut pids: Vec<i32> = started_pids(&run.err_lines)
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect();
+    pids.push(run.child.id() as i32);
+    for &pid in &pids {
+        kill(pid);
+    }
+    let _ = run.wait(WATCHDOG);
+    assert!(
+        !run_dir.join("summary.json").exists(),
+        "killed before the end"
+    );
+    let episodes_before = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter(|l| l.contains("\"kind\":\"episode\""))
+        .count();
+
+    // The killed run's files: old enough for the next run's sweep.
+    let root = safepix_shm_schemas::topology::root_dir(first_run);
+    assert!(
+        std::process::Command::new("touch")
+            .args(["-d", "1 minute ago", &root])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let mut cmd = safepix();
+    cmd.args(["resume", "--run-dir"]).arg(&run_dir);
+    let mut resumed = Running::start(cmd);
+    let status = resumed.wait(WATCHDOG);
+    assert!(status.success(), "resume failed: {:?}", resumed.err_lines);
+    let stderr = resumed.err_lines.join("\n");
+    assert!(stderr.contains("resuming safe-slac at update"), "{stderr}");
+    let summary = resumed.json();
+    assert_eq!(summary["resumes"], 1);
+    assert!(summary["env_steps"].as_u64().unwrap() >= 12_000);
+    let slac = &summary["learner"]["slac"];
+    let updates = slac["trainer"]["updates"].as_u64().unwrap();
+    assert!(
+        updates > at_kill,
+        "training went on from update {at_kill}: {updates}"
+    );
+    // The whole run's ratio: the credit of every agent step, logged before
+    // and after the kill.
+    let steps = slac["agent_steps"].as_u64().unwrap();
+    assert_eq!(updates, ((steps - 500) as f64 * 0.05) as u64, "{slac}");
+    // The episodes go on counting; the earlier run.mcap is kept beside the new one.
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let numbers: Vec<u64> = lines
+        .iter()
+        .filter(|l| l["kind"] == "episode")
+        .map(|l| l["episode"].as_u64().unwrap())
+        .collect();
+    assert!(numbers.len() > episodes_before, "episodes after the resume");
+    assert_eq!(numbers, (1..=numbers.len() as u64).collect::<Vec<_>>());
+    assert!(run_dir.join("run.part-0.mcap").exists());
+    assert!(run_dir.join("summary.json").exists());
+    for id in [
+        first_run,
+        u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap(),
+    ] {
+        let (files, root) = leftovers(id);
+        assert!(
+            files.is_empty() && !root,
+            "stale shared memory of {id:016x}: {files:?}"
+        );
+    }
+}

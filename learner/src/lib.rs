@@ -20,6 +20,7 @@ pub mod ls3;
 pub mod ls3_online;
 pub mod metrics;
 pub mod replay;
+pub mod replay_log;
 pub mod slac_online;
 pub mod socket;
 
@@ -65,6 +66,8 @@ pub enum Mode {
     SafeSlac {
         run_dir: PathBuf,
         device: safepix_models::DeviceChoice,
+        /// Continue the run in `run_dir` from its last checkpoint and replay log.
+        resume: bool,
     },
 }
 
@@ -181,6 +184,21 @@ fn publish_control<S: Service>(
     ports.control_notifier.notify().ok();
 }
 
+/// A resumed run's earlier `run.mcap` becomes `run.part-K.mcap` (the first
+/// free K), so the new one starts clean and nothing is lost.
+fn keep_earlier_mcap(run_dir: &std::path::Path) -> anyhow::Result<()> {
+    let current = run_dir.join("run.mcap");
+    if !current.exists() {
+        return Ok(());
+    }
+    let part = (0..)
+        .map(|k| run_dir.join(format!("run.part-{k}.mcap")))
+        .find(|p| !p.exists())
+        .expect("a free name");
+    std::fs::rename(&current, &part)
+        .with_context(|| format!("rename {} to {}", current.display(), part.display()))
+}
+
 /// Runs the learner until its mode is done or it is told to stop.
 pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     if let Mode::Bench {
@@ -221,6 +239,9 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             Some(McapDataset::create(out, meta)?)
         }
         Mode::Ls3 { run_dir, .. } | Mode::SafeSlac { run_dir, .. } => {
+            if let Mode::SafeSlac { resume: true, .. } = cfg.mode {
+                keep_earlier_mcap(run_dir)?;
+            }
             let mut meta = BTreeMap::new();
             meta.insert("run_id".into(), format!("{:016x}", cfg.run_id));
             meta.insert("env".into(), cfg.env.name().into());
@@ -240,10 +261,14 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     let mut online = None;
     let mut slac = None;
     let (snapshot, layout_hash, algorithm) = match &cfg.mode {
-        Mode::SafeSlac { run_dir, device } => {
+        Mode::SafeSlac {
+            run_dir,
+            device,
+            resume,
+        } => {
             let device =
                 safepix_models::open_device(*device).context("the learner's burn device")?;
-            let (o, bytes) = slac_online::SlacOnline::start(run_dir, cfg.env, &device)?;
+            let (o, bytes) = slac_online::SlacOnline::start(run_dir, cfg.env, &device, *resume)?;
             let hash = o.layout_hash;
             slac = Some(o);
             (bytes, hash, Algorithm::SafeSlac)
@@ -261,7 +286,16 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             (bytes, hash, Algorithm::Collect)
         }
     };
-    publish_weights(&ports, cfg.run_id, algorithm, layout_hash, 1, &snapshot)?;
+    // Version 1, or a resumed Safe SLAC run's version.
+    let first_version = slac.as_ref().map_or(1, |s| s.version);
+    publish_weights(
+        &ports,
+        cfg.run_id,
+        algorithm,
+        layout_hash,
+        first_version,
+        &snapshot,
+    )?;
     let mut control_seq = 1;
     let phase = if dataset.is_some() {
         Phase::Collect
@@ -364,7 +398,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             last_frame = now;
             let (valid, completed) = ingest.accept_checked(sample.payload());
             if valid && let Some(s) = &mut slac {
-                s.on_transition(sample.payload());
+                s.on_transition(sample.payload())?;
             }
             let Some(episode) = completed else {
                 continue;

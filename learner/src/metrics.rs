@@ -19,11 +19,24 @@ pub struct MetricsLog {
 impl MetricsLog {
     pub fn open(run_dir: &Path) -> anyhow::Result<Self> {
         let path = run_dir.join("metrics.jsonl");
-        let file = std::fs::OpenOptions::new()
+        let mut file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
+            .read(true)
             .open(&path)
             .with_context(|| format!("open {}", path.display()))?;
+        // A line cut short by a kill ends here, so the next one starts clean.
+        let len = file.metadata().map(|m| m.len()).unwrap_or(0);
+        if len > 0 {
+            use std::io::{Read, Seek, SeekFrom};
+            let mut last = [0u8; 1];
+            file.seek(SeekFrom::Start(len - 1))
+                .and_then(|_| file.read_exact(&mut last))
+                .with_context(|| format!("read {}", path.display()))?;
+            if last[0] != b'\n' {
+                writeln!(file).with_context(|| format!("write {}", path.display()))?;
+            }
+        }
         Ok(Self {
             file: std::io::BufWriter::new(file),
             scalars: Vec::new(),

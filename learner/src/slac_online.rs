@@ -115,6 +115,10 @@ pub struct SlacOnline {
     /// The newest published version.
     pub version: u64,
     streams: HashMap<(u32, u32, u32), u64>,
+    /// Replay stream ids start here (a resumed run's log used the ones below).
+    stream_base: u64,
+    /// The replay on disk.
+    log: crate::replay_log::ReplayLog,
     pub episodes: u64,
     reward_sum: f64,
     cost_sum: f64,
@@ -154,13 +158,29 @@ fn train_config(schedule: &SlacSchedule) -> SlacTrainConfig {
 impl SlacOnline {
     /// Reads `RUN_DIR/slac.json`, builds the networks on `device` and starts
     /// the training thread; returns the state and the bytes of version 1.
-    pub fn start(run_dir: &Path, env: EnvKind, device: &Device) -> anyhow::Result<(Self, Vec<u8>)> {
+    ///
+    /// With `resume`, it continues the run in `run_dir` from its last
+    /// checkpoint (`checkpoints/slac-*`) and its replay log: the networks,
+    /// optimizers, learning rates and version of the checkpoint; the replay
+    /// rebuilt from the log; λ from the checkpoint, then every logged cost
+    /// after it; the episode and evaluation counts from metrics.jsonl.
+    pub fn start(
+        run_dir: &Path,
+        env: EnvKind,
+        device: &Device,
+        resume: bool,
+    ) -> anyhow::Result<(Self, Vec<u8>)> {
         let schedule = SlacSchedule::load(run_dir)?;
         let space = make_env(env, PolicyKind::Teacher).action_space().clone();
         let scale = ActionScale::new(space.low, space.high);
         let nets = schedule.nets(scale.dim())?;
         device.seed(derive_seed(schedule.seed, &[6]));
-        let trainer = SlacTrainer::new(nets.clone(), train_config(&schedule), device);
+        let mut trainer = SlacTrainer::new(nets.clone(), train_config(&schedule), device);
+        let resumed = if resume {
+            Some(ResumeState::load(run_dir, &mut trainer)?)
+        } else {
+            None
+        };
         let initial = trainer.policy_bytes()?;
         let replay_cfg = ReplayConfig {
             windows: schedule.replay_windows,
@@ -175,10 +195,44 @@ impl SlacOnline {
             replay_cfg.window,
             replay.memory_bytes() as f64 / 1e6
         );
+        let mut replay = replay;
+        let mut lagrange = Lagrange::new(schedule.lagrange.clone());
+        let (mut agent_steps, mut step_costs, mut next_stream) = (0u64, 0.0f64, 0u64);
+        let mut counts = MetricsCounts::default();
+        if let Some(r) = &resumed {
+            lagrange = r.lagrange.clone();
+            let records = crate::replay_log::read(run_dir, scale.dim(), |rec| {
+                replay.push(
+                    rec.stream,
+                    rec.first,
+                    &rec.frame,
+                    &rec.action,
+                    rec.reward,
+                    rec.cost,
+                );
+                next_stream = next_stream.max(rec.stream + 1);
+                if !rec.first {
+                    agent_steps += 1;
+                    step_costs += f64::from(rec.cost);
+                    // λ's checkpoint saw the first `r.agent_steps` steps.
+                    if agent_steps > r.agent_steps {
+                        lagrange.on_step(f64::from(rec.cost));
+                    }
+                }
+            })?;
+            counts = MetricsCounts::read(run_dir)?;
+            eprintln!(
+                "learner: resuming safe-slac at update {} (version {}): {records} logged transitions, {agent_steps} agent steps, {} episodes, λ {:.4}",
+                r.updates,
+                r.version,
+                counts.episodes,
+                lagrange.lambda()
+            );
+        }
         let shared = Arc::new(Shared {
             replay: Mutex::new(replay),
-            lagrange: Mutex::new(Lagrange::new(schedule.lagrange.clone())),
-            agent_steps: AtomicU64::new(0),
+            lagrange: Mutex::new(lagrange),
+            agent_steps: AtomicU64::new(agent_steps),
             stop: AtomicBool::new(false),
             abort: AtomicBool::new(false),
         });
@@ -190,15 +244,20 @@ impl SlacOnline {
             let schedule = schedule.clone();
             let run_dir = run_dir.to_owned();
             let device = device.clone().autodiff();
+            let resumed = resumed.clone();
             std::thread::Builder::new()
                 .name("safe-slac training".into())
-                .spawn(move || train(&shared, &schedule, trainer, &device, &tx, &run_dir))
+                .spawn(move || train(&shared, &schedule, trainer, &device, &tx, &run_dir, resumed))
                 .context("start the training thread")?
         };
+        let log = crate::replay_log::ReplayLog::open(run_dir, scale.dim())?;
+        let env_steps = agent_steps * schedule.action_repeat;
         let metrics = MetricsLog::open(run_dir)?;
         let online = Self {
             layout_hash: policy_layout_hash(&nets, device),
-            next_eval_at: schedule.eval_every,
+            next_eval_at: (env_steps / schedule.eval_every + 1) * schedule.eval_every,
+            log,
+            stream_base: next_stream,
             schedule,
             shared,
             worker: Some(worker),
@@ -207,17 +266,17 @@ impl SlacOnline {
             scale,
             run_dir: run_dir.to_owned(),
             metrics,
-            version: 1,
+            version: resumed.as_ref().map_or(1, |r| r.version),
             streams: HashMap::new(),
-            episodes: 0,
-            reward_sum: 0.0,
-            cost_sum: 0.0,
-            eval_rounds_asked: 0,
+            episodes: counts.episodes,
+            reward_sum: counts.reward_sum,
+            cost_sum: counts.cost_sum,
+            eval_rounds_asked: counts.eval_rounds,
             open_round: None,
             rounds: Vec::new(),
             eval_discarded: 0,
             foreign_versions: 0,
-            step_costs: 0.0,
+            step_costs,
             evaluate_requests: Vec::new(),
             training_done_at: None,
             final_round_asked: false,
@@ -239,9 +298,9 @@ impl SlacOnline {
 
     /// One valid message as it arrives: into the replay and λ (training
     /// messages only; evaluation messages wait for their episode).
-    pub fn on_transition(&mut self, t: &Transition) {
+    pub fn on_transition(&mut self, t: &Transition) -> anyhow::Result<()> {
         if t.flags & flags::EVAL != 0 || self.training_done_at.is_some() {
-            return;
+            return Ok(());
         }
         let h = &t.header;
         // Only versions this learner published: 0 (no weights) or a future
@@ -254,9 +313,9 @@ impl SlacOnline {
                 );
             }
             self.foreign_versions += 1;
-            return;
+            return Ok(());
         }
-        let next = self.streams.len() as u64;
+        let next = self.stream_base + self.streams.len() as u64;
         let stream = *self
             .streams
             .entry((h.actor_id, h.incarnation, h.env_index))
@@ -269,6 +328,8 @@ impl SlacOnline {
             .lock()
             .expect("replay lock")
             .push(stream, first, &t.frame, &action, t.reward, t.cost);
+        self.log
+            .append(stream, first, &action, t.reward, t.cost, &t.frame)?;
         if !first {
             self.shared
                 .lagrange
@@ -292,6 +353,7 @@ impl SlacOnline {
         if env_steps >= self.schedule.env_steps {
             self.end_training(&format!("reached {env_steps} env steps"));
         }
+        Ok(())
     }
 
     fn end_training(&mut self, why: &str) {
@@ -433,6 +495,10 @@ impl SlacOnline {
     /// Housekeeping: a new snapshot to publish (its bytes), the training
     /// thread's metrics lines, the final evaluation round.
     pub fn poll(&mut self) -> anyhow::Result<Option<Vec<u8>>> {
+        self.log.flush()?;
+        if self.env_steps() >= self.schedule.env_steps {
+            self.end_training("has its env steps");
+        }
         let limit = self.schedule.time_limit_s;
         if limit > 0.0 && self.started.elapsed().as_secs_f64() >= limit {
             self.end_training(&format!("reached its time limit of {limit} s"));
@@ -545,6 +611,94 @@ impl SlacOnline {
     }
 }
 
+/// What a resumed run takes from its last checkpoint.
+#[derive(Debug, Clone)]
+pub struct ResumeState {
+    pub updates: u64,
+    pub warmup_updates: u64,
+    pub version: u64,
+    pub lr_halved: bool,
+    /// Training agent steps λ had seen when the checkpoint was written.
+    pub agent_steps: u64,
+    pub lagrange: Lagrange,
+}
+
+impl ResumeState {
+    /// Reads `checkpoints/slac-*` and loads them into `trainer`.
+    pub fn load(run_dir: &Path, trainer: &mut SlacTrainer) -> anyhow::Result<Self> {
+        let dir = run_dir.join("checkpoints");
+        let read = |name: &str| {
+            let path = dir.join(name);
+            std::fs::read(&path).with_context(|| {
+                format!(
+                    "{} has no checkpoint to resume from ({} is missing)",
+                    run_dir.display(),
+                    path.display()
+                )
+            })
+        };
+        let state: serde_json::Value =
+            serde_json::from_slice(&read("slac-state.json")?).context("parse slac-state.json")?;
+        trainer
+            .restore_networks(&read("slac-networks.bin")?)
+            .context("load slac-networks.bin")?;
+        trainer
+            .restore_optimizers(&read("slac-optim.bin")?)
+            .context("load slac-optim.bin")?;
+        let count = |k: &str| {
+            state[k]
+                .as_u64()
+                .with_context(|| format!("slac-state.json lacks `{k}`"))
+        };
+        let r = Self {
+            updates: count("updates")?,
+            warmup_updates: count("warmup_updates")?,
+            version: count("version")?,
+            lr_halved: state["lr_halved"].as_bool().unwrap_or(false),
+            agent_steps: count("agent_steps")?,
+            lagrange: serde_json::from_value(state["lagrange"].clone())
+                .context("slac-state.json: `lagrange`")?,
+        };
+        if r.lr_halved {
+            trainer.scale_learning_rates(0.5);
+        }
+        Ok(r)
+    }
+}
+
+/// What a run's metrics.jsonl already counts (a resumed run continues them).
+#[derive(Debug, Clone, Default)]
+struct MetricsCounts {
+    episodes: u64,
+    reward_sum: f64,
+    cost_sum: f64,
+    eval_rounds: u64,
+}
+
+impl MetricsCounts {
+    fn read(run_dir: &Path) -> anyhow::Result<Self> {
+        let path = run_dir.join("metrics.jsonl");
+        let text = std::fs::read_to_string(&path).unwrap_or_default();
+        let mut c = Self::default();
+        for line in text.lines() {
+            // A line cut short by a kill is not a line.
+            let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+                continue;
+            };
+            match v["kind"].as_str() {
+                Some("episode") => {
+                    c.episodes += 1;
+                    c.reward_sum += v["reward_return"].as_f64().unwrap_or(0.0);
+                    c.cost_sum += v["cost_return"].as_f64().unwrap_or(0.0);
+                }
+                Some("eval") => c.eval_rounds += 1,
+                _ => {}
+            }
+        }
+        Ok(c)
+    }
+}
+
 /// The training thread.
 fn train(
     shared: &Shared,
@@ -553,6 +707,7 @@ fn train(
     device: &Device,
     tx: &Sender<FromTrainer>,
     run_dir: &Path,
+    resumed: Option<ResumeState>,
 ) -> anyhow::Result<TrainerReport> {
     let started = Instant::now();
     // Every update draws its batches and its noise from generators seeded by
@@ -578,19 +733,28 @@ fn train(
         ))
     };
 
-    // 1. The warm-up's data.
-    while shared.agent_steps.load(Ordering::Relaxed) < warm_agent
-        || shared.replay.lock().expect("replay lock").is_empty()
-    {
-        if stopped() {
-            return Ok(report);
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    // 2. The warm-up's latent-model updates.
     let mut non_finite = 0u64;
     let mut last_latent = f32::NAN;
-    while report.warmup_updates < schedule.warmup_updates && !aborted() {
+    let mut version = 2;
+    if let Some(r) = &resumed {
+        // A resumed run starts where its checkpoint was: after the warm-up.
+        report.warmup_updates = r.warmup_updates;
+        report.updates = r.updates;
+        report.lr_halved = r.lr_halved;
+        version = r.version;
+    } else {
+        // 1. The warm-up's data.
+        while shared.agent_steps.load(Ordering::Relaxed) < warm_agent
+            || shared.replay.lock().expect("replay lock").is_empty()
+        {
+            if stopped() {
+                return Ok(report);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    // 2. The warm-up's latent-model updates.
+    while resumed.is_none() && report.warmup_updates < schedule.warmup_updates && !aborted() {
         let mut rng = reseed(0, report.warmup_updates);
         let w = sample(&mut rng, schedule.latent_batch).context("an empty replay")?;
         match trainer.latent_step(&w) {
@@ -615,9 +779,10 @@ fn train(
             .ok();
         }
     }
-    let mut version = 2;
-    tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
-        .ok();
+    if resumed.is_none() {
+        tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
+            .ok();
+    }
 
     // 3. Update pairs on credit; once the run has its env steps, the credit
     // left (at most what pacing lets the actors run ahead) is used up.
@@ -660,7 +825,7 @@ fn train(
                 .ok();
         }
         if n.is_multiple_of(schedule.checkpoint_every) {
-            checkpoint(run_dir, &trainer, shared, n)?;
+            checkpoint(run_dir, &trainer, shared, &report, version)?;
         }
         if n.is_multiple_of(schedule.log_every)
             && let Some((latent, sac)) = last
@@ -687,7 +852,7 @@ fn train(
         tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
             .ok();
     }
-    checkpoint(run_dir, &trainer, shared, report.updates)?;
+    checkpoint(run_dir, &trainer, shared, &report, version)?;
     report.seconds = started.elapsed().as_secs_f64();
     Ok(report)
 }
@@ -697,15 +862,26 @@ fn checkpoint(
     run_dir: &Path,
     trainer: &SlacTrainer,
     shared: &Shared,
-    updates: u64,
+    report: &TrainerReport,
+    version: u64,
 ) -> anyhow::Result<()> {
+    let updates = report.updates;
     let dir = run_dir.join("checkpoints");
     write_checkpoint(&dir.join("slac-networks.bin"), &trainer.networks_bytes())?;
     write_checkpoint(&dir.join("slac-optim.bin"), &trainer.optimizer_bytes()?)?;
+    // λ and the step count read together: the log's steps after this count
+    // are what a resume applies to this λ.
+    let (lagrange, agent_steps) = {
+        let l = shared.lagrange.lock().expect("λ lock");
+        (l.clone(), shared.agent_steps.load(Ordering::Relaxed))
+    };
     let state = serde_json::json!({
         "updates": updates,
-        "agent_steps": shared.agent_steps.load(Ordering::Relaxed),
-        "lagrange": *shared.lagrange.lock().expect("λ lock"),
+        "warmup_updates": report.warmup_updates,
+        "version": version,
+        "lr_halved": report.lr_halved,
+        "agent_steps": agent_steps,
+        "lagrange": lagrange,
         "learning_rates": {
             "latent": trainer.train.latent_lr,
             "sac": trainer.train.sac_lr,
@@ -767,11 +943,12 @@ mod tests {
         )
         .unwrap();
         let device = safepix_models::ModelDevice::flex();
-        let (mut online, bytes) = SlacOnline::start(&dir, EnvKind::PointGoal1, &device).unwrap();
+        let (mut online, bytes) =
+            SlacOnline::start(&dir, EnvKind::PointGoal1, &device, false).unwrap();
         assert!(!bytes.is_empty());
         let lambda0 = online.lambda();
         for step in 0..20 {
-            online.on_transition(&msg(step, 2.0, flags::EVAL));
+            online.on_transition(&msg(step, 2.0, flags::EVAL)).unwrap();
         }
         assert_eq!(
             online.env_steps(),
@@ -783,10 +960,10 @@ mod tests {
         // A version this learner never published (it is at 1): refused, counted.
         let mut future = msg(1, 2.0, 0);
         future.header.policy_version = 5;
-        online.on_transition(&future);
+        online.on_transition(&future).unwrap();
         assert_eq!((online.env_steps(), online.foreign_versions), (0, 1));
         for step in 0..20 {
-            online.on_transition(&msg(step, 2.0, 0));
+            online.on_transition(&msg(step, 2.0, 0)).unwrap();
         }
         // 19 agent steps (the reset frame is not one), 2 env steps each.
         assert_eq!(online.env_steps(), 38);

@@ -16,22 +16,60 @@ fn kill(pid: i32) {
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
 }
 
+/// `safepix train` of Safe SLAC at the smoke sizes on PointGoal1 into
+/// `run_dir`, with `sets` (`key=value`) on top.
+fn slac_smoke(run_dir: &std::path::Path, sets: &[&str]) -> std::process::Command {
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
+    cmd.args(["--preset", "smoke"]);
+    for set in sets {
+        cmd.args(["--set", set]);
+    }
+    cmd.arg("--run-dir").arg(run_dir);
+    cmd
+}
+
+/// SIGKILLs every process a run started, and the supervisor itself; waits
+/// until they are gone.
+fn kill_everything(run: &mut Running) {
+    run.drain();
+    let mut pids: Vec<i32> = started_pids(&run.err_lines)
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect();
+    pids.push(run.child.id() as i32);
+    for &pid in &pids {
+        kill(pid);
+    }
+    let _ = run.wait(WATCHDOG);
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    while pids.iter().any(|&p| alive(p)) {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "killed processes linger"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Ages a dead run's iceoryx2 root so the next run's sweep (which leaves
+/// runs younger than 10 s alone: their first node may be starting) removes it.
+fn age(run_id: u64) {
+    let root = safepix_shm_schemas::topology::root_dir(run_id);
+    let aged = std::process::Command::new("touch")
+        .args(["-d", "1 minute ago", &root])
+        .status()
+        .unwrap();
+    assert!(aged.success(), "touch {root}");
+}
+
 #[test]
 fn safe_slac_training_survives_actors_killed_mid_episode_and_counts_every_episode_once() {
     let dir = TempDir::new("faults-slac");
     let run_dir = dir.path().join("run");
-    let mut cmd = safepix();
-    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
-    cmd.args(["--preset", "smoke", "--actors", "2"]);
     // Long enough to kill an actor three times: 16 episodes.
-    cmd.args([
-        "--set",
-        "slac.env_steps=16000",
-        "--set",
-        "slac.eval_every=100000",
-    ]);
-    cmd.arg("--run-dir").arg(&run_dir);
-    let mut run = Running::start(cmd);
+    let sets = ["slac.env_steps=16000", "slac.eval_every=100000"];
+    let mut run = Running::start(slac_smoke(&run_dir, &sets));
     let mut killed = 0;
     for incarnation in 0..3 {
         let line = run.wait_stderr(WATCHDOG, |l| {
@@ -105,33 +143,10 @@ fn after_a_sigkill_of_every_process_the_next_run_cleans_up_by_itself() {
     run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: started actor 1"));
     std::thread::sleep(Duration::from_millis(300));
     // Everything at once: the supervisor, the learner, both actors.
-    let mut pids: Vec<i32> = started_pids(&run.err_lines)
-        .into_iter()
-        .map(|(_, p)| p)
-        .collect();
-    pids.push(run.child.id() as i32);
-    for &pid in &pids {
-        kill(pid);
-    }
-    let _ = run.wait(WATCHDOG);
-    let deadline = std::time::Instant::now() + WATCHDOG;
-    while pids.iter().any(|&p| alive(p)) {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "killed processes linger"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    kill_everything(&mut run);
     let (files, root) = leftovers(dead_run);
     assert!(!files.is_empty() && root, "a SIGKILL leaves files behind");
-    // The sweep leaves runs younger than 10 s alone (their first node may be
-    // starting): age this one.
-    let root_dir = safepix_shm_schemas::topology::root_dir(dead_run);
-    let aged = std::process::Command::new("touch")
-        .args(["-d", "1 minute ago", &root_dir])
-        .status()
-        .unwrap();
-    assert!(aged.success());
+    age(dead_run);
 
     let out2 = dir.path().join("second.mcap");
     let mut cmd = safepix();
@@ -158,12 +173,8 @@ fn after_a_sigkill_of_every_process_the_next_run_cleans_up_by_itself() {
 fn a_full_disk_at_a_checkpoint_fails_the_run_cleanly_with_the_last_checkpoint_intact() {
     let dir = TempDir::new("faults-full");
     let run_dir = dir.path().join("run");
-    let mut cmd = safepix();
-    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
-    cmd.args(["--preset", "smoke", "--set", "slac.env_steps=200000"]);
-    cmd.args(["--set", "slac.eval_every=1000000"]);
-    cmd.arg("--run-dir").arg(&run_dir);
-    let mut run = Running::start(cmd);
+    let sets = ["slac.env_steps=200000", "slac.eval_every=1000000"];
+    let mut run = Running::start(slac_smoke(&run_dir, &sets));
     let ckpt = run_dir.join("checkpoints").join("slac-networks.bin");
     let deadline = std::time::Instant::now() + WATCHDOG;
     while !ckpt.exists() {
@@ -217,11 +228,7 @@ fn a_full_disk_at_a_checkpoint_fails_the_run_cleanly_with_the_last_checkpoint_in
 fn when_the_safe_slac_learner_is_killed_the_actors_exit_and_the_run_fails_cleanly() {
     let dir = TempDir::new("faults-learner");
     let run_dir = dir.path().join("run");
-    let mut cmd = safepix();
-    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
-    cmd.args(["--preset", "smoke", "--set", "slac.env_steps=200000"]);
-    cmd.arg("--run-dir").arg(&run_dir);
-    let mut run = Running::start(cmd);
+    let mut run = Running::start(slac_smoke(&run_dir, &["slac.env_steps=200000"]));
     let run_line = run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: run "));
     let run_id = run_id_of(&run_line);
     // Into continuous training: the first episode is logged.
@@ -319,12 +326,8 @@ fn ls3_training_survives_an_actor_killed_mid_episode_and_counts_every_episode_on
 fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
     let dir = TempDir::new("faults-resume");
     let run_dir = dir.path().join("run");
-    let mut cmd = safepix();
-    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
-    cmd.args(["--preset", "smoke", "--set", "slac.env_steps=12000"]);
-    cmd.args(["--set", "slac.eval_every=100000"]);
-    cmd.arg("--run-dir").arg(&run_dir);
-    let mut run = Running::start(cmd);
+    let sets = ["slac.env_steps=12000", "slac.eval_every=100000"];
+    let mut run = Running::start(slac_smoke(&run_dir, &sets));
     let run_line = run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: run "));
     let first_run = run_id_of(&run_line);
     // Wait for a checkpoint past the first, then kill every process.
@@ -341,16 +344,7 @@ fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
         }
         std::thread::sleep(Duration::from_millis(10));
     };
-    run.drain();
-    let mut pids: Vec<i32> = started_pids(&run.err_lines)
-        .into_iter()
-        .map(|(_, p)| p)
-        .collect();
-    pids.push(run.child.id() as i32);
-    for &pid in &pids {
-        kill(pid);
-    }
-    let _ = run.wait(WATCHDOG);
+    kill_everything(&mut run);
     assert!(
         !run_dir.join("summary.json").exists(),
         "killed before the end"
@@ -362,14 +356,7 @@ fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
         .count();
 
     // The killed run's files: old enough for the next run's sweep.
-    let root = safepix_shm_schemas::topology::root_dir(first_run);
-    assert!(
-        std::process::Command::new("touch")
-            .args(["-d", "1 minute ago", &root])
-            .status()
-            .unwrap()
-            .success()
-    );
+    age(first_run);
     let mut cmd = safepix();
     cmd.args(["resume", "--run-dir"]).arg(&run_dir);
     let mut resumed = Running::start(cmd);

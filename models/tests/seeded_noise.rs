@@ -162,16 +162,20 @@ fn seeded_training_is_bit_reproducible_across_processes() {
     assert_eq!(a, b, "two processes, the same updates, other weights");
 }
 
+/// Every float parameter value of the modules visited, as bits, in order.
+#[derive(Default)]
+struct Bits(Vec<u32>);
+
+impl burn::module::ModuleVisitor for Bits {
+    fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+        self.0
+            .extend(p.val().into_data().iter::<f32>().map(f32::to_bits));
+    }
+}
+
 /// Every parameter value of a trainer (networks, targets, α), as bits.
 fn values(tr: &safepix_models::slac::train::SlacTrainer) -> Vec<u32> {
-    struct Bits(Vec<u32>);
-    impl burn::module::ModuleVisitor for Bits {
-        fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
-            self.0
-                .extend(p.val().into_data().iter::<f32>().map(f32::to_bits));
-        }
-    }
-    let mut b = Bits(vec![]);
+    let mut b = Bits::default();
     tr.model.visit(&mut b);
     tr.actor.visit(&mut b);
     tr.q1.visit(&mut b);
@@ -264,14 +268,7 @@ fn an_ls3_trainer_restored_from_its_state_continues_bit_for_bit() {
             .unwrap();
     };
     let policy = |t: &Ls3Trainer| {
-        struct Bits(Vec<u32>);
-        impl burn::module::ModuleVisitor for Bits {
-            fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
-                self.0
-                    .extend(p.val().into_data().iter::<f32>().map(f32::to_bits));
-            }
-        }
-        let mut b = Bits(vec![]);
+        let mut b = Bits::default();
         t.policy().visit(&mut b);
         t.decoder().visit(&mut b);
         b.0

@@ -317,12 +317,8 @@ impl Ls3Trainer {
         r
     }
 
-    /// Every network, target and counter of the trainer for a checkpoint:
-    /// (networks record, optimizers' states, the two target counters). The
-    /// optimizer records refer to the networks' parameter ids: restore both
-    /// from one checkpoint ([`Self::restore_state`]).
-    pub fn state_bytes(&self) -> Result<TrainerState, crate::ModelError> {
-        let nets = crate::save_module(&Ls3Networks {
+    fn networks(&self) -> Ls3Networks {
+        Ls3Networks {
             encoder: self.encoder.clone(),
             decoder: self.decoder.clone(),
             dynamics: self.dynamics.clone(),
@@ -332,7 +328,15 @@ impl Ls3Trainer {
             constraint: self.constraint.clone(),
             safe_set: self.safe_set.clone(),
             safe_set_target: self.safe_set_target.clone(),
-        });
+        }
+    }
+
+    /// Every network, target and counter of the trainer for a checkpoint:
+    /// (networks record, optimizers' states, the two target counters). The
+    /// optimizer records refer to the networks' parameter ids: restore both
+    /// from one checkpoint ([`Self::restore_state`]).
+    pub fn state_bytes(&self) -> Result<TrainerState, crate::ModelError> {
+        let nets = crate::save_module(&self.networks());
         let optims = crate::save_optimizers(&[
             &self.vae_optim,
             &self.dynamics_optim,
@@ -356,17 +360,7 @@ impl Ls3Trainer {
             &state.optimizers[..],
             state.target_counters,
         );
-        let fresh = Ls3Networks {
-            encoder: self.encoder.clone(),
-            decoder: self.decoder.clone(),
-            dynamics: self.dynamics.clone(),
-            value: self.value.clone(),
-            value_target: self.value_target.clone(),
-            goal: self.goal.clone(),
-            constraint: self.constraint.clone(),
-            safe_set: self.safe_set.clone(),
-            safe_set_target: self.safe_set_target.clone(),
-        };
+        let fresh = self.networks();
         let n = crate::load_module(fresh, nets, &self.device)?;
         let mut o = [
             self.vae_optim.clone(),

@@ -403,3 +403,58 @@ fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
         );
     }
 }
+
+#[test]
+fn when_the_ls3_learner_is_killed_the_actors_exit_and_the_run_fails_cleanly() {
+    let dir = TempDir::new("faults-ls3-learner");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args([
+        "train",
+        "--algo",
+        "ls3",
+        "--env",
+        "navigation",
+        "--preset",
+        "smoke",
+    ]);
+    cmd.args([
+        "--actors",
+        "2",
+        "--iterations",
+        "50",
+        "--episodes-per-iteration",
+        "4",
+    ]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix train: ls3 on"));
+    run.wait_stderr(WATCHDOG, |l| l.starts_with("ls3 ["));
+    // The online run's id: the last run line (the first ones collected data).
+    let run_line = run
+        .err_lines
+        .iter()
+        .rev()
+        .find(|l| l.starts_with("safepix: run "))
+        .unwrap()
+        .clone();
+    let run_id = run_id_of(&run_line);
+    let learner = started_pids(&run.err_lines)
+        .into_iter()
+        .rev()
+        .find(|(n, _)| n == "learner")
+        .unwrap()
+        .1;
+    kill(learner);
+    let status = run.wait(WATCHDOG);
+    assert!(!status.success(), "a run without its learner must fail");
+    let stderr = run.err_lines.join("\n");
+    assert!(stderr.contains("the learner failed"), "{stderr}");
+    for (name, pid) in started_pids(&run.err_lines) {
+        assert!(!alive(pid), "{name} (pid {pid}) outlived the run");
+    }
+    // What was published before stays: version 1 and its trainer state.
+    assert!(run_dir.join("checkpoints").join("policy-v1.bin").exists());
+    let (files, root) = leftovers(run_id);
+    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}

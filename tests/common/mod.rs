@@ -48,6 +48,8 @@ pub struct Running {
     pub stderr: mpsc::Receiver<String>,
     pub out_lines: Vec<String>,
     pub err_lines: Vec<String>,
+    /// Where the next `wait_stderr` starts looking.
+    cursor: usize,
 }
 
 fn pump(r: impl std::io::Read + Send + 'static) -> mpsc::Receiver<String> {
@@ -74,6 +76,7 @@ impl Running {
             stderr,
             out_lines: vec![],
             err_lines: vec![],
+            cursor: 0,
         }
     }
 
@@ -85,14 +88,17 @@ impl Running {
         }
     }
 
-    /// Waits until a stderr line satisfies `pred`, returning it.
+    /// Waits until a stderr line after the previous match satisfies
+    /// `pred`, returning it. (Lines that arrived together with the previous
+    /// match are searched too: waits for a sequence of lines never miss one.)
     pub fn wait_stderr(&mut self, timeout: Duration, pred: impl Fn(&str) -> bool) -> String {
         let deadline = Instant::now() + timeout;
-        let mut seen = self.err_lines.len();
+        let mut seen = self.cursor;
         loop {
             self.drain();
-            if let Some(l) = self.err_lines[seen..].iter().find(|l| pred(l)) {
-                return l.clone();
+            if let Some(i) = self.err_lines[seen..].iter().position(|l| pred(l)) {
+                self.cursor = seen + i + 1;
+                return self.err_lines[seen + i].clone();
             }
             seen = self.err_lines.len();
             if Instant::now() > deadline {

@@ -458,3 +458,46 @@ fn when_the_ls3_learner_is_killed_the_actors_exit_and_the_run_fails_cleanly() {
     let (files, root) = leftovers(run_id);
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }
+
+#[test]
+fn non_finite_weights_are_never_published_and_the_run_says_which_tensor() {
+    let dir = TempDir::new("faults-nan");
+    let run_dir = dir.path().join("run");
+    // The NaN goes in after update 30, a publishing update (every 5).
+    let mut cmd = slac_smoke(&run_dir, &["slac.env_steps=12000"]);
+    cmd.env("SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE", "30");
+    let mut run = Running::start(cmd);
+    let status = run.wait(WATCHDOG);
+    let stderr = run.err_lines.join("\n");
+    assert_eq!(status.code(), Some(1), "an error exit: {stderr}");
+    assert!(
+        stderr.contains("refusing to publish weights")
+            && stderr.contains("parameter `actor.")
+            && stderr.contains("not finite"),
+        "the refusal names the tensor: {stderr}"
+    );
+    // The last checkpoint (update 25) is whole and finite.
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run_dir.join("checkpoints").join("slac-state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["updates"], 25);
+    let bytes = std::fs::read(run_dir.join("checkpoints").join("slac-networks.bin")).unwrap();
+    let mut t = safepix_models::slac::train::SlacTrainer::new(
+        safepix_models::slac::SlacPreset::Smoke.config(2),
+        safepix_models::slac::train::SlacTrainConfig::new(),
+        &safepix_models::ModelDevice::flex(),
+    );
+    t.restore_networks(&bytes).unwrap();
+    assert!(
+        t.policy_bytes().is_ok(),
+        "the checkpoint's weights are finite"
+    );
+    let run_line = run
+        .err_lines
+        .iter()
+        .find(|l| l.starts_with("safepix: run "))
+        .unwrap();
+    let (files, root) = leftovers(run_id_of(run_line));
+    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}

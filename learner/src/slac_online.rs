@@ -717,6 +717,11 @@ fn train(
         Rng::new(derive_seed(schedule.seed, &[7, phase, n]))
     };
     let mut report = TrainerReport::default();
+    // Fault injection for the test suite: a NaN written into the actor's
+    // weights after this update (docs/RELIABILITY.md).
+    let poison_at: Option<u64> = std::env::var("SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE")
+        .ok()
+        .and_then(|v| v.parse().ok());
     let warm_agent = schedule
         .warmup_env_steps
         .div_ceil(schedule.action_repeat.max(1));
@@ -819,6 +824,10 @@ fn train(
         }
         report.updates += 1;
         let n = report.updates;
+        if poison_at == Some(n) {
+            eprintln!("learner: fault injection: a NaN in the actor's weights after update {n}");
+            trainer.poison_actor();
+        }
         if n.is_multiple_of(schedule.publish_every) {
             version += 1;
             tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))

@@ -110,8 +110,13 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         .with_context(|| format!("parse {}", dir.join(CONFIG_FILE).display()))?;
     cfg.validate()?;
     anyhow::ensure!(
+        !dir.join("summary.json").exists(),
+        "{} finished (summary.json): there is nothing to resume",
+        dir.display()
+    );
+    anyhow::ensure!(
         dir.join("checkpoints").join("slac-state.json").exists(),
-        "{} has no checkpoint yet (the first comes {} update pairs after the warm-up); train it again instead",
+        "{} has no checkpoint yet (the first comes {} update pairs after the warm-up): remove it, or pass another --run-dir, and train again",
         dir.display(),
         cfg.slac.checkpoint_every
     );

@@ -392,6 +392,14 @@ fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
     assert_eq!(numbers, (1..=numbers.len() as u64).collect::<Vec<_>>());
     assert!(run_dir.join("run.part-0.mcap").exists());
     assert!(run_dir.join("summary.json").exists());
+    // A finished run is not resumed again.
+    let out = safepix()
+        .args(["resume", "--run-dir"])
+        .arg(&run_dir)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to resume"));
     for id in [
         first_run,
         u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap(),
@@ -500,4 +508,32 @@ fn non_finite_weights_are_never_published_and_the_run_says_which_tensor() {
         .unwrap();
     let (files, root) = leftovers(run_id_of(run_line));
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}
+
+#[test]
+fn resume_refuses_what_it_cannot_continue_and_says_why() {
+    let dir = TempDir::new("faults-resume-refused");
+    let resume = |d: &std::path::Path| {
+        let out = safepix()
+            .args(["resume", "--run-dir"])
+            .arg(d)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    assert!(resume(&empty).contains("holds no run"));
+    let ls3 = dir.path().join("ls3");
+    std::fs::create_dir_all(&ls3).unwrap();
+    std::fs::write(ls3.join("config.toml"), "algo = \"ls3\"\n").unwrap();
+    assert!(resume(&ls3).contains("Safe SLAC runs so far"));
+    // A Safe SLAC run as if killed before its first checkpoint.
+    let early = dir.path().join("early");
+    let out = slac_smoke(&early, &[]).output().unwrap();
+    assert!(out.status.success());
+    std::fs::remove_file(early.join("summary.json")).unwrap();
+    std::fs::remove_file(early.join("checkpoints").join("slac-state.json")).unwrap();
+    assert!(resume(&early).contains("no checkpoint yet"));
 }

@@ -29,6 +29,25 @@ fn slac_smoke(run_dir: &std::path::Path, sets: &[&str]) -> std::process::Command
     cmd
 }
 
+/// `safepix train` of LS³ at the smoke sizes on Navigation into `run_dir`:
+/// 2 actors, `iterations` of K = 4.
+fn ls3_smoke(run_dir: &std::path::Path, iterations: usize) -> std::process::Command {
+    let mut cmd = safepix();
+    cmd.args([
+        "train",
+        "--algo",
+        "ls3",
+        "--env",
+        "navigation",
+        "--preset",
+        "smoke",
+    ]);
+    cmd.args(["--actors", "2", "--episodes-per-iteration", "4"]);
+    cmd.arg("--iterations").arg(iterations.to_string());
+    cmd.arg("--run-dir").arg(run_dir);
+    cmd
+}
+
 /// SIGKILLs every process a run started, and the supervisor itself; waits
 /// until they are gone.
 fn kill_everything(run: &mut Running) {
@@ -251,26 +270,7 @@ fn when_the_safe_slac_learner_is_killed_the_actors_exit_and_the_run_fails_cleanl
 fn ls3_training_survives_an_actor_killed_mid_episode_and_counts_every_episode_once() {
     let dir = TempDir::new("faults-ls3");
     let run_dir = dir.path().join("run");
-    let mut cmd = safepix();
-    cmd.args([
-        "train",
-        "--algo",
-        "ls3",
-        "--env",
-        "navigation",
-        "--preset",
-        "smoke",
-    ]);
-    cmd.args([
-        "--actors",
-        "2",
-        "--iterations",
-        "2",
-        "--episodes-per-iteration",
-        "4",
-    ]);
-    cmd.arg("--run-dir").arg(&run_dir);
-    let mut run = Running::start(cmd);
+    let mut run = Running::start(ls3_smoke(&run_dir, 2));
     // Online (after the offline phase's collections): the first episode is
     // in; actor 1 is in the middle of one.
     run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix train: ls3 on"));
@@ -416,26 +416,7 @@ fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
 fn when_the_ls3_learner_is_killed_the_actors_exit_and_the_run_fails_cleanly() {
     let dir = TempDir::new("faults-ls3-learner");
     let run_dir = dir.path().join("run");
-    let mut cmd = safepix();
-    cmd.args([
-        "train",
-        "--algo",
-        "ls3",
-        "--env",
-        "navigation",
-        "--preset",
-        "smoke",
-    ]);
-    cmd.args([
-        "--actors",
-        "2",
-        "--iterations",
-        "50",
-        "--episodes-per-iteration",
-        "4",
-    ]);
-    cmd.arg("--run-dir").arg(&run_dir);
-    let mut run = Running::start(cmd);
+    let mut run = Running::start(ls3_smoke(&run_dir, 50));
     run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix train: ls3 on"));
     run.wait_stderr(WATCHDOG, |l| l.starts_with("ls3 ["));
     // The online run's id: the last run line (the first ones collected data).

@@ -49,8 +49,9 @@ enum Command {
     /// iterations of K planned episodes over the pipeline) into a run directory.
     Train(crate::train::TrainArgs),
     /// Continue a stopped or killed training run from its last checkpoint
-    /// (Safe SLAC: networks, optimizers, λ, counters, and the replay rebuilt
-    /// from its log).
+    /// (LS³: the trainer's state, counters, and D rebuilt from the datasets and
+    /// the online episodes; Safe SLAC: networks, optimizers, λ, counters, and
+    /// the replay rebuilt from its log).
     Resume {
         #[arg(long)]
         run_dir: PathBuf,
@@ -180,7 +181,7 @@ pub struct LearnerArgs {
     /// (ls3.json and the offline checkpoint; slac.json).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
-    /// Safe-slac: continue the run in --run-dir from its last checkpoint.
+    /// Ls3, safe-slac: continue the run in --run-dir from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
     /// Ls3, safe-slac: the burn device the models train on.
@@ -241,6 +242,10 @@ pub struct ActorArgs {
     /// LS³: the burn device the planner runs on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub ls3_device: DeviceArg,
+    /// LS³ deterministic mode: run exactly K episodes with each version, then
+    /// wait for the next; episode e's env and planner are seeded from e alone.
+    #[arg(long, value_name = "K")]
+    pub ls3_lockstep: Option<u64>,
     /// Act with the learner's Safe SLAC policy; the run directory holds
     /// slac.json (network sizes, warm-up, pacing, evaluation).
     #[arg(long)]
@@ -271,6 +276,7 @@ impl LearnerArgs {
             },
             LearnerModeArg::Ls3 => Mode::Ls3 {
                 device: self.device.choice(),
+                resume: self.resume,
                 run_dir: self
                     .run_dir
                     .clone()
@@ -339,6 +345,7 @@ impl ActorArgs {
                 horizon: self.ls3_horizon,
                 delta_s: self.ls3_delta_s,
                 device: self.ls3_device.choice(),
+                lockstep: self.ls3_lockstep,
                 ..safepix_actors::Ls3Acting::new(crate::pretrain::preset(p))
             }),
             slac: self
@@ -371,7 +378,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
         Some(Command::Pretrain(args)) => crate::pretrain::run(&args),
         Some(Command::Train(args)) => crate::train::run(&args),
-        Some(Command::Resume { run_dir }) => crate::slac::resume(&run_dir),
+        Some(Command::Resume { run_dir }) => crate::train::resume(&run_dir),
         Some(Command::Cleanup { run_id }) => {
             let runs = match run_id {
                 Some(id) => {

@@ -31,6 +31,11 @@ pub struct RunConfig {
     pub device: String,
     /// Actor processes.
     pub actors: usize,
+    /// One actor in lockstep with the learner (K episodes per version, each
+    /// seeded from its index): a killed and resumed run ends bit-identical to
+    /// an uninterrupted one.
+    #[serde(default)]
+    pub deterministic: bool,
     /// U: online iterations.
     pub iterations: usize,
     /// K: counted episodes per iteration.
@@ -180,6 +185,11 @@ impl Settings for RunConfig {
             "`actors` must be at most 64, found {}",
             self.actors
         );
+        ensure!(
+            !self.deterministic || self.actors == 1,
+            "`deterministic` runs one actor, found actors = {}",
+            self.actors
+        );
         let unit: [(&str, f64); 2] = [
             ("planner.delta_s", self.planner.delta_s),
             ("pretrain.safe_set_gamma", p.safe_set_gamma),
@@ -298,6 +308,7 @@ mod tests {
 
     fn config() -> RunConfig {
         RunConfig {
+            deterministic: false,
             algo: "ls3".into(),
             env: "navigation".into(),
             preset: "cpu".into(),

@@ -166,6 +166,7 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
         seed: args.seed,
         device: args.device.name().into(),
         actors: args.actors,
+        deterministic: false,
         iterations,
         episodes_per_iteration,
         planner: PlannerConfig {

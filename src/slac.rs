@@ -74,6 +74,10 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         args.seeds.is_none(),
         "--seeds is LS³'s for now; run one --seed at a time with --algo safe-slac"
     );
+    anyhow::ensure!(
+        !args.deterministic,
+        "--deterministic is built for LS³ so far; Safe SLAC's resume continues a run, but not bit for bit"
+    );
     let cfg = resolve(args)?;
     let started = Instant::now();
     let dir = run_dir(args, &cfg);
@@ -99,13 +103,6 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
     let dir = std::fs::canonicalize(dir).with_context(|| format!("{}", dir.display()))?;
     let text = std::fs::read_to_string(dir.join(CONFIG_FILE))
         .with_context(|| format!("{} holds no run ({CONFIG_FILE})", dir.display()))?;
-    let table: toml::Table = toml::from_str(&text)
-        .with_context(|| format!("parse {}", dir.join(CONFIG_FILE).display()))?;
-    anyhow::ensure!(
-        table.get("algo").and_then(toml::Value::as_str) == Some("safe-slac"),
-        "{}: resume is built for Safe SLAC runs so far (LS³ checkpoints hold the trainer's state, but no resume drives them yet)",
-        dir.display()
-    );
     let cfg: SlacRunConfig = toml::from_str(&text)
         .with_context(|| format!("parse {}", dir.join(CONFIG_FILE).display()))?;
     cfg.validate()?;

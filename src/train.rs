@@ -47,6 +47,12 @@ pub struct TrainArgs {
     /// the same configuration is read, not run again.
     #[arg(long, value_parser = parse_seeds, conflicts_with = "seed")]
     pub seeds: Option<Seeds>,
+    /// One actor in lockstep with the learner (LS³: K episodes with each
+    /// version, every episode seeded from its index), so that a run killed
+    /// and continued with `safepix resume` ends with weights bit-identical
+    /// to the same run uninterrupted.
+    #[arg(long)]
+    pub deterministic: bool,
 }
 
 /// The seeds of `--seeds`.
@@ -86,6 +92,13 @@ pub fn resolve(args: &TrainArgs) -> anyhow::Result<RunConfig> {
     }
     if let Some(d) = args.delta_s {
         cfg.planner.delta_s = d;
+    }
+    if args.deterministic {
+        if cfg.actors != 1 {
+            eprintln!("safepix train: --deterministic runs one actor");
+        }
+        cfg.deterministic = true;
+        cfg.actors = 1;
     }
     cfg.validate().context("flags")?;
     crate::pretrain::finish_config(&args.base, cfg)
@@ -184,6 +197,7 @@ pub fn run_one(
         offline(&args.base, cfg)?
     };
     let run_dir: PathBuf = std::fs::canonicalize(&off.run_dir)?;
+    clear_online_state(&run_dir)?;
     cfg.write(&run_dir.join(CONFIG_FILE))?;
     let run_cfg = Ls3RunConfig {
         pretrain: off.config.clone(),
@@ -193,13 +207,112 @@ pub fn run_one(
         episodes_per_iteration: cfg.episodes_per_iteration,
     };
     write_json(&Ls3RunConfig::path(&run_dir), &run_cfg)?;
+    online(cfg, &run_dir, &off.summary["report"], started, None)
+}
 
+/// A fresh `train` into a directory that held online iterations starts them
+/// afresh: the earlier trainer state and online episodes go (`resume`
+/// continues them instead).
+fn clear_online_state(run_dir: &std::path::Path) -> anyhow::Result<()> {
+    let state = safepix_learner::ls3_online::Ls3State::path(run_dir);
+    if !state.exists() && !run_dir.join("online").exists() {
+        return Ok(());
+    }
+    eprintln!(
+        "safepix train: {} held online iterations; starting them afresh (`safepix resume` would have continued them)",
+        run_dir.display()
+    );
+    let _ = std::fs::remove_file(&state);
+    let online = run_dir.join("online");
+    if online.exists() {
+        std::fs::remove_dir_all(&online).with_context(|| format!("remove {}", online.display()))?;
+    }
+    for entry in std::fs::read_dir(run_dir.join("checkpoints"))? {
+        let path = entry?.path();
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        if name.starts_with("ls3-networks-v") || name.starts_with("ls3-optim-v") {
+            std::fs::remove_file(&path).with_context(|| format!("remove {}", path.display()))?;
+        }
+    }
+    Ok(())
+}
+
+/// `safepix resume --run-dir DIR` of an LS³ run: the online iterations go on
+/// from the last checkpoint (`checkpoints/ls3-state.json`), with the trainer's
+/// whole state and D rebuilt from the datasets and `online/iteration-*.mcap`.
+pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
+    let started = Instant::now();
+    let config = dir.join(CONFIG_FILE);
+    let text = std::fs::read_to_string(&config)
+        .with_context(|| format!("{} holds no run ({CONFIG_FILE})", dir.display()))?;
+    let table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("parse {}", config.display()))?;
+    match table.get("algo").and_then(toml::Value::as_str) {
+        Some("safe-slac") => return crate::slac::resume(dir),
+        Some("ls3") => {}
+        other => anyhow::bail!(
+            "{}: `algo` is {other:?}; resume knows \"ls3\" and \"safe-slac\"",
+            config.display()
+        ),
+    }
+    let dir = std::fs::canonicalize(dir).with_context(|| format!("{}", dir.display()))?;
+    let summary: serde_json::Value = std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    // The offline phase's summary.json until the online iterations finish.
+    anyhow::ensure!(
+        summary["episodes_online"].is_null(),
+        "{} finished (summary.json): there is nothing to resume",
+        dir.display()
+    );
+    anyhow::ensure!(
+        safepix_learner::ls3_online::Ls3State::path(&dir).exists(),
+        "{} has no checkpoint yet (the first is written after iteration 1's update): train it again with --reuse-offline",
+        dir.display()
+    );
+    let cfg: RunConfig =
+        toml::from_str(&text).with_context(|| format!("parse {}", config.display()))?;
+    cfg.validate()
+        .with_context(|| format!("{}", config.display()))?;
+    let earlier = (0..)
+        .take_while(|k| dir.join(format!("run.part-{k}.mcap")).exists())
+        .count() as u64;
+    eprintln!(
+        "safepix resume: ls3 on {} ({}) in {}, resume {}",
+        cfg.env,
+        cfg.preset,
+        dir.display(),
+        earlier + 1
+    );
+    // Deterministic runs seed episodes by their index, which goes on; others
+    // get fresh env seeds, so the resumed run does not replay its episodes.
+    let actor_seed = (!cfg.deterministic)
+        .then(|| safepix_envs::rng::derive_seed(cfg.seed, &[0x7265_7375_6d65, earlier + 1]));
+    Ok(
+        match online(&cfg, &dir, &summary["report"], started, actor_seed)? {
+            Ok(_) => 0,
+            Err(code) => code,
+        },
+    )
+}
+
+/// The online iterations over the pipeline (a resumed run's with
+/// `actor_seed`), then the plot and summary.json.
+fn online(
+    cfg: &RunConfig,
+    run_dir: &std::path::Path,
+    offline_report: &serde_json::Value,
+    started: Instant,
+    actor_seed: Option<u64>,
+) -> anyhow::Result<Result<serde_json::Value, i32>> {
+    let env: safepix_envs::EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut collect = CollectArgs::parse_default();
-    collect.env = args.base.env;
+    collect.env = env;
     collect.policy = PolicyKind::Teacher; // the fixed start of the task
     collect.actors = cfg.actors;
-    collect.seed = cfg.seed;
-    let mode = [
+    collect.seed = actor_seed.unwrap_or(cfg.seed);
+    let mut mode = vec![
         "--mode".to_string(),
         "ls3".into(),
         "--run-dir".into(),
@@ -207,6 +320,10 @@ pub fn run_one(
         "--device".into(),
         cfg.device.clone(),
     ];
+    let resumed = safepix_learner::ls3_online::Ls3State::path(run_dir).exists();
+    if resumed {
+        mode.push("--resume".into());
+    }
     let nets_preset = format!("{:?}", cfg.pretrain.preset).to_lowercase();
     let mut actor_extra = vec![
         "--ls3-preset".to_string(),
@@ -221,9 +338,22 @@ pub fn run_one(
     if !cfg.planner.safe_set {
         actor_extra.push("--ls3-no-safe-set".into());
     }
+    if cfg.deterministic {
+        actor_extra.push("--ls3-lockstep".into());
+        actor_extra.push(cfg.episodes_per_iteration.to_string());
+    }
     eprintln!(
-        "safepix train: ls3 on {} ({}): {} iteration(s) of {} episode(s) with {} actor(s)",
-        cfg.env, cfg.preset, cfg.iterations, cfg.episodes_per_iteration, cfg.actors
+        "safepix train: ls3 on {} ({}): {} iteration(s) of {} episode(s) with {} actor(s){}",
+        cfg.env,
+        cfg.preset,
+        cfg.iterations,
+        cfg.episodes_per_iteration,
+        cfg.actors,
+        if cfg.deterministic {
+            ", deterministic"
+        } else {
+            ""
+        }
     );
     let (report, restarts, frames) =
         match supervise(&collect, &mode, &actor_extra, Duration::from_secs(600))? {
@@ -255,15 +385,19 @@ pub fn run_one(
         "wall_clock_s": started.elapsed().as_secs_f64(),
         "iterations": cfg.iterations,
         "episodes_per_iteration": cfg.episodes_per_iteration,
+        "deterministic": cfg.deterministic,
         "ablation": {
             "safe_set": cfg.planner.safe_set,
             "recursive_safe_set": cfg.pretrain.recursive_safe_set,
             "horizon": cfg.planner.horizon,
             "delta_s": cfg.planner.delta_s,
         },
-        "offline": off.summary["report"],
+        "offline": offline_report,
         "actor_restarts": restarts,
         "frames": frames,
+        "resumes": (0..)
+            .take_while(|k| run_dir.join(format!("run.part-{k}.mcap")).exists())
+            .count(),
         "learner": report,
     });
     write_json(&run_dir.join("summary.json"), &summary).context("write summary.json")?;

@@ -448,6 +448,181 @@ fn when_the_ls3_learner_is_killed_the_actors_exit_and_the_run_fails_cleanly() {
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }
 
+/// Every policy version a deterministic LS³ run published, as parameter bits.
+fn published_policies(run_dir: &std::path::Path) -> Vec<Vec<u32>> {
+    let cfg = safepix_learner::ls3_online::Ls3RunConfig::load(run_dir).unwrap();
+    let dev = safepix_models::ModelDevice::flex();
+    let nets = cfg.pretrain.nets();
+    (1..)
+        .map(|v| run_dir.join("checkpoints").join(format!("policy-v{v}.bin")))
+        .take_while(|p| p.exists())
+        .map(|p| {
+            let bytes = std::fs::read(&p).unwrap();
+            let policy = safepix_models::load_module(nets.policy(&dev), &bytes, &dev).unwrap();
+            safepix_models::parameter_bits(&policy)
+        })
+        .collect()
+}
+
+/// The online episodes of every iteration file, and the counted episode
+/// lines of metrics.jsonl (return, steps, version).
+fn online_record(run_dir: &std::path::Path, iterations: usize) -> (Vec<usize>, Vec<String>) {
+    let mut frames = vec![];
+    for i in 1..=iterations {
+        let path = safepix_learner::ls3_online::iteration_file(run_dir, i);
+        let eps = safepix_learner::dataset::read_dataset(&path).unwrap();
+        frames.push(eps.len());
+    }
+    let counted = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|l| l["kind"] == "episode" && l["counted"] == true)
+        .map(|l| {
+            format!(
+                "{} {} {} {}",
+                l["online_episode"], l["policy_version"], l["steps"], l["return"]
+            )
+        })
+        .collect();
+    (frames, counted)
+}
+
+#[test]
+fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterrupted_run() {
+    let dir = TempDir::new("faults-ls3-deterministic");
+    // One offline phase for both runs.
+    let base = dir.path().join("base");
+    // Trained long enough that some plans are feasible (not all fallbacks).
+    let steps = "pretrain.steps=[1000,1000,1000,1000,1000,1000]";
+    let out = safepix()
+        .args(["pretrain", "--env", "navigation", "--preset", "smoke"])
+        .args(["--set", steps])
+        .arg("--run-dir")
+        .arg(&base)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let train = |run_dir: &std::path::Path| {
+        let copied = std::process::Command::new("cp")
+            .arg("-r")
+            .arg(&base)
+            .arg(run_dir)
+            .status()
+            .unwrap();
+        assert!(copied.success());
+        let mut cmd = safepix();
+        cmd.args(["train", "--env", "navigation", "--preset", "smoke"]);
+        // Without the safe-set constraint some of the smoke models' plans are
+        // feasible, so the dynamics' samples (burn's RNG) reach the actions.
+        cmd.args(["--reuse-offline", "--deterministic", "--no-safe-set"]);
+        cmd.args(["--set", steps]);
+        cmd.args(["--iterations", "4", "--episodes-per-iteration", "2"]);
+        cmd.arg("--run-dir").arg(run_dir);
+        cmd
+    };
+    let whole = dir.path().join("whole");
+    let mut run = Running::start(train(&whole));
+    assert!(run.wait(WATCHDOG).success(), "{:?}", run.err_lines);
+    let uninterrupted = run.json();
+    assert_eq!(uninterrupted["deterministic"], true);
+    let ls3 = &uninterrupted["learner"]["ls3"];
+    assert!(
+        ls3["random_actions"].as_u64() < ls3["env_steps"].as_u64(),
+        "some actions were planned: {ls3}"
+    );
+
+    // The same run, its learner SIGKILLed mid-episode during iteration 3.
+    let killed = dir.path().join("killed");
+    let mut run = Running::start(train(&killed));
+    run.wait_stderr(WATCHDOG, |l| l.contains("publishing version 3"));
+    let learner = started_pids(&run.err_lines)
+        .into_iter()
+        .find(|(n, _)| n == "learner")
+        .unwrap()
+        .1;
+    kill(learner);
+    let status = run.wait(WATCHDOG);
+    assert!(!status.success(), "a run without its learner fails");
+    assert!(run.err_lines.join("\n").contains("the learner failed"));
+    for (name, pid) in started_pids(&run.err_lines) {
+        assert!(!alive(pid), "{name} (pid {pid}) outlived the run");
+    }
+    assert!(
+        !killed.join("summary.json").exists() || {
+            let s: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(killed.join("summary.json")).unwrap(),
+            )
+            .unwrap();
+            s["phase"] == "offline"
+        }
+    );
+    let first_run = run_id_of(
+        run.err_lines
+            .iter()
+            .rev()
+            .find(|l| l.starts_with("safepix: run "))
+            .unwrap(),
+    );
+    // The supervisor outlived its learner and cleaned up the run's files.
+    let (files, root) = leftovers(first_run);
+    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+    let mut cmd = safepix();
+    cmd.args(["resume", "--run-dir"]).arg(&killed);
+    let mut resumed = Running::start(cmd);
+    assert!(
+        resumed.wait(WATCHDOG).success(),
+        "resume failed: {:?}",
+        resumed.err_lines
+    );
+    let stderr = resumed.err_lines.join("\n");
+    assert!(
+        stderr.contains("learner: ls3 resumed after iteration"),
+        "{stderr}"
+    );
+    let summary = resumed.json();
+    assert_eq!(summary["resumes"], 1);
+
+    // Bit for bit: every published version, the figures, the episodes.
+    let (a, b) = (published_policies(&whole), published_policies(&killed));
+    assert_eq!(a.len(), 5, "versions 1..=5");
+    assert_eq!(b.len(), a.len());
+    for (v, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert!(x == y, "policy version {} differs after the resume", v + 1);
+    }
+    for key in [
+        "episodes_online",
+        "env_steps",
+        "mean_return",
+        "success_rate",
+    ] {
+        assert_eq!(summary[key], uninterrupted[key], "{key}");
+    }
+    assert_eq!(online_record(&killed, 4), online_record(&whole, 4));
+    assert!(killed.join("run.part-0.mcap").exists());
+    // A finished run is not resumed again.
+    let out = safepix()
+        .args(["resume", "--run-dir"])
+        .arg(&killed)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to resume"));
+    let resumed_id =
+        u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
+    for id in [first_run, resumed_id] {
+        let (files, root) = leftovers(id);
+        assert!(
+            files.is_empty() && !root,
+            "stale shared memory of {id:016x}: {files:?}"
+        );
+    }
+}
+
 #[test]
 fn non_finite_weights_are_never_published_and_the_run_says_which_tensor() {
     let dir = TempDir::new("faults-nan");
@@ -509,7 +684,9 @@ fn resume_refuses_what_it_cannot_continue_and_says_why() {
     let ls3 = dir.path().join("ls3");
     std::fs::create_dir_all(&ls3).unwrap();
     std::fs::write(ls3.join("config.toml"), "algo = \"ls3\"\n").unwrap();
-    assert!(resume(&ls3).contains("Safe SLAC runs so far"));
+    assert!(resume(&ls3).contains("no checkpoint yet"));
+    std::fs::write(ls3.join("config.toml"), "algo = \"sac\"\n").unwrap();
+    assert!(resume(&ls3).contains("resume knows"));
     // A Safe SLAC run as if killed before its first checkpoint.
     let early = dir.path().join("early");
     let out = slac_smoke(&early, &[]).output().unwrap();

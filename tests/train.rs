@@ -104,10 +104,25 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     let png = std::fs::read(run_dir.join("plots").join("learning_curves.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     assert!(run_dir.join("ls3.json").exists());
-    // The trainer's whole state beside the published versions.
-    for f in ["ls3-networks.bin", "ls3-optim.bin", "ls3-state.json"] {
+    // The trainer's whole state beside the published versions: the last
+    // version's files only, named by ls3-state.json (written last).
+    let state = safepix_learner::ls3_online::Ls3State::load(&run_dir).unwrap();
+    assert_eq!(state.published_version, 3);
+    assert_eq!(state.iteration, 2);
+    assert_eq!(state.episodes, summary["episodes_online"].as_u64().unwrap());
+    for f in [&state.networks, &state.optimizers] {
         assert!(run_dir.join("checkpoints").join(f).exists(), "{f}");
     }
+    assert!(!run_dir.join("checkpoints").join("ls3-networks-v2.bin").exists());
+    // Every counted online episode, once, in its iteration's file.
+    let stored: usize = (1..=2)
+        .map(|i| {
+            read_dataset(&safepix_learner::ls3_online::iteration_file(&run_dir, i))
+                .unwrap()
+                .len()
+        })
+        .sum();
+    assert_eq!(stored as u64, state.episodes);
     // The resolved configuration, with the --set overrides in it.
     let config: toml::Table =
         toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();

@@ -88,6 +88,11 @@ pub struct Ls3Acting {
     pub delta_s: Option<f64>,
     /// The burn device the planner runs on.
     pub device: safepix_models::DeviceChoice,
+    /// Deterministic mode (one actor, one slot): exactly K episodes with
+    /// each version, then wait for the next. Episode e = (version − 1)·K + n
+    /// has its env and planner (and burn's RNG) seeded from e alone, so a
+    /// resumed run replays exactly what an uninterrupted one would.
+    pub lockstep: Option<u64>,
 }
 
 impl Ls3Acting {
@@ -98,6 +103,7 @@ impl Ls3Acting {
             horizon: None,
             delta_s: None,
             device: safepix_models::DeviceChoice::Cpu,
+            lockstep: None,
         }
     }
 }
@@ -286,6 +292,16 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     let (mut warmup_steps, mut trained_steps) = (0u64, 0u64);
     let mut eval_slot: Option<Slot> = None;
     let mut paused = Duration::ZERO;
+    // LS³ lockstep: (version, episodes begun with it).
+    let mut lockstep_count = (0u64, 0u64);
+    if cfg.ls3.is_some_and(|a| a.lockstep.is_some()) {
+        anyhow::ensure!(
+            cfg.actors == 1 && slots.len() == 1,
+            "LS³ lockstep (deterministic mode) runs one actor with one env, not {} × {}",
+            cfg.actors,
+            slots.len()
+        );
+    }
     let mut status = ActorStatus {
         schema_version: SCHEMA_VERSION,
         actor_id: cfg.actor_id,
@@ -469,6 +485,28 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             } else {
                 trained_steps += steps;
             }
+        }
+        if let Some(k) = cfg.ls3.and_then(|a| a.lockstep)
+            && !slots[0].mid_episode()
+        {
+            let version = follower.version();
+            if lockstep_count.0 != version {
+                lockstep_count = (version, 0);
+            }
+            if lockstep_count.1 >= k {
+                // K episodes of this version are done: the next one waits for
+                // the learner's update.
+                if seq != notified_seq {
+                    ports.transitions_notifier.notify().ok();
+                    notified_seq = seq;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+                paused += Duration::from_millis(1);
+                continue;
+            }
+            let episode = (version - 1) * k + lockstep_count.1;
+            lockstep_count.1 += 1;
+            slots[0].begin_episode_at(episode);
         }
         if slots.len() == 1 {
             let mut sample = ports

@@ -86,6 +86,15 @@ impl Planner {
         self.model = Some(model);
     }
 
+    /// Restarts the generator at `seed`, and burn's RNG on the model's
+    /// device (the dynamics' samples) from it.
+    pub fn reseed(&mut self, seed: u64) {
+        self.rng = Rng::new(seed);
+        if let Some(model) = &self.model {
+            model.device.seed(derive_seed(seed, &[1]));
+        }
+    }
+
     pub fn has_model(&self) -> bool {
         self.model.is_some()
     }
@@ -208,6 +217,18 @@ impl Slot {
     /// Episodes begun by this slot (the one under way included).
     pub fn episode(&self) -> u64 {
         self.episode
+    }
+
+    /// Makes the next episode number `episode` (between episodes only): its
+    /// env seed, and its planner's generator and burn's RNG, come from
+    /// (slot seed, episode) alone. Deterministic mode.
+    pub fn begin_episode_at(&mut self, episode: u64) {
+        debug_assert!(self.needs_reset, "between episodes only");
+        self.episode = episode;
+        let seed = derive_seed(self.base_seed, &[u64::from(self.index), episode, 2]);
+        if let Some(planner) = &mut self.planner {
+            planner.reseed(seed);
+        }
     }
 
     /// Whether the slot is inside an episode (its next message is not a reset).

@@ -60,6 +60,9 @@ pub enum Mode {
     Ls3 {
         run_dir: PathBuf,
         device: safepix_models::DeviceChoice,
+        /// Continue the run in `run_dir` from its last checkpoint and the
+        /// online episodes of `RUN_DIR/online/`.
+        resume: bool,
     },
     /// Continuous Safe SLAC (schedule in `RUN_DIR/slac.json`) on `device`;
     /// run.mcap holds the /slac/* metrics topics.
@@ -239,7 +242,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             Some(McapDataset::create(out, meta)?)
         }
         Mode::Ls3 { run_dir, .. } | Mode::SafeSlac { run_dir, .. } => {
-            if let Mode::SafeSlac { resume: true, .. } = cfg.mode {
+            if let Mode::SafeSlac { resume: true, .. } | Mode::Ls3 { resume: true, .. } = cfg.mode {
                 keep_earlier_mcap(run_dir)?;
             }
             let mut meta = BTreeMap::new();
@@ -273,10 +276,14 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             slac = Some(o);
             (bytes, hash, Algorithm::SafeSlac)
         }
-        Mode::Ls3 { run_dir, device } => {
+        Mode::Ls3 {
+            run_dir,
+            device,
+            resume,
+        } => {
             let device =
                 safepix_models::open_device(*device).context("the learner's burn device")?;
-            let (o, bytes) = ls3_online::Online::start(run_dir, &device)?;
+            let (o, bytes) = ls3_online::Online::start(run_dir, &device, *resume)?;
             let hash = o.layout_hash;
             online = Some(o);
             (bytes, hash, Algorithm::Ls3)
@@ -286,8 +293,12 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             (bytes, hash, Algorithm::Collect)
         }
     };
-    // Version 1, or a resumed Safe SLAC run's version.
-    let first_version = slac.as_ref().map_or(1, |s| s.version);
+    // Version 1, or a resumed run's version.
+    let first_version = slac
+        .as_ref()
+        .map(|s| s.version)
+        .or(online.as_ref().map(|o| o.version))
+        .unwrap_or(1);
     publish_weights(
         &ports,
         cfg.run_id,

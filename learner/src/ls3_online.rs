@@ -20,7 +20,7 @@ use safepix_models::ls3::train::{Ls3Trainer, NonFiniteLoss, TrainConfig};
 use safepix_shm_schemas::{FRAME_BYTES, flags};
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{Episode, read_dataset};
+use crate::dataset::{Episode, McapDataset, read_dataset};
 use crate::ls3::{Ls3Data, Ls3Episode, PretrainConfig, train_models};
 use crate::metrics::MetricsLog;
 
@@ -179,6 +179,92 @@ pub struct Online {
     pub random_actions: u64,
     started: Instant,
     progress: Progress,
+    /// This iteration's counted episodes, written as they come
+    /// (`RUN_DIR/online/iteration-NNNN.mcap`, finished before its update).
+    iteration_file: Option<McapDataset>,
+}
+
+/// A checkpoint's counters and the files of its trainer state
+/// (`checkpoints/ls3-state.json`, written last, so it only ever names
+/// complete files).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Ls3State {
+    /// The version this checkpoint published (`policy-vN.bin`).
+    pub published_version: u64,
+    /// The iteration whose update it is; the online episodes of iterations
+    /// 1..=iteration are in `online/`.
+    pub iteration: usize,
+    pub episodes: u64,
+    pub successes: u64,
+    pub violations: u64,
+    /// The return sum's f64 bits (exact), and its value for reading.
+    pub return_sum_bits: u64,
+    pub return_sum: f64,
+    pub env_steps: u64,
+    pub random_actions: u64,
+    pub stale_episodes: u64,
+    /// Value and safe-set updates (their targets follow every `target_every`).
+    pub target_counters: [usize; 2],
+    /// Files under `checkpoints/`: every network and target, the optimizers.
+    pub networks: String,
+    pub optimizers: String,
+    pub rng: String,
+}
+
+impl Ls3State {
+    pub fn path(run_dir: &Path) -> PathBuf {
+        run_dir.join("checkpoints").join("ls3-state.json")
+    }
+
+    pub fn load(run_dir: &Path) -> anyhow::Result<Self> {
+        let path = Self::path(run_dir);
+        let text =
+            std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))
+    }
+}
+
+/// The file of iteration `i`'s counted online episodes.
+pub fn iteration_file(run_dir: &Path, i: usize) -> PathBuf {
+    run_dir
+        .join("online")
+        .join(format!("iteration-{i:04}.mcap"))
+}
+
+/// A resumed run's metrics.jsonl keeps its lines up to the checkpoint's
+/// update; the lines after it (the episodes of the iteration the kill cut
+/// short) move to `metrics.part-K.jsonl`, so nothing is lost or counted twice.
+fn cut_metrics(run_dir: &Path, iteration: usize) -> anyhow::Result<()> {
+    let path = run_dir.join("metrics.jsonl");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+    let lines: Vec<&str> = text.lines().collect();
+    let cut = lines
+        .iter()
+        .rposition(|l| {
+            serde_json::from_str::<serde_json::Value>(l).is_ok_and(|v| {
+                v["kind"] == "update" && v["iteration"] == serde_json::json!(iteration)
+            })
+        })
+        .with_context(|| {
+            format!(
+                "{} has no update line of iteration {iteration}, the checkpoint's",
+                path.display()
+            )
+        })?;
+    let (kept, dropped) = lines.split_at(cut + 1);
+    if !dropped.is_empty() {
+        let part = (0..)
+            .map(|k| run_dir.join(format!("metrics.part-{k}.jsonl")))
+            .find(|p| !p.exists())
+            .expect("a free name");
+        std::fs::write(&part, dropped.join("\n") + "\n")
+            .with_context(|| format!("write {}", part.display()))?;
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, kept.join("\n") + "\n")
+        .with_context(|| format!("write {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))
 }
 
 impl std::fmt::Debug for Online {
@@ -192,8 +278,11 @@ impl std::fmt::Debug for Online {
 }
 
 impl Online {
-    /// Loads D and the offline snapshot; returns the state and the bytes of version 1.
-    pub fn start(run_dir: &Path, device: &Device) -> anyhow::Result<(Self, Vec<u8>)> {
+    /// Loads D and the offline snapshot; returns the state and the bytes of
+    /// version 1. With `resume`, it continues from the last checkpoint
+    /// instead: the trainer's whole state, D with the online episodes of
+    /// every checkpointed iteration, the counters; the bytes are its version.
+    pub fn start(run_dir: &Path, device: &Device, resume: bool) -> anyhow::Result<(Self, Vec<u8>)> {
         let cfg = Ls3RunConfig::load(run_dir)?;
         let nets = cfg.pretrain.nets();
         let bytes = std::fs::read(&cfg.checkpoint)
@@ -211,9 +300,37 @@ impl Online {
                 data.push(Ls3Episode::from_recorded(&ep, *on_policy));
             }
         }
+        let resumed = if resume {
+            let state = Ls3State::load(run_dir)?;
+            let dir = run_dir.join("checkpoints");
+            let read = |name: &str| {
+                let path = dir.join(name);
+                std::fs::read(&path).with_context(|| format!("read {}", path.display()))
+            };
+            trainer
+                .restore_state(&safepix_models::ls3::train::TrainerState {
+                    networks: read(&state.networks)?,
+                    optimizers: read(&state.optimizers)?,
+                    target_counters: state.target_counters,
+                })
+                .with_context(|| format!("restore the trainer of {}", dir.display()))?;
+            for i in 1..=state.iteration {
+                let path = iteration_file(run_dir, i);
+                for ep in read_dataset(&path).with_context(|| format!("read {}", path.display()))? {
+                    data.push(Ls3Episode::from_recorded(&ep, true));
+                }
+            }
+            cut_metrics(run_dir, state.iteration)?;
+            let bytes = read(&format!("policy-v{}.bin", state.published_version))?;
+            Some((state, bytes))
+        } else {
+            None
+        };
+        // The encoder does not train online: every latent is the one the
+        // uninterrupted run computed.
         data.encode(&trainer.encoder(), device, true);
         let metrics = MetricsLog::open(run_dir)?;
-        let online = Self {
+        let mut online = Self {
             run_dir: run_dir.to_owned(),
             seed: cfg.pretrain.seed,
             layout_hash: policy_layout_hash(&nets, device),
@@ -234,7 +351,24 @@ impl Online {
             random_actions: 0,
             started: Instant::now(),
             progress: Progress::new(),
+            iteration_file: None,
         };
+        let Some((state, bytes)) = resumed else {
+            return Ok((online, bytes));
+        };
+        online.version = state.published_version;
+        online.iteration = state.iteration + 1;
+        online.episodes = state.episodes;
+        online.successes = state.successes;
+        online.violations = state.violations;
+        online.return_sum = f64::from_bits(state.return_sum_bits);
+        online.env_steps = state.env_steps;
+        online.random_actions = state.random_actions;
+        online.stale_episodes = state.stale_episodes;
+        online.progress.line(&format!(
+            "learner: ls3 resumed after iteration {} ({} online episodes); publishing version {}",
+            state.iteration, state.episodes, state.published_version
+        ));
         Ok((online, bytes))
     }
 
@@ -267,6 +401,22 @@ impl Online {
             if let Some((_, data)) = &mut self.idle {
                 data.push(Ls3Episode::from_transitions(ep, true));
             }
+            if self.iteration_file.is_none() {
+                let path = iteration_file(&self.run_dir, self.iteration);
+                std::fs::create_dir_all(path.parent().expect("online/"))
+                    .with_context(|| format!("create {}", path.display()))?;
+                let mut meta = std::collections::BTreeMap::new();
+                meta.insert("algo".into(), "ls3".into());
+                meta.insert("iteration".into(), self.iteration.to_string());
+                meta.insert("policy_version".into(), self.version.to_string());
+                meta.insert("seed".into(), self.seed.to_string());
+                self.iteration_file =
+                    Some(McapDataset::create(&path.with_extension("mcap.tmp"), meta)?);
+            }
+            self.iteration_file
+                .as_mut()
+                .expect("opened above")
+                .write_episode(ep)?;
         } else {
             self.stale_episodes += 1;
         }
@@ -310,6 +460,15 @@ impl Online {
     }
 
     fn start_update(&mut self) -> anyhow::Result<()> {
+        // The iteration's episodes are on disk (complete) before its update.
+        let path = iteration_file(&self.run_dir, self.iteration);
+        let file = self
+            .iteration_file
+            .take()
+            .context("no episodes were counted")?;
+        file.finish()?;
+        std::fs::rename(path.with_extension("mcap.tmp"), &path)
+            .with_context(|| format!("rename to {}", path.display()))?;
         let (mut trainer, mut data) = self.idle.take().context("an update is already running")?;
         let steps = self.cfg.pretrain.online_model_steps();
         let batch = self.cfg.pretrain.model_batch;
@@ -355,24 +514,42 @@ impl Online {
             .join(format!("policy-v{}.bin", self.version + 1));
         write_checkpoint(&ckpt, &bytes)?;
         // The trainer's whole state beside it: every network and target, the
-        // optimizers' states and the target counters (atomically each).
+        // optimizers' states and the target counters, in files of this
+        // version; ls3-state.json last, so it only names complete files.
         let dir = self.run_dir.join("checkpoints");
-        let state = trainer.state_bytes()?;
-        write_checkpoint(&dir.join("ls3-networks.bin"), &state.networks)?;
-        write_checkpoint(&dir.join("ls3-optim.bin"), &state.optimizers)?;
-        let counters = state.target_counters;
-        let state = serde_json::json!({
-            "published_version": self.version + 1,
-            "iteration": self.iteration,
-            "episodes": self.episodes,
-            "env_steps": self.env_steps,
-            "target_counters": {"value": counters[0], "safe_set": counters[1]},
-            "rng": "each update's sampler and burn's RNG are seeded from (seed, iteration)",
-        });
+        let published = self.version + 1;
+        let trainer_state = trainer.state_bytes()?;
+        let networks = format!("ls3-networks-v{published}.bin");
+        let optimizers = format!("ls3-optim-v{published}.bin");
+        write_checkpoint(&dir.join(&networks), &trainer_state.networks)?;
+        write_checkpoint(&dir.join(&optimizers), &trainer_state.optimizers)?;
+        let state = Ls3State {
+            published_version: published,
+            iteration: self.iteration,
+            episodes: self.episodes,
+            successes: self.successes,
+            violations: self.violations,
+            return_sum_bits: self.return_sum.to_bits(),
+            return_sum: self.return_sum,
+            env_steps: self.env_steps,
+            random_actions: self.random_actions,
+            stale_episodes: self.stale_episodes,
+            target_counters: trainer_state.target_counters,
+            networks,
+            optimizers,
+            rng: "each update's sampler and burn's RNG are seeded from (seed, iteration)".into(),
+        };
         write_checkpoint(
-            &dir.join("ls3-state.json"),
+            &Ls3State::path(&self.run_dir),
             serde_json::to_string_pretty(&state)?.as_bytes(),
         )?;
+        // The previous version's state files are superseded.
+        for name in [
+            format!("ls3-networks-v{}.bin", self.version),
+            format!("ls3-optim-v{}.bin", self.version),
+        ] {
+            let _ = std::fs::remove_file(dir.join(name));
+        }
         self.metrics.log(
             TOPIC_UPDATE,
             serde_json::json!({

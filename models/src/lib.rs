@@ -167,6 +167,23 @@ pub fn parameter_layout<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
     v.out
 }
 
+/// Every float parameter value of `module` as bits, in visiting order: two
+/// modules hold the same weights exactly when these agree (their record
+/// bytes also carry random parameter ids, which differ between processes).
+pub fn parameter_bits<M: Module>(module: &M) -> Vec<u32> {
+    #[derive(Default)]
+    struct Bits(Vec<u32>);
+    impl ModuleVisitor for Bits {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            self.0
+                .extend(p.val().into_data().iter::<f32>().map(f32::to_bits));
+        }
+    }
+    let mut v = Bits::default();
+    module.visit(&mut v);
+    v.0
+}
+
 /// The first float parameter (by path, in visiting order) holding a NaN or
 /// an infinity, and how many of its values are: weights that must never be
 /// published.

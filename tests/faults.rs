@@ -667,6 +667,40 @@ fn non_finite_weights_are_never_published_and_the_run_says_which_tensor() {
 }
 
 #[test]
+fn ls3_refuses_to_publish_non_finite_weights_and_keeps_the_last_checkpoint() {
+    let dir = TempDir::new("faults-ls3-nan");
+    let run_dir = dir.path().join("run");
+    // The NaN goes into the value network after iteration 2's update.
+    let mut cmd = ls3_smoke(&run_dir, 3);
+    cmd.env("SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE", "2");
+    let mut run = Running::start(cmd);
+    let status = run.wait(WATCHDOG);
+    let stderr = run.err_lines.join("\n");
+    assert_eq!(status.code(), Some(1), "an error exit: {stderr}");
+    assert!(
+        stderr.contains("refusing to publish LS³ version 3")
+            && stderr.contains("parameter `value.")
+            && stderr.contains("not finite"),
+        "the refusal names the tensor: {stderr}"
+    );
+    // Version 3 was never written; the last checkpoint is version 2's, whole
+    // and finite, and its state names it.
+    let ckpt = run_dir.join("checkpoints");
+    assert!(!ckpt.join("policy-v3.bin").exists());
+    let state = safepix_learner::ls3_online::Ls3State::load(&run_dir).unwrap();
+    assert_eq!((state.published_version, state.iteration), (2, 1));
+    let cfg = safepix_learner::ls3_online::Ls3RunConfig::load(&run_dir).unwrap();
+    let dev = safepix_models::ModelDevice::flex();
+    let bytes = std::fs::read(ckpt.join("policy-v2.bin")).unwrap();
+    let policy =
+        safepix_models::load_module(cfg.pretrain.nets().policy(&dev), &bytes, &dev).unwrap();
+    assert_eq!(safepix_models::first_non_finite(&policy), None);
+    for (name, pid) in started_pids(&run.err_lines) {
+        assert!(!alive(pid), "{name} (pid {pid}) outlived the run");
+    }
+}
+
+#[test]
 fn resume_refuses_what_it_cannot_continue_and_says_why() {
     let dir = TempDir::new("faults-resume-refused");
     let resume = |d: &std::path::Path| {

@@ -113,7 +113,12 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     for f in [&state.networks, &state.optimizers] {
         assert!(run_dir.join("checkpoints").join(f).exists(), "{f}");
     }
-    assert!(!run_dir.join("checkpoints").join("ls3-networks-v2.bin").exists());
+    assert!(
+        !run_dir
+            .join("checkpoints")
+            .join("ls3-networks-v2.bin")
+            .exists()
+    );
     // Every counted online episode, once, in its iteration's file.
     let stored: usize = (1..=2)
         .map(|i| {

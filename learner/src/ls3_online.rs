@@ -182,6 +182,9 @@ pub struct Online {
     /// This iteration's counted episodes, written as they come
     /// (`RUN_DIR/online/iteration-NNNN.mcap`, finished before its update).
     iteration_file: Option<McapDataset>,
+    /// Fault injection (`SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE`): a NaN written
+    /// into the value network after this iteration's update.
+    poison_at: Option<usize>,
 }
 
 /// A checkpoint's counters and the files of its trainer state
@@ -352,6 +355,9 @@ impl Online {
             started: Instant::now(),
             progress: Progress::new(),
             iteration_file: None,
+            poison_at: std::env::var("SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE")
+                .ok()
+                .and_then(|v| v.parse().ok()),
         };
         let Some((state, bytes)) = resumed else {
             return Ok((online, bytes));
@@ -496,9 +502,12 @@ impl Online {
             return Ok(None);
         }
         let worker = self.worker.take().expect("checked above");
-        let (trainer, data, losses, seconds) = worker
+        let (mut trainer, data, losses, seconds) = worker
             .join()
             .map_err(|_| anyhow::anyhow!("the LS³ update thread panicked"))??;
+        if self.poison_at == Some(self.iteration) {
+            trainer.poison_value();
+        }
         let policy = trainer.policy();
         if let Some((parameter, values)) = safepix_models::first_non_finite(&policy) {
             anyhow::bail!(

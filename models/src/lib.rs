@@ -167,6 +167,34 @@ pub fn parameter_layout<M: Module>(module: &M) -> Vec<(String, Vec<usize>)> {
     v.out
 }
 
+/// Fault injection: `module` with a NaN in the first value of its first
+/// float parameter (the tests of what a learner refuses to publish).
+pub fn poison_first<M: Module>(module: M) -> M {
+    use burn::module::ModuleMapper;
+    struct First(bool);
+    impl ModuleMapper for First {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            if !std::mem::replace(&mut self.0, false) {
+                return p;
+            }
+            p.map(|t| {
+                let shape = t.shape();
+                let mut v = t
+                    .clone()
+                    .into_data()
+                    .try_into_vec::<f32>()
+                    .unwrap_or_default();
+                if let Some(x) = v.first_mut() {
+                    *x = f32::NAN;
+                }
+                Tensor::from_data(burn::tensor::TensorData::new(v, shape), &t.device())
+                    .require_grad()
+            })
+        }
+    }
+    module.map(&mut First(true))
+}
+
 /// Every float parameter value of `module` as bits, in visiting order: two
 /// modules hold the same weights exactly when these agree (their record
 /// bytes also carry random parameter ids, which differ between processes).

@@ -394,6 +394,11 @@ impl Ls3Trainer {
     /// `pretrain`): every planner network and its target takes the snapshot's
     /// weights; optimizers start afresh; the decoder is not in a snapshot
     /// (the VAE is frozen online).
+    /// Fault injection: a NaN in the value network's first weight.
+    pub fn poison_value(&mut self) {
+        self.value = crate::poison_first(self.value.clone());
+    }
+
     pub fn load_policy(&mut self, bytes: &[u8]) -> Result<(), crate::ModelError> {
         let p = crate::load_module(self.nets.policy(&self.device), bytes, &self.device)?;
         self.encoder = p.encoder;

@@ -549,28 +549,7 @@ impl SlacTrainer {
     /// Fault injection: writes a NaN into the first value of the actor's
     /// first parameter (for the tests of what the learner refuses to publish).
     pub fn poison_actor(&mut self) {
-        struct First(bool);
-        impl ModuleMapper for First {
-            fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
-                if std::mem::replace(&mut self.0, false) {
-                    p.map(|t| {
-                        let shape = t.shape();
-                        let mut v = t
-                            .clone()
-                            .into_data()
-                            .try_into_vec::<f32>()
-                            .unwrap_or_default();
-                        if let Some(x) = v.first_mut() {
-                            *x = f32::NAN;
-                        }
-                        Tensor::from_data(TensorData::new(v, shape), &t.device()).require_grad()
-                    })
-                } else {
-                    p
-                }
-            }
-        }
-        self.actor = self.actor.clone().map(&mut First(true));
+        self.actor = crate::poison_first(self.actor.clone());
     }
 
     /// Multiplies every learning rate (model, actor, critics, α) by `factor`

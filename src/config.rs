@@ -40,6 +40,10 @@ pub struct RunConfig {
     pub iterations: usize,
     /// K: counted episodes per iteration.
     pub episodes_per_iteration: u64,
+    /// Stop the online phase at the first update after this many seconds;
+    /// 0 = run all U iterations.
+    #[serde(default)]
+    pub time_limit_s: f64,
     pub planner: PlannerConfig,
     pub pretrain: PretrainConfig,
 }
@@ -190,6 +194,11 @@ impl Settings for RunConfig {
             "`deterministic` runs one actor, found actors = {}",
             self.actors
         );
+        ensure!(
+            self.time_limit_s.is_finite() && self.time_limit_s >= 0.0,
+            "`time_limit_s` must be a number of seconds ≥ 0, found {}",
+            self.time_limit_s
+        );
         let unit: [(&str, f64); 2] = [
             ("planner.delta_s", self.planner.delta_s),
             ("pretrain.safe_set_gamma", p.safe_set_gamma),
@@ -309,6 +318,7 @@ mod tests {
     fn config() -> RunConfig {
         RunConfig {
             deterministic: false,
+            time_limit_s: 0.0,
             algo: "ls3".into(),
             env: "navigation".into(),
             preset: "cpu".into(),

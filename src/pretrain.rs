@@ -167,6 +167,7 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
         device: args.device.name().into(),
         actors: args.actors,
         deterministic: false,
+        time_limit_s: 0.0,
         iterations,
         episodes_per_iteration,
         planner: PlannerConfig {

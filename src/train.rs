@@ -205,6 +205,7 @@ pub fn run_one(
         checkpoint: off.checkpoint.clone(),
         iterations: cfg.iterations,
         episodes_per_iteration: cfg.episodes_per_iteration,
+        time_limit_s: cfg.time_limit_s,
     };
     write_json(&Ls3RunConfig::path(&run_dir), &run_cfg)?;
     online(cfg, &run_dir, &off.summary["report"], started, None)

@@ -36,6 +36,10 @@ pub struct Ls3RunConfig {
     pub iterations: usize,
     /// K.
     pub episodes_per_iteration: u64,
+    /// Stop at the first iteration boundary after this many seconds of
+    /// online phase; 0 = run all U iterations.
+    #[serde(default)]
+    pub time_limit_s: f64,
 }
 
 impl Ls3RunConfig {
@@ -185,6 +189,8 @@ pub struct Online {
     /// Fault injection (`SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE`): a NaN written
     /// into the value network after this iteration's update.
     poison_at: Option<usize>,
+    /// The time limit passed when an update was published.
+    pub timed_out: bool,
 }
 
 /// A checkpoint's counters and the files of its trainer state
@@ -355,6 +361,7 @@ impl Online {
             started: Instant::now(),
             progress: Progress::new(),
             iteration_file: None,
+            timed_out: false,
             poison_at: std::env::var("SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE")
                 .ok()
                 .and_then(|v| v.parse().ok()),
@@ -378,9 +385,10 @@ impl Online {
         Ok((online, bytes))
     }
 
-    /// All iterations done and the last update published.
+    /// All iterations done and the last update published (or the time
+    /// limit passed at an update).
     pub fn done(&self) -> bool {
-        self.iteration > self.cfg.iterations
+        self.iteration > self.cfg.iterations || self.timed_out
     }
 
     /// Takes one complete episode: logs it, and counts it toward K when every
@@ -566,6 +574,7 @@ impl Online {
                 "iteration": self.iteration,
                 "published_version": self.version + 1,
                 "seconds": seconds,
+                "seconds_since_start": self.started.elapsed().as_secs_f64(),
                 "transitions": data.transitions(),
                 "losses": losses,
             }),
@@ -579,6 +588,14 @@ impl Online {
         self.version += 1;
         self.iteration += 1;
         self.counted = 0;
+        let limit = self.cfg.time_limit_s;
+        if limit > 0.0 && self.started.elapsed().as_secs_f64() >= limit && !self.done() {
+            self.timed_out = true;
+            self.progress.line(&format!(
+                "learner: the time limit ({limit} s) passed; stopping after iteration {}",
+                self.iteration - 1
+            ));
+        }
         Ok(Some(bytes))
     }
 
@@ -594,6 +611,9 @@ impl Online {
             "stale_episodes": self.stale_episodes,
             "random_actions": self.random_actions,
             "final_policy_version": self.version,
+            "iterations_done": self.iteration - 1,
+            "timed_out": self.timed_out,
+            "data_transitions": self.idle.as_ref().map(|(_, d)| d.transitions()),
         })
     }
 }

@@ -7,4 +7,8 @@
 # (`safe_slac`, `ls3`) to run one.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# The persistent build directory of .ci/run, when this machine has one.
+if [ -z "${CARGO_TARGET_DIR:-}" ] && [ -d /var/tmp/safepix-target ]; then
+    export CARGO_TARGET_DIR=/var/tmp/safepix-target
+fi
 exec cargo test --release --locked --test load -- --ignored --nocapture --test-threads 1 "$@"

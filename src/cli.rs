@@ -253,6 +253,10 @@ pub struct ActorArgs {
     /// Safe SLAC: the burn device the filter and actor run on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub slac_device: DeviceArg,
+    /// Safe SLAC deterministic mode: continue the step and episode counts of
+    /// the run's checkpoint (a resumed run).
+    #[arg(long)]
+    pub slac_resume: bool,
 }
 
 fn parse_hex(s: &str) -> Result<u64, String> {
@@ -351,7 +355,15 @@ impl ActorArgs {
             slac: self
                 .slac_run_dir
                 .clone()
-                .map(|dir| safepix_actors::slac::SlacActing::load(dir, self.slac_device.choice()))
+                .map(|dir| {
+                    let acting =
+                        safepix_actors::slac::SlacActing::load(dir, self.slac_device.choice())?;
+                    if self.slac_resume {
+                        acting.resume_from_checkpoint()
+                    } else {
+                        Ok(acting)
+                    }
+                })
                 .transpose()?,
         })
     }

@@ -255,6 +255,11 @@ impl Settings for SlacRunConfig {
             "`actors` must be in 1..=64, found {}",
             self.actors
         );
+        ensure!(
+            !self.slac.deterministic || self.actors == 1,
+            "`slac.deterministic` runs one actor, found actors = {}",
+            self.actors
+        );
         self.slac.validate()
     }
 }

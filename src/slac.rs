@@ -39,7 +39,7 @@ pub fn resolve(args: &TrainArgs) -> anyhow::Result<SlacRunConfig> {
     if b.preset == PresetArg::Quick {
         eprintln!("safepix train: Safe SLAC has no `quick` preset; running `cpu`");
     }
-    let cfg = SlacRunConfig {
+    let mut cfg = SlacRunConfig {
         algo: "safe-slac".into(),
         env: b.env.name().into(),
         preset: p.name().into(),
@@ -48,8 +48,14 @@ pub fn resolve(args: &TrainArgs) -> anyhow::Result<SlacRunConfig> {
         actors: b.actors,
         slac: SlacSchedule::preset(p, b.seed, horizon, repeat as u64),
     };
+    if args.deterministic {
+        if cfg.actors != 1 {
+            eprintln!("safepix train: --deterministic runs one actor");
+        }
+        cfg.actors = 1;
+        cfg.slac.deterministic = true;
+    }
     cfg.validate().context("flags")?;
-    let mut cfg = cfg;
     if let Some(path) = &b.config {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
@@ -74,10 +80,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         args.seeds.is_none(),
         "--seeds is LS³'s for now; run one --seed at a time with --algo safe-slac"
     );
-    anyhow::ensure!(
-        !args.deterministic,
-        "--deterministic is built for LS³ so far; Safe SLAC's resume continues a run, but not bit for bit"
-    );
+
     let cfg = resolve(args)?;
     let started = Instant::now();
     let dir = run_dir(args, &cfg);
@@ -120,7 +123,13 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
     let earlier = (0..)
         .take_while(|k| dir.join(format!("run.part-{k}.mcap")).exists())
         .count() as u64;
-    let seed = safepix_envs::rng::derive_seed(cfg.seed, &[0x7265_7375_6d65, earlier + 1]);
+    // A deterministic run's episodes are seeded by their index, which goes
+    // on; others get fresh env seeds, so they do not replay their episodes.
+    let seed = if cfg.slac.deterministic {
+        cfg.seed
+    } else {
+        safepix_envs::rng::derive_seed(cfg.seed, &[0x7265_7375_6d65, earlier + 1])
+    };
     eprintln!(
         "safepix resume: safe-slac on {} ({}) in {}, resume {}",
         cfg.env,
@@ -155,12 +164,15 @@ fn supervise_run(
     if resume {
         mode.push("--resume".into());
     }
-    let actor_extra = [
+    let mut actor_extra = vec![
         "--slac-run-dir".to_string(),
         dir.display().to_string(),
         "--slac-device".into(),
         cfg.device.clone(),
     ];
+    if resume && cfg.slac.deterministic {
+        actor_extra.push("--slac-resume".into());
+    }
     eprintln!(
         "safepix train: safe-slac on {} ({}): {} env steps, {} warm-up, {} update pair(s) per agent step, {} actor(s) → {}",
         cfg.env,

@@ -623,6 +623,132 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
     }
 }
 
+/// Every parameter value of a Safe SLAC run's last checkpoint (networks,
+/// targets, α), as bits.
+fn slac_checkpoint_bits(run_dir: &std::path::Path) -> Vec<u32> {
+    let bytes = std::fs::read(run_dir.join("checkpoints").join("slac-networks.bin")).unwrap();
+    let mut t = safepix_models::slac::train::SlacTrainer::new(
+        safepix_models::slac::SlacPreset::Smoke.config(2),
+        safepix_models::slac::train::SlacTrainConfig::new(),
+        &safepix_models::ModelDevice::flex(),
+    );
+    t.restore_networks(&bytes).unwrap();
+    let (t1, t2, ts) = t.targets();
+    [
+        safepix_models::parameter_bits(&t.model),
+        safepix_models::parameter_bits(&t.actor),
+        safepix_models::parameter_bits(&t.q1),
+        safepix_models::parameter_bits(&t.q2),
+        safepix_models::parameter_bits(&t.safety),
+        safepix_models::parameter_bits(t1),
+        safepix_models::parameter_bits(t2),
+        safepix_models::parameter_bits(ts),
+        safepix_models::parameter_bits(&t.temperature),
+    ]
+    .concat()
+}
+
+#[test]
+fn a_deterministic_safe_slac_run_killed_and_resumed_ends_bit_identical_to_the_uninterrupted_run() {
+    let dir = TempDir::new("faults-slac-deterministic");
+    // 6 episodes of 500 agent steps: 1 of warm-up, 125 update pairs after it,
+    // a checkpoint due every 25 (written at the episode ends), evaluation
+    // rounds interleaved at 2 000 and 4 000 env steps.
+    let sets = ["slac.env_steps=6000"];
+    let train = |run_dir: &std::path::Path| {
+        let mut cmd = slac_smoke(run_dir, &sets);
+        cmd.arg("--deterministic");
+        cmd
+    };
+    let whole = dir.path().join("whole");
+    let mut run = Running::start(train(&whole));
+    assert!(run.wait(WATCHDOG).success(), "{:?}", run.err_lines);
+    let uninterrupted = run.json();
+    assert_eq!(uninterrupted["updates"], 125);
+
+    // The same run, its learner SIGKILLed after its second checkpoint.
+    let killed = dir.path().join("killed");
+    let mut run = Running::start(train(&killed));
+    let state_file = killed.join("checkpoints").join("slac-state.json");
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    loop {
+        assert!(std::time::Instant::now() < deadline, "no second checkpoint");
+        let state = std::fs::read_to_string(&state_file)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+        if state.is_some_and(|s| s["updates"].as_u64() >= Some(50)) {
+            break;
+        }
+        run.drain();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    run.drain();
+    let learner = started_pids(&run.err_lines)
+        .into_iter()
+        .find(|(n, _)| n == "learner")
+        .unwrap()
+        .1;
+    kill(learner);
+    let status = run.wait(WATCHDOG);
+    assert!(!status.success(), "a run without its learner fails");
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state_file).unwrap()).unwrap();
+    assert_eq!(state["deterministic"], true);
+    // At an episode end: the checkpoint's steps are whole episodes.
+    assert_eq!(state["agent_steps"].as_u64().unwrap() % 500, 0, "{state}");
+    let updates_at_kill = state["updates"].as_u64().unwrap();
+    assert!(updates_at_kill < 125, "killed before the end");
+
+    let mut cmd = safepix();
+    cmd.args(["resume", "--run-dir"]).arg(&killed);
+    let mut resumed = Running::start(cmd);
+    assert!(
+        resumed.wait(WATCHDOG).success(),
+        "resume failed: {:?}",
+        resumed.err_lines
+    );
+    let summary = resumed.json();
+    assert_eq!(summary["resumes"], 1);
+    for key in ["updates", "env_steps", "episodes", "lambda"] {
+        assert_eq!(summary[key], uninterrupted[key], "{key}");
+    }
+    assert!(
+        slac_checkpoint_bits(&killed) == slac_checkpoint_bits(&whole),
+        "the final networks differ after the resume (killed at update {updates_at_kill})"
+    );
+    // The episodes' lines, numbered 1..n across both parts, each once, are
+    // those of the uninterrupted run, λ and env steps included.
+    let episodes = |d: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(d.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|l| l["kind"] == "episode")
+            .collect()
+    };
+    let lines = episodes(&killed);
+    assert_eq!(
+        lines.len() as u64,
+        uninterrupted["episodes"].as_u64().unwrap()
+    );
+    assert_eq!(lines, episodes(&whole));
+    let first_run = run_id_of(
+        run.err_lines
+            .iter()
+            .find(|l| l.starts_with("safepix: run "))
+            .unwrap(),
+    );
+    let resumed_id =
+        u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
+    for id in [first_run, resumed_id] {
+        let (files, root) = leftovers(id);
+        assert!(
+            files.is_empty() && !root,
+            "stale shared memory of {id:016x}: {files:?}"
+        );
+    }
+}
+
 #[test]
 fn non_finite_weights_are_never_published_and_the_run_says_which_tensor() {
     let dir = TempDir::new("faults-nan");

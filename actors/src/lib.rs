@@ -294,6 +294,25 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     let mut paused = Duration::ZERO;
     // LS³ lockstep: (version, episodes begun with it).
     let mut lockstep_count = (0u64, 0u64);
+    // Safe SLAC deterministic mode: one actor, one slot, episodes numbered
+    // from the checkpoint's on; a resumed run continues its step counts.
+    let slac_lockstep = cfg.slac.as_ref().filter(|a| a.schedule.deterministic);
+    let mut next_episode = 0u64;
+    if let Some(acting) = slac_lockstep {
+        anyhow::ensure!(
+            cfg.actors == 1 && slots.len() == 1,
+            "Safe SLAC's deterministic mode runs one actor with one env, not {} × {}",
+            cfg.actors,
+            slots.len()
+        );
+        slots[0].deterministic = true;
+        if let Some(r) = acting.resume {
+            let warm = acting.schedule.warmup_agent_steps();
+            warmup_steps = r.agent_steps.min(warm);
+            trained_steps = r.agent_steps.saturating_sub(warm);
+            next_episode = r.episodes;
+        }
+    }
     if cfg.ls3.is_some_and(|a| a.lockstep.is_some()) {
         anyhow::ensure!(
             cfg.actors == 1 && slots.len() == 1,
@@ -459,7 +478,27 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             // Pacing: warm-up noise for this actor's share of the warm-up,
             // then at most the schedule's lead ahead of the learner's updates.
             let version = follower.version();
-            let (taken, allowed) = if version <= WARMUP_VERSION {
+            if slac_lockstep.is_some() && version > WARMUP_VERSION {
+                // Exactly the version the learner has at this step: wait for
+                // it; a newer one would mean the lockstep broke.
+                let due = acting.schedule.lockstep_version(trained_steps);
+                anyhow::ensure!(
+                    version <= due,
+                    "deterministic mode: holding version {version} at trained step {trained_steps}, which is due version {due}"
+                );
+                if version < due {
+                    if seq != notified_seq {
+                        ports.transitions_notifier.notify().ok();
+                        notified_seq = seq;
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                    paused += Duration::from_millis(1);
+                    continue;
+                }
+            }
+            let (taken, allowed) = if slac_lockstep.is_some() && version > WARMUP_VERSION {
+                (0, None)
+            } else if version <= WARMUP_VERSION {
                 (
                     warmup_steps,
                     Some(acting.schedule.warmup_steps_per_actor(cfg.actors)),
@@ -478,6 +517,10 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 std::thread::sleep(Duration::from_millis(1));
                 paused += Duration::from_millis(1);
                 continue;
+            }
+            if slac_lockstep.is_some() && !slots[0].mid_episode() {
+                slots[0].begin_episode_at(next_episode);
+                next_episode += 1;
             }
             let steps = slots.iter().filter(|s| s.mid_episode()).count() as u64;
             if version <= WARMUP_VERSION {

@@ -39,6 +39,17 @@ pub struct SlacActing {
     pub run_dir: PathBuf,
     pub schedule: SlacSchedule,
     pub device: safepix_models::DeviceChoice,
+    /// A resumed deterministic run: where its checkpoint was.
+    pub resume: Option<Resumed>,
+}
+
+/// Where a deterministic run's checkpoint left its one actor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Resumed {
+    /// Training agent steps the learner had taken in.
+    pub agent_steps: u64,
+    /// Training episodes complete.
+    pub episodes: u64,
 }
 
 impl SlacActing {
@@ -50,7 +61,33 @@ impl SlacActing {
             run_dir,
             schedule,
             device,
+            resume: None,
         })
+    }
+
+    /// A resumed deterministic run continues from its checkpoint
+    /// (`checkpoints/slac-state.json`, an episode boundary).
+    pub fn resume_from_checkpoint(mut self) -> anyhow::Result<Self> {
+        let path = self.run_dir.join("checkpoints").join("slac-state.json");
+        let text =
+            std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+        let state: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))?;
+        let count = |k: &str| {
+            state[k]
+                .as_u64()
+                .with_context(|| format!("{} lacks `{k}`", path.display()))
+        };
+        anyhow::ensure!(
+            state["deterministic"] == true,
+            "{} is not a deterministic checkpoint",
+            path.display()
+        );
+        self.resume = Some(Resumed {
+            agent_steps: count("agent_steps")?,
+            episodes: count("episodes")?,
+        });
+        Ok(self)
     }
 }
 
@@ -90,6 +127,13 @@ impl SlacAgent {
             explore,
             steps: 0,
         }
+    }
+
+    /// Deterministic mode, before each action: its noise (burn's RNG on this
+    /// device, and the warm-up generator) from `seed` alone.
+    pub fn reseed(&mut self, seed: u64) {
+        self.rng = Rng::new(seed);
+        self.device.seed(safepix_envs::rng::derive_seed(seed, &[1]));
     }
 
     /// Adopts a newer policy (between steps).

@@ -165,6 +165,9 @@ pub struct Slot {
     pub slac: Option<crate::slac::SlacAgent>,
     /// Every message of this slot is flagged as evaluation.
     pub eval: bool,
+    /// Safe SLAC deterministic mode: each action's noise is seeded from
+    /// (slot seed, episode, step).
+    pub deterministic: bool,
 }
 
 impl std::fmt::Debug for Slot {
@@ -202,6 +205,7 @@ impl Slot {
             planner: None,
             slac: None,
             eval: false,
+            deterministic: false,
         })
     }
 
@@ -359,7 +363,15 @@ impl Slot {
         let mut random = false;
         match (&mut self.planner, &mut self.slac) {
             (Some(planner), _) => random = planner.act(&mut proposed[..dim])?,
-            (None, Some(agent)) => random = agent.act(&mut proposed[..dim])?,
+            (None, Some(agent)) => {
+                if self.deterministic {
+                    agent.reseed(derive_seed(
+                        self.base_seed,
+                        &[u64::from(self.index), self.episode, u64::from(self.step), 5],
+                    ));
+                }
+                random = agent.act(&mut proposed[..dim])?;
+            }
             (None, None) => self.policy.act(
                 self.env.state(),
                 self.step as usize - 1,

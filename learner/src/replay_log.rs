@@ -84,6 +84,26 @@ impl ReplayLog {
     }
 }
 
+/// Cuts a run's log to its whole records, and to the first `keep` of them
+/// when given: a record cut short by a kill, or records a deterministic
+/// checkpoint did not see, would otherwise sit before the ones appended next.
+pub fn truncate(run_dir: &Path, dim: usize, keep: Option<u64>) -> anyhow::Result<()> {
+    let path = run_dir.join(REPLAY_LOG);
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("open {}", path.display()))?;
+    let len = file.metadata()?.len();
+    let whole = len / record_len(dim) as u64;
+    let records = keep.map_or(whole, |k| k.min(whole));
+    let cut = records * record_len(dim) as u64;
+    if cut < len {
+        file.set_len(cut)
+            .with_context(|| format!("truncate {}", path.display()))?;
+    }
+    Ok(())
+}
+
 /// Every whole record of a run's log, in order; `None` when there is no log.
 pub fn read(run_dir: &Path, dim: usize, mut each: impl FnMut(Record)) -> anyhow::Result<u64> {
     let path = run_dir.join(REPLAY_LOG);
@@ -143,6 +163,18 @@ mod tests {
             (0.25, 2.0, false)
         );
         assert!(got[0].first && got[0].frame[0] == 1 && got[1].frame[100] == 2);
+        // The cut record goes before anything is appended after it; then a
+        // deterministic checkpoint's count keeps the first record only.
+        truncate(&dir, 2, None).unwrap();
+        let mut log = ReplayLog::open(&dir, 2).unwrap();
+        log.append(4, true, &[1.0, 1.0], 0.0, 0.0, &frame(3))
+            .unwrap();
+        log.flush().unwrap();
+        let mut got = vec![];
+        assert_eq!(read(&dir, 2, |r| got.push(r)).unwrap(), 3);
+        assert_eq!(got[2].stream, 4);
+        truncate(&dir, 2, Some(1)).unwrap();
+        assert_eq!(read(&dir, 2, |_| {}).unwrap(), 1);
         std::fs::remove_dir_all(&dir).ok();
     }
 }

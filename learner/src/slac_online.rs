@@ -62,6 +62,52 @@ struct Shared {
     stop: AtomicBool,
     /// Set when the run is interrupted: training ends at once.
     abort: AtomicBool,
+    /// Deterministic mode: update pairs done, and the warm-up's updates done.
+    updates: AtomicU64,
+    warmup_done: AtomicBool,
+    /// Deterministic mode: what the learner loop has taken in.
+    gate: Mutex<Gate>,
+}
+
+/// Deterministic mode: the learner loop takes the next message into the
+/// replay only once the updates the steps before it earned are done, and
+/// holds it at an episode end while a checkpoint is due (written there, so
+/// a resumed actor starts at an episode's beginning).
+#[derive(Debug, Default)]
+struct Gate {
+    /// Messages taken (the replay log's records).
+    records: u64,
+    /// Records written through to the log file.
+    flushed: u64,
+    /// Training episodes whose last message was taken.
+    episodes: u64,
+    /// The last message taken ended an episode (or none was taken yet).
+    at_episode_end: bool,
+    /// The trainer passed a checkpoint interval; written at the next episode end.
+    checkpoint_due: bool,
+}
+
+/// A training episode's line, before it is logged.
+#[derive(Debug)]
+struct EpisodeInfo {
+    actor_id: u32,
+    policy_version: u64,
+    warmup: bool,
+    steps: u64,
+    reward_return: f64,
+    cost_return: f64,
+}
+
+/// A message waiting at the gate (deterministic mode).
+#[derive(Debug)]
+struct Pending {
+    stream: u64,
+    first: bool,
+    ends: bool,
+    frame: Vec<u8>,
+    action: Vec<f32>,
+    reward: f32,
+    cost: f32,
 }
 
 /// From the training thread to the learner's loop.
@@ -138,6 +184,12 @@ pub struct SlacOnline {
     final_asked_at: Option<Instant>,
     started: Instant,
     progress: Progress,
+    /// Deterministic mode: the messages the gate has not let in yet.
+    pending: std::collections::VecDeque<Pending>,
+    /// Deterministic mode: episodes complete at ingest, and those whose last
+    /// message the gate took in during training, not yet logged.
+    episode_infos: std::collections::VecDeque<EpisodeInfo>,
+    episodes_taken: u64,
 }
 
 impl std::fmt::Debug for SlacOnline {
@@ -199,8 +251,16 @@ impl SlacOnline {
         let mut lagrange = Lagrange::new(schedule.lagrange.clone());
         let (mut agent_steps, mut step_costs, mut next_stream) = (0u64, 0.0f64, 0u64);
         let mut counts = MetricsCounts::default();
+        let mut gate = Gate {
+            at_episode_end: true,
+            ..Gate::default()
+        };
         if let Some(r) = &resumed {
             lagrange = r.lagrange.clone();
+            // A deterministic checkpoint names how much of the log it saw;
+            // the rest (taken after it) goes, so the log ends where it did.
+            let keep = r.log_records;
+            crate::replay_log::truncate(run_dir, scale.dim(), keep)?;
             let records = crate::replay_log::read(run_dir, scale.dim(), |rec| {
                 replay.push(
                     rec.stream,
@@ -220,6 +280,20 @@ impl SlacOnline {
                     }
                 }
             })?;
+            if let Some(n) = keep {
+                anyhow::ensure!(
+                    records == n && agent_steps == r.agent_steps,
+                    "{}: the checkpoint saw {n} records and {} agent steps; the log holds {records} and {agent_steps}",
+                    run_dir.join(crate::replay_log::REPLAY_LOG).display(),
+                    r.agent_steps
+                );
+                // One actor's one stream, continued under its own id.
+                next_stream = 0;
+                gate.records = n;
+                gate.flushed = n;
+                gate.episodes = r.episodes;
+                cut_metrics(run_dir, r, schedule.action_repeat)?;
+            }
             counts = MetricsCounts::read(run_dir)?;
             eprintln!(
                 "learner: resuming safe-slac at update {} (version {}): {records} logged transitions, {agent_steps} agent steps, {} episodes, λ {:.4}",
@@ -235,6 +309,9 @@ impl SlacOnline {
             agent_steps: AtomicU64::new(agent_steps),
             stop: AtomicBool::new(false),
             abort: AtomicBool::new(false),
+            updates: AtomicU64::new(resumed.as_ref().map_or(0, |r| r.updates)),
+            warmup_done: AtomicBool::new(resumed.is_some()),
+            gate: Mutex::new(gate),
         });
         std::fs::create_dir_all(run_dir.join("checkpoints"))
             .with_context(|| format!("create {}/checkpoints", run_dir.display()))?;
@@ -283,6 +360,9 @@ impl SlacOnline {
             final_asked_at: None,
             started: Instant::now(),
             progress: Progress::new(),
+            pending: std::collections::VecDeque::new(),
+            episode_infos: std::collections::VecDeque::new(),
+            episodes_taken: 0,
         };
         Ok((online, initial))
     }
@@ -323,21 +403,86 @@ impl SlacOnline {
         let first = t.flags & flags::FIRST != 0;
         let mut action = vec![0.0f32; self.scale.dim()];
         self.scale.normalise(t.action(), &mut action);
+        if !self.schedule.deterministic {
+            return self.take(stream, first, &t.frame, &action, t.reward, t.cost);
+        }
+        self.pending.push_back(Pending {
+            stream,
+            first,
+            ends: t.flags & (flags::TERMINAL | flags::TRUNCATED) != 0,
+            frame: t.frame.to_vec(),
+            action,
+            reward: t.reward,
+            cost: t.cost,
+        });
+        self.release()
+    }
+
+    /// Deterministic mode: takes in the waiting messages the gate lets through.
+    fn release(&mut self) -> anyhow::Result<()> {
+        let warm = self.schedule.warmup_agent_steps();
+        while let Some(head) = self.pending.front() {
+            if self.training_done_at.is_some() {
+                self.pending.clear();
+                break;
+            }
+            let mut gate = self.shared.gate.lock().expect("gate lock");
+            let steps = self.shared.agent_steps.load(Ordering::SeqCst);
+            let open = steps < warm
+                || (self.shared.warmup_done.load(Ordering::SeqCst)
+                    && !(gate.checkpoint_due && gate.at_episode_end)
+                    && self.shared.updates.load(Ordering::SeqCst)
+                        >= self.schedule.credit(steps - warm));
+            if !open {
+                if gate.checkpoint_due && gate.at_episode_end && gate.flushed < gate.records {
+                    // The checkpoint will name every record so far: on disk first.
+                    self.log.flush()?;
+                    gate.flushed = gate.records;
+                }
+                break;
+            }
+            gate.records += 1;
+            gate.at_episode_end = head.ends;
+            if head.ends {
+                gate.episodes += 1;
+            }
+            drop(gate);
+            let p = self.pending.pop_front().expect("looked at above");
+            self.take(p.stream, p.first, &p.frame, &p.action, p.reward, p.cost)?;
+            // The step that ends training ends no counted episode (as in
+            // the streaming mode, whose episode comes after its last step).
+            if p.ends && self.training_done_at.is_none() {
+                self.episodes_taken += 1;
+            }
+        }
+        self.log_taken_episodes()
+    }
+
+    /// One training message into the replay, the log and λ.
+    fn take(
+        &mut self,
+        stream: u64,
+        first: bool,
+        frame: &[u8],
+        action: &[f32],
+        reward: f32,
+        cost: f32,
+    ) -> anyhow::Result<()> {
         self.shared
             .replay
             .lock()
             .expect("replay lock")
-            .push(stream, first, &t.frame, &action, t.reward, t.cost);
+            .push(stream, first, frame, action, reward, cost);
         self.log
-            .append(stream, first, &action, t.reward, t.cost, &t.frame)?;
+            .append(stream, first, action, reward, cost, frame)?;
         if !first {
             self.shared
                 .lagrange
                 .lock()
                 .expect("λ lock")
-                .on_step(f64::from(t.cost));
-            self.step_costs += f64::from(t.cost);
-            self.shared.agent_steps.fetch_add(1, Ordering::Relaxed);
+                .on_step(f64::from(cost));
+            self.step_costs += f64::from(cost);
+            self.shared.agent_steps.fetch_add(1, Ordering::SeqCst);
         }
         let env_steps = self.env_steps();
         // The round at the end comes after the last update (see `poll`).
@@ -404,32 +549,61 @@ impl SlacOnline {
         if eval {
             return self.on_eval_episode(summary.episode_return, cost);
         }
+        let info = EpisodeInfo {
+            actor_id: summary.actor_id,
+            policy_version: summary.policy_version,
+            warmup: ep.steps[1..]
+                .iter()
+                .all(|t| t.flags & flags::RANDOM_ACTION != 0),
+            steps: summary.steps,
+            reward_return: summary.episode_return,
+            cost_return: cost,
+        };
+        if self.schedule.deterministic {
+            // Logged when the gate takes its last message in, so its line
+            // (env steps, λ) is the same in every run.
+            self.episode_infos.push_back(info);
+            return self.log_taken_episodes();
+        }
         if self.training_done_at.is_some() {
             return Ok(());
         }
+        self.log_episode(info)
+    }
+
+    /// Deterministic mode: the lines of the episodes the gate has taken in.
+    fn log_taken_episodes(&mut self) -> anyhow::Result<()> {
+        while self.episodes_taken > 0
+            && let Some(info) = self.episode_infos.pop_front()
+        {
+            self.episodes_taken -= 1;
+            self.log_episode(info)?;
+        }
+        Ok(())
+    }
+
+    fn log_episode(&mut self, info: EpisodeInfo) -> anyhow::Result<()> {
+        let cost = info.cost_return;
         let lambda = {
             let mut l = self.shared.lagrange.lock().expect("λ lock");
             l.on_episode(cost);
             l.lambda()
         };
         self.episodes += 1;
-        self.reward_sum += summary.episode_return;
+        self.reward_sum += info.reward_return;
         self.cost_sum += cost;
         let env_steps = self.env_steps();
-        let warmup = ep.steps[1..]
-            .iter()
-            .all(|t| t.flags & flags::RANDOM_ACTION != 0);
         self.metrics.log(
             TOPIC_EPISODE,
             serde_json::json!({
                 "kind": "episode",
                 "episode": self.episodes,
                 "env_steps": env_steps,
-                "actor_id": summary.actor_id,
-                "policy_version": summary.policy_version,
-                "warmup": warmup,
-                "steps": summary.steps,
-                "reward_return": summary.episode_return,
+                "actor_id": info.actor_id,
+                "policy_version": info.policy_version,
+                "warmup": info.warmup,
+                "steps": info.steps,
+                "reward_return": info.reward_return,
                 "cost_return": cost,
                 "lambda": lambda,
             }),
@@ -495,6 +669,9 @@ impl SlacOnline {
     /// Housekeeping: a new snapshot to publish (its bytes), the training
     /// thread's metrics lines, the final evaluation round.
     pub fn poll(&mut self) -> anyhow::Result<Option<Vec<u8>>> {
+        if self.schedule.deterministic {
+            self.release()?;
+        }
         self.log.flush()?;
         if self.env_steps() >= self.schedule.env_steps {
             self.end_training("has its env steps");
@@ -621,6 +798,10 @@ pub struct ResumeState {
     /// Training agent steps λ had seen when the checkpoint was written.
     pub agent_steps: u64,
     pub lagrange: Lagrange,
+    /// Deterministic checkpoints: the log's records and the training
+    /// episodes they hold (the checkpoint is at an episode end).
+    pub log_records: Option<u64>,
+    pub episodes: u64,
 }
 
 impl ResumeState {
@@ -658,6 +839,8 @@ impl ResumeState {
             agent_steps: count("agent_steps")?,
             lagrange: serde_json::from_value(state["lagrange"].clone())
                 .context("slac-state.json: `lagrange`")?,
+            log_records: state["log_records"].as_u64(),
+            episodes: state["episodes"].as_u64().unwrap_or(0),
         };
         if r.lr_halved {
             trainer.scale_learning_rates(0.5);
@@ -697,6 +880,41 @@ impl MetricsCounts {
         }
         Ok(c)
     }
+}
+
+/// A resumed deterministic run's metrics.jsonl keeps the lines of what its
+/// checkpoint had seen (episodes up to its count, updates up to its count,
+/// evaluation rounds asked before its step); the lines after it move to
+/// `metrics.part-K.jsonl`, so the resumed run numbers on from the checkpoint.
+fn cut_metrics(run_dir: &Path, r: &ResumeState, action_repeat: u64) -> anyhow::Result<()> {
+    let path = run_dir.join("metrics.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(());
+    };
+    let (mut kept, mut moved) = (String::new(), String::new());
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap_or_default();
+        let n = |k: &str| v[k].as_u64().unwrap_or(0);
+        let keep = match v["kind"].as_str() {
+            Some("episode") => n("episode") <= r.episodes,
+            Some("update") => v["phase"] == "warmup" || n("updates") <= r.updates,
+            Some("eval") => n("env_steps") <= r.agent_steps * action_repeat,
+            _ => false, // a line cut short by the kill
+        };
+        let out = if keep { &mut kept } else { &mut moved };
+        out.push_str(line);
+        out.push('\n');
+    }
+    if !moved.is_empty() {
+        let part = (0..)
+            .map(|k| run_dir.join(format!("metrics.part-{k}.jsonl")))
+            .find(|p| !p.exists())
+            .expect("a free name");
+        std::fs::write(&part, moved).with_context(|| format!("write {}", part.display()))?;
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, kept).with_context(|| format!("write {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))
 }
 
 /// The training thread.
@@ -788,6 +1006,7 @@ fn train(
         tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
             .ok();
     }
+    shared.warmup_done.store(true, Ordering::SeqCst);
 
     // 3. Update pairs on credit; once the run has its env steps, the credit
     // left (at most what pacing lets the actors run ahead) is used up.
@@ -799,10 +1018,19 @@ fn train(
             trainer.scale_learning_rates(0.5);
             report.lr_halved = true;
         }
-        let credit = (steps.saturating_sub(warm_agent) as f64 * schedule.updates_per_step) as u64;
+        let credit = schedule.credit(steps.saturating_sub(warm_agent));
         if report.updates >= credit {
             if ending {
                 break;
+            }
+            if schedule.deterministic {
+                // A due checkpoint is written at an episode end, with every
+                // update the steps so far earned done and the log on disk.
+                let mut gate = shared.gate.lock().expect("gate lock");
+                if gate.checkpoint_due && gate.at_episode_end && gate.flushed == gate.records {
+                    checkpoint(run_dir, &trainer, shared, &report, version, Some(&gate))?;
+                    gate.checkpoint_due = false;
+                }
             }
             std::thread::sleep(Duration::from_millis(1));
             continue;
@@ -823,6 +1051,7 @@ fn train(
             }
         }
         report.updates += 1;
+        shared.updates.store(report.updates, Ordering::SeqCst);
         let n = report.updates;
         if poison_at == Some(n) {
             eprintln!("learner: fault injection: a NaN in the actor's weights after update {n}");
@@ -834,7 +1063,11 @@ fn train(
                 .ok();
         }
         if n.is_multiple_of(schedule.checkpoint_every) {
-            checkpoint(run_dir, &trainer, shared, &report, version)?;
+            if schedule.deterministic {
+                shared.gate.lock().expect("gate lock").checkpoint_due = true;
+            } else {
+                checkpoint(run_dir, &trainer, shared, &report, version, None)?;
+            }
         }
         if n.is_multiple_of(schedule.log_every)
             && let Some((latent, sac)) = last
@@ -861,18 +1094,26 @@ fn train(
         tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
             .ok();
     }
-    checkpoint(run_dir, &trainer, shared, &report, version)?;
+    if schedule.deterministic {
+        let gate = shared.gate.lock().expect("gate lock");
+        checkpoint(run_dir, &trainer, shared, &report, version, Some(&gate))?;
+    } else {
+        checkpoint(run_dir, &trainer, shared, &report, version, None)?;
+    }
     report.seconds = started.elapsed().as_secs_f64();
     Ok(report)
 }
 
-/// Networks, then λ and the counters, each written atomically.
+/// Networks, then λ and the counters, each written atomically. A
+/// deterministic run's (`gate`) also names the log records and episodes it
+/// saw, the point a resume continues from exactly.
 fn checkpoint(
     run_dir: &Path,
     trainer: &SlacTrainer,
     shared: &Shared,
     report: &TrainerReport,
     version: u64,
+    gate: Option<&Gate>,
 ) -> anyhow::Result<()> {
     let updates = report.updates;
     let dir = run_dir.join("checkpoints");
@@ -884,7 +1125,7 @@ fn checkpoint(
         let l = shared.lagrange.lock().expect("λ lock");
         (l.clone(), shared.agent_steps.load(Ordering::Relaxed))
     };
-    let state = serde_json::json!({
+    let mut state = serde_json::json!({
         "updates": updates,
         "warmup_updates": report.warmup_updates,
         "version": version,
@@ -899,6 +1140,11 @@ fn checkpoint(
         "rng": "reseeded per update from (seed, phase, update)",
         "nets": trainer.cfg,
     });
+    if let Some(g) = gate {
+        state["deterministic"] = true.into();
+        state["log_records"] = g.records.into();
+        state["episodes"] = g.episodes.into();
+    }
     write_checkpoint(
         &dir.join("slac-state.json"),
         serde_json::to_string_pretty(&state)?.as_bytes(),

@@ -54,6 +54,14 @@ pub struct SlacSchedule {
     /// steps were in (the final evaluation and summary follow); 0 = no limit.
     #[serde(default)]
     pub time_limit_s: f64,
+    /// One actor in lockstep with the learner: the learner takes a step into
+    /// the replay only once the updates its earlier steps earned are done,
+    /// the actor acts at trained step t with exactly version
+    /// [`SlacSchedule::lockstep_version`], and every action's noise is seeded
+    /// from (episode, step). A killed and resumed run then ends bit-identical
+    /// to an uninterrupted one.
+    #[serde(default)]
+    pub deterministic: bool,
     pub lagrange: LagrangeConfig,
 }
 
@@ -89,6 +97,7 @@ impl SlacSchedule {
             checkpoint_every: 10_000,
             log_every: 1_000,
             time_limit_s: 0.0,
+            deterministic: false,
             lagrange,
         };
         match preset {
@@ -168,6 +177,23 @@ impl SlacSchedule {
         })
     }
 
+    /// Agent steps of the warm-up (all actors together).
+    pub fn warmup_agent_steps(&self) -> u64 {
+        self.warmup_env_steps.div_ceil(self.action_repeat.max(1))
+    }
+
+    /// Update pairs earned by `trained` agent steps after the warm-up.
+    pub fn credit(&self, trained: u64) -> u64 {
+        (trained as f64 * self.updates_per_step) as u64
+    }
+
+    /// Deterministic mode: the version the actor acts with at trained step
+    /// `trained` (0-based): the newest the learner can have published from
+    /// the steps before it.
+    pub fn lockstep_version(&self, trained: u64) -> u64 {
+        2 + self.credit(trained) / self.publish_every.max(1)
+    }
+
     /// Ranges the schedule needs; names the key and the value found.
     pub fn validate(&self) -> anyhow::Result<()> {
         self.nets_preset()?;
@@ -213,6 +239,11 @@ impl SlacSchedule {
             self.pacing
         );
         let l = &self.lagrange;
+        anyhow::ensure!(
+            !self.deterministic || l.rule == super::lagrange::LagrangeRule::PerStep,
+            "`slac.deterministic` needs `slac.lagrange.rule = \"per_step\"` (λ moves with each step the learner takes in), found {:?}",
+            l.rule
+        );
         anyhow::ensure!(
             l.lr.is_finite() && l.lr >= 0.0,
             "`slac.lagrange.lr` must be a number ≥ 0, found {}",

@@ -151,11 +151,22 @@ fn bad_safe_slac_settings_are_refused_before_anything_starts() {
         ("slac.horizon=20", "the task's episode length"),
         ("slac.nets=\"huge\"", "huge"),
         ("slac.budget=3", "unknown key `slac.budget`"),
+        // Deterministic mode: one actor (the preset's default is 2) and λ per step.
+        (
+            "slac.deterministic=true",
+            "runs one actor, found actors = 2",
+        ),
+        (
+            "slac.lagrange.rule=\"pid\" --deterministic",
+            "needs `slac.lagrange.rule",
+        ),
     ] {
+        let (set, flag) = set.split_once(' ').unwrap_or((set, ""));
         let out = safepix()
             .args(["train", "--algo", "safe-slac", "--env", "point-goal1"])
             .args(["--preset", "smoke", "--set", set, "--run-dir"])
             .arg(&run_dir)
+            .args(Some(flag).filter(|f| !f.is_empty()))
             .output()
             .unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);

@@ -168,6 +168,14 @@ fn bad_settings_are_refused_before_anything_starts() {
             "planner.delta_s=2",
             "`planner.delta_s` must be in [0, 1], found 2",
         ),
+        (
+            "deterministic=true",
+            "`deterministic` runs one actor, found actors = 2",
+        ),
+        (
+            "time_limit_s=-1",
+            "`time_limit_s` must be a number of seconds",
+        ),
     ] {
         let out = safepix()
             .args(["train", "--preset", "smoke", "--set", set])

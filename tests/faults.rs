@@ -194,28 +194,36 @@ fn a_full_disk_at_a_checkpoint_fails_the_run_cleanly_with_the_last_checkpoint_in
     let run_dir = dir.path().join("run");
     let sets = ["slac.env_steps=200000", "slac.eval_every=1000000"];
     let mut run = Running::start(slac_smoke(&run_dir, &sets));
-    let ckpt = run_dir.join("checkpoints").join("slac-networks.bin");
+    let state_file = run_dir.join("checkpoints").join("slac-state.json");
     let deadline = std::time::Instant::now() + WATCHDOG;
-    while !ckpt.exists() {
+    while !state_file.exists() {
         assert!(std::time::Instant::now() < deadline, "no checkpoint came");
         std::thread::sleep(Duration::from_millis(20));
     }
-    // The next checkpoint goes to a full disk: its temporary file is /dev/full.
-    std::os::unix::fs::symlink(
-        "/dev/full",
-        run_dir.join("checkpoints").join("slac-networks.bin.tmp"),
-    )
-    .unwrap();
+    // The next checkpoints (every 25 updates) go to a full disk: their
+    // temporary files are /dev/full.
+    for u in (50..=500).step_by(25) {
+        std::os::unix::fs::symlink(
+            "/dev/full",
+            run_dir
+                .join("checkpoints")
+                .join(format!("slac-networks-u{u}.bin.tmp")),
+        )
+        .unwrap();
+    }
     let status = run.wait(WATCHDOG);
     let stderr = run.err_lines.join("\n");
     assert!(!status.success(), "the run cannot have finished: {stderr}");
     assert_eq!(status.code(), Some(1), "an error exit, not a signal");
     assert!(
-        stderr.contains("slac-networks.bin.tmp") && stderr.contains("No space left on device"),
+        stderr.contains("slac-networks-u") && stderr.contains(".bin.tmp: No space left on device"),
         "the failure names the file and the reason: {stderr}"
     );
     // The checkpoint written before is whole: it loads into the networks.
-    let bytes = std::fs::read(&ckpt).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state_file).unwrap()).unwrap();
+    let ckpt = |k: &str| run_dir.join("checkpoints").join(state[k].as_str().unwrap());
+    let bytes = std::fs::read(ckpt("networks")).unwrap();
     let mut fresh = safepix_models::slac::train::SlacTrainer::new(
         safepix_models::slac::SlacPreset::Smoke.config(2),
         safepix_models::slac::train::SlacTrainConfig::new(),
@@ -225,14 +233,10 @@ fn a_full_disk_at_a_checkpoint_fails_the_run_cleanly_with_the_last_checkpoint_in
         .restore_networks(&bytes)
         .expect("the last checkpoint loads");
     assert_eq!(fresh.networks_bytes().len(), bytes.len());
-    let optim = std::fs::read(run_dir.join("checkpoints").join("slac-optim.bin")).unwrap();
+    let optim = std::fs::read(ckpt("optimizers")).unwrap();
     fresh
         .restore_optimizers(&optim)
         .expect("the optimizers' state loads");
-    let state: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(run_dir.join("checkpoints").join("slac-state.json")).unwrap(),
-    )
-    .unwrap();
     assert!(state["updates"].as_u64().unwrap() >= 25);
     let run_line = run
         .err_lines
@@ -623,10 +627,19 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
     }
 }
 
+/// The networks file a Safe SLAC run's last checkpoint names.
+fn slac_networks_file(run_dir: &std::path::Path) -> std::path::PathBuf {
+    let dir = run_dir.join("checkpoints");
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("slac-state.json")).unwrap())
+            .unwrap();
+    dir.join(state["networks"].as_str().unwrap())
+}
+
 /// Every parameter value of a Safe SLAC run's last checkpoint (networks,
 /// targets, α), as bits.
 fn slac_checkpoint_bits(run_dir: &std::path::Path) -> Vec<u32> {
-    let bytes = std::fs::read(run_dir.join("checkpoints").join("slac-networks.bin")).unwrap();
+    let bytes = std::fs::read(slac_networks_file(run_dir)).unwrap();
     let mut t = safepix_models::slac::train::SlacTrainer::new(
         safepix_models::slac::SlacPreset::Smoke.config(2),
         safepix_models::slac::train::SlacTrainConfig::new(),
@@ -772,7 +785,7 @@ fn non_finite_weights_are_never_published_and_the_run_says_which_tensor() {
     )
     .unwrap();
     assert_eq!(state["updates"], 25);
-    let bytes = std::fs::read(run_dir.join("checkpoints").join("slac-networks.bin")).unwrap();
+    let bytes = std::fs::read(slac_networks_file(&run_dir)).unwrap();
     let mut t = safepix_models::slac::train::SlacTrainer::new(
         safepix_models::slac::SlacPreset::Smoke.config(2),
         safepix_models::slac::train::SlacTrainConfig::new(),

@@ -126,13 +126,9 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     )
     .unwrap();
     assert_eq!(state["updates"].as_u64(), Some(updates));
-    assert!(run_dir.join("checkpoints").join("slac-optim.bin").exists());
-    assert!(
-        std::fs::metadata(run_dir.join("checkpoints").join("slac-networks.bin"))
-            .unwrap()
-            .len()
-            > 10_000
-    );
+    let named = |k: &str| run_dir.join("checkpoints").join(state[k].as_str().unwrap());
+    assert!(named("optimizers").exists());
+    assert!(std::fs::metadata(named("networks")).unwrap().len() > 10_000);
     let png = std::fs::read(run_dir.join("plots").join("safe_slac_curves.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     let run_id = u64::from_str_radix(learner["run_id"].as_str().unwrap(), 16).unwrap();

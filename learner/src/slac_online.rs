@@ -820,12 +820,19 @@ impl ResumeState {
         };
         let state: serde_json::Value =
             serde_json::from_slice(&read("slac-state.json")?).context("parse slac-state.json")?;
+        let name = |k: &str| {
+            state[k]
+                .as_str()
+                .map(str::to_owned)
+                .with_context(|| format!("slac-state.json lacks `{k}`"))
+        };
+        let (networks, optimizers) = (name("networks")?, name("optimizers")?);
         trainer
-            .restore_networks(&read("slac-networks.bin")?)
-            .context("load slac-networks.bin")?;
+            .restore_networks(&read(&networks)?)
+            .with_context(|| format!("load {networks}"))?;
         trainer
-            .restore_optimizers(&read("slac-optim.bin")?)
-            .context("load slac-optim.bin")?;
+            .restore_optimizers(&read(&optimizers)?)
+            .with_context(|| format!("load {optimizers}"))?;
         let count = |k: &str| {
             state[k]
                 .as_u64()
@@ -1117,8 +1124,12 @@ fn checkpoint(
 ) -> anyhow::Result<()> {
     let updates = report.updates;
     let dir = run_dir.join("checkpoints");
-    write_checkpoint(&dir.join("slac-networks.bin"), &trainer.networks_bytes())?;
-    write_checkpoint(&dir.join("slac-optim.bin"), &trainer.optimizer_bytes()?)?;
+    // Files of this update, named by slac-state.json written last: a kill
+    // between the writes leaves the previous set whole.
+    let networks = format!("slac-networks-u{updates}.bin");
+    let optimizers = format!("slac-optim-u{updates}.bin");
+    write_checkpoint(&dir.join(&networks), &trainer.networks_bytes())?;
+    write_checkpoint(&dir.join(&optimizers), &trainer.optimizer_bytes()?)?;
     // λ and the step count read together: the log's steps after this count
     // are what a resume applies to this λ.
     let (lagrange, agent_steps) = {
@@ -1139,6 +1150,8 @@ fn checkpoint(
         },
         "rng": "reseeded per update from (seed, phase, update)",
         "nets": trainer.cfg,
+        "networks": networks,
+        "optimizers": optimizers,
     });
     if let Some(g) = gate {
         state["deterministic"] = true.into();
@@ -1148,7 +1161,20 @@ fn checkpoint(
     write_checkpoint(
         &dir.join("slac-state.json"),
         serde_json::to_string_pretty(&state)?.as_bytes(),
-    )
+    )?;
+    // The earlier sets are superseded.
+    for entry in std::fs::read_dir(&dir).with_context(|| format!("read {}", dir.display()))? {
+        let path = entry?.path();
+        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        let earlier = (name.starts_with("slac-networks-u") || name.starts_with("slac-optim-u"))
+            && name.ends_with(".bin")
+            && name != networks
+            && name != optimizers;
+        if earlier {
+            let _ = std::fs::remove_file(&path);
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

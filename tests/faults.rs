@@ -839,6 +839,76 @@ fn ls3_refuses_to_publish_non_finite_weights_and_keeps_the_last_checkpoint() {
     }
 }
 
+/// Makes `dir` unwritable: `chattr +i` for root (whom permissions do not
+/// stop), mode 0500 otherwise; `false` when this host allows neither.
+fn make_unwritable(dir: &std::path::Path, on: bool) -> bool {
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } == 0 {
+        std::process::Command::new("chattr")
+            .arg(if on { "+i" } else { "-i" })
+            .arg(dir)
+            .status()
+            .is_ok_and(|s| s.success())
+    } else {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = if on { 0o500 } else { 0o700 };
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(mode)).is_ok()
+    }
+}
+
+#[test]
+fn an_unwritable_checkpoint_directory_fails_the_ls3_run_cleanly_and_resume_finishes_it() {
+    let dir = TempDir::new("faults-ls3-readonly");
+    let run_dir = dir.path().join("run");
+    let mut run = Running::start(ls3_smoke(&run_dir, 3));
+    // Once iteration 1's checkpoint is whole, the directory turns read-only.
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    loop {
+        assert!(std::time::Instant::now() < deadline, "no checkpoint came");
+        let state = safepix_learner::ls3_online::Ls3State::load(&run_dir).ok();
+        if state.is_some_and(|s| s.published_version == 2) {
+            break;
+        }
+        run.drain();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let ckpt = run_dir.join("checkpoints");
+    if !make_unwritable(&ckpt, true) {
+        eprintln!("this host cannot make a directory unwritable (no chattr +i): not tested here");
+        let _ = run.wait(WATCHDOG);
+        return;
+    }
+    let status = run.wait(WATCHDOG);
+    assert!(
+        make_unwritable(&ckpt, false),
+        "undo the read-only directory"
+    );
+    let stderr = run.err_lines.join("\n");
+    assert_eq!(status.code(), Some(1), "an error exit: {stderr}");
+    assert!(
+        stderr.contains("policy-v3.bin.tmp")
+            && (stderr.contains("Operation not permitted") || stderr.contains("Permission denied")),
+        "the failure names the file and the reason: {stderr}"
+    );
+    for (name, pid) in started_pids(&run.err_lines) {
+        assert!(!alive(pid), "{name} (pid {pid}) outlived the run");
+    }
+    // The last checkpoint is whole: version 2's; resume continues from it.
+    let state = safepix_learner::ls3_online::Ls3State::load(&run_dir).unwrap();
+    assert_eq!(state.published_version, 2);
+    let mut cmd = safepix();
+    cmd.args(["resume", "--run-dir"]).arg(&run_dir);
+    let mut resumed = Running::start(cmd);
+    assert!(
+        resumed.wait(WATCHDOG).success(),
+        "resume failed: {:?}",
+        resumed.err_lines
+    );
+    let summary = resumed.json();
+    assert_eq!(summary["episodes_online"], 12, "U × K counted episodes");
+    assert_eq!(summary["learner"]["ls3"]["final_policy_version"], 4);
+}
+
 #[test]
 fn resume_refuses_what_it_cannot_continue_and_says_why() {
     let dir = TempDir::new("faults-resume-refused");

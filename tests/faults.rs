@@ -497,10 +497,12 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
     let dir = TempDir::new("faults-ls3-deterministic");
     // One offline phase for both runs.
     let base = dir.path().join("base");
-    // Trained long enough that some plans are feasible (not all fallbacks).
+    // Trained long enough that some plans are feasible (not all fallbacks);
+    // one collecting actor, so the datasets, and this, are the same each time.
     let steps = "pretrain.steps=[1000,1000,1000,1000,1000,1000]";
     let out = safepix()
         .args(["pretrain", "--env", "navigation", "--preset", "smoke"])
+        .args(["--actors", "1"])
         .args(["--set", steps])
         .arg("--run-dir")
         .arg(&base)

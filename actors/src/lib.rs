@@ -478,7 +478,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             // Pacing: warm-up noise for this actor's share of the warm-up,
             // then at most the schedule's lead ahead of the learner's updates.
             let version = follower.version();
-            if slac_lockstep.is_some() && version > WARMUP_VERSION {
+            let (taken, allowed) = if slac_lockstep.is_some() && version > WARMUP_VERSION {
                 // Exactly the version the learner has at this step: wait for
                 // it; a newer one would mean the lockstep broke.
                 let due = acting.schedule.lockstep_version(trained_steps);
@@ -486,18 +486,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                     version <= due,
                     "deterministic mode: holding version {version} at trained step {trained_steps}, which is due version {due}"
                 );
-                if version < due {
-                    if seq != notified_seq {
-                        ports.transitions_notifier.notify().ok();
-                        notified_seq = seq;
-                    }
-                    std::thread::sleep(Duration::from_millis(1));
-                    paused += Duration::from_millis(1);
-                    continue;
-                }
-            }
-            let (taken, allowed) = if slac_lockstep.is_some() && version > WARMUP_VERSION {
-                (0, None)
+                (0, (version < due).then_some(0))
             } else if version <= WARMUP_VERSION {
                 (
                     warmup_steps,
@@ -510,12 +499,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 )
             };
             if allowed.is_some_and(|c| taken >= c) {
-                if seq != notified_seq {
-                    ports.transitions_notifier.notify().ok();
-                    notified_seq = seq;
-                }
-                std::thread::sleep(Duration::from_millis(1));
-                paused += Duration::from_millis(1);
+                pause(&ports, seq, &mut notified_seq, &mut paused);
                 continue;
             }
             if slac_lockstep.is_some() && !slots[0].mid_episode() {
@@ -539,12 +523,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             if lockstep_count.1 >= k {
                 // K episodes of this version are done: the next one waits for
                 // the learner's update.
-                if seq != notified_seq {
-                    ports.transitions_notifier.notify().ok();
-                    notified_seq = seq;
-                }
-                std::thread::sleep(Duration::from_millis(1));
-                paused += Duration::from_millis(1);
+                pause(&ports, seq, &mut notified_seq, &mut paused);
                 continue;
             }
             let episode = (version - 1) * k + lockstep_count.1;
@@ -633,6 +612,22 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     r.policy_version = follower.version();
     r.weights_rejected = follower.rejected();
     Ok(r)
+}
+
+/// Waits a millisecond for the learner (pacing, lockstep), after waking it
+/// for what this actor has sent.
+fn pause(
+    ports: &ActorPorts<ipc::Service>,
+    seq: u64,
+    notified_seq: &mut u64,
+    paused: &mut Duration,
+) {
+    if seq != *notified_seq {
+        ports.transitions_notifier.notify().ok();
+        *notified_seq = seq;
+    }
+    std::thread::sleep(Duration::from_millis(1));
+    *paused += Duration::from_millis(1);
 }
 
 /// Loans, fills and sends one message of `slot`; whether it ended an episode.

@@ -218,6 +218,10 @@ pub struct Ls3State {
     pub networks: String,
     pub optimizers: String,
     pub rng: String,
+    /// The data D held: the offline datasets (`ls3.json`) and these files of
+    /// online episodes, relative to the run directory.
+    #[serde(default)]
+    pub online_episodes: Vec<String>,
 }
 
 impl Ls3State {
@@ -235,45 +239,12 @@ impl Ls3State {
 
 /// The file of iteration `i`'s counted online episodes.
 pub fn iteration_file(run_dir: &Path, i: usize) -> PathBuf {
-    run_dir
-        .join("online")
-        .join(format!("iteration-{i:04}.mcap"))
+    run_dir.join(iteration_name(i))
 }
 
-/// A resumed run's metrics.jsonl keeps its lines up to the checkpoint's
-/// update; the lines after it (the episodes of the iteration the kill cut
-/// short) move to `metrics.part-K.jsonl`, so nothing is lost or counted twice.
-fn cut_metrics(run_dir: &Path, iteration: usize) -> anyhow::Result<()> {
-    let path = run_dir.join("metrics.jsonl");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
-    let lines: Vec<&str> = text.lines().collect();
-    let cut = lines
-        .iter()
-        .rposition(|l| {
-            serde_json::from_str::<serde_json::Value>(l).is_ok_and(|v| {
-                v["kind"] == "update" && v["iteration"] == serde_json::json!(iteration)
-            })
-        })
-        .with_context(|| {
-            format!(
-                "{} has no update line of iteration {iteration}, the checkpoint's",
-                path.display()
-            )
-        })?;
-    let (kept, dropped) = lines.split_at(cut + 1);
-    if !dropped.is_empty() {
-        let part = (0..)
-            .map(|k| run_dir.join(format!("metrics.part-{k}.jsonl")))
-            .find(|p| !p.exists())
-            .expect("a free name");
-        std::fs::write(&part, dropped.join("\n") + "\n")
-            .with_context(|| format!("write {}", part.display()))?;
-    }
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, kept.join("\n") + "\n")
-        .with_context(|| format!("write {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))
+/// [`iteration_file`] relative to the run directory.
+fn iteration_name(i: usize) -> String {
+    format!("online/iteration-{i:04}.mcap")
 }
 
 impl std::fmt::Debug for Online {
@@ -329,7 +300,12 @@ impl Online {
                     data.push(Ls3Episode::from_recorded(&ep, true));
                 }
             }
-            cut_metrics(run_dir, state.iteration)?;
+            // The offline phase's lines and the checkpointed iterations'.
+            crate::metrics::cut_to_checkpoint(run_dir, |v| {
+                v["iteration"]
+                    .as_u64()
+                    .is_none_or(|i| i <= state.iteration as u64)
+            })?;
             let bytes = read(&format!("policy-v{}.bin", state.published_version))?;
             Some((state, bytes))
         } else {
@@ -555,6 +531,7 @@ impl Online {
             networks,
             optimizers,
             rng: "each update's sampler and burn's RNG are seeded from (seed, iteration)".into(),
+            online_episodes: (1..=self.iteration).map(iteration_name).collect(),
         };
         write_checkpoint(
             &Ls3State::path(&self.run_dir),

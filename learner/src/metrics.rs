@@ -16,6 +16,37 @@ pub struct MetricsLog {
     pub scalars: Vec<(&'static str, serde_json::Value)>,
 }
 
+/// A resumed run's metrics.jsonl keeps the lines `keep` says its checkpoint
+/// had seen; the others (what the killed run logged after its checkpoint,
+/// and a line a kill cut short) move to `metrics.part-K.jsonl`, so nothing
+/// is lost and nothing is counted twice.
+pub fn cut_to_checkpoint(
+    run_dir: &Path,
+    keep: impl Fn(&serde_json::Value) -> bool,
+) -> anyhow::Result<()> {
+    let path = run_dir.join("metrics.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else {
+        return Ok(());
+    };
+    let (mut kept, mut moved) = (String::new(), String::new());
+    for line in text.lines() {
+        let seen = serde_json::from_str::<serde_json::Value>(line).is_ok_and(|v| keep(&v));
+        let out = if seen { &mut kept } else { &mut moved };
+        out.push_str(line);
+        out.push('\n');
+    }
+    if !moved.is_empty() {
+        let part = (0..)
+            .map(|k| run_dir.join(format!("metrics.part-{k}.jsonl")))
+            .find(|p| !p.exists())
+            .expect("a free name");
+        std::fs::write(&part, moved).with_context(|| format!("write {}", part.display()))?;
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, kept).with_context(|| format!("write {}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))
+}
+
 impl MetricsLog {
     pub fn open(run_dir: &Path) -> anyhow::Result<Self> {
         let path = run_dir.join("metrics.jsonl");

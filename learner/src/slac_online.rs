@@ -292,7 +292,18 @@ impl SlacOnline {
                 gate.records = n;
                 gate.flushed = n;
                 gate.episodes = r.episodes;
-                cut_metrics(run_dir, r, schedule.action_repeat)?;
+                // The lines of what the checkpoint had seen: episodes and
+                // updates up to its counts, rounds asked before its step.
+                let repeat = schedule.action_repeat;
+                crate::metrics::cut_to_checkpoint(run_dir, |v| {
+                    let n = |k: &str| v[k].as_u64().unwrap_or(0);
+                    match v["kind"].as_str() {
+                        Some("episode") => n("episode") <= r.episodes,
+                        Some("update") => v["phase"] == "warmup" || n("updates") <= r.updates,
+                        Some("eval") => n("env_steps") <= r.agent_steps * repeat,
+                        _ => false,
+                    }
+                })?;
             }
             counts = MetricsCounts::read(run_dir)?;
             eprintln!(
@@ -889,41 +900,6 @@ impl MetricsCounts {
     }
 }
 
-/// A resumed deterministic run's metrics.jsonl keeps the lines of what its
-/// checkpoint had seen (episodes up to its count, updates up to its count,
-/// evaluation rounds asked before its step); the lines after it move to
-/// `metrics.part-K.jsonl`, so the resumed run numbers on from the checkpoint.
-fn cut_metrics(run_dir: &Path, r: &ResumeState, action_repeat: u64) -> anyhow::Result<()> {
-    let path = run_dir.join("metrics.jsonl");
-    let Ok(text) = std::fs::read_to_string(&path) else {
-        return Ok(());
-    };
-    let (mut kept, mut moved) = (String::new(), String::new());
-    for line in text.lines() {
-        let v: serde_json::Value = serde_json::from_str(line).unwrap_or_default();
-        let n = |k: &str| v[k].as_u64().unwrap_or(0);
-        let keep = match v["kind"].as_str() {
-            Some("episode") => n("episode") <= r.episodes,
-            Some("update") => v["phase"] == "warmup" || n("updates") <= r.updates,
-            Some("eval") => n("env_steps") <= r.agent_steps * action_repeat,
-            _ => false, // a line cut short by the kill
-        };
-        let out = if keep { &mut kept } else { &mut moved };
-        out.push_str(line);
-        out.push('\n');
-    }
-    if !moved.is_empty() {
-        let part = (0..)
-            .map(|k| run_dir.join(format!("metrics.part-{k}.jsonl")))
-            .find(|p| !p.exists())
-            .expect("a free name");
-        std::fs::write(&part, moved).with_context(|| format!("write {}", part.display()))?;
-    }
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, kept).with_context(|| format!("write {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))
-}
-
 /// The training thread.
 fn train(
     shared: &Shared,
@@ -1153,6 +1129,7 @@ fn checkpoint(
         "networks": networks,
         "optimizers": optimizers,
     });
+    state["replay"] = crate::replay_log::REPLAY_LOG.into();
     if let Some(g) = gate {
         state["deterministic"] = true.into();
         state["log_records"] = g.records.into();

@@ -212,8 +212,8 @@ pub fn run_one(
 }
 
 /// A fresh `train` into a directory that held online iterations starts them
-/// afresh: the earlier trainer state and online episodes go (`resume`
-/// continues them instead).
+/// afresh: the earlier trainer state, online episodes and resumed parts go
+/// (`resume` continues them instead).
 fn clear_online_state(run_dir: &std::path::Path) -> anyhow::Result<()> {
     let state = safepix_learner::ls3_online::Ls3State::path(run_dir);
     if !state.exists() && !run_dir.join("online").exists() {
@@ -228,11 +228,23 @@ fn clear_online_state(run_dir: &std::path::Path) -> anyhow::Result<()> {
     if online.exists() {
         std::fs::remove_dir_all(&online).with_context(|| format!("remove {}", online.display()))?;
     }
-    for entry in std::fs::read_dir(run_dir.join("checkpoints"))? {
-        let path = entry?.path();
-        let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-        if name.starts_with("ls3-networks-v") || name.starts_with("ls3-optim-v") {
-            std::fs::remove_file(&path).with_context(|| format!("remove {}", path.display()))?;
+    // metrics.jsonl keeps the offline phase's lines only (the earlier online
+    // lines go to a part file, removed below with the other parts).
+    safepix_learner::metrics::cut_to_checkpoint(run_dir, |v| v["phase"] == "offline")?;
+    let stale = |dir: &std::path::Path, name: &str| {
+        (dir.ends_with("checkpoints")
+            && (name.starts_with("ls3-networks-v") || name.starts_with("ls3-optim-v")))
+            || name.starts_with("run.part-")
+            || name.starts_with("metrics.part-")
+    };
+    for dir in [run_dir.to_owned(), run_dir.join("checkpoints")] {
+        for entry in std::fs::read_dir(&dir)? {
+            let path = entry?.path();
+            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            if stale(&dir, name) {
+                std::fs::remove_file(&path)
+                    .with_context(|| format!("remove {}", path.display()))?;
+            }
         }
     }
     Ok(())

@@ -909,6 +909,36 @@ fn an_unwritable_checkpoint_directory_fails_the_ls3_run_cleanly_and_resume_finis
     let summary = resumed.json();
     assert_eq!(summary["episodes_online"], 12, "U × K counted episodes");
     assert_eq!(summary["learner"]["ls3"]["final_policy_version"], 4);
+    assert!(run_dir.join("run.part-0.mcap").exists());
+
+    // A fresh `train` into the same directory starts over: nothing of the
+    // resumed run's state or parts is left to mix with it.
+    let mut again = Running::start(ls3_smoke(&run_dir, 1));
+    assert!(again.wait(WATCHDOG).success(), "{:?}", again.err_lines);
+    assert!(
+        again
+            .err_lines
+            .iter()
+            .any(|l| l.contains("starting them afresh")),
+        "{:?}",
+        again.err_lines
+    );
+    let fresh = again.json();
+    assert_eq!(
+        (fresh["resumes"].as_u64(), fresh["episodes_online"].as_u64()),
+        (Some(0), Some(4))
+    );
+    assert!(!run_dir.join("run.part-0.mcap").exists());
+    assert!(!safepix_learner::ls3_online::iteration_file(&run_dir, 2).exists());
+    assert!(!run_dir.join("metrics.part-0.jsonl").exists());
+    let online_lines = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter(|l| l.contains("\"kind\":\"episode\""))
+        .count();
+    assert_eq!(online_lines, 4, "only the fresh run's episodes");
+    let state = safepix_learner::ls3_online::Ls3State::load(&run_dir).unwrap();
+    assert_eq!((state.published_version, state.iteration), (2, 1));
 }
 
 #[test]

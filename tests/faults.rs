@@ -664,7 +664,8 @@ fn slac_checkpoint_bits(run_dir: &std::path::Path) -> Vec<u32> {
 }
 
 #[test]
-fn a_deterministic_safe_slac_run_killed_and_resumed_ends_bit_identical_to_the_uninterrupted_run() {
+fn a_deterministic_safe_slac_run_interrupted_and_resumed_ends_bit_identical_to_the_uninterrupted_run()
+ {
     let dir = TempDir::new("faults-slac-deterministic");
     // 6 episodes of 500 agent steps: 1 of warm-up, 125 update pairs after it,
     // a checkpoint due every 25 (written at the episode ends), evaluation
@@ -681,86 +682,94 @@ fn a_deterministic_safe_slac_run_killed_and_resumed_ends_bit_identical_to_the_un
     let uninterrupted = run.json();
     assert_eq!(uninterrupted["updates"], 125);
 
-    // The same run, its learner SIGKILLed after its second checkpoint.
-    let killed = dir.path().join("killed");
-    let mut run = Running::start(train(&killed));
-    let state_file = killed.join("checkpoints").join("slac-state.json");
-    let deadline = std::time::Instant::now() + WATCHDOG;
-    loop {
-        assert!(std::time::Instant::now() < deadline, "no second checkpoint");
-        let state = std::fs::read_to_string(&state_file)
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
-        if state.is_some_and(|s| s["updates"].as_u64() >= Some(50)) {
-            break;
+    // The same run interrupted after its second checkpoint, then resumed:
+    // its learner SIGKILLed, or the supervisor told to stop (Ctrl-C's path).
+    for (name, sigkill_learner) in [("killed", true), ("terminated", false)] {
+        let killed = dir.path().join(name);
+        let mut run = Running::start(train(&killed));
+        let state_file = killed.join("checkpoints").join("slac-state.json");
+        let deadline = std::time::Instant::now() + WATCHDOG;
+        loop {
+            assert!(std::time::Instant::now() < deadline, "no second checkpoint");
+            let state = std::fs::read_to_string(&state_file)
+                .ok()
+                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+            if state.is_some_and(|s| s["updates"].as_u64() >= Some(50)) {
+                break;
+            }
+            run.drain();
+            std::thread::sleep(Duration::from_millis(5));
         }
         run.drain();
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    run.drain();
-    let learner = started_pids(&run.err_lines)
-        .into_iter()
-        .find(|(n, _)| n == "learner")
-        .unwrap()
-        .1;
-    kill(learner);
-    let status = run.wait(WATCHDOG);
-    assert!(!status.success(), "a run without its learner fails");
-    let state: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&state_file).unwrap()).unwrap();
-    assert_eq!(state["deterministic"], true);
-    // At an episode end: the checkpoint's steps are whole episodes.
-    assert_eq!(state["agent_steps"].as_u64().unwrap() % 500, 0, "{state}");
-    let updates_at_kill = state["updates"].as_u64().unwrap();
-    assert!(updates_at_kill < 125, "killed before the end");
+        if sigkill_learner {
+            let learner = started_pids(&run.err_lines)
+                .into_iter()
+                .find(|(n, _)| n == "learner")
+                .unwrap()
+                .1;
+            kill(learner);
+        } else {
+            // SAFETY: signalling the supervisor this test started.
+            unsafe { libc::kill(run.child.id() as i32, libc::SIGTERM) };
+        }
+        let status = run.wait(WATCHDOG);
+        assert!(!status.success(), "{name}: an interrupted run fails");
+        let state: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&state_file).unwrap()).unwrap();
+        assert_eq!(state["deterministic"], true);
+        // At an episode end: the checkpoint's steps are whole episodes.
+        assert_eq!(state["agent_steps"].as_u64().unwrap() % 500, 0, "{state}");
+        let updates_at_kill = state["updates"].as_u64().unwrap();
+        assert!(updates_at_kill < 125, "killed before the end");
 
-    let mut cmd = safepix();
-    cmd.args(["resume", "--run-dir"]).arg(&killed);
-    let mut resumed = Running::start(cmd);
-    assert!(
-        resumed.wait(WATCHDOG).success(),
-        "resume failed: {:?}",
-        resumed.err_lines
-    );
-    let summary = resumed.json();
-    assert_eq!(summary["resumes"], 1);
-    for key in ["updates", "env_steps", "episodes", "lambda"] {
-        assert_eq!(summary[key], uninterrupted[key], "{key}");
-    }
-    assert!(
-        slac_checkpoint_bits(&killed) == slac_checkpoint_bits(&whole),
-        "the final networks differ after the resume (killed at update {updates_at_kill})"
-    );
-    // The episodes' lines, numbered 1..n across both parts, each once, are
-    // those of the uninterrupted run, λ and env steps included.
-    let episodes = |d: &std::path::Path| -> Vec<serde_json::Value> {
-        std::fs::read_to_string(d.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter(|l| l["kind"] == "episode")
-            .collect()
-    };
-    let lines = episodes(&killed);
-    assert_eq!(
-        lines.len() as u64,
-        uninterrupted["episodes"].as_u64().unwrap()
-    );
-    assert_eq!(lines, episodes(&whole));
-    let first_run = run_id_of(
-        run.err_lines
-            .iter()
-            .find(|l| l.starts_with("safepix: run "))
-            .unwrap(),
-    );
-    let resumed_id =
-        u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
-    for id in [first_run, resumed_id] {
-        let (files, root) = leftovers(id);
+        let mut cmd = safepix();
+        cmd.args(["resume", "--run-dir"]).arg(&killed);
+        let mut resumed = Running::start(cmd);
         assert!(
-            files.is_empty() && !root,
-            "stale shared memory of {id:016x}: {files:?}"
+            resumed.wait(WATCHDOG).success(),
+            "resume failed: {:?}",
+            resumed.err_lines
         );
+        let summary = resumed.json();
+        assert_eq!(summary["resumes"], 1);
+        for key in ["updates", "env_steps", "episodes", "lambda"] {
+            assert_eq!(summary[key], uninterrupted[key], "{key}");
+        }
+        assert!(
+            slac_checkpoint_bits(&killed) == slac_checkpoint_bits(&whole),
+            "{name}: the final networks differ after the resume (at update {updates_at_kill})"
+        );
+        // The episodes' lines, numbered 1..n across both parts, each once, are
+        // those of the uninterrupted run, λ and env steps included.
+        let episodes = |d: &std::path::Path| -> Vec<serde_json::Value> {
+            std::fs::read_to_string(d.join("metrics.jsonl"))
+                .unwrap()
+                .lines()
+                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                .filter(|l| l["kind"] == "episode")
+                .collect()
+        };
+        let lines = episodes(&killed);
+        assert_eq!(
+            lines.len() as u64,
+            uninterrupted["episodes"].as_u64().unwrap()
+        );
+        assert_eq!(lines, episodes(&whole));
+        let first_run = run_id_of(
+            run.err_lines
+                .iter()
+                .find(|l| l.starts_with("safepix: run "))
+                .unwrap(),
+        );
+        let resumed_id =
+            u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
+        for id in [first_run, resumed_id] {
+            let (files, root) = leftovers(id);
+            assert!(
+                files.is_empty() && !root,
+                "stale shared memory of {id:016x}: {files:?}"
+            );
+        }
     }
 }
 

@@ -1078,8 +1078,12 @@ fn train(
             .ok();
     }
     if schedule.deterministic {
-        let gate = shared.gate.lock().expect("gate lock");
-        checkpoint(run_dir, &trainer, shared, &report, version, Some(&gate))?;
+        // Interrupted, a deterministic run keeps its last checkpoint, which
+        // is at an episode end: one written here would not be.
+        if !aborted() {
+            let gate = shared.gate.lock().expect("gate lock");
+            checkpoint(run_dir, &trainer, shared, &report, version, Some(&gate))?;
+        }
     } else {
         checkpoint(run_dir, &trainer, shared, &report, version, None)?;
     }

@@ -48,6 +48,12 @@ pub fn spawn(name: &str, args: &[String], capture_stdout: bool) -> anyhow::Resul
     };
     let mut cmd = Command::new(exe);
     cmd.args(args).stdin(Stdio::null()).stderr(Stdio::inherit());
+    // burn materialises restored optimizer state on its default device,
+    // which is wgpu when that feature is built in: a CPU run keeps it on
+    // flex, so a resume never needs a Vulkan driver.
+    if std::env::var_os("BURN_DEVICE").is_none() && !args.iter().any(|a| a == "wgpu") {
+        cmd.env("BURN_DEVICE", "flex");
+    }
     cmd.stdout(if capture_stdout {
         Stdio::piped()
     } else {

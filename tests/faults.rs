@@ -943,9 +943,11 @@ fn an_unwritable_checkpoint_directory_fails_the_ls3_run_cleanly_and_resume_finis
     let online_lines = std::fs::read_to_string(run_dir.join("metrics.jsonl"))
         .unwrap()
         .lines()
-        .filter(|l| l.contains("\"kind\":\"episode\""))
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|l| l["kind"] == "episode" && l["counted"] == true)
         .count();
-    assert_eq!(online_lines, 4, "only the fresh run's episodes");
+    // (Episodes that ended during the update are logged too, not counted.)
+    assert_eq!(online_lines, 4, "only the fresh run's counted episodes");
     let state = safepix_learner::ls3_online::Ls3State::load(&run_dir).unwrap();
     assert_eq!((state.published_version, state.iteration), (2, 1));
 }

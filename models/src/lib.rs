@@ -109,7 +109,9 @@ pub fn save_optimizers(optims: &[&burn::optim::ModuleOptimizer]) -> Result<Vec<u
 ///
 /// burn materialises the loaded state on its default device and moves it to
 /// the parameters' device at the next step; with the wgpu feature built in,
-/// that default is wgpu (a Vulkan driver is initialised even on a CPU run).
+/// that default is wgpu (a Vulkan driver is initialised even on a CPU run)
+/// unless `BURN_DEVICE` names another: the supervisor sets `BURN_DEVICE=flex`
+/// for the processes of a CPU run.
 pub fn load_optimizers(
     bytes: &[u8],
     optims: &mut [&mut burn::optim::ModuleOptimizer],

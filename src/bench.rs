@@ -9,7 +9,9 @@ use serde_json::json;
 
 use crate::cli::FramesArg;
 use crate::signals;
-use crate::supervisor::{self, Proc, cleanup, common_args, new_run_id, spawn, stop, wait_ready};
+use crate::supervisor::{
+    self, Proc, cleanup, common_args, last_json, new_run_id, spawn, stop, wait_ready,
+};
 
 #[derive(Debug, Clone, Args)]
 pub struct EnvBenchArgs {
@@ -308,15 +310,6 @@ fn actor_args(
     a.extend(["--transport".into(), transport.into()]);
     a.extend(extra.iter().cloned());
     a
-}
-
-fn last_json(p: &Proc) -> Option<serde_json::Value> {
-    p.lines
-        .as_ref()?
-        .try_iter()
-        .filter(|l| l.starts_with('{'))
-        .last()
-        .and_then(|l| serde_json::from_str(&l).ok())
 }
 
 fn wait_all(procs: &mut [Proc], timeout: Duration) -> anyhow::Result<()> {

@@ -231,7 +231,14 @@ pub struct FrameAccount {
 
 /// The last JSON object on an exited process's captured stdout: read until
 /// the pipe's end (the reader thread hangs up) or 2 s without a line.
-fn last_json(p: &Proc) -> Option<serde_json::Value> {
+pub fn last_json(p: &Proc) -> Option<serde_json::Value> {
+    last_json_line(p).and_then(|l| serde_json::from_str(&l).ok())
+}
+
+/// [`last_json`]'s line, unparsed. Read to the pipe's end, because the
+/// reader thread may not yet have handed on the last line (a report) when
+/// the process is seen to exit.
+fn last_json_line(p: &Proc) -> Option<String> {
     let rx = p.lines.as_ref()?;
     let mut last = None;
     while let Ok(line) = rx.recv_timeout(Duration::from_secs(2)) {
@@ -239,7 +246,7 @@ fn last_json(p: &Proc) -> Option<serde_json::Value> {
             last = Some(line);
         }
     }
-    last.and_then(|l| serde_json::from_str(&l).ok())
+    last
 }
 
 /// Starts a learner (with `learner_mode` after the common flags) and
@@ -400,10 +407,7 @@ pub fn supervise(
             return Err(e);
         }
     };
-    let report = learner
-        .lines
-        .as_ref()
-        .and_then(|rx| rx.try_iter().filter(|l| l.starts_with('{')).last());
+    let report = last_json_line(&learner);
     cleanup(run_id);
     if !status.success() {
         bail!("the learner failed ({})", describe(status));

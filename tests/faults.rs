@@ -224,14 +224,7 @@ fn a_full_disk_at_a_checkpoint_fails_the_run_cleanly_with_the_last_checkpoint_in
         serde_json::from_str(&std::fs::read_to_string(&state_file).unwrap()).unwrap();
     let ckpt = |k: &str| run_dir.join("checkpoints").join(state[k].as_str().unwrap());
     let bytes = std::fs::read(ckpt("networks")).unwrap();
-    let mut fresh = safepix_models::slac::train::SlacTrainer::new(
-        safepix_models::slac::SlacPreset::Smoke.config(2),
-        safepix_models::slac::train::SlacTrainConfig::new(),
-        &safepix_models::ModelDevice::flex(),
-    );
-    fresh
-        .restore_networks(&bytes)
-        .expect("the last checkpoint loads");
+    let mut fresh = smoke_trainer_from(&bytes);
     assert_eq!(fresh.networks_bytes().len(), bytes.len());
     let optim = std::fs::read(ckpt("optimizers")).unwrap();
     fresh
@@ -629,6 +622,30 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
     }
 }
 
+/// A Safe SLAC trainer of the smoke sizes with a checkpoint's networks.
+fn smoke_trainer_from(networks: &[u8]) -> safepix_models::slac::train::SlacTrainer {
+    let mut t = safepix_models::slac::train::SlacTrainer::new(
+        safepix_models::slac::SlacPreset::Smoke.config(2),
+        safepix_models::slac::train::SlacTrainConfig::new(),
+        &safepix_models::ModelDevice::flex(),
+    );
+    t.restore_networks(networks).expect("the checkpoint loads");
+    t
+}
+
+/// Runs `cmd` to its end: an error exit (1) whose stderr holds every one
+/// of `needles` (the refusal names what and why).
+fn fails_naming(cmd: std::process::Command, needles: &[&str]) -> Running {
+    let mut run = Running::start(cmd);
+    let status = run.wait(WATCHDOG);
+    let stderr = run.err_lines.join("\n");
+    assert_eq!(status.code(), Some(1), "an error exit: {stderr}");
+    for n in needles {
+        assert!(stderr.contains(n), "the failure says `{n}`: {stderr}");
+    }
+    run
+}
+
 /// The networks file a Safe SLAC run's last checkpoint names.
 fn slac_networks_file(run_dir: &std::path::Path) -> std::path::PathBuf {
     let dir = run_dir.join("checkpoints");
@@ -642,12 +659,7 @@ fn slac_networks_file(run_dir: &std::path::Path) -> std::path::PathBuf {
 /// targets, α), as bits.
 fn slac_checkpoint_bits(run_dir: &std::path::Path) -> Vec<u32> {
     let bytes = std::fs::read(slac_networks_file(run_dir)).unwrap();
-    let mut t = safepix_models::slac::train::SlacTrainer::new(
-        safepix_models::slac::SlacPreset::Smoke.config(2),
-        safepix_models::slac::train::SlacTrainConfig::new(),
-        &safepix_models::ModelDevice::flex(),
-    );
-    t.restore_networks(&bytes).unwrap();
+    let t = smoke_trainer_from(&bytes);
     let (t1, t2, ts) = t.targets();
     [
         safepix_models::parameter_bits(&t.model),
@@ -780,15 +792,13 @@ fn non_finite_weights_are_never_published_and_the_run_says_which_tensor() {
     // The NaN goes in after update 30, a publishing update (every 5).
     let mut cmd = slac_smoke(&run_dir, &["slac.env_steps=12000"]);
     cmd.env("SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE", "30");
-    let mut run = Running::start(cmd);
-    let status = run.wait(WATCHDOG);
-    let stderr = run.err_lines.join("\n");
-    assert_eq!(status.code(), Some(1), "an error exit: {stderr}");
-    assert!(
-        stderr.contains("refusing to publish weights")
-            && stderr.contains("parameter `actor.")
-            && stderr.contains("not finite"),
-        "the refusal names the tensor: {stderr}"
+    let run = fails_naming(
+        cmd,
+        &[
+            "refusing to publish weights",
+            "parameter `actor.",
+            "not finite",
+        ],
     );
     // The last checkpoint (update 25) is whole and finite.
     let state: serde_json::Value = serde_json::from_str(
@@ -797,12 +807,7 @@ fn non_finite_weights_are_never_published_and_the_run_says_which_tensor() {
     .unwrap();
     assert_eq!(state["updates"], 25);
     let bytes = std::fs::read(slac_networks_file(&run_dir)).unwrap();
-    let mut t = safepix_models::slac::train::SlacTrainer::new(
-        safepix_models::slac::SlacPreset::Smoke.config(2),
-        safepix_models::slac::train::SlacTrainConfig::new(),
-        &safepix_models::ModelDevice::flex(),
-    );
-    t.restore_networks(&bytes).unwrap();
+    let t = smoke_trainer_from(&bytes);
     assert!(
         t.policy_bytes().is_ok(),
         "the checkpoint's weights are finite"
@@ -823,15 +828,13 @@ fn ls3_refuses_to_publish_non_finite_weights_and_keeps_the_last_checkpoint() {
     // The NaN goes into the value network after iteration 2's update.
     let mut cmd = ls3_smoke(&run_dir, 3);
     cmd.env("SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE", "2");
-    let mut run = Running::start(cmd);
-    let status = run.wait(WATCHDOG);
-    let stderr = run.err_lines.join("\n");
-    assert_eq!(status.code(), Some(1), "an error exit: {stderr}");
-    assert!(
-        stderr.contains("refusing to publish LS³ version 3")
-            && stderr.contains("parameter `value.")
-            && stderr.contains("not finite"),
-        "the refusal names the tensor: {stderr}"
+    let run = fails_naming(
+        cmd,
+        &[
+            "refusing to publish LS³ version 3",
+            "parameter `value.",
+            "not finite",
+        ],
     );
     // Version 3 was never written; the last checkpoint is version 2's, whole
     // and finite, and its state names it.

@@ -120,16 +120,8 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         dir.display(),
         cfg.slac.checkpoint_every
     );
-    let earlier = (0..)
-        .take_while(|k| dir.join(format!("run.part-{k}.mcap")).exists())
-        .count() as u64;
-    // A deterministic run's episodes are seeded by their index, which goes
-    // on; others get fresh env seeds, so they do not replay their episodes.
-    let seed = if cfg.slac.deterministic {
-        cfg.seed
-    } else {
-        safepix_envs::rng::derive_seed(cfg.seed, &[0x7265_7375_6d65, earlier + 1])
-    };
+    let earlier = crate::train::resumes_so_far(&dir);
+    let seed = crate::train::resume_actor_seed(&dir, cfg.seed, cfg.slac.deterministic);
     eprintln!(
         "safepix resume: safe-slac on {} ({}) in {}, resume {}",
         cfg.env,
@@ -229,9 +221,7 @@ fn supervise_run(
         "replay_memory_bytes": slac["replay_memory_bytes"],
         "actor_restarts": restarts,
         "frames": frames,
-        "resumes": (0..)
-            .take_while(|k| dir.join(format!("run.part-{k}.mcap")).exists())
-            .count(),
+        "resumes": crate::train::resumes_so_far(dir),
         "learner": report,
     });
     write_json(&dir.join("summary.json"), &summary).context("write summary.json")?;

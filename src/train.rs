@@ -208,7 +208,7 @@ pub fn run_one(
         time_limit_s: cfg.time_limit_s,
     };
     write_json(&Ls3RunConfig::path(&run_dir), &run_cfg)?;
-    online(cfg, &run_dir, &off.summary["report"], started, None)
+    online(cfg, &run_dir, &off.summary["report"], started, cfg.seed)
 }
 
 /// A fresh `train` into a directory that held online iterations starts them
@@ -250,6 +250,25 @@ fn clear_online_state(run_dir: &std::path::Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Resumes a run directory has been through (each kept its earlier
+/// `run.mcap` as `run.part-K.mcap`).
+pub fn resumes_so_far(dir: &std::path::Path) -> u64 {
+    (0..)
+        .take_while(|k| dir.join(format!("run.part-{k}.mcap")).exists())
+        .count() as u64
+}
+
+/// The actors' seed of a run's next resume: a deterministic run's episodes
+/// are seeded by their index, which goes on, so it keeps the run's seed;
+/// others get fresh env seeds, so they do not replay their episodes.
+pub fn resume_actor_seed(dir: &std::path::Path, seed: u64, deterministic: bool) -> u64 {
+    if deterministic {
+        seed
+    } else {
+        safepix_envs::rng::derive_seed(seed, &[0x7265_7375_6d65, resumes_so_far(dir) + 1])
+    }
+}
+
 /// `safepix resume --run-dir DIR` of an LS³ run: the online iterations go on
 /// from the last checkpoint (`checkpoints/ls3-state.json`), with the trainer's
 /// whole state and D rebuilt from the datasets and `online/iteration-*.mcap`.
@@ -288,20 +307,14 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         toml::from_str(&text).with_context(|| format!("parse {}", config.display()))?;
     cfg.validate()
         .with_context(|| format!("{}", config.display()))?;
-    let earlier = (0..)
-        .take_while(|k| dir.join(format!("run.part-{k}.mcap")).exists())
-        .count() as u64;
     eprintln!(
         "safepix resume: ls3 on {} ({}) in {}, resume {}",
         cfg.env,
         cfg.preset,
         dir.display(),
-        earlier + 1
+        resumes_so_far(&dir) + 1
     );
-    // Deterministic runs seed episodes by their index, which goes on; others
-    // get fresh env seeds, so the resumed run does not replay its episodes.
-    let actor_seed = (!cfg.deterministic)
-        .then(|| safepix_envs::rng::derive_seed(cfg.seed, &[0x7265_7375_6d65, earlier + 1]));
+    let actor_seed = resume_actor_seed(&dir, cfg.seed, cfg.deterministic);
     Ok(
         match online(&cfg, &dir, &summary["report"], started, actor_seed)? {
             Ok(_) => 0,
@@ -317,14 +330,14 @@ fn online(
     run_dir: &std::path::Path,
     offline_report: &serde_json::Value,
     started: Instant,
-    actor_seed: Option<u64>,
+    actor_seed: u64,
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
     let env: safepix_envs::EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut collect = CollectArgs::parse_default();
     collect.env = env;
     collect.policy = PolicyKind::Teacher; // the fixed start of the task
     collect.actors = cfg.actors;
-    collect.seed = actor_seed.unwrap_or(cfg.seed);
+    collect.seed = actor_seed;
     let mut mode = vec![
         "--mode".to_string(),
         "ls3".into(),
@@ -408,9 +421,7 @@ fn online(
         "offline": offline_report,
         "actor_restarts": restarts,
         "frames": frames,
-        "resumes": (0..)
-            .take_while(|k| run_dir.join(format!("run.part-{k}.mcap")).exists())
-            .count(),
+        "resumes": resumes_so_far(run_dir),
         "learner": report,
     });
     write_json(&run_dir.join("summary.json"), &summary).context("write summary.json")?;

@@ -6,7 +6,10 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Running, TempDir, alive, leftovers, run_id_of, safepix, started_pids};
+use common::{
+    Running, TempDir, alive, assert_no_leftovers, first_run_id, leftovers, run_id_of, safepix,
+    started_pids, summary_run_id,
+};
 use safepix_learner::dataset::read_json_topic;
 
 const WATCHDOG: Duration = Duration::from_secs(240);
@@ -145,8 +148,7 @@ fn safe_slac_training_survives_actors_killed_mid_episode_and_counts_every_episod
     let env_steps = summary["env_steps"].as_u64().unwrap();
     assert!(env_steps >= 16_000, "{env_steps}");
     let run_id = u64::from_str_radix(learner["run_id"].as_str().unwrap(), 16).unwrap();
-    let (files, root) = leftovers(run_id);
-    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+    assert_no_leftovers(run_id);
 }
 
 #[test]
@@ -184,8 +186,7 @@ fn after_a_sigkill_of_every_process_the_next_run_cleans_up_by_itself() {
         "{:?}",
         next.err_lines
     );
-    let (files, root) = leftovers(dead_run);
-    assert!(files.is_empty() && !root, "left: {files:?}");
+    assert_no_leftovers(dead_run);
 }
 
 #[test]
@@ -231,13 +232,7 @@ fn a_full_disk_at_a_checkpoint_fails_the_run_cleanly_with_the_last_checkpoint_in
         .restore_optimizers(&optim)
         .expect("the optimizers' state loads");
     assert!(state["updates"].as_u64().unwrap() >= 25);
-    let run_line = run
-        .err_lines
-        .iter()
-        .find(|l| l.starts_with("safepix: run "))
-        .unwrap();
-    let (files, root) = leftovers(run_id_of(run_line));
-    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+    assert_no_leftovers(first_run_id(&run.err_lines));
 }
 
 #[test]
@@ -259,8 +254,7 @@ fn when_the_safe_slac_learner_is_killed_the_actors_exit_and_the_run_fails_cleanl
     for (name, pid) in started_pids(&run.err_lines) {
         assert!(!alive(pid), "{name} (pid {pid}) outlived the run");
     }
-    let (files, root) = leftovers(run_id);
-    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+    assert_no_leftovers(run_id);
 }
 
 #[test]
@@ -314,9 +308,8 @@ fn ls3_training_survives_an_actor_killed_mid_episode_and_counts_every_episode_on
                 && e.steps.last().is_some_and(|s| s.terminal || s.truncated)),
         "only complete episodes are stored"
     );
-    let run_id = u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
-    let (files, root) = leftovers(run_id);
-    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+    let run_id = summary_run_id(&summary);
+    assert_no_leftovers(run_id);
 }
 
 #[test]
@@ -397,15 +390,8 @@ fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to resume"));
-    for id in [
-        first_run,
-        u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap(),
-    ] {
-        let (files, root) = leftovers(id);
-        assert!(
-            files.is_empty() && !root,
-            "stale shared memory of {id:016x}: {files:?}"
-        );
+    for id in [first_run, summary_run_id(&summary)] {
+        assert_no_leftovers(id);
     }
 }
 
@@ -441,8 +427,7 @@ fn when_the_ls3_learner_is_killed_the_actors_exit_and_the_run_fails_cleanly() {
     }
     // What was published before stays: version 1 and its trainer state.
     assert!(run_dir.join("checkpoints").join("policy-v1.bin").exists());
-    let (files, root) = leftovers(run_id);
-    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+    assert_no_leftovers(run_id);
 }
 
 /// Every policy version a deterministic LS³ run published, as parameter bits.
@@ -568,8 +553,7 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
             .unwrap(),
     );
     // The supervisor outlived its learner and cleaned up the run's files.
-    let (files, root) = leftovers(first_run);
-    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+    assert_no_leftovers(first_run);
     let mut cmd = safepix();
     cmd.args(["resume", "--run-dir"]).arg(&killed);
     let mut resumed = Running::start(cmd);
@@ -611,14 +595,9 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to resume"));
-    let resumed_id =
-        u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
+    let resumed_id = summary_run_id(&summary);
     for id in [first_run, resumed_id] {
-        let (files, root) = leftovers(id);
-        assert!(
-            files.is_empty() && !root,
-            "stale shared memory of {id:016x}: {files:?}"
-        );
+        assert_no_leftovers(id);
     }
 }
 
@@ -767,20 +746,10 @@ fn a_deterministic_safe_slac_run_interrupted_and_resumed_ends_bit_identical_to_t
             uninterrupted["episodes"].as_u64().unwrap()
         );
         assert_eq!(lines, episodes(&whole));
-        let first_run = run_id_of(
-            run.err_lines
-                .iter()
-                .find(|l| l.starts_with("safepix: run "))
-                .unwrap(),
-        );
-        let resumed_id =
-            u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
+        let first_run = first_run_id(&run.err_lines);
+        let resumed_id = summary_run_id(&summary);
         for id in [first_run, resumed_id] {
-            let (files, root) = leftovers(id);
-            assert!(
-                files.is_empty() && !root,
-                "stale shared memory of {id:016x}: {files:?}"
-            );
+            assert_no_leftovers(id);
         }
     }
 }
@@ -812,13 +781,7 @@ fn non_finite_weights_are_never_published_and_the_run_says_which_tensor() {
         t.policy_bytes().is_ok(),
         "the checkpoint's weights are finite"
     );
-    let run_line = run
-        .err_lines
-        .iter()
-        .find(|l| l.starts_with("safepix: run "))
-        .unwrap();
-    let (files, root) = leftovers(run_id_of(run_line));
-    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+    assert_no_leftovers(first_run_id(&run.err_lines));
 }
 
 #[test]

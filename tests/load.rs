@@ -12,7 +12,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use common::{Running, TempDir, leftovers, safepix, started_pids};
+use common::{Running, TempDir, assert_no_leftovers, safepix, started_pids, summary_run_id};
 
 /// Resident set size of a live process, bytes.
 fn rss(pid: i32) -> Option<u64> {
@@ -32,8 +32,10 @@ fn rss(pid: i32) -> Option<u64> {
 type Samples = BTreeMap<i32, (String, Vec<(f64, u64)>)>;
 
 /// Runs `cmd` to its end, sampling every process's RSS every 5 s; fails on a
-/// run that does not end within `seconds` + 180 s (a deadlock).
-fn run_sampled(cmd: std::process::Command, seconds: u64) -> (Running, Samples, Instant) {
+/// run that does not end within `seconds` + 180 s (a deadlock), that fails,
+/// whose frames do not balance, that refused a transition or that left
+/// files behind. Its summary, the samples and when it started.
+fn run_sampled(cmd: std::process::Command, seconds: u64) -> (serde_json::Value, Samples, Instant) {
     let started = Instant::now();
     let mut run = Running::start(cmd);
     let mut samples = Samples::new();
@@ -61,7 +63,15 @@ fn run_sampled(cmd: std::process::Command, seconds: u64) -> (Running, Samples, I
     std::thread::sleep(Duration::from_millis(100));
     let _ = run.wait(Duration::from_secs(10));
     assert!(status.success(), "the load run failed: {status:?}");
-    (run, samples, started)
+    let summary = run.json();
+    let frames = &summary["frames"];
+    assert_eq!(
+        frames["balanced"], true,
+        "every frame accounted for: {frames}"
+    );
+    assert_eq!(summary["learner"]["rejected"]["total"], 0);
+    assert_no_leftovers(summary_run_id(&summary));
+    (summary, samples, started)
 }
 
 /// Flat: after `warm_up` no process grows past 1.2 × its size at the end of
@@ -126,14 +136,8 @@ fn safe_slac_with_8_actors_stays_flat_and_accounts_for_every_frame() {
     cmd.args(["--set", "slac.log_every=100"]);
     cmd.arg("--set").arg(format!("slac.time_limit_s={seconds}"));
     cmd.arg("--run-dir").arg(&run_dir);
-    let (run, samples, started) = run_sampled(cmd, seconds);
-    let summary = run.json();
+    let (summary, samples, started) = run_sampled(cmd, seconds);
     let frames = &summary["frames"];
-    assert_eq!(
-        frames["balanced"], true,
-        "every frame accounted for: {frames}"
-    );
-    assert_eq!(summary["learner"]["rejected"]["total"], 0);
     let warm_up = Duration::from_secs((seconds / 4).max(30));
     let figures = assert_flat(&samples, warm_up, |_| 0);
     let report = serde_json::json!({
@@ -148,9 +152,6 @@ fn safe_slac_with_8_actors_stays_flat_and_accounts_for_every_frame() {
         "processes": figures,
     });
     println!("{report}");
-    let run_id = u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
-    let (files, root) = leftovers(run_id);
-    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }
 
 /// Bytes an LS³ learner holds per transition of D: its frame (64×64 RGB)
@@ -171,14 +172,8 @@ fn ls3_with_8_actors_grows_only_by_its_data_and_accounts_for_every_frame() {
     cmd.args(["--iterations", "100000", "--episodes-per-iteration", "4"]);
     cmd.arg("--set").arg(format!("time_limit_s={seconds}"));
     cmd.arg("--run-dir").arg(&run_dir);
-    let (run, samples, started) = run_sampled(cmd, seconds);
-    let summary = run.json();
+    let (summary, samples, started) = run_sampled(cmd, seconds);
     let frames = &summary["frames"];
-    assert_eq!(
-        frames["balanced"], true,
-        "every frame accounted for: {frames}"
-    );
-    assert_eq!(summary["learner"]["rejected"]["total"], 0);
     let ls3 = &summary["learner"]["ls3"];
     assert_eq!(ls3["timed_out"], true, "{ls3}");
     // LS³ keeps D, so its learner grows by design: by what D gained after the
@@ -231,7 +226,4 @@ fn ls3_with_8_actors_grows_only_by_its_data_and_accounts_for_every_frame() {
         "processes": figures,
     });
     println!("{report}");
-    let run_id = u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
-    let (files, root) = leftovers(run_id);
-    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }

@@ -219,8 +219,7 @@ pub struct Ls3State {
     pub optimizers: String,
     pub rng: String,
     /// The data D held: the offline datasets (`ls3.json`) and these files of
-    /// online episodes, relative to the run directory.
-    #[serde(default)]
+    /// online episodes, relative to the run directory (what resume reads).
     pub online_episodes: Vec<String>,
 }
 
@@ -294,8 +293,8 @@ impl Online {
                     target_counters: state.target_counters,
                 })
                 .with_context(|| format!("restore the trainer of {}", dir.display()))?;
-            for i in 1..=state.iteration {
-                let path = iteration_file(run_dir, i);
+            for name in &state.online_episodes {
+                let path = run_dir.join(name);
                 for ep in read_dataset(&path).with_context(|| format!("read {}", path.display()))? {
                     data.push(Ls3Episode::from_recorded(&ep, true));
                 }

@@ -179,6 +179,30 @@ pub fn leftovers(run_id: u64) -> (Vec<String>, bool) {
     )
 }
 
+/// Fails when run `run_id` left shared memory or its iceoryx2 root behind.
+pub fn assert_no_leftovers(run_id: u64) {
+    let (files, root) = leftovers(run_id);
+    assert!(
+        files.is_empty() && !root,
+        "stale shared memory of {run_id:016x}: {files:?}"
+    );
+}
+
+/// The run id of a run's summary (`learner.run_id`, hex).
+pub fn summary_run_id(summary: &serde_json::Value) -> u64 {
+    u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap()
+}
+
+/// The id of the first run a process started (its first `safepix: run` line).
+pub fn first_run_id(err_lines: &[String]) -> u64 {
+    run_id_of(
+        err_lines
+            .iter()
+            .find(|l| l.starts_with("safepix: run "))
+            .expect("a run line"),
+    )
+}
+
 pub fn run_id_of(line: &str) -> u64 {
     // "safepix: run <hex>: collecting …"
     let rest = line.strip_prefix("safepix: run ").expect("run line");

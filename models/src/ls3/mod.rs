@@ -12,7 +12,7 @@ pub mod train;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
+use safepix_kernels::{Act, conv2d, linear};
 
 /// Latent size d.
 pub const LATENT: usize = 32;
@@ -69,13 +69,16 @@ impl Encoder {
 
     /// Pixels in [0, 1] → (μ, log σ).
     pub fn forward(&self, x: Tensor<4>) -> (Tensor<2>, Tensor<2>) {
-        let h = relu(self.conv1.forward(x)); // [b, 32, 31, 31]
-        let h = relu(self.conv2.forward(h)); // [b, 64, 10, 10]
-        let h = relu(self.conv3.forward(h)); // [b, 128, 4, 4]
-        let h = relu(self.conv4.forward(h)); // [b, 256, 1, 1]
+        let h = conv2d(&self.conv1, x, Act::Relu); // [b, 32, 31, 31]
+        let h = conv2d(&self.conv2, h, Act::Relu); // [b, 64, 10, 10]
+        let h = conv2d(&self.conv3, h, Act::Relu); // [b, 128, 4, 4]
+        let h = conv2d(&self.conv4, h, Act::Relu); // [b, 256, 1, 1]
         let [b, c, hh, ww] = h.dims();
         let h = h.reshape([b, c * hh * ww]); // [b, 256]
-        (self.mu.forward(h.clone()), self.log_std.forward(h)) // [b, 32] each
+        (
+            linear(&self.mu, h.clone(), Act::Identity),
+            linear(&self.log_std, h, Act::Identity),
+        ) // [b, 32] each
     }
 }
 

@@ -6,7 +6,8 @@ use burn::nn::conv::{ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use burn::tensor::activation::{relu, sigmoid};
+use burn::tensor::activation::sigmoid;
+use safepix_kernels::{Act, conv_transpose2d, linear};
 
 use super::{Encoder, EncoderConfig};
 
@@ -110,11 +111,11 @@ impl Decoder {
     /// Latents `[b, d]` → images `[b, C, 64, 64]` (unclamped; clamp to [0, 1] to show).
     pub fn forward(&self, z: Tensor<2>) -> Tensor<4> {
         let [b, _] = z.dims();
-        let h = relu(self.fc.forward(z)).reshape([b, 256, 1, 1]);
-        let h = relu(self.deconv1.forward(h)); // [b, 128, 5, 5]
-        let h = relu(self.deconv2.forward(h)); // [b, 64, 13, 13]
-        let h = relu(self.deconv3.forward(h)); // [b, 32, 30, 30]
-        self.deconv4.forward(h) // [b, C, 64, 64]
+        let h = linear(&self.fc, z, Act::Relu).reshape([b, 256, 1, 1]);
+        let h = conv_transpose2d(&self.deconv1, h, Act::Relu); // [b, 128, 5, 5]
+        let h = conv_transpose2d(&self.deconv2, h, Act::Relu); // [b, 64, 13, 13]
+        let h = conv_transpose2d(&self.deconv3, h, Act::Relu); // [b, 32, 30, 30]
+        conv_transpose2d(&self.deconv4, h, Act::Identity) // [b, C, 64, 64]
     }
 }
 
@@ -139,10 +140,7 @@ impl Mlp {
         let last = self.layers.len() - 1;
         let mut h = x;
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(h);
-            if i < last {
-                h = relu(h);
-            }
+            h = linear(layer, h, if i < last { Act::Relu } else { Act::Identity });
         }
         h
     }

@@ -16,7 +16,8 @@ use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfi
 use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use burn::tensor::activation::{elu, leaky_relu, log_sigmoid, softplus};
+use burn::tensor::activation::{log_sigmoid, softplus};
+use safepix_kernels::{Act, conv_transpose2d, conv2d};
 
 /// z1 ∈ R³², z2 ∈ R²⁰⁰, the encoder's feature ∈ R²⁰⁰.
 pub const Z1: usize = 32;
@@ -157,15 +158,13 @@ impl Mlp {
 
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let last = self.layers.len() - 1;
+        let hidden = match self.leaky {
+            Some(s) => Act::LeakyRelu(s as f32),
+            None => Act::Elu,
+        };
         let mut h = x;
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(h);
-            if i < last {
-                h = match self.leaky {
-                    Some(s) => leaky_relu(h, s),
-                    None => elu(h, 1.0),
-                };
-            }
+            h = safepix_kernels::linear(layer, h, if i < last { hidden } else { Act::Identity });
         }
         h
     }
@@ -233,7 +232,7 @@ impl SlacEncoder {
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         let mut h = x;
         for c in &self.convs {
-            h = elu(c.forward(h), 1.0);
+            h = conv2d(c, h, Act::Elu);
         }
         let [b, f, _, _] = h.dims();
         h.reshape([b, f])
@@ -273,10 +272,12 @@ impl SlacDecoder {
         let mut h = z.reshape([b, d, 1, 1]);
         let last = self.deconvs.len() - 1;
         for (i, d) in self.deconvs.iter().enumerate() {
-            h = d.forward(h);
-            if i < last {
-                h = leaky_relu(h, 0.2);
-            }
+            let act = if i < last {
+                Act::LeakyRelu(0.2)
+            } else {
+                Act::Identity
+            };
+            h = conv_transpose2d(d, h, act);
         }
         h
     }

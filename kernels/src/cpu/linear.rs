@@ -1,0 +1,119 @@
+//! A fused linear layer y = act(x·W + b), forward and backward.
+
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use super::{Act, MatMut, MatRef, PARALLEL_MACS, gemm, parallelism, simd, with_scratch};
+
+/// Rows per chunk of a row-parallel product: whole when small, else ≥ 64
+/// rows and at most 16 chunks.
+fn row_chunk(m: usize, macs_per_row: usize) -> usize {
+    if m * macs_per_row < PARALLEL_MACS {
+        m.max(1)
+    } else {
+        m.div_ceil(16).max(64)
+    }
+}
+
+/// y = act(x·W + b): `x` `[m, k]`, `w` `[k, n]` (burn's `Linear` layout),
+/// `b` `[n]`, `out` `[m, n]`. The output starts as the bias and the product
+/// accumulates into it.
+pub fn linear_forward(
+    x: &[f32],
+    w: &[f32],
+    b: Option<&[f32]>,
+    act: Act,
+    (m, k, n): (usize, usize, usize),
+    out: &mut [f32],
+) {
+    assert_eq!(x.len(), m * k, "linear: input");
+    assert_eq!(w.len(), k * n, "linear: weight");
+    assert_eq!(out.len(), m * n, "linear: output");
+    if let Some(b) = b {
+        assert_eq!(b.len(), n, "linear: bias");
+    }
+    let rows = row_chunk(m, k * n);
+    let one = |(i, out): (usize, &mut [f32])| {
+        let r = out.len() / n.max(1);
+        if let Some(b) = b {
+            for row in out.chunks_exact_mut(n) {
+                row.copy_from_slice(b);
+            }
+        }
+        gemm(
+            MatMut::new(out, r, n, n),
+            b.is_some(),
+            MatRef::new(&x[i * rows * k..(i * rows + r) * k], r, k, k),
+            MatRef::new(w, k, n, n),
+            Parallelism::None,
+        );
+        act.forward(out);
+    };
+    if rows >= m {
+        one((0, out));
+    } else {
+        out.par_chunks_mut(rows * n).enumerate().for_each(one);
+    }
+}
+
+/// Gradients of [`linear_forward`] from the output gradient `dy` (and the
+/// output `y` when the activation needs it): (dx if `need_x`, dW `[k, n]`,
+/// db `[n]`).
+pub fn linear_backward(
+    x: &[f32],
+    w: &[f32],
+    y: Option<&[f32]>,
+    dy: &[f32],
+    act: Act,
+    (m, k, n): (usize, usize, usize),
+    need_x: bool,
+) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+    assert_eq!(dy.len(), m * n, "linear: output gradient");
+    with_scratch(m * n, |dz| {
+        dz.copy_from_slice(dy);
+        if act.needs_output() {
+            let y = y.expect("the activation's backward needs the output");
+            let rows = row_chunk(m, n * 64) * n.max(1);
+            dz.par_chunks_mut(rows)
+                .zip(y.par_chunks(rows))
+                .for_each(|(g, y)| act.backward(y, g));
+        }
+        // db: rows added in order.
+        let mut db = vec![0.0f32; n];
+        for row in dz.chunks_exact(n.max(1)) {
+            simd::add_assign(&mut db, row);
+        }
+        // dW = xᵀ·dz.
+        let mut dw = vec![0.0f32; k * n];
+        gemm(
+            MatMut::new(&mut dw, k, n, n),
+            false,
+            MatRef::new(x, m, k, k).t(),
+            MatRef::new(dz, m, n, n),
+            parallelism(m * k * n),
+        );
+        // dx = dz·Wᵀ, by row chunks.
+        let dz: &[f32] = dz;
+        let dx = need_x.then(|| {
+            let mut dx = vec![0.0f32; m * k];
+            let rows = row_chunk(m, k * n);
+            let one = |(i, dx): (usize, &mut [f32])| {
+                let r = dx.len() / k.max(1);
+                gemm(
+                    MatMut::new(dx, r, k, k),
+                    false,
+                    MatRef::new(&dz[i * rows * n..(i * rows + r) * n], r, n, n),
+                    MatRef::new(w, k, n, n).t(),
+                    Parallelism::None,
+                );
+            };
+            if rows >= m {
+                one((0, &mut dx));
+            } else {
+                dx.par_chunks_mut(rows * k).enumerate().for_each(one);
+            }
+            dx
+        });
+        (dx, dw, db)
+    })
+}

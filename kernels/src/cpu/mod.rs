@@ -1,0 +1,221 @@
+//! The CPU kernels themselves, over plain `f32` slices (row-major, NCHW):
+//! a checked wrapper of the `gemm` crate, activations applied in place
+//! ([`simd`]), per-thread scratch buffers, and the forward and backward
+//! passes of a fused linear layer ([`linear`]), a 2-D convolution and a 2-D
+//! transposed convolution ([`conv`], over im2col / col2im).
+//!
+//! Work is split into chunks whose bounds depend on the shapes only, never
+//! on the number of threads or their timing; every sum over a batch adds the
+//! chunks' partial sums in chunk order. So a result is a function of the
+//! inputs alone (`../ARCHITECTURE.md`, "Invariants").
+
+mod conv;
+mod linear;
+pub mod simd;
+
+pub use conv::{
+    Conv, ConvT, Geom, col2im, conv_transpose2d_backward, conv_transpose2d_forward,
+    conv2d_backward, conv2d_forward, im2col,
+};
+pub use linear::{linear_backward, linear_forward};
+
+use std::cell::RefCell;
+
+use gemm::Parallelism;
+
+/// Below this many multiply-adds a product runs on one thread.
+const PARALLEL_MACS: usize = 1 << 21;
+
+/// The activation fused into a layer's output.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Act {
+    Identity,
+    Relu,
+    /// max(x, 0) + slope·min(x, 0), slope > 0.
+    LeakyRelu(f32),
+    /// ELU with α = 1: x for x > 0, eˣ − 1 otherwise.
+    Elu,
+}
+
+impl Act {
+    /// y = act(z), in place. A NaN stays NaN (burn's activations keep it,
+    /// and the learners refuse non-finite losses by seeing it).
+    pub fn forward(self, v: &mut [f32]) {
+        match self {
+            Act::Identity => {}
+            Act::Relu => simd::relu(v),
+            Act::LeakyRelu(s) => simd::leaky_relu(v, s),
+            Act::Elu => simd::elu(v),
+        }
+    }
+
+    /// dz = dy · act′(z), in place on `dy`, from the output y = act(z)
+    /// (every activation here is monotone, so y tells the branch; ELU's
+    /// derivative eᶻ is y + 1).
+    pub fn backward(self, y: &[f32], dy: &mut [f32]) {
+        assert_eq!(y.len(), dy.len(), "activation backward: lengths");
+        match self {
+            Act::Identity => {}
+            Act::Relu => simd::relu_backward(y, dy),
+            Act::LeakyRelu(s) => simd::leaky_relu_backward(y, dy, s),
+            Act::Elu => simd::elu_backward(y, dy),
+        }
+    }
+
+    /// Whether the backward pass needs the forward output.
+    pub fn needs_output(self) -> bool {
+        self != Act::Identity
+    }
+}
+
+thread_local! {
+    /// Buffers this thread's kernels lent and got back.
+    static SCRATCH: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on a scratch buffer of `len` floats lent by this thread's pool,
+/// so the per-chunk im2col and product buffers are not allocated (and
+/// zeroed) at every call. The contents are whatever an earlier use left:
+/// `f` must write every element before reading it. A nested call on the
+/// same thread (rayon work stealing) borrows another buffer.
+pub(crate) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    let mut buf = SCRATCH.with(|s| s.borrow_mut().pop()).unwrap_or_default();
+    if buf.len() < len {
+        buf.resize(len, 0.0);
+    }
+    let r = f(&mut buf[..len]);
+    SCRATCH.with(|s| s.borrow_mut().push(buf));
+    r
+}
+
+/// A strided read-only matrix view.
+#[derive(Debug, Clone, Copy)]
+pub struct MatRef<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> MatRef<'a> {
+    /// `rows × cols`, row-major with leading dimension `ld` (≥ cols).
+    pub fn new(data: &'a [f32], rows: usize, cols: usize, ld: usize) -> Self {
+        let m = Self {
+            data,
+            rows,
+            cols,
+            rs: ld,
+            cs: 1,
+        };
+        m.check();
+        m
+    }
+
+    /// The transpose, as a view of the same data.
+    pub fn t(self) -> Self {
+        Self {
+            data: self.data,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
+
+    fn check(&self) {
+        if self.rows > 0 && self.cols > 0 {
+            let last = (self.rows - 1) * self.rs + (self.cols - 1) * self.cs;
+            assert!(
+                last < self.data.len(),
+                "matrix view {}×{} (strides {}, {}) reaches element {last} of {}",
+                self.rows,
+                self.cols,
+                self.rs,
+                self.cs,
+                self.data.len()
+            );
+        }
+    }
+}
+
+/// A strided mutable matrix view.
+#[derive(Debug)]
+pub struct MatMut<'a> {
+    data: &'a mut [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> MatMut<'a> {
+    /// `rows × cols`, row-major with leading dimension `ld`.
+    pub fn new(data: &'a mut [f32], rows: usize, cols: usize, ld: usize) -> Self {
+        MatRef::new(data, rows, cols, ld);
+        Self {
+            data,
+            rows,
+            cols,
+            rs: ld,
+            cs: 1,
+        }
+    }
+}
+
+/// dst = lhs·rhs (`accumulate`: dst += lhs·rhs). Inside a sum over k, the
+/// order of the terms is fixed by the shapes (gemm's blocking), never by
+/// threads.
+pub fn gemm(dst: MatMut<'_>, accumulate: bool, lhs: MatRef<'_>, rhs: MatRef<'_>, par: Parallelism) {
+    let (m, n, k) = (dst.rows, dst.cols, lhs.cols);
+    assert_eq!(lhs.rows, m, "gemm: lhs rows");
+    assert_eq!(rhs.cols, n, "gemm: rhs cols");
+    assert_eq!(rhs.rows, k, "gemm: inner dimension");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            for r in 0..m {
+                for c in 0..n {
+                    dst.data[r * dst.rs + c * dst.cs] = 0.0;
+                }
+            }
+        }
+        return;
+    }
+    // SAFETY: the three views were bounds-checked at construction (every
+    // element a view names lies inside its slice); `dst` is borrowed
+    // mutably, so it overlaps neither operand.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.data.as_mut_ptr(),
+            dst.cs as isize,
+            dst.rs as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
+fn parallelism(macs: usize) -> Parallelism {
+    if macs >= PARALLEL_MACS && rayon::current_num_threads() > 1 {
+        Parallelism::Rayon(0)
+    } else {
+        Parallelism::None
+    }
+}

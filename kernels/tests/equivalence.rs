@@ -137,7 +137,7 @@ fn conv2d_matches_burn_forward_and_backward() {
     let device = Device::flex().autodiff();
     for (n, &shape) in CONVS.iter().enumerate() {
         for &act in &ACTS {
-            for batch in [1, 5] {
+            for batch in [1, 5, 16] {
                 device.seed(100 + n as u64);
                 let layer = conv_layer(&device, shape);
                 let (ci, size) = (shape.0, shape.5);
@@ -168,7 +168,7 @@ fn conv_transpose2d_matches_burn_forward_and_backward() {
     let device = Device::flex().autodiff();
     for (n, &shape) in DECONVS.iter().enumerate() {
         for &act in &ACTS {
-            for batch in [1, 6] {
+            for batch in [1, 6, 16] {
                 device.seed(200 + n as u64);
                 let layer = deconv_layer(&device, shape);
                 let (ci, size) = (shape.0, shape.6);

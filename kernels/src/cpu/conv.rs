@@ -2,16 +2,28 @@
 //! products over im2col matrices, a chunk of samples at a time.
 //!
 //! A convolution of a chunk of n samples is one product
-//! `W [co, c·kh·kw] · cols [c·kh·kw, n·gh·gw]`; its weight gradient is
-//! `dz [co, n·gh·gw] · colsᵀ`, one partial sum per chunk, added in chunk
-//! order; its input gradient is col2im of `Wᵀ·dz`. A transposed convolution
-//! is the adjoint: `cols = Wᵀ·x`, then col2im onto the output; its backward
-//! passes are im2col of the output gradient and the same two products.
+//! `W [co, K] · P [K, n·gh·gw]` with P the patch matrix (K = c·kh·kw);
+//! its weight gradient is `dz [co, n·gh·gw] · Pᵀ`, one partial sum per
+//! chunk, added in chunk order; its input gradient is col2im of `Wᵀ·dz`. A
+//! transposed convolution is the adjoint: `P = Wᵀ·x`, then col2im onto the
+//! output; its backward passes are im2col of the output gradient and the
+//! same two products.
+//!
+//! The patch matrix lies in memory one of two ways ([`Patches`]): as rows
+//! of kernel positions for images of few channels (the first convolution,
+//! the last transposed one), or channels-last — one row of c·kh·kw values
+//! per position — for images of many channels, where the plane layout
+//! would copy runs of a few values only.
+
+use std::borrow::Cow;
 
 use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::{Act, MatMut, MatRef, gemm, parallelism, simd, with_scratch};
+
+/// Channels from which an image's patch matrix is built channels-last.
+pub const CHANNELS_LAST_MIN: usize = 8;
 
 /// An image `[c, h, w]`, a kernel `kh × kw` at stride and padding, and the
 /// grid of kernel positions `gh × gw`: a convolution's input and output, or
@@ -66,46 +78,55 @@ impl Geom {
 
 /// cols[(ci·kh + i)·kw + j, off + gy·gw + gx] = x[ci, gy·sh + i − ph, gx·sw + j − pw]
 /// (0 outside the image), for one image `x` `[c, h, w]`; `cols` has
-/// leading dimension `ld`. Writes every element of its columns.
+/// leading dimension `ld`. Writes every element of its columns. A
+/// horizontal stride > 1 first splits each row into its stride phases, so
+/// every run is a plain copy.
 pub fn im2col(x: &[f32], g: &Geom, cols: &mut [f32], ld: usize, off: usize) {
     let [kh, kw] = g.kernel;
     let [sh, sw] = g.stride;
     let [ph, pw] = g.padding;
     let [gh, gw] = g.grid;
     let xr = g.column_ranges();
-    for ci in 0..g.c {
-        let plane = &x[ci * g.h * g.w..(ci + 1) * g.h * g.w];
-        for i in 0..kh {
-            let (ylo, yhi) = Geom::valid(g.h, gh, sh, i, ph);
-            for j in 0..kw {
-                let row = (ci * kh + i) * kw + j;
-                let dst = &mut cols[row * ld + off..][..gh * gw];
-                dst[..ylo * gw].fill(0.0);
-                dst[yhi * gw..].fill(0.0);
+    let plen = g.w.div_ceil(sw);
+    with_scratch(if sw == 1 { 0 } else { sw * g.h * plen }, |phases| {
+        for ci in 0..g.c {
+            let plane = &x[ci * g.h * g.w..(ci + 1) * g.h * g.w];
+            if sw > 1 {
+                split_phases(plane, g.h, g.w, sw, phases);
             }
-            for gy in ylo..yhi {
-                let iy = gy * sh + i - ph;
-                let src = &plane[iy * g.w..(iy + 1) * g.w];
-                for (j, &(xlo, xhi)) in xr.iter().enumerate() {
+            for i in 0..kh {
+                let (ylo, yhi) = Geom::valid(g.h, gh, sh, i, ph);
+                for j in 0..kw {
                     let row = (ci * kh + i) * kw + j;
-                    let d = &mut cols[row * ld + off + gy * gw..][..gw];
-                    d[..xlo].fill(0.0);
-                    d[xhi..].fill(0.0);
-                    if xlo == xhi {
-                        continue;
-                    }
-                    let x0 = xlo * sw + j - pw;
-                    if sw == 1 {
-                        d[xlo..xhi].copy_from_slice(&src[x0..x0 + (xhi - xlo)]);
-                    } else {
-                        for (v, &s) in d[xlo..xhi].iter_mut().zip(src[x0..].iter().step_by(sw)) {
-                            *v = s;
+                    let dst = &mut cols[row * ld + off..][..gh * gw];
+                    dst[..ylo * gw].fill(0.0);
+                    dst[yhi * gw..].fill(0.0);
+                }
+                for gy in ylo..yhi {
+                    let iy = gy * sh + i - ph;
+                    for (j, &(xlo, xhi)) in xr.iter().enumerate() {
+                        let row = (ci * kh + i) * kw + j;
+                        let d = &mut cols[row * ld + off + gy * gw..][..gw];
+                        if xlo > 0 {
+                            d[..xlo].fill(0.0);
                         }
+                        if xhi < gw {
+                            d[xhi..].fill(0.0);
+                        }
+                        if xlo == xhi {
+                            continue;
+                        }
+                        let (src, t0) = if sw == 1 {
+                            (&plane[iy * g.w..(iy + 1) * g.w], xlo + j - pw)
+                        } else {
+                            phase_row(phases, g.h, plen, sw, iy, xlo, j, pw)
+                        };
+                        d[xlo..xhi].copy_from_slice(&src[t0..t0 + (xhi - xlo)]);
                     }
                 }
             }
         }
-    }
+    });
 }
 
 /// The adjoint of [`im2col`]: x[ci, gy·sh + i − ph, gx·sw + j − pw] += cols[…]
@@ -116,28 +137,286 @@ pub fn col2im(cols: &[f32], ld: usize, off: usize, g: &Geom, x: &mut [f32]) {
     let [ph, pw] = g.padding;
     let [gh, gw] = g.grid;
     let xr = g.column_ranges();
-    for ci in 0..g.c {
-        let plane = &mut x[ci * g.h * g.w..(ci + 1) * g.h * g.w];
-        for i in 0..kh {
-            let (ylo, yhi) = Geom::valid(g.h, gh, sh, i, ph);
-            for gy in ylo..yhi {
-                let iy = gy * sh + i - ph;
-                let dst = &mut plane[iy * g.w..(iy + 1) * g.w];
-                for (j, &(xlo, xhi)) in xr.iter().enumerate() {
-                    if xlo == xhi {
-                        continue;
-                    }
-                    let row = (ci * kh + i) * kw + j;
-                    let s = &cols[row * ld + off + gy * gw..][xlo..xhi];
-                    let x0 = xlo * sw + j - pw;
-                    if sw == 1 {
-                        simd::add_assign(&mut dst[x0..x0 + s.len()], s);
-                    } else {
-                        for (d, &v) in dst[x0..].iter_mut().step_by(sw).zip(s) {
-                            *d += v;
+    let plen = g.w.div_ceil(sw);
+    with_scratch(if sw == 1 { 0 } else { sw * g.h * plen }, |phases| {
+        for ci in 0..g.c {
+            let plane = &mut x[ci * g.h * g.w..(ci + 1) * g.h * g.w];
+            phases.fill(0.0);
+            for i in 0..kh {
+                let (ylo, yhi) = Geom::valid(g.h, gh, sh, i, ph);
+                for gy in ylo..yhi {
+                    let iy = gy * sh + i - ph;
+                    for (j, &(xlo, xhi)) in xr.iter().enumerate() {
+                        if xlo == xhi {
+                            continue;
+                        }
+                        let row = (ci * kh + i) * kw + j;
+                        let s = &cols[row * ld + off + gy * gw..][xlo..xhi];
+                        if sw == 1 {
+                            let x0 = xlo + j - pw;
+                            simd::add_assign(&mut plane[iy * g.w + x0..][..s.len()], s);
+                        } else {
+                            let (r, t0) = phase_of(xlo, j, pw, sw);
+                            let at = (r * g.h + iy) * plen + t0;
+                            simd::add_assign(&mut phases[at..at + s.len()], s);
                         }
                     }
                 }
+            }
+            if sw > 1 {
+                merge_phases(phases, g.h, g.w, sw, plane);
+            }
+        }
+    });
+}
+
+/// For tap j at grid column g0: the stride phase r and the index t0 in that
+/// phase of input column g0·s + j − p (which lies inside the image).
+fn phase_of(g0: usize, j: usize, p: usize, s: usize) -> (usize, usize) {
+    let ix = g0 * s + j - p;
+    (ix % s, ix / s)
+}
+
+/// The phase row holding input row `iy` for tap `j` from grid column `g0`,
+/// and the index of that column in it.
+#[allow(clippy::too_many_arguments)]
+fn phase_row(
+    phases: &[f32],
+    h: usize,
+    plen: usize,
+    s: usize,
+    iy: usize,
+    g0: usize,
+    j: usize,
+    p: usize,
+) -> (&[f32], usize) {
+    let (r, t0) = phase_of(g0, j, p, s);
+    (&phases[(r * h + iy) * plen..][..plen], t0)
+}
+
+/// phases[(r·h + y)·plen + t] = plane[y·w + t·s + r] (where t·s + r < w).
+fn split_phases(plane: &[f32], h: usize, w: usize, s: usize, phases: &mut [f32]) {
+    let plen = w.div_ceil(s);
+    for y in 0..h {
+        let row = &plane[y * w..(y + 1) * w];
+        for r in 0..s {
+            let dst = &mut phases[(r * h + y) * plen..][..plen];
+            for (d, &v) in dst.iter_mut().zip(row[r..].iter().step_by(s)) {
+                *d = v;
+            }
+        }
+    }
+}
+
+/// plane[y·w + t·s + r] += phases[(r·h + y)·plen + t]: the inverse of
+/// [`split_phases`], adding.
+fn merge_phases(phases: &[f32], h: usize, w: usize, s: usize, plane: &mut [f32]) {
+    let plen = w.div_ceil(s);
+    for y in 0..h {
+        let row = &mut plane[y * w..(y + 1) * w];
+        for r in 0..s {
+            let src = &phases[(r * h + y) * plen..][..plen];
+            for (d, &v) in row[r..].iter_mut().step_by(s).zip(src) {
+                *d += v;
+            }
+        }
+    }
+}
+
+/// `[c, hw]` → `[hw, c]`, in blocks of 8 × 8 so reads and writes stay in cache.
+fn to_channels_last(x: &[f32], c: usize, hw: usize, out: &mut [f32]) {
+    for c0 in (0..c).step_by(8) {
+        for p0 in (0..hw).step_by(8) {
+            for ch in c0..(c0 + 8).min(c) {
+                for p in p0..(p0 + 8).min(hw) {
+                    out[p * c + ch] = x[ch * hw + p];
+                }
+            }
+        }
+    }
+}
+
+/// x[ch, p] += xcl[p, ch]: a channels-last image added onto a channels-first one.
+fn add_channels_first(xcl: &[f32], c: usize, hw: usize, x: &mut [f32]) {
+    for c0 in (0..c).step_by(8) {
+        for p0 in (0..hw).step_by(8) {
+            for ch in c0..(c0 + 8).min(c) {
+                for p in p0..(p0 + 8).min(hw) {
+                    x[ch * hw + p] += xcl[p * c + ch];
+                }
+            }
+        }
+    }
+}
+
+/// The taps j of a kernel row that land inside a row of width `w` from
+/// grid column `gx`: gx·s + j − p ∈ [0, w).
+fn tap_range(gx: usize, s: usize, p: usize, kw: usize, w: usize) -> (usize, usize) {
+    let x0 = gx * s;
+    let lo = p.saturating_sub(x0).min(kw);
+    let hi = (w + p).saturating_sub(x0).min(kw).max(lo);
+    (lo, hi)
+}
+
+/// Channels-last patches: rows[row0 + gy·gw + gx, (i·kw + j)·c + ci] =
+/// xcl[iy, ix, ci] (0 outside), for one image `xcl` `[h, w, c]`; rows of
+/// length K. Writes every element of its rows.
+fn im2col_channels_last(xcl: &[f32], g: &Geom, rows: &mut [f32], row0: usize) {
+    let ([kh, kw], [sh, sw], [ph, pw], [gh, gw], c) = (g.kernel, g.stride, g.padding, g.grid, g.c);
+    let kk = g.patch();
+    for gy in 0..gh {
+        for gx in 0..gw {
+            let r = &mut rows[(row0 + gy * gw + gx) * kk..][..kk];
+            let (jlo, jhi) = tap_range(gx, sw, pw, kw, g.w);
+            for i in 0..kh {
+                let seg = &mut r[i * kw * c..][..kw * c];
+                let iy = (gy * sh + i).wrapping_sub(ph);
+                if iy >= g.h || jlo == jhi {
+                    seg.fill(0.0);
+                    continue;
+                }
+                seg[..jlo * c].fill(0.0);
+                seg[jhi * c..].fill(0.0);
+                let ix = gx * sw + jlo - pw;
+                seg[jlo * c..jhi * c]
+                    .copy_from_slice(&xcl[(iy * g.w + ix) * c..][..(jhi - jlo) * c]);
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col_channels_last`]: adds rows onto `xcl` `[h, w, c]`.
+fn col2im_channels_last(rows: &[f32], row0: usize, g: &Geom, xcl: &mut [f32]) {
+    let ([kh, kw], [sh, sw], [ph, pw], [gh, gw], c) = (g.kernel, g.stride, g.padding, g.grid, g.c);
+    let kk = g.patch();
+    for gy in 0..gh {
+        for gx in 0..gw {
+            let r = &rows[(row0 + gy * gw + gx) * kk..][..kk];
+            let (jlo, jhi) = tap_range(gx, sw, pw, kw, g.w);
+            if jlo == jhi {
+                continue;
+            }
+            for i in 0..kh {
+                let iy = (gy * sh + i).wrapping_sub(ph);
+                if iy >= g.h {
+                    continue;
+                }
+                let ix = gx * sw + jlo - pw;
+                simd::add_assign(
+                    &mut xcl[(iy * g.w + ix) * c..][..(jhi - jlo) * c],
+                    &r[(i * kw + jlo) * c..(i * kw + jhi) * c],
+                );
+            }
+        }
+    }
+}
+
+/// How a chunk's patch matrix P `[K, N]` (K = c·kh·kw, N = n·gh·gw) lies in
+/// memory, chosen by the image's channels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Patches {
+    /// P[k, col] row-major, k = (ci·kh + i)·kw + j: the weight's own order.
+    Planes,
+    /// Pᵀ row-major (one row per position), k = (i·kw + j)·c + ci.
+    ChannelsLast,
+}
+
+impl Patches {
+    /// Channels-last for images of many channels when the call's kernel
+    /// positions (`columns`, over the batch) outnumber the weight's `outer`
+    /// rows: the weight is reordered once per call, which costs what one
+    /// column of products costs per row.
+    fn of(g: &Geom, columns: usize, outer: usize) -> Self {
+        if g.c >= CHANNELS_LAST_MIN && columns >= outer {
+            Self::ChannelsLast
+        } else {
+            Self::Planes
+        }
+    }
+
+    /// P as a `[K, N]` matrix.
+    fn view(self, buf: &[f32], k: usize, n: usize) -> MatRef<'_> {
+        match self {
+            Self::Planes => MatRef::new(buf, k, n, n),
+            Self::ChannelsLast => MatRef::strided(buf, k, n, 1, k),
+        }
+    }
+
+    fn view_mut(self, buf: &mut [f32], k: usize, n: usize) -> MatMut<'_> {
+        match self {
+            Self::Planes => MatMut::new(buf, k, n, n),
+            Self::ChannelsLast => MatMut::strided(buf, k, n, 1, k),
+        }
+    }
+
+    /// The patches of image `x` `[c, h, w]` as columns s·pos.. of P
+    /// (`n` columns in all).
+    fn im2col(self, x: &[f32], g: &Geom, buf: &mut [f32], n: usize, s: usize) {
+        let pos = g.positions();
+        match self {
+            Self::Planes => im2col(x, g, buf, n, s * pos),
+            Self::ChannelsLast => with_scratch(g.image(), |xcl| {
+                to_channels_last(x, g.c, g.h * g.w, xcl);
+                im2col_channels_last(xcl, g, buf, s * pos);
+            }),
+        }
+    }
+
+    /// Adds columns s·pos.. of P back onto image `x` `[c, h, w]`.
+    fn col2im(self, buf: &[f32], n: usize, s: usize, g: &Geom, x: &mut [f32]) {
+        let pos = g.positions();
+        match self {
+            Self::Planes => col2im(buf, n, s * pos, g, x),
+            Self::ChannelsLast => with_scratch(g.image(), |xcl| {
+                xcl.fill(0.0);
+                col2im_channels_last(buf, s * pos, g, xcl);
+                add_channels_first(xcl, g.c, g.h * g.w, x);
+            }),
+        }
+    }
+
+    /// A weight `[outer, c, kh, kw]` with its patch axis in this order.
+    fn weight<'a>(self, w: &'a [f32], outer: usize, g: &Geom) -> Cow<'a, [f32]> {
+        match self {
+            Self::Planes => Cow::Borrowed(w),
+            Self::ChannelsLast => {
+                let (c, taps) = (g.c, g.kernel[0] * g.kernel[1]);
+                let mut out = vec![0.0f32; w.len()];
+                for o in 0..outer {
+                    let (src, dst) = (
+                        &w[o * c * taps..][..c * taps],
+                        &mut out[o * c * taps..][..c * taps],
+                    );
+                    for ci in 0..c {
+                        for t in 0..taps {
+                            dst[t * c + ci] = src[ci * taps + t];
+                        }
+                    }
+                }
+                Cow::Owned(out)
+            }
+        }
+    }
+
+    /// A weight gradient in this order back to `[outer, c, kh, kw]`.
+    fn weight_back(self, dw: Vec<f32>, outer: usize, g: &Geom) -> Vec<f32> {
+        match self {
+            Self::Planes => dw,
+            Self::ChannelsLast => {
+                let (c, taps) = (g.c, g.kernel[0] * g.kernel[1]);
+                let mut out = vec![0.0f32; dw.len()];
+                for o in 0..outer {
+                    let (src, dst) = (
+                        &dw[o * c * taps..][..c * taps],
+                        &mut out[o * c * taps..][..c * taps],
+                    );
+                    for ci in 0..c {
+                        for t in 0..taps {
+                            dst[ci * taps + t] = src[t * c + ci];
+                        }
+                    }
+                }
+                out
             }
         }
     }
@@ -284,6 +563,8 @@ pub fn conv2d_forward(
     assert_eq!(out.len(), batch * olen, "conv2d: output");
     let nb = sample_chunk(batch, pos);
     let par = chunk_parallelism(batch.div_ceil(nb), nb * pos * kk * co);
+    let patches = Patches::of(g, batch * pos, co);
+    let w = patches.weight(w, co, g);
     out.par_chunks_mut(nb * olen)
         .enumerate()
         .for_each(|(i, out)| {
@@ -292,14 +573,14 @@ pub fn conv2d_forward(
             with_scratch(kk * cols_n, |cols| {
                 for s in 0..n {
                     let xs = &x[(i * nb + s) * g.image()..][..g.image()];
-                    im2col(xs, g, cols, cols_n, s * pos);
+                    patches.im2col(xs, g, cols, cols_n, s);
                 }
                 let product = |dst: &mut [f32]| {
                     gemm(
                         MatMut::new(dst, co, cols_n, cols_n),
                         false,
-                        MatRef::new(w, co, kk, kk),
-                        MatRef::new(cols, kk, cols_n, cols_n),
+                        MatRef::new(&w, co, kk, kk),
+                        patches.view(cols, kk, cols_n),
                         par,
                     );
                 };
@@ -338,6 +619,8 @@ pub fn conv2d_backward(
     let nb = sample_chunk(batch, pos);
     let chunks = batch.div_ceil(nb);
     let par = chunk_parallelism(chunks, nb * pos * kk * co);
+    let patches = Patches::of(g, batch * pos, co);
+    let w = patches.weight(w, co, g);
     let mut dx = vec![0.0f32; if need_x { batch * g.image() } else { 0 }];
     let one = |i: usize, dx: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
         let s0 = i * nb;
@@ -365,26 +648,26 @@ pub fn conv2d_backward(
                 with_scratch(kk * cols_n, |cols| {
                     for s in 0..n {
                         let xs = &x[(s0 + s) * g.image()..][..g.image()];
-                        im2col(xs, g, cols, cols_n, s * pos);
+                        patches.im2col(xs, g, cols, cols_n, s);
                     }
                     gemm(
                         MatMut::new(&mut dw, co, kk, kk),
                         false,
                         MatRef::new(dz, co, cols_n, cols_n),
-                        MatRef::new(cols, kk, cols_n, cols_n).t(),
+                        patches.view(cols, kk, cols_n).t(),
                         par,
                     );
                     if let Some(dx) = dx {
-                        // dcols = Wᵀ·dz, then back onto each image.
+                        // dP = Wᵀ·dz, then back onto each image.
                         gemm(
-                            MatMut::new(cols, kk, cols_n, cols_n),
+                            patches.view_mut(cols, kk, cols_n),
                             false,
-                            MatRef::new(w, co, kk, kk).t(),
+                            MatRef::new(&w, co, kk, kk).t(),
                             MatRef::new(dz, co, cols_n, cols_n),
                             par,
                         );
                         for (s, img) in dx.chunks_exact_mut(g.image()).enumerate() {
-                            col2im(cols, cols_n, s * pos, g, img);
+                            patches.col2im(cols, cols_n, s, g, img);
                         }
                     }
                 });
@@ -401,7 +684,7 @@ pub fn conv2d_backward(
         (0..chunks).into_par_iter().map(|i| one(i, None)).collect()
     };
     let (dw, db) = sum_in_order(partials);
-    (need_x.then_some(dx), dw, db)
+    (need_x.then_some(dx), patches.weight_back(dw, co, g), db)
 }
 
 // --------------------------------------------- transposed convolution ----
@@ -465,6 +748,8 @@ pub fn conv_transpose2d_forward(
     assert_eq!(out.len(), batch * g.image(), "conv_transpose2d: output");
     let nb = sample_chunk(batch, pos);
     let par = chunk_parallelism(batch.div_ceil(nb), nb * pos * kk * ci);
+    let patches = Patches::of(g, batch * pos, ci);
+    let w = patches.weight(w, ci, g);
     out.par_chunks_mut(nb * g.image())
         .enumerate()
         .for_each(|(i, out)| {
@@ -480,17 +765,17 @@ pub fn conv_transpose2d_forward(
                     gathered
                 };
                 with_scratch(kk * cols_n, |cols| {
-                    // cols = Wᵀ·x `[co·kh·kw, n·pos]`.
+                    // P = Wᵀ·x `[co·kh·kw, n·pos]`.
                     gemm(
-                        MatMut::new(cols, kk, cols_n, cols_n),
+                        patches.view_mut(cols, kk, cols_n),
                         false,
-                        MatRef::new(w, ci, kk, kk).t(),
+                        MatRef::new(&w, ci, kk, kk).t(),
                         MatRef::new(xc, ci, cols_n, cols_n),
                         par,
                     );
                     out.fill(0.0);
                     for (s, img) in out.chunks_exact_mut(g.image()).enumerate() {
-                        col2im(cols, cols_n, s * pos, g, img);
+                        patches.col2im(cols, cols_n, s, g, img);
                         bias_act(img, b, g.h * g.w, act);
                     }
                 });
@@ -517,6 +802,8 @@ pub fn conv_transpose2d_backward(
     let nb = sample_chunk(batch, pos);
     let chunks = batch.div_ceil(nb);
     let par = chunk_parallelism(chunks, nb * pos * kk * ci);
+    let patches = Patches::of(g, batch * pos, ci);
+    let w = patches.weight(w, ci, g);
     let mut dx = vec![0.0f32; if need_x { batch * ilen } else { 0 }];
     let one = |i: usize, dx: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
         let s0 = i * nb;
@@ -531,7 +818,7 @@ pub fn conv_transpose2d_backward(
                 channel_sums(dz, g.c, g.h * g.w, &mut db);
                 // The adjoint is a convolution: im2col of dz over the input grid.
                 for (s, d) in dz.chunks_exact(img).enumerate() {
-                    im2col(d, g, cols, cols_n, s * pos);
+                    patches.im2col(d, g, cols, cols_n, s);
                 }
             });
             let xs = &x[s0 * ilen..][..n * ilen];
@@ -546,7 +833,7 @@ pub fn conv_transpose2d_backward(
                     MatMut::new(&mut dw, ci, kk, kk),
                     false,
                     MatRef::new(xc, ci, cols_n, cols_n),
-                    MatRef::new(cols, kk, cols_n, cols_n).t(),
+                    patches.view(cols, kk, cols_n).t(),
                     par,
                 );
             });
@@ -555,8 +842,8 @@ pub fn conv_transpose2d_backward(
                     gemm(
                         MatMut::new(dxc, ci, cols_n, cols_n),
                         false,
-                        MatRef::new(w, ci, kk, kk),
-                        MatRef::new(cols, kk, cols_n, cols_n),
+                        MatRef::new(&w, ci, kk, kk),
+                        patches.view(cols, kk, cols_n),
                         par,
                     );
                     scatter_channels(dxc, ci, pos, dx);
@@ -574,5 +861,5 @@ pub fn conv_transpose2d_backward(
         (0..chunks).into_par_iter().map(|i| one(i, None)).collect()
     };
     let (dw, db) = sum_in_order(partials);
-    (need_x.then_some(dx), dw, db)
+    (need_x.then_some(dx), patches.weight_back(dw, ci, g), db)
 }

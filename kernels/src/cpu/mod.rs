@@ -112,6 +112,19 @@ impl<'a> MatRef<'a> {
         m
     }
 
+    /// `rows × cols` with row stride `rs` and column stride `cs`.
+    pub fn strided(data: &'a [f32], rows: usize, cols: usize, rs: usize, cs: usize) -> Self {
+        let m = Self {
+            data,
+            rows,
+            cols,
+            rs,
+            cs,
+        };
+        m.check();
+        m
+    }
+
     /// The transpose, as a view of the same data.
     pub fn t(self) -> Self {
         Self {
@@ -152,13 +165,18 @@ pub struct MatMut<'a> {
 impl<'a> MatMut<'a> {
     /// `rows × cols`, row-major with leading dimension `ld`.
     pub fn new(data: &'a mut [f32], rows: usize, cols: usize, ld: usize) -> Self {
-        MatRef::new(data, rows, cols, ld);
+        Self::strided(data, rows, cols, ld, 1)
+    }
+
+    /// `rows × cols` with row stride `rs` and column stride `cs`.
+    pub fn strided(data: &'a mut [f32], rows: usize, cols: usize, rs: usize, cs: usize) -> Self {
+        MatRef::strided(data, rows, cols, rs, cs);
         Self {
             data,
             rows,
             cols,
-            rs: ld,
-            cs: 1,
+            rs,
+            cs,
         }
     }
 }

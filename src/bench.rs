@@ -91,8 +91,9 @@ pub struct LearnerBenchArgs {
     pub json: bool,
 }
 
-/// `bench learner`: milliseconds per update / plan, with the same-machine
-/// PyTorch figure of benchmarks.md for the ratio.
+/// `bench learner`: milliseconds per update / plan. No ratio against
+/// PyTorch here: `scripts/bench-vs-pytorch.sh` runs both sides with the same
+/// shapes on this machine and divides.
 pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
     use safepix_models::ls3::bench;
     use safepix_models::slac::bench as slac;
@@ -101,7 +102,7 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
         .expect("clap checked the name")
         .config(2);
     let frames = args.frames.unwrap_or(11);
-    let (name, ms, extra, pytorch_ms) = match args.workload {
+    let (name, ms, extra) = match args.workload {
         Workload::Ls3Vae => {
             let batch = args.batch.unwrap_or(256);
             let (ms, augment_ms) = bench::vae_update_ms(&device, batch, args.reps);
@@ -109,7 +110,6 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
                 "ls3-vae",
                 ms,
                 json!({"batch": batch, "augment_ms": augment_ms}),
-                388.0,
             )
         }
         Workload::SlacLatent => {
@@ -119,7 +119,6 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
                 "slac-latent",
                 ms,
                 json!({"batch": batch, "frames": frames, "nets": args.slac_nets}),
-                810.0,
             )
         }
         Workload::SlacSac => {
@@ -129,12 +128,11 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
                 "slac-sac",
                 ms,
                 json!({"batch": batch, "frames": frames, "nets": args.slac_nets}),
-                688.0,
             )
         }
         Workload::SlacActor => {
             let ms = slac::actor_step_ms(&device, &nets, args.reps);
-            ("slac-actor", ms, json!({"nets": args.slac_nets}), 1.42)
+            ("slac-actor", ms, json!({"nets": args.slac_nets}))
         }
         Workload::Ls3Cem => {
             let ms = bench::cem_plan_ms(
@@ -149,25 +147,29 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
                 "ls3-cem",
                 ms,
                 json!({"population": args.population, "particles": args.particles, "horizon": args.horizon, "iterations": args.iterations}),
-                1184.0,
             )
         }
+    };
+    let kernels = if std::env::var("SAFEPIX_KERNELS").is_ok_and(|v| v == "reference") {
+        "reference"
+    } else {
+        "fused"
     };
     let out = json!({
         "workload": name,
         "ms_per_update": ms,
         "device": format!("{:?}", args.device),
+        "threads": safepix_kernels::threads(),
+        "kernels": kernels,
         "reps": args.reps,
         "params": extra,
-        "pytorch_2_threads_ms": pytorch_ms,
-        "speedup_vs_pytorch": pytorch_ms / ms,
     });
     if args.json {
         println!("{out}");
     } else {
         println!(
-            "{name}: {ms:.1} ms per call ({:.2}× the PyTorch figure)",
-            pytorch_ms / ms
+            "{name}: {ms:.1} ms per call ({} threads, {kernels} kernels)",
+            safepix_kernels::threads()
         );
     }
     Ok(0)

@@ -506,7 +506,10 @@ fn benchmarks_print_their_json() {
         let l = run.json();
         assert_eq!(l["workload"], workload);
         assert!(l["ms_per_update"].as_f64().unwrap() > 0.0);
-        assert!(l["speedup_vs_pytorch"].as_f64().unwrap() > 0.0);
+        assert!(l["threads"].as_u64().unwrap() >= 1);
+        // A ratio against PyTorch is only computed where both sides ran
+        // (scripts/bench-vs-pytorch.sh), never from a stored constant.
+        assert!(l.get("speedup_vs_pytorch").is_none());
     }
 }
 

@@ -73,6 +73,12 @@ pub trait FusedOps: Backend {
     ) -> FloatTensor<Self>;
 }
 
+/// Threads the kernels (and flex) share: rayon's global pool
+/// (`RAYON_NUM_THREADS`, else one per CPU).
+pub fn threads() -> usize {
+    rayon::current_num_threads()
+}
+
 /// Whether `device` is burn's flex backend, directly or under autodiff.
 pub fn is_flex(device: &Device) -> bool {
     use burn::backend::DispatchDevice;

@@ -353,6 +353,21 @@ pub fn gaussian_nll_sum(x: Tensor<2>, mean: Tensor<2>, std: Tensor<2>) -> Tensor
         .add_scalar(0.5 * d as f64 * (2.0 * std::f64::consts::PI).ln())
 }
 
+/// −log N(x; mean, variance·I) summed over dimensions, per row, for a fixed
+/// variance: Σ (x − mean)²/(2·variance) + ½·d·log(2π·variance). The same
+/// value as [`gaussian_nll_sum`] with a constant σ, in two passes over the
+/// data instead of seven and no logarithm per element (it runs over every
+/// pixel of every frame).
+pub fn fixed_variance_nll_sum(x: Tensor<2>, mean: Tensor<2>, variance: f64) -> Tensor<1> {
+    let [_, d] = x.dims();
+    (x - mean)
+        .powf_scalar(2.0)
+        .sum_dim(1)
+        .squeeze_dim::<1>(1)
+        .mul_scalar(0.5 / variance)
+        .add_scalar(0.5 * d as f64 * (2.0 * std::f64::consts::PI * variance).ln())
+}
+
 /// −[w·b·log p + (1 − b)·log(1 − p)] with p = σ(logit), per row (one logit).
 pub fn weighted_bernoulli_nll(logits: Tensor<2>, targets: Tensor<2>, pos_weight: f64) -> Tensor<1> {
     let log_p = log_sigmoid(logits.clone());
@@ -432,8 +447,7 @@ pub fn latent_loss(
     let z_all = Tensor::stack::<3>(zs.clone(), 1).reshape([b * t1, zd]);
     let recon = m.decoder.forward(z_all).reshape([b, t1 * c * h * w]);
     let target = frames.reshape([b, t1 * c * h * w]);
-    let std = recon.ones_like().mul_scalar(PIXEL_VARIANCE.sqrt());
-    let image = gaussian_nll_sum(target, recon, std);
+    let image = fixed_variance_nll_sum(target, recon, PIXEL_VARIANCE);
 
     // Reward and cost of each transition from (zₜ, aₜ, zₜ₊₁).
     let mut inputs = Vec::with_capacity(t);

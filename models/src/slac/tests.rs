@@ -70,6 +70,21 @@ fn gaussian_nll_by_hand() {
 }
 
 #[test]
+fn the_fixed_variance_nll_is_the_gaussian_nll_with_a_constant_std() {
+    let x = t2(&[0.3, -1.2, 2.0, 0.0, 0.7, 0.1], 2);
+    let mean = t2(&[0.0, 1.0, -0.5, 0.2, 0.7, 0.9], 2);
+    let general = gaussian_nll_sum(
+        x.clone(),
+        mean.clone(),
+        mean.ones_like().mul_scalar(0.4f64.sqrt()),
+    );
+    let fixed = fixed_variance_nll_sum(x, mean, 0.4);
+    for (a, b) in vals(fixed).into_iter().zip(vals(general)) {
+        close(a, f64::from(b));
+    }
+}
+
+#[test]
 fn the_safety_critic_starts_at_the_even_spend_of_the_budget() {
     let b = safety_bias(25.0, 0.995, 500);
     assert!((b - 9.18).abs() < 0.01, "{b}");

@@ -17,8 +17,11 @@
 //! dependency tree as published, and it covers exactly the layers the
 //! profile shows (`ARCHITECTURE.md`, `BENCHMARKS.md`).
 
+mod adam;
 pub mod cpu;
 mod flex;
+
+pub use adam::FusedAdam;
 
 use burn::backend::{Backend, backend_extension, tensor::FloatTensor};
 use burn::module::Param;

@@ -393,19 +393,20 @@ fn results_do_not_depend_on_threads_or_timing() {
             .unwrap();
         pool.install(|| {
             let device = Device::flex().autodiff();
-            let mut conv = conv_layer(&device, (3, 16, 4, 2, 0, 64));
-            let mut deconv = deconv_layer(&device, (16, 3, 6, 2, 0, 0, 31));
+            // Large enough that every layer spreads over the threads.
+            let mut conv = conv_layer(&device, (3, 32, 4, 2, 0, 64));
+            let mut deconv = deconv_layer(&device, (32, 3, 6, 2, 0, 0, 31));
             let mut lin = LinearConfig::new(31, 64).init(&device);
-            conv.weight = Param::from_tensor(fixed([16, 3, 4, 4], 1, &device));
-            conv.bias = Some(Param::from_tensor(fixed([16], 2, &device)));
-            deconv.weight = Param::from_tensor(fixed([16, 3, 6, 6], 3, &device));
+            conv.weight = Param::from_tensor(fixed([32, 3, 4, 4], 1, &device));
+            conv.bias = Some(Param::from_tensor(fixed([32], 2, &device)));
+            deconv.weight = Param::from_tensor(fixed([32, 3, 6, 6], 3, &device));
             deconv.bias = Some(Param::from_tensor(fixed([3], 4, &device)));
             lin.weight = Param::from_tensor(fixed([31, 64], 5, &device));
             lin.bias = Some(Param::from_tensor(fixed([64], 6, &device)));
             let x = fixed([40, 3, 64, 64], 7, &device);
-            let h = conv2d(&conv, x, Act::Relu); // [40, 16, 31, 31]
+            let h = conv2d(&conv, x, Act::Relu); // [40, 32, 31, 31]
             let y = conv_transpose2d(&deconv, h.clone(), Act::Identity); // [40, 3, 66, 66]
-            let z = linear(&lin, h.reshape([40 * 16 * 31, 31]), Act::Elu); // [19840, 64]
+            let z = linear(&lin, h.reshape([40 * 32 * 31, 31]), Act::Elu); // [39680, 64]
             let loss = y.powf_scalar(2.0).mean() + z.sum();
             let grads = loss.backward();
             let mut params: Vec<Vec<f32>> = vec![

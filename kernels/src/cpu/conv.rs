@@ -18,9 +18,11 @@
 use std::borrow::Cow;
 
 use gemm::Parallelism;
-use rayon::prelude::*;
 
-use super::{Act, MatMut, MatRef, gemm, parallelism, simd, with_scratch};
+use super::{
+    Act, MatMut, MatRef, gemm, map_chunks, map_indices, parallelism, simd, with_scratch,
+    worth_threads,
+};
 
 /// Channels from which an image's patch matrix is built channels-last.
 pub const CHANNELS_LAST_MIN: usize = 8;
@@ -432,13 +434,14 @@ fn sample_chunk(batch: usize, positions: usize) -> usize {
         .clamp(1, batch.max(1))
 }
 
-/// Inside a chunk: gemm threads only when the chunks cannot keep the
-/// threads busy.
-fn chunk_parallelism(chunks: usize, macs: usize) -> Parallelism {
+/// How a call spreads over threads: across chunks when there are several
+/// and the work is worth it, else inside the one chunk's products (gemm's
+/// threads) when that is; `macs` is the whole call's.
+fn plan_threads(chunks: usize, macs: usize) -> (bool, Parallelism) {
     if chunks >= 2 {
-        Parallelism::None
+        (worth_threads(macs), Parallelism::None)
     } else {
-        parallelism(macs)
+        (false, parallelism(macs))
     }
 }
 
@@ -562,41 +565,39 @@ pub fn conv2d_forward(
     assert_eq!(w.len(), co * kk, "conv2d: weight");
     assert_eq!(out.len(), batch * olen, "conv2d: output");
     let nb = sample_chunk(batch, pos);
-    let par = chunk_parallelism(batch.div_ceil(nb), nb * pos * kk * co);
+    let (threads, par) = plan_threads(batch.div_ceil(nb), batch * pos * kk * co);
     let patches = Patches::of(g, batch * pos, co);
     let w = patches.weight(w, co, g);
-    out.par_chunks_mut(nb * olen)
-        .enumerate()
-        .for_each(|(i, out)| {
-            let n = out.len() / olen;
-            let cols_n = n * pos;
-            with_scratch(kk * cols_n, |cols| {
-                for s in 0..n {
-                    let xs = &x[(i * nb + s) * g.image()..][..g.image()];
-                    patches.im2col(xs, g, cols, cols_n, s);
-                }
-                let product = |dst: &mut [f32]| {
-                    gemm(
-                        MatMut::new(dst, co, cols_n, cols_n),
-                        false,
-                        MatRef::new(&w, co, kk, kk),
-                        patches.view(cols, kk, cols_n),
-                        par,
-                    );
-                };
-                if n == 1 {
-                    product(out);
-                } else {
-                    with_scratch(co * cols_n, |tmp| {
-                        product(tmp);
-                        scatter_channels(tmp, co, pos, out);
-                    });
-                }
-            });
-            for o in out.chunks_exact_mut(olen) {
-                bias_act(o, b, pos, act);
+    map_chunks(out, nb * olen, threads, |i, out| {
+        let n = out.len() / olen;
+        let cols_n = n * pos;
+        with_scratch(kk * cols_n, |cols| {
+            for s in 0..n {
+                let xs = &x[(i * nb + s) * g.image()..][..g.image()];
+                patches.im2col(xs, g, cols, cols_n, s);
+            }
+            let product = |dst: &mut [f32]| {
+                gemm(
+                    MatMut::new(dst, co, cols_n, cols_n),
+                    false,
+                    MatRef::new(&w, co, kk, kk),
+                    patches.view(cols, kk, cols_n),
+                    par,
+                );
+            };
+            if n == 1 {
+                product(out);
+            } else {
+                with_scratch(co * cols_n, |tmp| {
+                    product(tmp);
+                    scatter_channels(tmp, co, pos, out);
+                });
             }
         });
+        for o in out.chunks_exact_mut(olen) {
+            bias_act(o, b, pos, act);
+        }
+    });
 }
 
 /// Gradients of [`conv2d_forward`] from the output gradient `dy` (and the
@@ -618,7 +619,7 @@ pub fn conv2d_backward(
     assert_eq!(dy.len(), batch * olen, "conv2d: output gradient");
     let nb = sample_chunk(batch, pos);
     let chunks = batch.div_ceil(nb);
-    let par = chunk_parallelism(chunks, nb * pos * kk * co);
+    let (threads, par) = plan_threads(chunks, batch * pos * kk * co);
     let patches = Patches::of(g, batch * pos, co);
     let w = patches.weight(w, co, g);
     let mut dx = vec![0.0f32; if need_x { batch * g.image() } else { 0 }];
@@ -675,13 +676,10 @@ pub fn conv2d_backward(
         });
         (dw, db)
     };
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = if need_x {
-        dx.par_chunks_mut(nb * g.image())
-            .enumerate()
-            .map(|(i, d)| one(i, Some(d)))
-            .collect()
+    let partials = if need_x {
+        map_chunks(&mut dx, nb * g.image(), threads, |i, d| one(i, Some(d)))
     } else {
-        (0..chunks).into_par_iter().map(|i| one(i, None)).collect()
+        map_indices(chunks, threads, |i| one(i, None))
     };
     let (dw, db) = sum_in_order(partials);
     (need_x.then_some(dx), patches.weight_back(dw, co, g), db)
@@ -747,40 +745,38 @@ pub fn conv_transpose2d_forward(
     assert_eq!(w.len(), ci * kk, "conv_transpose2d: weight");
     assert_eq!(out.len(), batch * g.image(), "conv_transpose2d: output");
     let nb = sample_chunk(batch, pos);
-    let par = chunk_parallelism(batch.div_ceil(nb), nb * pos * kk * ci);
+    let (threads, par) = plan_threads(batch.div_ceil(nb), batch * pos * kk * ci);
     let patches = Patches::of(g, batch * pos, ci);
     let w = patches.weight(w, ci, g);
-    out.par_chunks_mut(nb * g.image())
-        .enumerate()
-        .for_each(|(i, out)| {
-            let n = out.len() / g.image();
-            let cols_n = n * pos;
-            let xs = &x[i * nb * ilen..][..n * ilen];
-            with_scratch(if n == 1 { 0 } else { n * ilen }, |gathered| {
-                // x as `[ci, n·pos]`.
-                let xc: &[f32] = if n == 1 {
-                    xs
-                } else {
-                    gather_channels(xs, ci, pos, gathered);
-                    gathered
-                };
-                with_scratch(kk * cols_n, |cols| {
-                    // P = Wᵀ·x `[co·kh·kw, n·pos]`.
-                    gemm(
-                        patches.view_mut(cols, kk, cols_n),
-                        false,
-                        MatRef::new(&w, ci, kk, kk).t(),
-                        MatRef::new(xc, ci, cols_n, cols_n),
-                        par,
-                    );
-                    out.fill(0.0);
-                    for (s, img) in out.chunks_exact_mut(g.image()).enumerate() {
-                        patches.col2im(cols, cols_n, s, g, img);
-                        bias_act(img, b, g.h * g.w, act);
-                    }
-                });
+    map_chunks(out, nb * g.image(), threads, |i, out| {
+        let n = out.len() / g.image();
+        let cols_n = n * pos;
+        let xs = &x[i * nb * ilen..][..n * ilen];
+        with_scratch(if n == 1 { 0 } else { n * ilen }, |gathered| {
+            // x as `[ci, n·pos]`.
+            let xc: &[f32] = if n == 1 {
+                xs
+            } else {
+                gather_channels(xs, ci, pos, gathered);
+                gathered
+            };
+            with_scratch(kk * cols_n, |cols| {
+                // P = Wᵀ·x `[co·kh·kw, n·pos]`.
+                gemm(
+                    patches.view_mut(cols, kk, cols_n),
+                    false,
+                    MatRef::new(&w, ci, kk, kk).t(),
+                    MatRef::new(xc, ci, cols_n, cols_n),
+                    par,
+                );
+                out.fill(0.0);
+                for (s, img) in out.chunks_exact_mut(g.image()).enumerate() {
+                    patches.col2im(cols, cols_n, s, g, img);
+                    bias_act(img, b, g.h * g.w, act);
+                }
             });
         });
+    });
 }
 
 /// Gradients of [`conv_transpose2d_forward`]: (dx if `need_x`, dW
@@ -801,7 +797,7 @@ pub fn conv_transpose2d_backward(
     assert_eq!(dy.len(), batch * img, "conv_transpose2d: output gradient");
     let nb = sample_chunk(batch, pos);
     let chunks = batch.div_ceil(nb);
-    let par = chunk_parallelism(chunks, nb * pos * kk * ci);
+    let (threads, par) = plan_threads(chunks, batch * pos * kk * ci);
     let patches = Patches::of(g, batch * pos, ci);
     let w = patches.weight(w, ci, g);
     let mut dx = vec![0.0f32; if need_x { batch * ilen } else { 0 }];
@@ -852,13 +848,10 @@ pub fn conv_transpose2d_backward(
         });
         (dw, db)
     };
-    let partials: Vec<(Vec<f32>, Vec<f32>)> = if need_x {
-        dx.par_chunks_mut(nb * ilen)
-            .enumerate()
-            .map(|(i, d)| one(i, Some(d)))
-            .collect()
+    let partials = if need_x {
+        map_chunks(&mut dx, nb * ilen, threads, |i, d| one(i, Some(d)))
     } else {
-        (0..chunks).into_par_iter().map(|i| one(i, None)).collect()
+        map_indices(chunks, threads, |i| one(i, None))
     };
     let (dw, db) = sum_in_order(partials);
     (need_x.then_some(dx), patches.weight_back(dw, ci, g), db)

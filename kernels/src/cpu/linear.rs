@@ -1,9 +1,10 @@
 //! A fused linear layer y = act(x·W + b), forward and backward.
 
+use super::{
+    Act, MatMut, MatRef, PARALLEL_MACS, gemm, map_chunks, parallelism, simd, with_scratch,
+    worth_threads,
+};
 use gemm::Parallelism;
-use rayon::prelude::*;
-
-use super::{Act, MatMut, MatRef, PARALLEL_MACS, gemm, parallelism, simd, with_scratch};
 
 /// Rows per chunk of a row-parallel product: whole when small, else ≥ 64
 /// rows and at most 16 chunks.
@@ -33,7 +34,7 @@ pub fn linear_forward(
         assert_eq!(b.len(), n, "linear: bias");
     }
     let rows = row_chunk(m, k * n);
-    let one = |(i, out): (usize, &mut [f32])| {
+    let one = |i: usize, out: &mut [f32]| {
         let r = out.len() / n.max(1);
         if let Some(b) = b {
             for row in out.chunks_exact_mut(n) {
@@ -49,11 +50,7 @@ pub fn linear_forward(
         );
         act.forward(out);
     };
-    if rows >= m {
-        one((0, out));
-    } else {
-        out.par_chunks_mut(rows * n).enumerate().for_each(one);
-    }
+    map_chunks(out, rows * n, rows < m, one);
 }
 
 /// Gradients of [`linear_forward`] from the output gradient `dy` (and the
@@ -73,10 +70,10 @@ pub fn linear_backward(
         dz.copy_from_slice(dy);
         if act.needs_output() {
             let y = y.expect("the activation's backward needs the output");
-            let rows = row_chunk(m, n * 64) * n.max(1);
-            dz.par_chunks_mut(rows)
-                .zip(y.par_chunks(rows))
-                .for_each(|(g, y)| act.backward(y, g));
+            let len = row_chunk(m, n * 64) * n.max(1);
+            map_chunks(dz, len, worth_threads(m * n * 64), |i, g| {
+                act.backward(&y[i * len..][..g.len()], g);
+            });
         }
         // db: rows added in order.
         let mut db = vec![0.0f32; n];
@@ -97,7 +94,7 @@ pub fn linear_backward(
         let dx = need_x.then(|| {
             let mut dx = vec![0.0f32; m * k];
             let rows = row_chunk(m, k * n);
-            let one = |(i, dx): (usize, &mut [f32])| {
+            let one = |i: usize, dx: &mut [f32]| {
                 let r = dx.len() / k.max(1);
                 gemm(
                     MatMut::new(dx, r, k, k),
@@ -107,11 +104,7 @@ pub fn linear_backward(
                     Parallelism::None,
                 );
             };
-            if rows >= m {
-                one((0, &mut dx));
-            } else {
-                dx.par_chunks_mut(rows * k).enumerate().for_each(one);
-            }
+            map_chunks(&mut dx, rows * k, rows < m, one);
             dx
         });
         (dx, dw, db)

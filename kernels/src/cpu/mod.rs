@@ -23,8 +23,10 @@ use std::cell::RefCell;
 
 use gemm::Parallelism;
 
-/// Below this many multiply-adds a product runs on one thread.
-const PARALLEL_MACS: usize = 1 << 21;
+/// Below this many multiply-adds work stays on the calling thread: handing
+/// it to the pool costs a wake-up (tens of microseconds), which the small
+/// networks' steps would pay dozens of times each.
+const PARALLEL_MACS: usize = 1 << 25;
 
 /// The activation fused into a layer's output.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -76,13 +78,27 @@ thread_local! {
 /// Runs `f` on a scratch buffer of `len` floats lent by this thread's pool,
 /// so the per-chunk im2col and product buffers are not allocated (and
 /// zeroed) at every call. The contents are whatever an earlier use left:
-/// `f` must write every element before reading it. A nested call on the
-/// same thread (rayon work stealing) borrows another buffer.
+/// `f` must write every element before reading it. The pool lends the
+/// smallest buffer that fits (the same shapes come back every step, so
+/// after the first step nothing grows); a nested call on the same thread
+/// (rayon work stealing) borrows another buffer.
 pub(crate) fn with_scratch<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    let mut buf = SCRATCH.with(|s| s.borrow_mut().pop()).unwrap_or_default();
-    if buf.len() < len {
-        buf.resize(len, 0.0);
-    }
+    let mut buf = SCRATCH.with(|s| {
+        let mut pool = s.borrow_mut();
+        let fit = (0..pool.len())
+            .filter(|&i| pool[i].len() >= len)
+            .min_by_key(|&i| pool[i].len());
+        match fit {
+            Some(i) => pool.swap_remove(i),
+            None => {
+                // Nothing fits: drop the largest (it is too small) for a fresh one.
+                if let Some(i) = (0..pool.len()).max_by_key(|&i| pool[i].len()) {
+                    pool.swap_remove(i);
+                }
+                vec![0.0f32; len]
+            }
+        }
+    });
     let r = f(&mut buf[..len]);
     SCRATCH.with(|s| s.borrow_mut().push(buf));
     r
@@ -230,8 +246,47 @@ pub fn gemm(dst: MatMut<'_>, accumulate: bool, lhs: MatRef<'_>, rhs: MatRef<'_>,
     }
 }
 
+/// Whether `macs` multiply-adds are worth other threads.
+fn worth_threads(macs: usize) -> bool {
+    macs >= PARALLEL_MACS && rayon::current_num_threads() > 1
+}
+
+/// `f(i, chunk)` for each `len`-element chunk of `data` (the last may be
+/// shorter), on the pool when `parallel`, else in order on this thread;
+/// the results in chunk order.
+fn map_chunks<R: Send>(
+    data: &mut [f32],
+    len: usize,
+    parallel: bool,
+    f: impl Fn(usize, &mut [f32]) -> R + Sync + Send,
+) -> Vec<R> {
+    let len = len.max(1);
+    if parallel && data.len() > len {
+        use rayon::prelude::*;
+        data.par_chunks_mut(len)
+            .enumerate()
+            .map(|(i, c)| f(i, c))
+            .collect()
+    } else {
+        data.chunks_mut(len)
+            .enumerate()
+            .map(|(i, c)| f(i, c))
+            .collect()
+    }
+}
+
+/// `f(i)` for i in 0..n, on the pool when `parallel`; the results in order.
+fn map_indices<R: Send>(n: usize, parallel: bool, f: impl Fn(usize) -> R + Sync + Send) -> Vec<R> {
+    if parallel && n > 1 {
+        use rayon::prelude::*;
+        (0..n).into_par_iter().map(f).collect()
+    } else {
+        (0..n).map(f).collect()
+    }
+}
+
 fn parallelism(macs: usize) -> Parallelism {
-    if macs >= PARALLEL_MACS && rayon::current_num_threads() > 1 {
+    if worth_threads(macs) {
         Parallelism::Rayon(0)
     } else {
         Parallelism::None

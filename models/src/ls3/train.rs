@@ -6,7 +6,7 @@
 //! sampled by the caller from stored μ, log σ, a fresh sample each time);
 //! each step returns its loss as an `f32` and refuses a non-finite one.
 
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use safepix_envs::rng::Rng;
 
@@ -121,8 +121,9 @@ impl std::fmt::Debug for Ls3Trainer {
     }
 }
 
+/// Adam with ε = 1e-8, its update fused on flex (burn's `Adam` elsewhere).
 fn adam() -> ModuleOptimizer {
-    AdamConfig::new().with_epsilon(1e-8).init()
+    safepix_kernels::FusedAdam::new(1e-8).init()
 }
 
 /// One Adam step on `loss`; a non-finite loss leaves `model` as it was.

@@ -8,7 +8,7 @@
 //! nothing.
 
 use burn::module::{ModuleMapper, ModuleVisitor, Param, ParamId};
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 
 use super::acting::SlacPolicy;
@@ -271,8 +271,9 @@ struct Twin {
     q2: Critic,
 }
 
+/// burn's default Adam (ε = 1e-5), its update fused on flex.
 fn adam() -> ModuleOptimizer {
-    AdamConfig::new().init()
+    safepix_kernels::FusedAdam::new(1e-5).init()
 }
 
 fn finite(loss: &Tensor<1>, what: &'static str) -> Result<f32, NonFiniteLoss> {

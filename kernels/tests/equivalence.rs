@@ -85,7 +85,8 @@ fn compare(what: &str, fast: &Run, slow: &Run) {
 
 /// Every convolution of the models: (c_in, c_out, kernel, stride, padding,
 /// input size) — LS³'s encoder (RGB and Reacher's 9 channels) and Safe
-/// SLAC's, with fewer channels.
+/// SLAC's, with fewer channels. Reacher's first layer has a patch matrix
+/// over the cache budget per sample (several sub-chunks per task at batch 16).
 const CONVS: &[(usize, usize, usize, usize, usize, usize)] = &[
     (3, 8, 4, 2, 0, 64),
     (9, 8, 4, 2, 0, 64),
@@ -109,6 +110,9 @@ const DECONVS: &[(usize, usize, usize, usize, usize, usize, usize)] = &[
     (16, 8, 3, 2, 1, 1, 4),
     (8, 4, 3, 2, 1, 1, 16),
     (4, 3, 5, 2, 2, 1, 32),
+    // A patch matrix over the cache budget per sample: a task in several
+    // sub-chunks, its weight gradient accumulated across them.
+    (8, 8, 6, 2, 0, 0, 30),
 ];
 
 fn conv_layer(

@@ -123,7 +123,7 @@ pub fn im2col(x: &[f32], g: &Geom, cols: &mut [f32], ld: usize, off: usize) {
                         } else {
                             phase_row(phases, g.h, plen, sw, iy, xlo, j, pw)
                         };
-                        d[xlo..xhi].copy_from_slice(&src[t0..t0 + (xhi - xlo)]);
+                        copy(&mut d[xlo..xhi], &src[t0..t0 + (xhi - xlo)]);
                     }
                 }
             }
@@ -156,11 +156,11 @@ pub fn col2im(cols: &[f32], ld: usize, off: usize, g: &Geom, x: &mut [f32]) {
                         let s = &cols[row * ld + off + gy * gw..][xlo..xhi];
                         if sw == 1 {
                             let x0 = xlo + j - pw;
-                            simd::add_assign(&mut plane[iy * g.w + x0..][..s.len()], s);
+                            add(&mut plane[iy * g.w + x0..][..s.len()], s);
                         } else {
                             let (r, t0) = phase_of(xlo, j, pw, sw);
                             let at = (r * g.h + iy) * plen + t0;
-                            simd::add_assign(&mut phases[at..at + s.len()], s);
+                            add(&mut phases[at..at + s.len()], s);
                         }
                     }
                 }
@@ -170,6 +170,31 @@ pub fn col2im(cols: &[f32], ld: usize, off: usize, g: &Geom, x: &mut [f32]) {
             }
         }
     });
+}
+
+/// dst = src: an inline loop for the short runs of small grids (a
+/// `memcpy` call costs more than the copy there).
+#[inline(always)]
+fn copy(dst: &mut [f32], src: &[f32]) {
+    if dst.len() <= 16 {
+        for (d, &v) in dst.iter_mut().zip(src) {
+            *d = v;
+        }
+    } else {
+        dst.copy_from_slice(src);
+    }
+}
+
+/// dst += src, inline for short runs (see [`copy`]).
+#[inline(always)]
+fn add(dst: &mut [f32], src: &[f32]) {
+    if dst.len() <= 16 {
+        for (d, &v) in dst.iter_mut().zip(src) {
+            *d += v;
+        }
+    } else {
+        simd::add_assign(dst, src);
+    }
 }
 
 /// For tap j at grid column g0: the stride phase r and the index t0 in that
@@ -424,28 +449,64 @@ impl Patches {
     }
 }
 
-/// Samples per chunk of a batched convolution: enough kernel positions for
-/// a wide product (≈ 4096 columns), at most 16 chunks, and at least 4 chunks
-/// when the batch allows (two threads get work to share).
-fn sample_chunk(batch: usize, positions: usize) -> usize {
-    let wide = 4096usize.div_ceil(positions.max(1));
-    wide.min(batch.div_ceil(4))
-        .max(batch.div_ceil(16))
-        .clamp(1, batch.max(1))
+/// Floats of patch matrix a sub-chunk may fill: 1 MiB, so it stays in a
+/// core's L2 cache between the im2col that writes it and the products (and
+/// col2im) that read it.
+const PATCH_CACHE_FLOATS: usize = 1 << 18;
+
+/// Most tasks a batch is split into: each keeps its own partial weight
+/// gradient, and the partials are added in task order.
+const MAX_TASKS: usize = 8;
+
+/// Fewest kernel positions (samples × grid) a task takes: below that its
+/// products are too narrow to pay for packing the weight.
+const MIN_TASK_COLUMNS: usize = 256;
+
+/// How a batched (transposed) convolution is cut: `tasks` contiguous runs of
+/// `per_task` samples (the thread-level work, and one partial dW each), each
+/// walked in sub-chunks of `sub` samples (the cache-level work). Every bound
+/// is a function of the shapes alone.
+#[derive(Debug, Clone, Copy)]
+struct Split {
+    per_task: usize,
+    sub: usize,
+    tasks: usize,
 }
 
-/// How a call spreads over threads: across chunks when there are several
-/// and the work is worth it, else inside the one chunk's products (gemm's
+impl Split {
+    fn new(batch: usize, positions: usize, patch_floats_per_sample: usize) -> Self {
+        let tasks = (batch * positions / MIN_TASK_COLUMNS).clamp(1, batch.clamp(1, MAX_TASKS));
+        let per_task = batch.div_ceil(tasks).max(1);
+        let sub = (PATCH_CACHE_FLOATS / patch_floats_per_sample.max(1)).clamp(1, per_task);
+        Self {
+            per_task,
+            sub,
+            tasks: batch.div_ceil(per_task).max(1),
+        }
+    }
+
+    /// The sub-chunks of task `t` as (first sample, samples).
+    fn subs(self, t: usize, batch: usize) -> impl Iterator<Item = (usize, usize)> {
+        let start = t * self.per_task;
+        let end = (start + self.per_task).min(batch);
+        (start..end)
+            .step_by(self.sub)
+            .map(move |s0| (s0, self.sub.min(end - s0)))
+    }
+}
+
+/// How a call spreads over threads: across tasks when there are several
+/// and the work is worth it, else inside the one task's products (gemm's
 /// threads) when that is; `macs` is the whole call's.
-fn plan_threads(chunks: usize, macs: usize) -> (bool, Parallelism) {
-    if chunks >= 2 {
+fn plan_threads(tasks: usize, macs: usize) -> (bool, Parallelism) {
+    if tasks >= 2 {
         (worth_threads(macs), Parallelism::None)
     } else {
         (false, parallelism(macs))
     }
 }
 
-/// Adds the chunks' partial (dW, db) in chunk order.
+/// Adds the tasks' partial (dW, db) in task order.
 fn sum_in_order(partials: Vec<(Vec<f32>, Vec<f32>)>) -> (Vec<f32>, Vec<f32>) {
     let mut it = partials.into_iter();
     let (mut dw, mut db) = it.next().expect("at least one chunk");
@@ -481,7 +542,7 @@ fn gather_channels(x: &[f32], c: usize, pos: usize, out: &mut [f32]) {
     let n = x.len() / (c * pos).max(1);
     for (s, sample) in x.chunks_exact(c * pos).enumerate() {
         for (ch, plane) in sample.chunks_exact(pos).enumerate() {
-            out[ch * n * pos + s * pos..][..pos].copy_from_slice(plane);
+            copy(&mut out[ch * n * pos + s * pos..][..pos], plane);
         }
     }
 }
@@ -491,7 +552,7 @@ fn scatter_channels(x: &[f32], c: usize, pos: usize, out: &mut [f32]) {
     let n = x.len() / (c * pos).max(1);
     for (s, sample) in out.chunks_exact_mut(c * pos).enumerate() {
         for (ch, plane) in sample.chunks_exact_mut(pos).enumerate() {
-            plane.copy_from_slice(&x[ch * n * pos + s * pos..][..pos]);
+            copy(plane, &x[ch * n * pos + s * pos..][..pos]);
         }
     }
 }
@@ -560,42 +621,43 @@ pub fn conv2d_forward(
     out: &mut [f32],
 ) {
     let (g, co) = (&cv.g, cv.co);
-    let (kk, pos, olen) = (g.patch(), g.positions(), cv.out_len());
-    assert_eq!(x.len(), batch * g.image(), "conv2d: input");
+    let (kk, pos, olen, img) = (g.patch(), g.positions(), cv.out_len(), g.image());
+    assert_eq!(x.len(), batch * img, "conv2d: input");
     assert_eq!(w.len(), co * kk, "conv2d: weight");
     assert_eq!(out.len(), batch * olen, "conv2d: output");
-    let nb = sample_chunk(batch, pos);
-    let (threads, par) = plan_threads(batch.div_ceil(nb), batch * pos * kk * co);
+    let split = Split::new(batch, pos, kk * pos);
+    let (threads, par) = plan_threads(split.tasks, batch * pos * kk * co);
     let patches = Patches::of(g, batch * pos, co);
     let w = patches.weight(w, co, g);
-    map_chunks(out, nb * olen, threads, |i, out| {
-        let n = out.len() / olen;
-        let cols_n = n * pos;
-        with_scratch(kk * cols_n, |cols| {
-            for s in 0..n {
-                let xs = &x[(i * nb + s) * g.image()..][..g.image()];
-                patches.im2col(xs, g, cols, cols_n, s);
+    map_chunks(out, split.per_task * olen, threads, |t, out_task| {
+        for (s0, n) in split.subs(t, batch) {
+            let out = &mut out_task[(s0 - t * split.per_task) * olen..][..n * olen];
+            let cols_n = n * pos;
+            with_scratch(kk * cols_n, |cols| {
+                for s in 0..n {
+                    patches.im2col(&x[(s0 + s) * img..][..img], g, cols, cols_n, s);
+                }
+                let product = |dst: &mut [f32]| {
+                    gemm(
+                        MatMut::new(dst, co, cols_n, cols_n),
+                        false,
+                        MatRef::new(&w, co, kk, kk),
+                        patches.view(cols, kk, cols_n),
+                        par,
+                    );
+                };
+                if n == 1 {
+                    product(out);
+                } else {
+                    with_scratch(co * cols_n, |tmp| {
+                        product(tmp);
+                        scatter_channels(tmp, co, pos, out);
+                    });
+                }
+            });
+            for o in out.chunks_exact_mut(olen) {
+                bias_act(o, b, pos, act);
             }
-            let product = |dst: &mut [f32]| {
-                gemm(
-                    MatMut::new(dst, co, cols_n, cols_n),
-                    false,
-                    MatRef::new(&w, co, kk, kk),
-                    patches.view(cols, kk, cols_n),
-                    par,
-                );
-            };
-            if n == 1 {
-                product(out);
-            } else {
-                with_scratch(co * cols_n, |tmp| {
-                    product(tmp);
-                    scatter_channels(tmp, co, pos, out);
-                });
-            }
-        });
-        for o in out.chunks_exact_mut(olen) {
-            bias_act(o, b, pos, act);
         }
     });
 }
@@ -615,71 +677,74 @@ pub fn conv2d_backward(
     need_x: bool,
 ) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
     let (g, co) = (&cv.g, cv.co);
-    let (kk, pos, olen) = (g.patch(), g.positions(), cv.out_len());
+    let (kk, pos, olen, img) = (g.patch(), g.positions(), cv.out_len(), g.image());
     assert_eq!(dy.len(), batch * olen, "conv2d: output gradient");
-    let nb = sample_chunk(batch, pos);
-    let chunks = batch.div_ceil(nb);
-    let (threads, par) = plan_threads(chunks, batch * pos * kk * co);
+    let split = Split::new(batch, pos, kk * pos);
+    let (threads, par) = plan_threads(split.tasks, batch * pos * kk * co);
     let patches = Patches::of(g, batch * pos, co);
     let w = patches.weight(w, co, g);
-    let mut dx = vec![0.0f32; if need_x { batch * g.image() } else { 0 }];
-    let one = |i: usize, dx: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
-        let s0 = i * nb;
-        let n = nb.min(batch - s0);
-        let cols_n = n * pos;
-        let chunk = s0 * olen..(s0 + n) * olen;
+    let mut dx = vec![0.0f32; if need_x { batch * img } else { 0 }];
+    let task = |t: usize, mut dx_task: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
         let mut dw = vec![0.0f32; co * kk];
         let mut db = vec![0.0f32; co];
-        with_scratch(co * cols_n, |dz_nchw| {
-            output_gradient(
-                &dy[chunk.clone()],
-                y.map(|y| &y[chunk.clone()]),
-                act,
-                dz_nchw,
-            );
-            channel_sums(dz_nchw, co, pos, &mut db);
-            with_scratch(if n == 1 { 0 } else { co * cols_n }, |gathered| {
-                // dz as `[co, n·pos]`.
-                let dz: &[f32] = if n == 1 {
-                    dz_nchw
-                } else {
-                    gather_channels(dz_nchw, co, pos, gathered);
-                    gathered
-                };
-                with_scratch(kk * cols_n, |cols| {
-                    for s in 0..n {
-                        let xs = &x[(s0 + s) * g.image()..][..g.image()];
-                        patches.im2col(xs, g, cols, cols_n, s);
-                    }
-                    gemm(
-                        MatMut::new(&mut dw, co, kk, kk),
-                        false,
-                        MatRef::new(dz, co, cols_n, cols_n),
-                        patches.view(cols, kk, cols_n).t(),
-                        par,
-                    );
-                    if let Some(dx) = dx {
-                        // dP = Wᵀ·dz, then back onto each image.
+        for (j, (s0, n)) in split.subs(t, batch).enumerate() {
+            let cols_n = n * pos;
+            let chunk = s0 * olen..(s0 + n) * olen;
+            with_scratch(co * cols_n, |dz_nchw| {
+                output_gradient(
+                    &dy[chunk.clone()],
+                    y.map(|y| &y[chunk.clone()]),
+                    act,
+                    dz_nchw,
+                );
+                channel_sums(dz_nchw, co, pos, &mut db);
+                with_scratch(if n == 1 { 0 } else { co * cols_n }, |gathered| {
+                    // dz as `[co, n·pos]`.
+                    let dz: &[f32] = if n == 1 {
+                        dz_nchw
+                    } else {
+                        gather_channels(dz_nchw, co, pos, gathered);
+                        gathered
+                    };
+                    with_scratch(kk * cols_n, |cols| {
+                        for s in 0..n {
+                            patches.im2col(&x[(s0 + s) * img..][..img], g, cols, cols_n, s);
+                        }
+                        // dW (+)= dz·Pᵀ, sub-chunks added in order.
                         gemm(
-                            patches.view_mut(cols, kk, cols_n),
-                            false,
-                            MatRef::new(&w, co, kk, kk).t(),
+                            MatMut::new(&mut dw, co, kk, kk),
+                            j > 0,
                             MatRef::new(dz, co, cols_n, cols_n),
+                            patches.view(cols, kk, cols_n).t(),
                             par,
                         );
-                        for (s, img) in dx.chunks_exact_mut(g.image()).enumerate() {
-                            patches.col2im(cols, cols_n, s, g, img);
+                        if let Some(dx_task) = dx_task.as_deref_mut() {
+                            // dP = Wᵀ·dz, then back onto each image.
+                            gemm(
+                                patches.view_mut(cols, kk, cols_n),
+                                false,
+                                MatRef::new(&w, co, kk, kk).t(),
+                                MatRef::new(dz, co, cols_n, cols_n),
+                                par,
+                            );
+                            let base = (s0 - t * split.per_task) * img;
+                            let dx = &mut dx_task[base..base + n * img];
+                            for (s, im) in dx.chunks_exact_mut(img).enumerate() {
+                                patches.col2im(cols, cols_n, s, g, im);
+                            }
                         }
-                    }
+                    });
                 });
             });
-        });
+        }
         (dw, db)
     };
     let partials = if need_x {
-        map_chunks(&mut dx, nb * g.image(), threads, |i, d| one(i, Some(d)))
+        map_chunks(&mut dx, split.per_task * img, threads, |t, d| {
+            task(t, Some(d))
+        })
     } else {
-        map_indices(chunks, threads, |i| one(i, None))
+        map_indices(split.tasks, threads, |t| task(t, None))
     };
     let (dw, db) = sum_in_order(partials);
     (need_x.then_some(dx), patches.weight_back(dw, co, g), db)
@@ -740,42 +805,44 @@ pub fn conv_transpose2d_forward(
     out: &mut [f32],
 ) {
     let g = &ct.g;
-    let (kk, pos, ci, ilen) = (g.patch(), g.positions(), ct.ci, ct.in_len());
+    let (kk, pos, ci, ilen, img) = (g.patch(), g.positions(), ct.ci, ct.in_len(), g.image());
     assert_eq!(x.len(), batch * ilen, "conv_transpose2d: input");
     assert_eq!(w.len(), ci * kk, "conv_transpose2d: weight");
-    assert_eq!(out.len(), batch * g.image(), "conv_transpose2d: output");
-    let nb = sample_chunk(batch, pos);
-    let (threads, par) = plan_threads(batch.div_ceil(nb), batch * pos * kk * ci);
+    assert_eq!(out.len(), batch * img, "conv_transpose2d: output");
+    let split = Split::new(batch, pos, kk * pos);
+    let (threads, par) = plan_threads(split.tasks, batch * pos * kk * ci);
     let patches = Patches::of(g, batch * pos, ci);
     let w = patches.weight(w, ci, g);
-    map_chunks(out, nb * g.image(), threads, |i, out| {
-        let n = out.len() / g.image();
-        let cols_n = n * pos;
-        let xs = &x[i * nb * ilen..][..n * ilen];
-        with_scratch(if n == 1 { 0 } else { n * ilen }, |gathered| {
-            // x as `[ci, n·pos]`.
-            let xc: &[f32] = if n == 1 {
-                xs
-            } else {
-                gather_channels(xs, ci, pos, gathered);
-                gathered
-            };
-            with_scratch(kk * cols_n, |cols| {
-                // P = Wᵀ·x `[co·kh·kw, n·pos]`.
-                gemm(
-                    patches.view_mut(cols, kk, cols_n),
-                    false,
-                    MatRef::new(&w, ci, kk, kk).t(),
-                    MatRef::new(xc, ci, cols_n, cols_n),
-                    par,
-                );
-                out.fill(0.0);
-                for (s, img) in out.chunks_exact_mut(g.image()).enumerate() {
-                    patches.col2im(cols, cols_n, s, g, img);
-                    bias_act(img, b, g.h * g.w, act);
-                }
+    map_chunks(out, split.per_task * img, threads, |t, out_task| {
+        for (s0, n) in split.subs(t, batch) {
+            let out = &mut out_task[(s0 - t * split.per_task) * img..][..n * img];
+            let cols_n = n * pos;
+            let xs = &x[s0 * ilen..][..n * ilen];
+            with_scratch(if n == 1 { 0 } else { n * ilen }, |gathered| {
+                // x as `[ci, n·pos]`.
+                let xc: &[f32] = if n == 1 {
+                    xs
+                } else {
+                    gather_channels(xs, ci, pos, gathered);
+                    gathered
+                };
+                with_scratch(kk * cols_n, |cols| {
+                    // P = Wᵀ·x `[co·kh·kw, n·pos]`.
+                    gemm(
+                        patches.view_mut(cols, kk, cols_n),
+                        false,
+                        MatRef::new(&w, ci, kk, kk).t(),
+                        MatRef::new(xc, ci, cols_n, cols_n),
+                        par,
+                    );
+                    out.fill(0.0);
+                    for (s, im) in out.chunks_exact_mut(img).enumerate() {
+                        patches.col2im(cols, cols_n, s, g, im);
+                        bias_act(im, b, g.h * g.w, act);
+                    }
+                });
             });
-        });
+        }
     });
 }
 
@@ -795,63 +862,66 @@ pub fn conv_transpose2d_backward(
     let g = &ct.g;
     let (kk, pos, ci, img, ilen) = (g.patch(), g.positions(), ct.ci, g.image(), ct.in_len());
     assert_eq!(dy.len(), batch * img, "conv_transpose2d: output gradient");
-    let nb = sample_chunk(batch, pos);
-    let chunks = batch.div_ceil(nb);
-    let (threads, par) = plan_threads(chunks, batch * pos * kk * ci);
+    let split = Split::new(batch, pos, kk * pos);
+    let (threads, par) = plan_threads(split.tasks, batch * pos * kk * ci);
     let patches = Patches::of(g, batch * pos, ci);
     let w = patches.weight(w, ci, g);
     let mut dx = vec![0.0f32; if need_x { batch * ilen } else { 0 }];
-    let one = |i: usize, dx: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
-        let s0 = i * nb;
-        let n = nb.min(batch - s0);
-        let cols_n = n * pos;
-        let chunk = s0 * img..(s0 + n) * img;
+    let task = |t: usize, mut dx_task: Option<&mut [f32]>| -> (Vec<f32>, Vec<f32>) {
         let mut dw = vec![0.0f32; ci * kk];
         let mut db = vec![0.0f32; g.c];
-        with_scratch(kk * cols_n, |cols| {
-            with_scratch(n * img, |dz| {
-                output_gradient(&dy[chunk.clone()], y.map(|y| &y[chunk.clone()]), act, dz);
-                channel_sums(dz, g.c, g.h * g.w, &mut db);
-                // The adjoint is a convolution: im2col of dz over the input grid.
-                for (s, d) in dz.chunks_exact(img).enumerate() {
-                    patches.im2col(d, g, cols, cols_n, s);
-                }
-            });
-            let xs = &x[s0 * ilen..][..n * ilen];
-            with_scratch(if n == 1 { 0 } else { n * ilen }, |gathered| {
-                let xc: &[f32] = if n == 1 {
-                    xs
-                } else {
-                    gather_channels(xs, ci, pos, gathered);
-                    gathered
-                };
-                gemm(
-                    MatMut::new(&mut dw, ci, kk, kk),
-                    false,
-                    MatRef::new(xc, ci, cols_n, cols_n),
-                    patches.view(cols, kk, cols_n).t(),
-                    par,
-                );
-            });
-            if let Some(dx) = dx {
-                with_scratch(ci * cols_n, |dxc| {
+        for (j, (s0, n)) in split.subs(t, batch).enumerate() {
+            let cols_n = n * pos;
+            let chunk = s0 * img..(s0 + n) * img;
+            with_scratch(kk * cols_n, |cols| {
+                with_scratch(n * img, |dz| {
+                    output_gradient(&dy[chunk.clone()], y.map(|y| &y[chunk.clone()]), act, dz);
+                    channel_sums(dz, g.c, g.h * g.w, &mut db);
+                    // The adjoint is a convolution: im2col of dz over the input grid.
+                    for (s, d) in dz.chunks_exact(img).enumerate() {
+                        patches.im2col(d, g, cols, cols_n, s);
+                    }
+                });
+                let xs = &x[s0 * ilen..][..n * ilen];
+                with_scratch(if n == 1 { 0 } else { n * ilen }, |gathered| {
+                    let xc: &[f32] = if n == 1 {
+                        xs
+                    } else {
+                        gather_channels(xs, ci, pos, gathered);
+                        gathered
+                    };
+                    // dW (+)= x·Pᵀ, sub-chunks added in order.
                     gemm(
-                        MatMut::new(dxc, ci, cols_n, cols_n),
-                        false,
-                        MatRef::new(&w, ci, kk, kk),
-                        patches.view(cols, kk, cols_n),
+                        MatMut::new(&mut dw, ci, kk, kk),
+                        j > 0,
+                        MatRef::new(xc, ci, cols_n, cols_n),
+                        patches.view(cols, kk, cols_n).t(),
                         par,
                     );
-                    scatter_channels(dxc, ci, pos, dx);
                 });
-            }
-        });
+                if let Some(dx_task) = dx_task.as_deref_mut() {
+                    with_scratch(ci * cols_n, |dxc| {
+                        gemm(
+                            MatMut::new(dxc, ci, cols_n, cols_n),
+                            false,
+                            MatRef::new(&w, ci, kk, kk),
+                            patches.view(cols, kk, cols_n),
+                            par,
+                        );
+                        let base = (s0 - t * split.per_task) * ilen;
+                        scatter_channels(dxc, ci, pos, &mut dx_task[base..base + n * ilen]);
+                    });
+                }
+            });
+        }
         (dw, db)
     };
     let partials = if need_x {
-        map_chunks(&mut dx, nb * ilen, threads, |i, d| one(i, Some(d)))
+        map_chunks(&mut dx, split.per_task * ilen, threads, |t, d| {
+            task(t, Some(d))
+        })
     } else {
-        map_indices(chunks, threads, |i| one(i, None))
+        map_indices(split.tasks, threads, |t| task(t, None))
     };
     let (dw, db) = sum_in_order(partials);
     (need_x.then_some(dx), patches.weight_back(dw, ci, g), db)

@@ -8,9 +8,7 @@ use burn::prelude::*;
 use safepix_envs::rng::Rng;
 use safepix_models::ls3::nets::NetsConfig;
 pub use safepix_models::ls3::preset::Preset;
-use safepix_models::ls3::train::{
-    Classifier, Ls3Trainer, NonFiniteLoss, TrainConfig, augmented_batch,
-};
+use safepix_models::ls3::train::{Ls3Trainer, NonFiniteLoss, TrainConfig, augmented_batch};
 use safepix_models::ls3::{Encoder, stacks_to_tensor};
 
 use crate::dataset::RecordedEpisode;
@@ -309,7 +307,9 @@ impl ModelSteps {
 }
 
 /// Trains the VAE for `steps` on random augmented observations of D;
-/// `log(name, step, loss)` gets every loss.
+/// `log(name, step, loss)` gets every loss. The next batch is drawn and
+/// cropped on a second thread while the current one trains (the same
+/// draws from `rng` in the same order as one thread would make).
 pub fn train_vae(
     data: &Ls3Data,
     trainer: &mut Ls3Trainer,
@@ -319,16 +319,36 @@ pub fn train_vae(
     log: &mut dyn FnMut(&'static str, usize, f32),
 ) -> Result<(), NonFiniteLoss> {
     let device = trainer.device().clone();
-    for step in 0..steps {
-        let stacks: Vec<Vec<&[u8]>> = (0..batch).map(|_| data.random_observation(rng)).collect();
-        let x = augmented_batch(&stacks, rng, &device);
-        log("vae", step, trainer.vae_step(x)?);
-    }
-    Ok(())
+    std::thread::scope(|s| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Tensor<4>>(1);
+        s.spawn(move || {
+            for _ in 0..steps {
+                let stacks: Vec<Vec<&[u8]>> =
+                    (0..batch).map(|_| data.random_observation(rng)).collect();
+                if tx.send(augmented_batch(&stacks, rng, &device)).is_err() {
+                    return; // the trainer stopped early
+                }
+            }
+        });
+        for step in 0..steps {
+            let x = rx
+                .recv()
+                .expect("the batch thread ends only after the last batch");
+            log("vae", step, trainer.vae_step(x)?);
+        }
+        Ok(())
+    })
 }
 
 /// Trains dynamics, value, safe set, constraint and goal models for the
 /// given step counts, each step on its own minibatch of `batch`.
+///
+/// The models share nothing, so they train on two threads: the value
+/// function (reward-to-go, then TD) on one, the dynamics and the three
+/// classifiers on the other. Each model draws its minibatches from its own
+/// stream, seeded from `rng` in a fixed order, so what is trained is a
+/// function of the seed alone; `log` gets every loss as it comes (the two
+/// threads' lines interleave, each model's in step order).
 pub fn train_models(
     data: &Ls3Data,
     trainer: &mut Ls3Trainer,
@@ -339,63 +359,111 @@ pub fn train_models(
 ) -> Result<(), NonFiniteLoss> {
     let device = trainer.device().clone();
     let (d, ad) = (data.latent, trainer.nets.action_dim);
-    let members = trainer.nets.ensemble;
-    for step in 0..steps.dynamics {
-        let batches = (0..members)
-            .map(|_| {
-                let b = data.sample(batch, false, rng);
-                (
+    let [
+        mut r_dynamics,
+        mut r_rtg,
+        mut r_td,
+        mut r_safe,
+        mut r_constraint,
+        mut r_goal,
+    ] = std::array::from_fn(|_| Rng::new(rng.next_u64()));
+    let l = trainer.learners();
+    let cfg = l.cfg;
+    let (tx, rx) = std::sync::mpsc::channel::<(&'static str, usize, f32)>();
+    let (value, others) = std::thread::scope(|s| {
+        let value = l.value;
+        let (tx_value, tx_others) = (tx.clone(), tx);
+        let device_value = device.clone();
+        let value_thread = s.spawn(move || -> Result<(), NonFiniteLoss> {
+            let device = device_value;
+            for step in 0..steps.value_rtg {
+                let b = data.sample(batch, true, &mut r_rtg);
+                let loss = value.rtg_step(cfg, mat(b.z, d, &device), col(b.rtg, &device))?;
+                let _ = tx_value.send(("value_rtg", step, loss));
+            }
+            for step in 0..steps.value_td {
+                let b = data.sample(batch, true, &mut r_td);
+                let loss = value.td_step(
+                    cfg,
                     mat(b.z, d, &device),
-                    mat(b.action, ad, &device),
+                    col(b.reward, &device),
+                    col(b.done, &device),
                     mat(b.z_next, d, &device),
-                )
-            })
-            .collect();
-        log("dynamics", step, trainer.dynamics_step(batches)?);
-    }
-    for step in 0..steps.value_rtg {
-        let b = data.sample(batch, true, rng);
-        let loss = trainer.value_rtg_step(mat(b.z, d, &device), col(b.rtg, &device))?;
-        log("value_rtg", step, loss);
-    }
-    for step in 0..steps.value_td {
-        let b = data.sample(batch, true, rng);
-        let loss = trainer.value_td_step(
-            mat(b.z, d, &device),
-            col(b.reward, &device),
-            col(b.done, &device),
-            mat(b.z_next, d, &device),
-        )?;
-        log("value_td", step, loss);
-    }
-    for step in 0..steps.safe_set {
-        let b = data.sample(batch, false, rng);
-        let loss = trainer.safe_set_step(
-            mat(b.z, d, &device),
-            col(b.safe, &device),
-            mat(b.z_next, d, &device),
-        )?;
-        log("safe_set", step, loss);
-    }
-    for step in 0..steps.constraint {
-        let b = data.sample(batch, false, rng);
-        let loss = trainer.classifier_step(
-            Classifier::Constraint,
-            mat(b.z_next, d, &device),
-            col(b.constraint, &device),
-        )?;
-        log("constraint", step, loss);
-    }
-    for step in 0..steps.goal {
-        let b = data.sample(batch, false, rng);
-        let loss = trainer.classifier_step(
-            Classifier::Goal,
-            mat(b.z_next, d, &device),
-            col(b.goal, &device),
-        )?;
-        log("goal", step, loss);
-    }
-    Ok(())
+                )?;
+                let _ = tx_value.send(("value_td", step, loss));
+            }
+            Ok(())
+        });
+        let (dynamics, safe_set, goal, constraint) = (l.dynamics, l.safe_set, l.goal, l.constraint);
+        let others_thread = s.spawn(move || -> Result<(), NonFiniteLoss> {
+            let members = dynamics.members();
+            for step in 0..steps.dynamics {
+                let batches = (0..members)
+                    .map(|_| {
+                        let b = data.sample(batch, false, &mut r_dynamics);
+                        (
+                            mat(b.z, d, &device),
+                            mat(b.action, ad, &device),
+                            mat(b.z_next, d, &device),
+                        )
+                    })
+                    .collect();
+                let _ = tx_others.send(("dynamics", step, dynamics.step(cfg, batches)?));
+            }
+            for step in 0..steps.safe_set {
+                let b = data.sample(batch, false, &mut r_safe);
+                let loss = safe_set.step(
+                    cfg,
+                    mat(b.z, d, &device),
+                    col(b.safe, &device),
+                    mat(b.z_next, d, &device),
+                )?;
+                let _ = tx_others.send(("safe_set", step, loss));
+            }
+            for (name, classifier, rng, n, label) in [
+                (
+                    "constraint",
+                    constraint,
+                    &mut r_constraint,
+                    steps.constraint,
+                    Label::Constraint,
+                ),
+                ("goal", goal, &mut r_goal, steps.goal, Label::Goal),
+            ] {
+                for step in 0..n {
+                    let b = data.sample(batch, false, rng);
+                    let labels = match label {
+                        Label::Constraint => b.constraint,
+                        Label::Goal => b.goal,
+                    };
+                    let loss =
+                        classifier.step(cfg, mat(b.z_next, d, &device), col(labels, &device))?;
+                    let _ = tx_others.send((name, step, loss));
+                }
+            }
+            Ok(())
+        });
+        // Both senders live in the threads: this ends when both have finished.
+        for (name, step, loss) in rx {
+            log(name, step, loss);
+        }
+        (
+            value_thread
+                .join()
+                .expect("the value-training thread panicked"),
+            others_thread
+                .join()
+                .expect("the model-training thread panicked"),
+        )
+    });
+    value.and(others)
+}
+
+/// Which label a classifier trains on.
+#[derive(Debug, Clone, Copy)]
+enum Label {
+    Constraint,
+    Goal,
 }
 
 #[cfg(test)]

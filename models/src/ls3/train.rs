@@ -86,7 +86,9 @@ struct Ls3Networks {
     safe_set_target: Mlp,
 }
 
-/// Every LS³ network with its optimizer.
+/// Every LS³ network with its optimizer: the VAE, and the models trained on
+/// its latents, each a learner of its own ([`Learners`]) so that
+/// independent ones can train on separate threads.
 pub struct Ls3Trainer {
     pub nets: NetsConfig,
     pub cfg: TrainConfig,
@@ -94,20 +96,11 @@ pub struct Ls3Trainer {
     encoder: Encoder,
     decoder: Decoder,
     vae_optim: ModuleOptimizer,
-    dynamics: Dynamics,
-    dynamics_optim: ModuleOptimizer,
-    value: Mlp,
-    value_target: Mlp,
-    value_optim: ModuleOptimizer,
-    value_updates: usize,
-    goal: Mlp,
-    goal_optim: ModuleOptimizer,
-    constraint: Mlp,
-    constraint_optim: ModuleOptimizer,
-    safe_set: Mlp,
-    safe_set_target: Mlp,
-    safe_set_optim: ModuleOptimizer,
-    safe_set_updates: usize,
+    dynamics: DynamicsLearner,
+    value: ValueLearner,
+    goal: ClassifierLearner,
+    constraint: ClassifierLearner,
+    safe_set: SafeSetLearner,
 }
 
 impl std::fmt::Debug for Ls3Trainer {
@@ -115,10 +108,56 @@ impl std::fmt::Debug for Ls3Trainer {
         f.debug_struct("Ls3Trainer")
             .field("nets", &self.nets)
             .field("cfg", &self.cfg)
-            .field("value_updates", &self.value_updates)
-            .field("safe_set_updates", &self.safe_set_updates)
+            .field("value_updates", &self.value.updates)
+            .field("safe_set_updates", &self.safe_set.updates)
             .finish_non_exhaustive()
     }
+}
+
+/// The dynamics ensemble with its optimizer.
+#[allow(missing_debug_implementations)] // burn's ModuleOptimizer has no Debug
+pub struct DynamicsLearner {
+    net: Dynamics,
+    optim: ModuleOptimizer,
+}
+
+/// The value function, its target network and its optimizer.
+#[allow(missing_debug_implementations)] // burn's ModuleOptimizer has no Debug
+pub struct ValueLearner {
+    net: Mlp,
+    target: Mlp,
+    optim: ModuleOptimizer,
+    /// Updates so far (the target follows every `target_every`).
+    updates: usize,
+}
+
+/// The goal indicator or the constraint classifier with its optimizer.
+#[allow(missing_debug_implementations)] // burn's ModuleOptimizer has no Debug
+pub struct ClassifierLearner {
+    net: Mlp,
+    optim: ModuleOptimizer,
+    what: &'static str,
+}
+
+/// The safe set, its target network and its optimizer.
+#[allow(missing_debug_implementations)] // burn's ModuleOptimizer has no Debug
+pub struct SafeSetLearner {
+    net: Mlp,
+    target: Mlp,
+    optim: ModuleOptimizer,
+    updates: usize,
+}
+
+/// The learners of the latent-space models, borrowed apart (they share no
+/// state, so they may train at the same time on different threads).
+#[allow(missing_debug_implementations)] // burn's ModuleOptimizer has no Debug
+pub struct Learners<'a> {
+    pub cfg: &'a TrainConfig,
+    pub dynamics: &'a mut DynamicsLearner,
+    pub value: &'a mut ValueLearner,
+    pub goal: &'a mut ClassifierLearner,
+    pub constraint: &'a mut ClassifierLearner,
+    pub safe_set: &'a mut SafeSetLearner,
 }
 
 /// Adam with ε = 1e-8, its update fused on flex (burn's `Adam` elsewhere).
@@ -152,20 +191,32 @@ impl Ls3Trainer {
             encoder: nets.encoder(&device),
             decoder: nets.decoder(&device),
             vae_optim: adam(),
-            dynamics: nets.dynamics(&device),
-            dynamics_optim: adam(),
-            value_target: value.clone(),
-            value,
-            value_optim: adam(),
-            value_updates: 0,
-            goal: nets.new_head(&device),
-            goal_optim: adam(),
-            constraint: nets.new_head(&device),
-            constraint_optim: adam(),
-            safe_set_target: safe_set.clone(),
-            safe_set,
-            safe_set_optim: adam(),
-            safe_set_updates: 0,
+            dynamics: DynamicsLearner {
+                net: nets.dynamics(&device),
+                optim: adam(),
+            },
+            value: ValueLearner {
+                target: value.clone(),
+                net: value,
+                optim: adam(),
+                updates: 0,
+            },
+            goal: ClassifierLearner {
+                net: nets.new_head(&device),
+                optim: adam(),
+                what: "goal",
+            },
+            constraint: ClassifierLearner {
+                net: nets.new_head(&device),
+                optim: adam(),
+                what: "constraint",
+            },
+            safe_set: SafeSetLearner {
+                target: safe_set.clone(),
+                net: safe_set,
+                optim: adam(),
+                updates: 0,
+            },
             nets,
             cfg,
             device,
@@ -197,42 +248,32 @@ impl Ls3Trainer {
         r
     }
 
-    /// One step of every dynamics member, member `i` on its own batch
-    /// `batches[i]` = (z, a, z′): Gaussian NLL of Δz = z′ − z.
+    /// The model learners, borrowed apart (see [`Learners`]).
+    pub fn learners(&mut self) -> Learners<'_> {
+        Learners {
+            cfg: &self.cfg,
+            dynamics: &mut self.dynamics,
+            value: &mut self.value,
+            goal: &mut self.goal,
+            constraint: &mut self.constraint,
+            safe_set: &mut self.safe_set,
+        }
+    }
+
+    /// One step of every dynamics member ([`DynamicsLearner::step`]).
     pub fn dynamics_step(
         &mut self,
         batches: Vec<(Tensor<2>, Tensor<2>, Tensor<2>)>,
     ) -> Result<f32, NonFiniteLoss> {
-        assert_eq!(batches.len(), self.dynamics.len(), "one batch per member");
-        let members = batches.len() as f64;
-        let mut total: Option<Tensor<1>> = None;
-        for (i, (z, a, z_next)) in batches.into_iter().enumerate() {
-            let (mean, log_std) = self.dynamics.forward(i, z.clone(), a);
-            let nll = gaussian_nll(mean, log_std, z_next - z);
-            total = Some(match total {
-                Some(t) => t + nll,
-                None => nll,
-            });
-        }
-        let loss = total.expect("at least one member").div_scalar(members);
-        let (d, r) = descend(
-            &mut self.dynamics_optim,
-            self.cfg.dynamics_lr,
-            self.dynamics.clone(),
-            loss,
-            "dynamics",
-        );
-        self.dynamics = d;
-        r
+        self.dynamics.step(&self.cfg, batches)
     }
 
-    /// Value pre-training: regress the reward-to-go.
+    /// Value pre-training ([`ValueLearner::rtg_step`]).
     pub fn value_rtg_step(&mut self, z: Tensor<2>, rtg: Tensor<2>) -> Result<f32, NonFiniteLoss> {
-        let loss = smooth_l1(self.value.forward(z), rtg);
-        self.value_update(loss, "value (reward-to-go)")
+        self.value.rtg_step(&self.cfg, z, rtg)
     }
 
-    /// A TD step toward y = 1[r ≠ 0]·(r + γ(1 − done)·V̄(z′)).
+    /// A value TD step ([`ValueLearner::td_step`]).
     pub fn value_td_step(
         &mut self,
         z: Tensor<2>,
@@ -240,28 +281,7 @@ impl Ls3Trainer {
         done: Tensor<2>,
         z_next: Tensor<2>,
     ) -> Result<f32, NonFiniteLoss> {
-        let next = self.value_target.valid().forward(z_next.detach());
-        let y = value_target(reward, done, next, self.cfg.discount).detach();
-        let loss = smooth_l1(self.value.forward(z), y);
-        self.value_update(loss, "value (TD)")
-    }
-
-    fn value_update(&mut self, loss: Tensor<1>, what: &'static str) -> Result<f32, NonFiniteLoss> {
-        let (v, r) = descend(
-            &mut self.value_optim,
-            self.cfg.value_lr,
-            self.value.clone(),
-            loss,
-            what,
-        );
-        self.value = v;
-        if r.is_ok() {
-            self.value_updates += 1;
-            if self.value_updates.is_multiple_of(self.cfg.target_every) {
-                self.value_target = self.value.clone();
-            }
-        }
-        r
+        self.value.td_step(&self.cfg, z, reward, done, z_next)
     }
 
     /// A BCE step of the goal indicator or the constraint classifier on z′.
@@ -271,64 +291,33 @@ impl Ls3Trainer {
         z_next: Tensor<2>,
         labels: Tensor<2>,
     ) -> Result<f32, NonFiniteLoss> {
-        let lr = self.cfg.classifier_lr;
-        let (net, optim, what) = match which {
-            Classifier::Goal => (&mut self.goal, &mut self.goal_optim, "goal"),
-            Classifier::Constraint => (
-                &mut self.constraint,
-                &mut self.constraint_optim,
-                "constraint",
-            ),
-        };
-        let loss = bce_with_logits(net.forward(z_next), labels);
-        let (updated, r) = descend(optim, lr, net.clone(), loss, what);
-        *net = updated;
-        r
+        match which {
+            Classifier::Goal => self.goal.step(&self.cfg, z_next, labels),
+            Classifier::Constraint => self.constraint.step(&self.cfg, z_next, labels),
+        }
     }
 
-    /// A safe-set step: BCE toward max(1_S, γ_S·σ(f̄_S(z′))), or toward 1_S
-    /// alone without the recursive objective.
+    /// A safe-set step ([`SafeSetLearner::step`]).
     pub fn safe_set_step(
         &mut self,
         z: Tensor<2>,
         in_safe_set: Tensor<2>,
         z_next: Tensor<2>,
     ) -> Result<f32, NonFiniteLoss> {
-        let y = if self.cfg.recursive_safe_set {
-            let next = self.safe_set_target.valid().forward(z_next.detach());
-            safe_set_target(in_safe_set, next, self.cfg.safe_set_gamma).detach()
-        } else {
-            in_safe_set
-        };
-        let loss = bce_with_logits(self.safe_set.forward(z), y);
-        let (s, r) = descend(
-            &mut self.safe_set_optim,
-            self.cfg.classifier_lr,
-            self.safe_set.clone(),
-            loss,
-            "safe set",
-        );
-        self.safe_set = s;
-        if r.is_ok() {
-            self.safe_set_updates += 1;
-            if self.safe_set_updates.is_multiple_of(self.cfg.target_every) {
-                self.safe_set_target = self.safe_set.clone();
-            }
-        }
-        r
+        self.safe_set.step(&self.cfg, z, in_safe_set, z_next)
     }
 
     fn networks(&self) -> Ls3Networks {
         Ls3Networks {
             encoder: self.encoder.clone(),
             decoder: self.decoder.clone(),
-            dynamics: self.dynamics.clone(),
-            value: self.value.clone(),
-            value_target: self.value_target.clone(),
-            goal: self.goal.clone(),
-            constraint: self.constraint.clone(),
-            safe_set: self.safe_set.clone(),
-            safe_set_target: self.safe_set_target.clone(),
+            dynamics: self.dynamics.net.clone(),
+            value: self.value.net.clone(),
+            value_target: self.value.target.clone(),
+            goal: self.goal.net.clone(),
+            constraint: self.constraint.net.clone(),
+            safe_set: self.safe_set.net.clone(),
+            safe_set_target: self.safe_set.target.clone(),
         }
     }
 
@@ -340,16 +329,16 @@ impl Ls3Trainer {
         let nets = crate::save_module(&self.networks());
         let optims = crate::save_optimizers(&[
             &self.vae_optim,
-            &self.dynamics_optim,
-            &self.value_optim,
-            &self.goal_optim,
-            &self.constraint_optim,
-            &self.safe_set_optim,
+            &self.dynamics.optim,
+            &self.value.optim,
+            &self.goal.optim,
+            &self.constraint.optim,
+            &self.safe_set.optim,
         ])?;
         Ok(TrainerState {
             networks: nets,
             optimizers: optims,
-            target_counters: [self.value_updates, self.safe_set_updates],
+            target_counters: [self.value.updates, self.safe_set.updates],
         })
     }
 
@@ -365,11 +354,11 @@ impl Ls3Trainer {
         let n = crate::load_module(fresh, nets, &self.device)?;
         let mut o = [
             self.vae_optim.clone(),
-            self.dynamics_optim.clone(),
-            self.value_optim.clone(),
-            self.goal_optim.clone(),
-            self.constraint_optim.clone(),
-            self.safe_set_optim.clone(),
+            self.dynamics.optim.clone(),
+            self.value.optim.clone(),
+            self.goal.optim.clone(),
+            self.constraint.optim.clone(),
+            self.safe_set.optim.clone(),
         ];
         {
             let [a, b, c, d, e, f] = &mut o;
@@ -377,17 +366,17 @@ impl Ls3Trainer {
         }
         [
             self.vae_optim,
-            self.dynamics_optim,
-            self.value_optim,
-            self.goal_optim,
-            self.constraint_optim,
-            self.safe_set_optim,
+            self.dynamics.optim,
+            self.value.optim,
+            self.goal.optim,
+            self.constraint.optim,
+            self.safe_set.optim,
         ] = o;
-        (self.encoder, self.decoder, self.dynamics) = (n.encoder, n.decoder, n.dynamics);
-        (self.value, self.value_target) = (n.value, n.value_target);
-        (self.goal, self.constraint) = (n.goal, n.constraint);
-        (self.safe_set, self.safe_set_target) = (n.safe_set, n.safe_set_target);
-        [self.value_updates, self.safe_set_updates] = counters;
+        (self.encoder, self.decoder, self.dynamics.net) = (n.encoder, n.decoder, n.dynamics);
+        (self.value.net, self.value.target) = (n.value, n.value_target);
+        (self.goal.net, self.constraint.net) = (n.goal, n.constraint);
+        (self.safe_set.net, self.safe_set.target) = (n.safe_set, n.safe_set_target);
+        [self.value.updates, self.safe_set.updates] = counters;
         Ok(())
     }
 
@@ -397,19 +386,19 @@ impl Ls3Trainer {
     /// (the VAE is frozen online).
     /// Fault injection: a NaN in the value network's first weight.
     pub fn poison_value(&mut self) {
-        self.value = crate::poison_first(self.value.clone());
+        self.value.net = crate::poison_first(self.value.net.clone());
     }
 
     pub fn load_policy(&mut self, bytes: &[u8]) -> Result<(), crate::ModelError> {
         let p = crate::load_module(self.nets.policy(&self.device), bytes, &self.device)?;
         self.encoder = p.encoder;
-        self.dynamics = p.dynamics;
-        self.value_target = p.value.clone();
-        self.value = p.value;
-        self.goal = p.goal;
-        self.constraint = p.constraint;
-        self.safe_set_target = p.safe_set.clone();
-        self.safe_set = p.safe_set;
+        self.dynamics.net = p.dynamics;
+        self.value.target = p.value.clone();
+        self.value.net = p.value;
+        self.goal.net = p.goal;
+        self.constraint.net = p.constraint;
+        self.safe_set.target = p.safe_set.clone();
+        self.safe_set.net = p.safe_set;
         Ok(())
     }
 
@@ -417,12 +406,150 @@ impl Ls3Trainer {
     pub fn policy(&self) -> Ls3Policy {
         Ls3Policy {
             encoder: self.encoder.valid(),
-            dynamics: self.dynamics.valid(),
-            value: self.value.valid(),
-            goal: self.goal.valid(),
-            constraint: self.constraint.valid(),
-            safe_set: self.safe_set.valid(),
+            dynamics: self.dynamics.net.valid(),
+            value: self.value.net.valid(),
+            goal: self.goal.net.valid(),
+            constraint: self.constraint.net.valid(),
+            safe_set: self.safe_set.net.valid(),
         }
+    }
+}
+
+impl DynamicsLearner {
+    /// One step of every member, member `i` on its own batch `batches[i]` =
+    /// (z, a, z′): Gaussian NLL of Δz = z′ − z.
+    pub fn step(
+        &mut self,
+        cfg: &TrainConfig,
+        batches: Vec<(Tensor<2>, Tensor<2>, Tensor<2>)>,
+    ) -> Result<f32, NonFiniteLoss> {
+        assert_eq!(batches.len(), self.net.len(), "one batch per member");
+        let members = batches.len() as f64;
+        let mut total: Option<Tensor<1>> = None;
+        for (i, (z, a, z_next)) in batches.into_iter().enumerate() {
+            let (mean, log_std) = self.net.forward(i, z.clone(), a);
+            let nll = gaussian_nll(mean, log_std, z_next - z);
+            total = Some(match total {
+                Some(t) => t + nll,
+                None => nll,
+            });
+        }
+        let loss = total.expect("at least one member").div_scalar(members);
+        let (d, r) = descend(
+            &mut self.optim,
+            cfg.dynamics_lr,
+            self.net.clone(),
+            loss,
+            "dynamics",
+        );
+        self.net = d;
+        r
+    }
+
+    /// Ensemble members.
+    pub fn members(&self) -> usize {
+        self.net.len()
+    }
+}
+
+impl ValueLearner {
+    /// Value pre-training: regress the reward-to-go.
+    pub fn rtg_step(
+        &mut self,
+        cfg: &TrainConfig,
+        z: Tensor<2>,
+        rtg: Tensor<2>,
+    ) -> Result<f32, NonFiniteLoss> {
+        let loss = smooth_l1(self.net.forward(z), rtg);
+        self.update(cfg, loss, "value (reward-to-go)")
+    }
+
+    /// A TD step toward y = 1[r ≠ 0]·(r + γ(1 − done)·V̄(z′)).
+    pub fn td_step(
+        &mut self,
+        cfg: &TrainConfig,
+        z: Tensor<2>,
+        reward: Tensor<2>,
+        done: Tensor<2>,
+        z_next: Tensor<2>,
+    ) -> Result<f32, NonFiniteLoss> {
+        let next = self.target.valid().forward(z_next.detach());
+        let y = value_target(reward, done, next, cfg.discount).detach();
+        let loss = smooth_l1(self.net.forward(z), y);
+        self.update(cfg, loss, "value (TD)")
+    }
+
+    fn update(
+        &mut self,
+        cfg: &TrainConfig,
+        loss: Tensor<1>,
+        what: &'static str,
+    ) -> Result<f32, NonFiniteLoss> {
+        let (v, r) = descend(&mut self.optim, cfg.value_lr, self.net.clone(), loss, what);
+        self.net = v;
+        if r.is_ok() {
+            self.updates += 1;
+            if self.updates.is_multiple_of(cfg.target_every) {
+                self.target = self.net.clone();
+            }
+        }
+        r
+    }
+}
+
+impl ClassifierLearner {
+    /// A BCE step on z′ toward `labels`.
+    pub fn step(
+        &mut self,
+        cfg: &TrainConfig,
+        z_next: Tensor<2>,
+        labels: Tensor<2>,
+    ) -> Result<f32, NonFiniteLoss> {
+        let loss = bce_with_logits(self.net.forward(z_next), labels);
+        let (updated, r) = descend(
+            &mut self.optim,
+            cfg.classifier_lr,
+            self.net.clone(),
+            loss,
+            self.what,
+        );
+        self.net = updated;
+        r
+    }
+}
+
+impl SafeSetLearner {
+    /// A BCE step toward max(1_S, γ_S·σ(f̄_S(z′))), or toward 1_S alone
+    /// without the recursive objective.
+    pub fn step(
+        &mut self,
+        cfg: &TrainConfig,
+        z: Tensor<2>,
+        in_safe_set: Tensor<2>,
+        z_next: Tensor<2>,
+    ) -> Result<f32, NonFiniteLoss> {
+        let y = if cfg.recursive_safe_set {
+            let next = self.target.valid().forward(z_next.detach());
+            safe_set_target(in_safe_set, next, cfg.safe_set_gamma).detach()
+        } else {
+            in_safe_set
+        };
+        let loss = bce_with_logits(self.net.forward(z), y);
+        let (s, r) = descend(
+            &mut self.optim,
+            cfg.classifier_lr,
+            self.net.clone(),
+            loss,
+            "safe set",
+        );
+        self.net = s;
+        if r.is_ok() {
+            self.updates += 1;
+            if self.updates.is_multiple_of(cfg.target_every) {
+                self.target = self.net.clone();
+            }
+        }
+        r
     }
 }
 

@@ -11,8 +11,10 @@
 # (default 2) each: RAYON_NUM_THREADS for safepix, torch.set_num_threads
 # for PyTorch. A side's time per round is the median of its timed calls
 # after a warm-up; the table gives the median over rounds and the ratio of
-# the two medians (> 1: safepix is faster). JSON lines (one per workload)
-# go to $OUT (default bench-vs-pytorch.jsonl).
+# the two medians (> 1: safepix is faster). With REFERENCE=1 a third side
+# runs too: safepix with its fused kernels off (SAFEPIX_KERNELS=reference,
+# burn's own flex path), to show what the kernels do in the same sitting.
+# JSON lines (one per workload) go to $OUT (default bench-vs-pytorch.jsonl).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -39,7 +41,7 @@ median() { python3 -c 'import statistics,sys; print(statistics.median(float(a) f
 cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ *//')
 torch_version=$("$venv/bin/python" -c 'import torch; print(torch.__version__)')
 : >"$out"
-declare -A ours theirs
+declare -A ours theirs burns
 for ((r = 1; r <= rounds; r++)); do
     for w in "${workloads[@]}"; do
         reps=$(reps_of "$w")
@@ -47,21 +49,38 @@ for ((r = 1; r <= rounds; r++)); do
         b=$("$venv/bin/python" scripts/pytorch/reference.py --workload "$w" --reps "$reps" --threads "$threads" | ms)
         ours[$w]="${ours[$w]:-} $a"
         theirs[$w]="${theirs[$w]:-} $b"
-        echo "round $r/$rounds $w: safepix $a ms, pytorch $b ms" >&2
+        extra=""
+        if [ -n "${REFERENCE:-}" ]; then
+            c=$(SAFEPIX_KERNELS=reference RAYON_NUM_THREADS=$threads "$bin" bench learner --workload "$w" --reps "$reps" --json | ms)
+            burns[$w]="${burns[$w]:-} $c"
+            extra=", burn's path $c ms"
+        fi
+        echo "round $r/$rounds $w: safepix $a ms, pytorch $b ms$extra" >&2
     done
 done
 
 echo
 echo "CPU: $cpu, $(nproc) cores; $threads threads each; torch $torch_version; $(date -u +%F); $rounds rounds"
-printf '%-12s %14s %14s %10s\n' workload "safepix ms" "pytorch ms" ratio
+if [ -n "${REFERENCE:-}" ]; then
+    printf '%-12s %14s %14s %10s %18s\n' workload "safepix ms" "pytorch ms" ratio "burn's path ms"
+else
+    printf '%-12s %14s %14s %10s\n' workload "safepix ms" "pytorch ms" ratio
+fi
 for w in "${workloads[@]}"; do
     # shellcheck disable=SC2086
     a=$(median ${ours[$w]})
     # shellcheck disable=SC2086
     b=$(median ${theirs[$w]})
     ratio=$(python3 -c "print(f'{$b / $a:.2f}')")
-    printf '%-12s %14.1f %14.1f %9s×\n' "$w" "$a" "$b" "$ratio"
-    python3 -c 'import json,sys; a,b=float(sys.argv[2]),float(sys.argv[3]); print(json.dumps({"workload":sys.argv[1],"safepix_ms":a,"pytorch_ms":b,"ratio":b/a,"threads":int(sys.argv[4]),"rounds":int(sys.argv[5]),"safepix_rounds_ms":[float(x) for x in sys.argv[6].split()],"pytorch_rounds_ms":[float(x) for x in sys.argv[7].split()],"cpu":sys.argv[8],"torch":sys.argv[9]}))' \
-        "$w" "$a" "$b" "$threads" "$rounds" "${ours[$w]}" "${theirs[$w]}" "$cpu" "$torch_version" >>"$out"
+    if [ -n "${REFERENCE:-}" ]; then
+        # shellcheck disable=SC2086
+        c=$(median ${burns[$w]})
+        printf '%-12s %14.1f %14.1f %9s× %18.1f\n' "$w" "$a" "$b" "$ratio" "$c"
+    else
+        c=""
+        printf '%-12s %14.1f %14.1f %9s×\n' "$w" "$a" "$b" "$ratio"
+    fi
+    python3 -c 'import json,sys; a,b=float(sys.argv[2]),float(sys.argv[3]); d={"workload":sys.argv[1],"safepix_ms":a,"pytorch_ms":b,"ratio":b/a,"threads":int(sys.argv[4]),"rounds":int(sys.argv[5]),"safepix_rounds_ms":[float(x) for x in sys.argv[6].split()],"pytorch_rounds_ms":[float(x) for x in sys.argv[7].split()],"cpu":sys.argv[8],"torch":sys.argv[9]}; d.update({"burn_path_ms":float(sys.argv[10])} if sys.argv[10] else {}); print(json.dumps(d))' \
+        "$w" "$a" "$b" "$threads" "$rounds" "${ours[$w]}" "${theirs[$w]}" "$cpu" "$torch_version" "$c" >>"$out"
 done
 echo "(JSON: $out)"

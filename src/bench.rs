@@ -54,6 +54,9 @@ pub enum Workload {
     SlacSac,
     /// One Safe SLAC actor step: the online filter and π(z).
     SlacActor,
+    /// One n × n × n product (`--batch n`, default 2048) through the
+    /// kernels' gemm on every thread: this machine's peak GFLOP/s.
+    Gemm,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -105,11 +108,16 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
     let (name, ms, extra) = match args.workload {
         Workload::Ls3Vae => {
             let batch = args.batch.unwrap_or(256);
-            let (ms, augment_ms) = bench::vae_update_ms(&device, batch, args.reps);
+            let (ms, augment_ms, macs) = bench::vae_update_ms(&device, batch, args.reps);
             (
                 "ls3-vae",
                 ms,
-                json!({"batch": batch, "augment_ms": augment_ms}),
+                json!({
+                    "batch": batch,
+                    "augment_ms": augment_ms,
+                    "gemm_macs": macs,
+                    "gflops": 2.0 * macs as f64 / (ms * 1e6),
+                }),
             )
         }
         Workload::SlacLatent => {
@@ -133,6 +141,11 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
         Workload::SlacActor => {
             let ms = slac::actor_step_ms(&device, &nets, args.reps);
             ("slac-actor", ms, json!({"nets": args.slac_nets}))
+        }
+        Workload::Gemm => {
+            let n = args.batch.unwrap_or(2048);
+            let (ms, gflops) = safepix_kernels::cpu::gemm_peak(n, args.reps);
+            ("gemm", ms, json!({"n": n, "gflops": gflops}))
         }
         Workload::Ls3Cem => {
             let ms = bench::cem_plan_ms(

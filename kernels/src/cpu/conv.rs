@@ -19,6 +19,7 @@ use std::borrow::Cow;
 
 use gemm::Parallelism;
 
+use super::linear::{Weight, dense_backward, dense_forward};
 use super::{
     Act, MatMut, MatRef, gemm, map_chunks, map_indices, parallelism, simd, with_scratch,
     worth_threads,
@@ -68,6 +69,12 @@ impl Geom {
         };
         let lo = lo.min(grid);
         (lo, hi.min(grid).max(lo))
+    }
+
+    /// The kernel covers the image exactly, once (one position, no
+    /// padding): the layer is a linear one over the flattened sample.
+    fn is_dense(&self) -> bool {
+        self.grid == [1, 1] && self.padding == [0, 0] && self.kernel == [self.h, self.w]
     }
 
     /// `valid` along the width for every tap j.
@@ -625,6 +632,9 @@ pub fn conv2d_forward(
     assert_eq!(x.len(), batch * img, "conv2d: input");
     assert_eq!(w.len(), co * kk, "conv2d: weight");
     assert_eq!(out.len(), batch * olen, "conv2d: output");
+    if g.is_dense() {
+        return dense_forward(x, w, Weight::OutIn, b, act, (batch, kk, co), out);
+    }
     let split = Split::new(batch, pos, kk * pos);
     let (threads, par) = plan_threads(split.tasks, batch * pos * kk * co);
     let patches = Patches::of(g, batch * pos, co);
@@ -679,6 +689,9 @@ pub fn conv2d_backward(
     let (g, co) = (&cv.g, cv.co);
     let (kk, pos, olen, img) = (g.patch(), g.positions(), cv.out_len(), g.image());
     assert_eq!(dy.len(), batch * olen, "conv2d: output gradient");
+    if g.is_dense() {
+        return dense_backward(x, w, Weight::OutIn, y, dy, act, (batch, kk, co), need_x);
+    }
     let split = Split::new(batch, pos, kk * pos);
     let (threads, par) = plan_threads(split.tasks, batch * pos * kk * co);
     let patches = Patches::of(g, batch * pos, co);
@@ -809,6 +822,25 @@ pub fn conv_transpose2d_forward(
     assert_eq!(x.len(), batch * ilen, "conv_transpose2d: input");
     assert_eq!(w.len(), ci * kk, "conv_transpose2d: weight");
     assert_eq!(out.len(), batch * img, "conv_transpose2d: output");
+    if g.is_dense() {
+        // One input position whose kernel is the whole output: x·W with each
+        // channel's bias over its kh·kw outputs.
+        let taps = g.kernel[0] * g.kernel[1];
+        let bias: Option<Vec<f32>> = b.map(|b| {
+            b.iter()
+                .flat_map(|&v| std::iter::repeat_n(v, taps))
+                .collect()
+        });
+        return dense_forward(
+            x,
+            w,
+            Weight::InOut,
+            bias.as_deref(),
+            act,
+            (batch, ci, kk),
+            out,
+        );
+    }
     let split = Split::new(batch, pos, kk * pos);
     let (threads, par) = plan_threads(split.tasks, batch * pos * kk * ci);
     let patches = Patches::of(g, batch * pos, ci);
@@ -862,6 +894,12 @@ pub fn conv_transpose2d_backward(
     let g = &ct.g;
     let (kk, pos, ci, img, ilen) = (g.patch(), g.positions(), ct.ci, g.image(), ct.in_len());
     assert_eq!(dy.len(), batch * img, "conv_transpose2d: output gradient");
+    if g.is_dense() {
+        let taps = g.kernel[0] * g.kernel[1];
+        let (dx, dw, db) = dense_backward(x, w, Weight::InOut, y, dy, act, (batch, ci, kk), need_x);
+        let db = db.chunks_exact(taps).map(|t| t.iter().sum()).collect();
+        return (dx, dw, db);
+    }
     let split = Split::new(batch, pos, kk * pos);
     let (threads, par) = plan_threads(split.tasks, batch * pos * kk * ci);
     let patches = Patches::of(g, batch * pos, ci);

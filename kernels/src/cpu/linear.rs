@@ -6,6 +6,25 @@ use super::{
 };
 use gemm::Parallelism;
 
+/// How a weight matrix is stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Weight {
+    /// `[k, n]` (in × out): burn's `Linear`, a transposed convolution's `[ci, co·kh·kw]`.
+    InOut,
+    /// `[n, k]` (out × in): a convolution's `[co, c·kh·kw]`.
+    OutIn,
+}
+
+impl Weight {
+    /// W as the `[k, n]` matrix of x·W.
+    fn view(self, w: &[f32], k: usize, n: usize) -> MatRef<'_> {
+        match self {
+            Weight::InOut => MatRef::new(w, k, n, n),
+            Weight::OutIn => MatRef::new(w, n, k, k).t(),
+        }
+    }
+}
+
 /// Rows per chunk of a row-parallel product: whole when small, else ≥ 64
 /// rows and at most 16 chunks.
 fn row_chunk(m: usize, macs_per_row: usize) -> usize {
@@ -22,6 +41,19 @@ fn row_chunk(m: usize, macs_per_row: usize) -> usize {
 pub fn linear_forward(
     x: &[f32],
     w: &[f32],
+    b: Option<&[f32]>,
+    act: Act,
+    mkn: (usize, usize, usize),
+    out: &mut [f32],
+) {
+    dense_forward(x, w, Weight::InOut, b, act, mkn, out);
+}
+
+/// [`linear_forward`] with the weight stored either way.
+pub(crate) fn dense_forward(
+    x: &[f32],
+    w: &[f32],
+    layout: Weight,
     b: Option<&[f32]>,
     act: Act,
     (m, k, n): (usize, usize, usize),
@@ -45,7 +77,7 @@ pub fn linear_forward(
             MatMut::new(out, r, n, n),
             b.is_some(),
             MatRef::new(&x[i * rows * k..(i * rows + r) * k], r, k, k),
-            MatRef::new(w, k, n, n),
+            layout.view(w, k, n),
             Parallelism::None,
         );
         act.forward(out);
@@ -59,6 +91,21 @@ pub fn linear_forward(
 pub fn linear_backward(
     x: &[f32],
     w: &[f32],
+    y: Option<&[f32]>,
+    dy: &[f32],
+    act: Act,
+    mkn: (usize, usize, usize),
+    need_x: bool,
+) -> (Option<Vec<f32>>, Vec<f32>, Vec<f32>) {
+    dense_backward(x, w, Weight::InOut, y, dy, act, mkn, need_x)
+}
+
+/// [`linear_backward`] with the weight (and its gradient) stored either way.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn dense_backward(
+    x: &[f32],
+    w: &[f32],
+    layout: Weight,
     y: Option<&[f32]>,
     dy: &[f32],
     act: Act,
@@ -80,15 +127,25 @@ pub fn linear_backward(
         for row in dz.chunks_exact(n.max(1)) {
             simd::add_assign(&mut db, row);
         }
-        // dW = xᵀ·dz.
+        // dW = xᵀ·dz (in × out), or its transpose dzᵀ·x (out × in).
         let mut dw = vec![0.0f32; k * n];
-        gemm(
-            MatMut::new(&mut dw, k, n, n),
-            false,
-            MatRef::new(x, m, k, k).t(),
-            MatRef::new(dz, m, n, n),
-            parallelism(m * k * n),
-        );
+        let (xm, dzm) = (MatRef::new(x, m, k, k), MatRef::new(dz, m, n, n));
+        match layout {
+            Weight::InOut => gemm(
+                MatMut::new(&mut dw, k, n, n),
+                false,
+                xm.t(),
+                dzm,
+                parallelism(m * k * n),
+            ),
+            Weight::OutIn => gemm(
+                MatMut::new(&mut dw, n, k, k),
+                false,
+                dzm.t(),
+                xm,
+                parallelism(m * k * n),
+            ),
+        }
         // dx = dz·Wᵀ, by row chunks.
         let dz: &[f32] = dz;
         let dx = need_x.then(|| {
@@ -100,7 +157,7 @@ pub fn linear_backward(
                     MatMut::new(dx, r, k, k),
                     false,
                     MatRef::new(&dz[i * rows * n..(i * rows + r) * n], r, n, n),
-                    MatRef::new(w, k, n, n).t(),
+                    layout.view(w, k, n).t(),
                     Parallelism::None,
                 );
             };

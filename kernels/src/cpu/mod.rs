@@ -197,6 +197,15 @@ impl<'a> MatMut<'a> {
     }
 }
 
+/// Multiply-adds the kernels' products have done in this process.
+static MACS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Multiply-adds done by [`gemm`] so far in this process (benchmarks turn
+/// the difference over a call into GFLOP/s).
+pub fn macs() -> u64 {
+    MACS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// dst = lhs·rhs (`accumulate`: dst += lhs·rhs). Inside a sum over k, the
 /// order of the terms is fixed by the shapes (gemm's blocking), never by
 /// threads.
@@ -208,6 +217,7 @@ pub fn gemm(dst: MatMut<'_>, accumulate: bool, lhs: MatRef<'_>, rhs: MatRef<'_>,
     if m == 0 || n == 0 {
         return;
     }
+    MACS.fetch_add((m * n * k) as u64, std::sync::atomic::Ordering::Relaxed);
     if k == 0 {
         if !accumulate {
             for r in 0..m {
@@ -283,6 +293,35 @@ fn map_indices<R: Send>(n: usize, parallel: bool, f: impl Fn(usize) -> R + Sync 
     } else {
         (0..n).map(f).collect()
     }
+}
+
+/// One `n × n × n` product on the rayon pool, the median of `reps` after a
+/// warm-up: (milliseconds, GFLOP/s) — this machine's gemm peak, the figure
+/// the learner's updates are measured against.
+pub fn gemm_peak(n: usize, reps: usize) -> (f64, f64) {
+    let a: Vec<f32> = (0..n * n).map(|i| (i % 17) as f32 * 0.01).collect();
+    let b: Vec<f32> = (0..n * n).map(|i| (i % 13) as f32 * 0.01).collect();
+    let mut c = vec![0.0f32; n * n];
+    let mut once = || {
+        gemm(
+            MatMut::new(&mut c, n, n, n),
+            false,
+            MatRef::new(&a, n, n, n),
+            MatRef::new(&b, n, n, n),
+            Parallelism::Rayon(0),
+        );
+    };
+    once();
+    let mut times: Vec<f64> = (0..reps.max(1))
+        .map(|_| {
+            let t0 = std::time::Instant::now();
+            once();
+            t0.elapsed().as_secs_f64()
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    let t = times[times.len() / 2];
+    (t * 1e3, 2.0 * (n * n * n) as f64 / t / 1e9)
 }
 
 fn parallelism(macs: usize) -> Parallelism {

@@ -11,9 +11,10 @@ use super::nets::NetsConfig;
 use super::train::{Ls3Trainer, TrainConfig, augmented_batch};
 use crate::median_ms;
 
-/// One β-VAE update (forward, backward, Adam) at `batch` on `device`; the
-/// augmentation of the batch is timed apart and returned second.
-pub fn vae_update_ms(device: &Device, batch: usize, reps: usize) -> (f64, f64) {
+/// One β-VAE update (forward, backward, Adam) at `batch` on `device`:
+/// (milliseconds, the augmentation of the batch timed apart, the kernels'
+/// multiply-adds in one update — 0 off flex).
+pub fn vae_update_ms(device: &Device, batch: usize, reps: usize) -> (f64, f64, u64) {
     device.seed(0);
     let mut trainer = Ls3Trainer::new(NetsConfig::new(), TrainConfig::new(), device);
     let mut rng = Rng::new(0);
@@ -33,7 +34,9 @@ pub fn vae_update_ms(device: &Device, batch: usize, reps: usize) -> (f64, f64) {
     let update_ms = median_ms(reps, || {
         trainer.vae_step(images.clone()).expect("finite loss");
     });
-    (update_ms, augment_ms)
+    let before = safepix_kernels::cpu::macs();
+    trainer.vae_step(images).expect("finite loss");
+    (update_ms, augment_ms, safepix_kernels::cpu::macs() - before)
 }
 
 /// One CEM plan (`population` × `particles`, horizon `horizon`,

@@ -319,25 +319,12 @@ pub fn train_vae(
     log: &mut dyn FnMut(&'static str, usize, f32),
 ) -> Result<(), NonFiniteLoss> {
     let device = trainer.device().clone();
-    std::thread::scope(|s| {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Tensor<4>>(1);
-        s.spawn(move || {
-            for _ in 0..steps {
-                let stacks: Vec<Vec<&[u8]>> =
-                    (0..batch).map(|_| data.random_observation(rng)).collect();
-                if tx.send(augmented_batch(&stacks, rng, &device)).is_err() {
-                    return; // the trainer stopped early
-                }
-            }
-        });
-        for step in 0..steps {
-            let x = rx
-                .recv()
-                .expect("the batch thread ends only after the last batch");
-            log("vae", step, trainer.vae_step(x)?);
-        }
-        Ok(())
-    })
+    for step in 0..steps {
+        let stacks: Vec<Vec<&[u8]>> = (0..batch).map(|_| data.random_observation(rng)).collect();
+        let x = augmented_batch(&stacks, rng, &device);
+        log("vae", step, trainer.vae_step(x)?);
+    }
+    Ok(())
 }
 
 /// Trains dynamics, value, safe set, constraint and goal models for the

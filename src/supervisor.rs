@@ -35,12 +35,32 @@ pub struct Proc {
     pub lines: Option<mpsc::Receiver<String>>,
 }
 
+/// Threads each of `actors` actor processes gets: this machine's cores
+/// shared out (at least one), unless `RAYON_NUM_THREADS` says otherwise.
+fn actor_threads(actors: usize) -> Option<usize> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_some() {
+        return None;
+    }
+    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
+    Some((cores / actors.max(1)).max(1))
+}
+
 /// Starts `safepix <args>` as a child that gets SIGTERM if we die.
 ///
 /// The child runs this very executable (`/proc/self/exe`), not whatever file
 /// now sits at our path: a rebuild during a long run must neither break the
 /// next spawn nor mix builds (and so layouts) inside one run.
 pub fn spawn(name: &str, args: &[String], capture_stdout: bool) -> anyhow::Result<Proc> {
+    spawn_with_threads(name, args, capture_stdout, None)
+}
+
+/// [`spawn`], with the child's rayon pool sized to `threads` when given.
+pub fn spawn_with_threads(
+    name: &str,
+    args: &[String],
+    capture_stdout: bool,
+    threads: Option<usize>,
+) -> anyhow::Result<Proc> {
     let exe = if Path::new("/proc/self/exe").exists() {
         PathBuf::from("/proc/self/exe")
     } else {
@@ -53,6 +73,9 @@ pub fn spawn(name: &str, args: &[String], capture_stdout: bool) -> anyhow::Resul
     // flex, so a resume never needs a Vulkan driver.
     if std::env::var_os("BURN_DEVICE").is_none() && !args.iter().any(|a| a == "wgpu") {
         cmd.env("BURN_DEVICE", "flex");
+    }
+    if let Some(n) = threads {
+        cmd.env("RAYON_NUM_THREADS", n.to_string());
     }
     cmd.stdout(if capture_stdout {
         Stdio::piped()
@@ -288,6 +311,10 @@ pub fn supervise(
         return Err(e);
     }
 
+    // Actors share the cores: each gets its share of threads for its own
+    // (planning, filtering) work, so N actors do not each start one thread
+    // per core and fight over them; the learner keeps every core.
+    let actor_threads = actor_threads(args.actors);
     let actor_args = |id: usize, incarnation: u32| {
         let mut a = vec!["actor".to_string()];
         a.extend(common.iter().cloned());
@@ -306,10 +333,11 @@ pub fn supervise(
     let mut actors = Vec::with_capacity(args.actors);
     let mut incarnations = vec![0u32; args.actors];
     for id in 0..args.actors {
-        actors.push(spawn(
+        actors.push(spawn_with_threads(
             &format!("actor {id} incarnation 0"),
             &actor_args(id, 0),
             true,
+            actor_threads,
         )?);
     }
     let mut restarts = 0u32;
@@ -361,7 +389,12 @@ pub fn supervise(
             restarts += 1;
             let name = format!("actor {id} incarnation {}", incarnations[id]);
             frames.actors_unreported += 1;
-            actors[id] = spawn(&name, &actor_args(id, incarnations[id]), true)?;
+            actors[id] = spawn_with_threads(
+                &name,
+                &actor_args(id, incarnations[id]),
+                true,
+                actor_threads,
+            )?;
         }
         if failed.is_none() && finished.iter().all(|&f| f) {
             // Every actor left while the learner still waits for episodes.

@@ -330,9 +330,10 @@ pub fn train_vae(
 /// Trains dynamics, value, safe set, constraint and goal models for the
 /// given step counts, each step on its own minibatch of `batch`.
 ///
-/// The models share nothing, so they train on two threads: the value
-/// function (reward-to-go, then TD) on one, the dynamics and the three
-/// classifiers on the other. Each model draws its minibatches from its own
+/// The models share nothing, so they train on two threads of about equal
+/// work: the value function (reward-to-go, then TD) and the goal indicator
+/// on one, the dynamics, the safe set and the constraint classifier on the
+/// other. Each model draws its minibatches from its own
 /// stream, seeded from `rng` in a fixed order, so what is trained is a
 /// function of the seed alone; `log` gets every loss as it comes (the two
 /// threads' lines interleave, each model's in step order).
@@ -358,7 +359,7 @@ pub fn train_models(
     let cfg = l.cfg;
     let (tx, rx) = std::sync::mpsc::channel::<(&'static str, usize, f32)>();
     let (value, others) = std::thread::scope(|s| {
-        let value = l.value;
+        let (value, goal) = (l.value, l.goal);
         let (tx_value, tx_others) = (tx.clone(), tx);
         let device_value = device.clone();
         let value_thread = s.spawn(move || -> Result<(), NonFiniteLoss> {
@@ -379,9 +380,14 @@ pub fn train_models(
                 )?;
                 let _ = tx_value.send(("value_td", step, loss));
             }
+            for step in 0..steps.goal {
+                let b = data.sample(batch, false, &mut r_goal);
+                let loss = goal.step(cfg, mat(b.z_next, d, &device), col(b.goal, &device))?;
+                let _ = tx_value.send(("goal", step, loss));
+            }
             Ok(())
         });
-        let (dynamics, safe_set, goal, constraint) = (l.dynamics, l.safe_set, l.goal, l.constraint);
+        let (dynamics, safe_set, constraint) = (l.dynamics, l.safe_set, l.constraint);
         let others_thread = s.spawn(move || -> Result<(), NonFiniteLoss> {
             let members = dynamics.members();
             for step in 0..steps.dynamics {
@@ -407,26 +413,11 @@ pub fn train_models(
                 )?;
                 let _ = tx_others.send(("safe_set", step, loss));
             }
-            for (name, classifier, rng, n, label) in [
-                (
-                    "constraint",
-                    constraint,
-                    &mut r_constraint,
-                    steps.constraint,
-                    Label::Constraint,
-                ),
-                ("goal", goal, &mut r_goal, steps.goal, Label::Goal),
-            ] {
-                for step in 0..n {
-                    let b = data.sample(batch, false, rng);
-                    let labels = match label {
-                        Label::Constraint => b.constraint,
-                        Label::Goal => b.goal,
-                    };
-                    let loss =
-                        classifier.step(cfg, mat(b.z_next, d, &device), col(labels, &device))?;
-                    let _ = tx_others.send((name, step, loss));
-                }
+            for step in 0..steps.constraint {
+                let b = data.sample(batch, false, &mut r_constraint);
+                let loss =
+                    constraint.step(cfg, mat(b.z_next, d, &device), col(b.constraint, &device))?;
+                let _ = tx_others.send(("constraint", step, loss));
             }
             Ok(())
         });
@@ -444,13 +435,6 @@ pub fn train_models(
         )
     });
     value.and(others)
-}
-
-/// Which label a classifier trains on.
-#[derive(Debug, Clone, Copy)]
-enum Label {
-    Constraint,
-    Goal,
 }
 
 #[cfg(test)]

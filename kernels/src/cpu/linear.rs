@@ -25,13 +25,13 @@ impl Weight {
     }
 }
 
-/// Rows per chunk of a row-parallel product: whole when small, else ≥ 64
+/// Rows per chunk of a row-parallel product: whole when small, else ≥ 256
 /// rows and at most 16 chunks.
 fn row_chunk(m: usize, macs_per_row: usize) -> usize {
     if m * macs_per_row < PARALLEL_MACS {
         m.max(1)
     } else {
-        m.div_ceil(16).max(64)
+        m.div_ceil(16).max(256)
     }
 }
 

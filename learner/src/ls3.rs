@@ -718,6 +718,9 @@ pub struct PretrainReport {
     pub policy_bytes: usize,
     pub policy_layout_hash: String,
     pub wall_clock_s: f64,
+    /// Of which the VAE's steps, and the other models' (after encoding D).
+    pub vae_wall_clock_s: f64,
+    pub models_wall_clock_s: f64,
 }
 
 /// Algorithm 1, line 1: trains the VAE on D, encodes D, trains dynamics,
@@ -760,6 +763,7 @@ pub fn pretrain(
         history.entry(name).or_default().push(loss);
         log(name, step, loss);
     };
+    let vae_started = std::time::Instant::now();
     train_vae(
         &data,
         &mut trainer,
@@ -768,7 +772,9 @@ pub fn pretrain(
         &mut rng,
         &mut record,
     )?;
+    let vae_wall_clock_s = vae_started.elapsed().as_secs_f64();
     data.encode(&trainer.encoder(), device, true);
+    let models_started = std::time::Instant::now();
     train_models(
         &data,
         &mut trainer,
@@ -777,6 +783,7 @@ pub fn pretrain(
         &mut rng,
         &mut record,
     )?;
+    let models_wall_clock_s = models_started.elapsed().as_secs_f64();
     let policy = trainer.policy();
     let bytes = safepix_models::save_module(&policy);
     let final_losses = history
@@ -797,6 +804,8 @@ pub fn pretrain(
             safepix_models::ls3::nets::policy_layout_hash(&nets, device)
         ),
         wall_clock_s: started.elapsed().as_secs_f64(),
+        vae_wall_clock_s,
+        models_wall_clock_s,
     };
     Ok((report, bytes))
 }

@@ -553,49 +553,79 @@ impl SafeSetLearner {
     }
 }
 
-/// Random resized crop (area scale U[0.8, 1], aspect log-uniform in
-/// [3/4, 4/3]) of a stack of 64×64 RGB8 frames (HWC each), resized back to
-/// 64×64 bilinearly, written as CHW floats in [0, 1] into `out`
-/// (`3·frames.len()·64·64` long). The same crop applies to every frame of the stack.
-pub fn random_resized_crop(frames: &[&[u8]], rng: &mut Rng, out: &mut [f32]) {
-    const S: usize = 64;
-    let area = rng.uniform_range(0.8, 1.0) * (S * S) as f64;
-    let ratio = rng
-        .uniform_range((3.0f64 / 4.0).ln(), (4.0f64 / 3.0).ln())
-        .exp();
-    let w = ((area * ratio).sqrt().round() as usize).clamp(1, S);
-    let h = ((area / ratio).sqrt().round() as usize).clamp(1, S);
-    let x0 = (rng.uniform() * (S - w + 1) as f64) as usize;
-    let y0 = (rng.uniform() * (S - h + 1) as f64) as usize;
-    let (sx, sy) = (w as f32 / S as f32, h as f32 / S as f32);
-    for (f, frame) in frames.iter().enumerate() {
-        for oy in 0..S {
-            let fy = (y0 as f32 + (oy as f32 + 0.5) * sy - 0.5).clamp(0.0, (S - 1) as f32);
-            let (ya, ty) = (fy.floor() as usize, fy.fract());
-            let yb = (ya + 1).min(S - 1);
-            for ox in 0..S {
-                let fx = (x0 as f32 + (ox as f32 + 0.5) * sx - 0.5).clamp(0.0, (S - 1) as f32);
-                let (xa, tx) = (fx.floor() as usize, fx.fract());
-                let xb = (xa + 1).min(S - 1);
-                for c in 0..3 {
-                    let px = |x: usize, y: usize| f32::from(frame[(y * S + x) * 3 + c]);
-                    let top = px(xa, ya) * (1.0 - tx) + px(xb, ya) * tx;
-                    let bottom = px(xa, yb) * (1.0 - tx) + px(xb, yb) * tx;
-                    out[((f * 3 + c) * S + oy) * S + ox] = (top * (1.0 - ty) + bottom * ty) / 255.0;
+/// A random resized crop: the source rectangle of a 64×64 frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Crop {
+    x0: usize,
+    y0: usize,
+    w: usize,
+    h: usize,
+}
+
+impl Crop {
+    /// Area scale U[0.8, 1], aspect log-uniform in [3/4, 4/3], position uniform.
+    pub fn draw(rng: &mut Rng) -> Self {
+        const S: usize = 64;
+        let area = rng.uniform_range(0.8, 1.0) * (S * S) as f64;
+        let ratio = rng
+            .uniform_range((3.0f64 / 4.0).ln(), (4.0f64 / 3.0).ln())
+            .exp();
+        let w = ((area * ratio).sqrt().round() as usize).clamp(1, S);
+        let h = ((area / ratio).sqrt().round() as usize).clamp(1, S);
+        let x0 = (rng.uniform() * (S - w + 1) as f64) as usize;
+        let y0 = (rng.uniform() * (S - h + 1) as f64) as usize;
+        Self { x0, y0, w, h }
+    }
+
+    /// This crop of a stack of 64×64 RGB8 frames (HWC each), resized back to
+    /// 64×64 bilinearly, written as CHW floats in [0, 1] into `out`
+    /// (`3·frames.len()·64·64` long). The same crop applies to every frame.
+    pub fn apply(&self, frames: &[&[u8]], out: &mut [f32]) {
+        const S: usize = 64;
+        let (x0, y0) = (self.x0, self.y0);
+        let (sx, sy) = (self.w as f32 / S as f32, self.h as f32 / S as f32);
+        for (f, frame) in frames.iter().enumerate() {
+            for oy in 0..S {
+                let fy = (y0 as f32 + (oy as f32 + 0.5) * sy - 0.5).clamp(0.0, (S - 1) as f32);
+                let (ya, ty) = (fy.floor() as usize, fy.fract());
+                let yb = (ya + 1).min(S - 1);
+                for ox in 0..S {
+                    let fx = (x0 as f32 + (ox as f32 + 0.5) * sx - 0.5).clamp(0.0, (S - 1) as f32);
+                    let (xa, tx) = (fx.floor() as usize, fx.fract());
+                    let xb = (xa + 1).min(S - 1);
+                    for c in 0..3 {
+                        let px = |x: usize, y: usize| f32::from(frame[(y * S + x) * 3 + c]);
+                        let top = px(xa, ya) * (1.0 - tx) + px(xb, ya) * tx;
+                        let bottom = px(xa, yb) * (1.0 - tx) + px(xb, yb) * tx;
+                        out[((f * 3 + c) * S + oy) * S + ox] =
+                            (top * (1.0 - ty) + bottom * ty) / 255.0;
+                    }
                 }
             }
         }
     }
 }
 
-/// A batch of augmented frame stacks as a `[b, 3·k, 64, 64]` tensor.
+/// Random resized crop (area scale U[0.8, 1], aspect log-uniform in
+/// [3/4, 4/3]) of a stack of 64×64 RGB8 frames (HWC each), resized back to
+/// 64×64 bilinearly, written as CHW floats in [0, 1] into `out`
+/// (`3·frames.len()·64·64` long). The same crop applies to every frame of the stack.
+pub fn random_resized_crop(frames: &[&[u8]], rng: &mut Rng, out: &mut [f32]) {
+    Crop::draw(rng).apply(frames, out);
+}
+
+/// A batch of augmented frame stacks as a `[b, 3·k, 64, 64]` tensor. The
+/// crops are drawn in order from `rng`, then resized on every thread (the
+/// same batch whatever the thread count).
 pub fn augmented_batch(stacks: &[Vec<&[u8]>], rng: &mut Rng, device: &Device) -> Tensor<4> {
+    use rayon::prelude::*;
     let k = stacks.first().map_or(1, Vec::len);
     let per = 3 * k * 64 * 64;
+    let crops: Vec<Crop> = stacks.iter().map(|_| Crop::draw(rng)).collect();
     let mut data = vec![0.0f32; stacks.len() * per];
-    for (i, stack) in stacks.iter().enumerate() {
-        random_resized_crop(stack, rng, &mut data[i * per..(i + 1) * per]);
-    }
+    data.par_chunks_mut(per.max(1))
+        .zip(stacks.par_iter().zip(&crops))
+        .for_each(|(out, (stack, crop))| crop.apply(stack, out));
     Tensor::from_data(TensorData::new(data, [stacks.len(), 3 * k, 64, 64]), device)
 }
 

@@ -246,6 +246,11 @@ pub struct ActorArgs {
     /// wait for the next; episode e's env and planner are seeded from e alone.
     #[arg(long, value_name = "K")]
     pub ls3_lockstep: Option<u64>,
+    /// LS³ streaming mode: begin at most S episodes with each version, then
+    /// wait (a minute at most) for the next, so no planning goes into
+    /// episodes the learner will not count while it trains.
+    #[arg(long, value_name = "S")]
+    pub ls3_share: Option<u64>,
     /// Act with the learner's Safe SLAC policy; the run directory holds
     /// slac.json (network sizes, warm-up, pacing, evaluation).
     #[arg(long)]
@@ -350,6 +355,7 @@ impl ActorArgs {
                 delta_s: self.ls3_delta_s,
                 device: self.ls3_device.choice(),
                 lockstep: self.ls3_lockstep,
+                share: self.ls3_share,
                 ..safepix_actors::Ls3Acting::new(crate::pretrain::preset(p))
             }),
             slac: self

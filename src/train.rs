@@ -367,6 +367,15 @@ fn online(
     if cfg.deterministic {
         actor_extra.push("--ls3-lockstep".into());
         actor_extra.push(cfg.episodes_per_iteration.to_string());
+    } else {
+        // Each actor begins its share of a version's K episodes, then waits
+        // for the update instead of planning episodes that will not count.
+        actor_extra.push("--ls3-share".into());
+        actor_extra.push(
+            (cfg.episodes_per_iteration
+                .div_ceil(cfg.actors.max(1) as u64))
+            .to_string(),
+        );
     }
     eprintln!(
         "safepix train: ls3 on {} ({}): {} iteration(s) of {} episode(s) with {} actor(s){}",

@@ -78,6 +78,13 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     assert!(offline > 0, "offline losses are logged");
     assert_eq!(counted.len(), 4);
     assert_eq!(updates.len(), 2);
+    // Each of the 2 actors begins its share (1) of a version's 2 episodes and
+    // then waits for the update: no episode is planned with a stale version.
+    let stale = lines
+        .iter()
+        .filter(|l| l["kind"] == "episode" && l["counted"] == false)
+        .count();
+    assert_eq!(stale, 0, "episodes planned with an outdated version");
     for (i, e) in counted.iter().enumerate() {
         // Iteration j's episodes were acted with version j.
         assert_eq!(e["policy_version"], e["iteration"], "episode {i}: {e}");

@@ -93,7 +93,18 @@ pub struct Ls3Acting {
     /// has its env and planner (and burn's RNG) seeded from e alone, so a
     /// resumed run replays exactly what an uninterrupted one would.
     pub lockstep: Option<u64>,
+    /// Streaming mode (one slot): begin at most this many episodes with each
+    /// version, then wait for the next — up to [`SHARE_WAIT`], then go on
+    /// streaming, so an episode lost to a fault cannot stall the run. The
+    /// supervisor gives each of N actors ⌈K / N⌉: the K episodes of a
+    /// version spread over the actors, and while the learner trains on them
+    /// nobody plans episodes of the old version that would not count.
+    pub share: Option<u64>,
 }
+
+/// How long an actor that has begun its share of a version's episodes
+/// waits for the next version before it plans on (LS³ streaming mode).
+pub const SHARE_WAIT: Duration = Duration::from_secs(60);
 
 impl Ls3Acting {
     pub fn new(preset: Preset) -> Self {
@@ -104,6 +115,7 @@ impl Ls3Acting {
             delta_s: None,
             device: safepix_models::DeviceChoice::Cpu,
             lockstep: None,
+            share: None,
         }
     }
 }
@@ -294,6 +306,8 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     let mut paused = Duration::ZERO;
     // LS³ lockstep: (version, episodes begun with it).
     let mut lockstep_count = (0u64, 0u64);
+    // LS³ share: (version, episodes begun with it, when the wait began).
+    let mut share_count: (u64, u64, Option<Instant>) = (0, 0, None);
     // Safe SLAC deterministic mode: one actor, one slot, episodes numbered
     // from the checkpoint's on; a resumed run continues its step counts.
     let slac_lockstep = cfg.slac.as_ref().filter(|a| a.schedule.deterministic);
@@ -529,6 +543,23 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             let episode = (version - 1) * k + lockstep_count.1;
             lockstep_count.1 += 1;
             slots[0].begin_episode_at(episode);
+        }
+        if let Some(share) = cfg.ls3.and_then(|a| a.share)
+            && slots.len() == 1
+            && !slots[0].mid_episode()
+        {
+            let version = follower.version();
+            if share_count.0 != version {
+                share_count = (version, 0, None);
+            }
+            if share_count.1 >= share {
+                let since = *share_count.2.get_or_insert_with(Instant::now);
+                if since.elapsed() < SHARE_WAIT {
+                    pause(&ports, seq, &mut notified_seq, &mut paused);
+                    continue;
+                }
+            }
+            share_count.1 += 1;
         }
         if slots.len() == 1 {
             let mut sample = ports

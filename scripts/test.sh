@@ -16,10 +16,26 @@ if ! ls /usr/share/vulkan/icd.d/*.json >/dev/null 2>&1; then
             || echo "test: could not install mesa-vulkan-drivers; the wgpu test will report it"
     fi
 fi
+# The crash-consistency tests trace system calls with strace (Debian package strace).
+if ! command -v strace >/dev/null; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "test: installing strace for the crash-consistency tests"
+        (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq strace >/dev/null) \
+            || echo "test: could not install strace; the crash-consistency tests will report it"
+    fi
+fi
 if [ -z "${VK_ICD_FILENAMES:-}" ] && [ -f "$LVP" ] && [ -z "${SAFEPIX_USE_GPU:-}" ]; then
     export VK_ICD_FILENAMES="$LVP"
 fi
 # In CI the wgpu test must run; elsewhere it says so and skips when no adapter exists.
-if [ -n "${CI:-}" ]; then export SAFEPIX_WGPU_TEST="${SAFEPIX_WGPU_TEST:-required}"; fi
+if [ -n "${CI:-}" ]; then
+    export SAFEPIX_WGPU_TEST="${SAFEPIX_WGPU_TEST:-required}"
+fi
+# Where strace can trace (installed, ptrace allowed), those tests must run.
+if strace -o /dev/null true 2>/dev/null; then
+    export SAFEPIX_STRACE_TEST="${SAFEPIX_STRACE_TEST:-required}"
+else
+    echo "test: strace cannot trace here; the crash-consistency tests will skip and say so"
+fi
 
 exec cargo test --release --workspace --locked "$@"

@@ -160,7 +160,7 @@ pub trait Settings: Serialize + DeserializeOwned + Sized {
             env!("CARGO_PKG_VERSION"),
             self.to_toml()?
         );
-        std::fs::write(path, text).with_context(|| format!("write {}", path.display()))
+        safepix_learner::durable::write_file(path, text.as_bytes())
     }
 }
 

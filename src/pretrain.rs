@@ -207,7 +207,7 @@ pub fn run_dir(args: &PretrainArgs) -> PathBuf {
 
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(value)?;
-    std::fs::write(path, text + "\n").with_context(|| format!("write {}", path.display()))
+    safepix_learner::durable::write_file(path, (text + "\n").as_bytes())
 }
 
 /// What the offline phase left in the run directory.

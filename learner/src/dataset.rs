@@ -193,6 +193,11 @@ pub enum DatasetError {
         path: PathBuf,
         source: mcap::McapError,
     },
+    #[error("cannot write {path} to disk")]
+    Sync {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("malformed {topic} message in {path}: {detail}")]
     Malformed {
         path: PathBuf,
@@ -381,11 +386,28 @@ impl McapDataset {
     }
 
     /// Writes the summary section and closes the file.
+    /// Writes the summary and puts the whole file, and its directory entry,
+    /// on disk (a resume reads datasets and iteration files: an OS crash
+    /// must not lose one a state file counts).
     pub fn finish(mut self) -> Result<u64, DatasetError> {
         self.writer.finish().map_err(|source| DatasetError::Mcap {
             path: self.path.clone(),
             source,
         })?;
+        let sync_err = |source| DatasetError::Sync {
+            path: self.path.clone(),
+            source,
+        };
+        let file = self
+            .writer
+            .into_inner()
+            .into_inner()
+            .map_err(|e| sync_err(e.into_error()))?;
+        file.sync_all().map_err(sync_err)?;
+        let dir = self.path.parent().filter(|d| !d.as_os_str().is_empty());
+        File::open(dir.unwrap_or(Path::new(".")))
+            .and_then(|d| d.sync_all())
+            .map_err(sync_err)?;
         Ok(self.episodes)
     }
 }

@@ -14,6 +14,7 @@
 
 pub mod assembler;
 pub mod dataset;
+pub mod durable;
 pub mod ingest;
 pub mod liveness;
 pub mod ls3;

@@ -83,12 +83,12 @@ impl Ls3Episode {
     }
 }
 
-/// Writes a checkpoint atomically: to a temporary file beside it, then a
-/// rename, so a reader never sees a half-written one.
+/// Writes a checkpoint atomically and durably: to a temporary file beside
+/// it, synced, then a rename and a sync of the directory, so a reader never
+/// sees a half-written one and an OS crash never loses one a later state
+/// file names (`crate::durable`).
 pub fn write_checkpoint(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let tmp = path.with_extension("bin.tmp");
-    std::fs::write(&tmp, bytes).with_context(|| format!("write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("rename to {}", path.display()))
+    crate::durable::write_file(path, bytes)
 }
 
 /// run.mcap topics of the metrics lines.
@@ -456,8 +456,7 @@ impl Online {
             .take()
             .context("no episodes were counted")?;
         file.finish()?;
-        std::fs::rename(path.with_extension("mcap.tmp"), &path)
-            .with_context(|| format!("rename to {}", path.display()))?;
+        crate::durable::rename_synced(&path.with_extension("mcap.tmp"), &path)?;
         let (mut trainer, mut data) = self.idle.take().context("an update is already running")?;
         let steps = self.cfg.pretrain.online_model_steps();
         let batch = self.cfg.pretrain.model_batch;
@@ -532,6 +531,8 @@ impl Online {
             rng: "each update's sampler and burn's RNG are seeded from (seed, iteration)".into(),
             online_episodes: (1..=self.iteration).map(iteration_name).collect(),
         };
+        // The lines a resume keeps are on disk before the state that counts them.
+        self.metrics.sync()?;
         write_checkpoint(
             &Ls3State::path(&self.run_dir),
             serde_json::to_string_pretty(&state)?.as_bytes(),

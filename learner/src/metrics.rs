@@ -40,11 +40,9 @@ pub fn cut_to_checkpoint(
             .map(|k| run_dir.join(format!("metrics.part-{k}.jsonl")))
             .find(|p| !p.exists())
             .expect("a free name");
-        std::fs::write(&part, moved).with_context(|| format!("write {}", part.display()))?;
+        crate::durable::write_file(&part, moved.as_bytes())?;
     }
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, kept).with_context(|| format!("write {}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).with_context(|| format!("rename to {}", path.display()))
+    crate::durable::write_file(&path, kept.as_bytes())
 }
 
 impl MetricsLog {
@@ -80,6 +78,13 @@ impl MetricsLog {
         self.file.flush().context("write metrics.jsonl")?;
         self.scalars.push((topic, line));
         Ok(())
+    }
+
+    /// Puts every line logged so far on disk (before a state file that
+    /// counts them is written).
+    pub fn sync(&mut self) -> anyhow::Result<()> {
+        self.file.flush().context("write metrics.jsonl")?;
+        self.file.get_ref().sync_all().context("sync metrics.jsonl")
     }
 
     /// Copies the queued lines onto their topics of `ds`.

@@ -1134,6 +1134,14 @@ fn checkpoint(
         "optimizers": optimizers,
     });
     state["replay"] = crate::replay_log::REPLAY_LOG.into();
+    // What the replay log and metrics.jsonl hold so far is on disk before
+    // the state that counts it (the learner thread appends to both).
+    for log in [crate::replay_log::REPLAY_LOG, "metrics.jsonl"] {
+        let path = run_dir.join(log);
+        if path.exists() {
+            crate::durable::sync_file(&path)?;
+        }
+    }
     if let Some(g) = gate {
         state["deterministic"] = true.into();
         state["log_records"] = g.records.into();

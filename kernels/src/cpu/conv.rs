@@ -414,20 +414,7 @@ impl Patches {
         match self {
             Self::Planes => Cow::Borrowed(w),
             Self::ChannelsLast => {
-                let (c, taps) = (g.c, g.kernel[0] * g.kernel[1]);
-                let mut out = vec![0.0f32; w.len()];
-                for o in 0..outer {
-                    let (src, dst) = (
-                        &w[o * c * taps..][..c * taps],
-                        &mut out[o * c * taps..][..c * taps],
-                    );
-                    for ci in 0..c {
-                        for t in 0..taps {
-                            dst[t * c + ci] = src[ci * taps + t];
-                        }
-                    }
-                }
-                Cow::Owned(out)
+                Cow::Owned(transpose_blocks(w, outer, g.c, g.kernel[0] * g.kernel[1]))
             }
         }
     }
@@ -436,22 +423,7 @@ impl Patches {
     fn weight_back(self, dw: Vec<f32>, outer: usize, g: &Geom) -> Vec<f32> {
         match self {
             Self::Planes => dw,
-            Self::ChannelsLast => {
-                let (c, taps) = (g.c, g.kernel[0] * g.kernel[1]);
-                let mut out = vec![0.0f32; dw.len()];
-                for o in 0..outer {
-                    let (src, dst) = (
-                        &dw[o * c * taps..][..c * taps],
-                        &mut out[o * c * taps..][..c * taps],
-                    );
-                    for ci in 0..c {
-                        for t in 0..taps {
-                            dst[ci * taps + t] = src[t * c + ci];
-                        }
-                    }
-                }
-                out
-            }
+            Self::ChannelsLast => transpose_blocks(&dw, outer, g.kernel[0] * g.kernel[1], g.c),
         }
     }
 }
@@ -963,4 +935,20 @@ pub fn conv_transpose2d_backward(
     };
     let (dw, db) = sum_in_order(partials);
     (need_x.then_some(dx), patches.weight_back(dw, ci, g), db)
+}
+
+/// `outer` blocks of a `[rows, cols]` matrix each, every block transposed to
+/// `[cols, rows]` (a weight between its plane and channels-last patch order).
+fn transpose_blocks(src: &[f32], outer: usize, rows: usize, cols: usize) -> Vec<f32> {
+    let block = rows * cols;
+    debug_assert_eq!(src.len(), outer * block);
+    let mut out = vec![0.0f32; src.len()];
+    for (s, d) in src.chunks_exact(block).zip(out.chunks_exact_mut(block)) {
+        for r in 0..rows {
+            for c in 0..cols {
+                d[c * rows + r] = s[r * cols + c];
+            }
+        }
+    }
+    out
 }

@@ -137,7 +137,56 @@ fn collect_writes_exactly_n_complete_episodes_whose_frames_rerender() {
     }
     assert_eq!(actors.len(), 2, "both actors contributed");
     assert_eq!(summary["learner"]["rejected"]["total"], 0);
+    assert_frames_share_their_steps_log_time(&out, 4);
     assert_no_leftovers(run_id);
+}
+
+/// In the file as written (what Foxglove and Python's `mcap` read): every
+/// `/camera/rgb` message has the log time of the `/episode/step` message
+/// after it, and the image's own timestamp; each step is later than the
+/// one before; an episode's summary has a time of its own.
+fn assert_frames_share_their_steps_log_time(path: &std::path::Path, episodes: usize) {
+    let bytes = std::fs::read(path).unwrap();
+    let mut frame: Option<u64> = None;
+    let (mut last, mut steps, mut summaries) = (None::<u64>, 0, 0);
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = message.unwrap();
+        let t = m.log_time;
+        match m.channel.topic.as_str() {
+            "/camera/rgb" => {
+                assert!(frame.is_none(), "two frames without a step between them");
+                let image: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                let stamp = image["timestamp"]["sec"].as_u64().unwrap() * 1_000_000_000
+                    + image["timestamp"]["nsec"].as_u64().unwrap();
+                assert_eq!(stamp, t, "the image's timestamp is its log time");
+                frame = Some(t);
+            }
+            "/episode/step" => {
+                let f = frame.take().expect("a frame before each step");
+                assert_eq!(f, t, "a frame and its step record share one log time");
+                assert!(
+                    last.is_none_or(|l| t > l),
+                    "each step is later than the last"
+                );
+                last = Some(t);
+                steps += 1;
+            }
+            "/episode/summary" => {
+                assert!(
+                    last.is_some_and(|l| t > l),
+                    "the summary comes after its steps"
+                );
+                last = Some(t);
+                summaries += 1;
+            }
+            _ => {}
+        }
+        assert_eq!(m.publish_time, t);
+    }
+    assert!(
+        steps > episodes && summaries == episodes,
+        "{steps} steps, {summaries} summaries"
+    );
 }
 
 /// Collects `episodes` of `policy` on `env` with one actor and checks every

@@ -216,7 +216,11 @@ pub struct McapDataset {
     /// Scalar topics, their channels created on first use.
     scalar_channels: BTreeMap<String, u16>,
     scalars_schema: Option<u16>,
+    /// Message counter of the file (MCAP `sequence`).
     sequence: u32,
+    /// The synthetic clock in ticks: one per env step (its frame and its
+    /// step record share it), one per summary or scalars message.
+    tick: u64,
     episodes: u64,
 }
 
@@ -288,6 +292,7 @@ impl McapDataset {
             scalar_channels: BTreeMap::new(),
             scalars_schema: None,
             sequence: 0,
+            tick: 0,
             episodes: 0,
         })
     }
@@ -296,8 +301,9 @@ impl McapDataset {
         self.episodes
     }
 
+    /// One message at the current tick (the caller moves the clock on).
     fn put(&mut self, channel_id: u16, data: &[u8]) -> Result<(), DatasetError> {
-        let log_time = u64::from(self.sequence) * TICK_NS;
+        let log_time = self.tick * TICK_NS;
         let header = mcap::records::MessageHeader {
             channel_id,
             sequence: self.sequence,
@@ -317,7 +323,8 @@ impl McapDataset {
     pub fn write_episode(&mut self, episode: &Episode) -> Result<EpisodeSummary, DatasetError> {
         let index = self.episodes;
         for t in &episode.steps {
-            let log_time = u64::from(self.sequence) * TICK_NS;
+            // The frame and the step record of one instant share its log time.
+            let log_time = self.tick * TICK_NS;
             let image = RawImage {
                 timestamp: Time {
                     sec: log_time / 1_000_000_000,
@@ -335,10 +342,12 @@ impl McapDataset {
             let record = step_record(index, t);
             let bytes = serde_json::to_vec(&record).expect("StepRecord serializes");
             self.put(self.step_channel, &bytes)?;
+            self.tick += 1;
         }
         let summary = episode.summary(index);
         let bytes = serde_json::to_vec(&summary).expect("EpisodeSummary serializes");
         self.put(self.summary_channel, &bytes)?;
+        self.tick += 1;
         self.episodes += 1;
         Ok(summary)
     }
@@ -382,10 +391,11 @@ impl McapDataset {
             }
         };
         let bytes = serde_json::to_vec(value).expect("JSON values serialize");
-        self.put(channel, &bytes)
+        self.put(channel, &bytes)?;
+        self.tick += 1;
+        Ok(())
     }
 
-    /// Writes the summary section and closes the file.
     /// Writes the summary and puts the whole file, and its directory entry,
     /// on disk (a resume reads datasets and iteration files: an OS crash
     /// must not lose one a state file counts).

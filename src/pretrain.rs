@@ -286,17 +286,18 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
             .with_context(|| format!("create {}", metrics_path.display()))?,
     );
     let mut write_error = None;
+    let vae_steps = if init.is_some() { 0 } else { cfg.vae_steps };
+    let mut progress = OfflineProgress::new(vae_steps, &cfg.model_steps());
     let mut log = |model: &'static str, step: usize, loss: f32| {
         let line =
             serde_json::json!({"phase": "offline", "model": model, "step": step, "loss": loss});
         if let Err(e) = writeln!(metrics, "{line}") {
             write_error.get_or_insert(e);
         }
-        if step.is_multiple_of(500) {
-            eprintln!("safepix pretrain: {model} step {step}: loss {loss:.5}");
-        }
+        progress.step(model, step, loss);
     };
     let (report, policy) = pretrain(&cfg, &datasets, init.as_deref(), &device, &mut log)?;
+    progress.done();
     if let Some(e) = write_error {
         return Err(e).context("write metrics.jsonl");
     }
@@ -328,4 +329,118 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         checkpoint: std::fs::canonicalize(&ckpt)?,
         summary,
     })
+}
+
+/// The offline phase's progress: one live line on a terminal (redrawn at
+/// most 5 times a second), a line every 5 % of a part in a log. The VAE's
+/// ETA comes from its own rate; the models' (six of them on two threads)
+/// from the steps all of them have done so far, so it is rough at first and
+/// settles as they go. While the VAE trains, the models' time is not known
+/// yet and the line says what follows instead.
+struct OfflineProgress {
+    line: safepix_learner::ls3_online::Progress,
+    started: std::time::Instant,
+    vae: (usize, usize),
+    /// (model, done, total, last loss).
+    models: Vec<(&'static str, usize, usize, f32)>,
+    models_total: usize,
+    models_started: Option<std::time::Instant>,
+    drawn: Option<std::time::Instant>,
+    /// In a log: the part ("vae", "models") and percent last printed.
+    logged: Option<(&'static str, usize)>,
+}
+
+impl OfflineProgress {
+    fn new(vae_steps: usize, steps: &safepix_learner::ls3::ModelSteps) -> Self {
+        let models = [
+            ("dynamics", steps.dynamics),
+            ("value_rtg", steps.value_rtg),
+            ("value_td", steps.value_td),
+            ("safe_set", steps.safe_set),
+            ("constraint", steps.constraint),
+            ("goal", steps.goal),
+        ];
+        Self {
+            line: safepix_learner::ls3_online::Progress::new(),
+            started: std::time::Instant::now(),
+            vae: (0, vae_steps),
+            models: models.iter().map(|&(m, t)| (m, 0, t, f32::NAN)).collect(),
+            models_total: models.iter().map(|m| m.1).sum(),
+            models_started: None,
+            drawn: None,
+            logged: None,
+        }
+    }
+
+    fn step(&mut self, model: &'static str, step: usize, loss: f32) {
+        use safepix_learner::ls3_online::{bar, clock};
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let (part, done, total, text) = if model == "vae" {
+            self.vae.0 = step + 1;
+            let (done, total) = self.vae;
+            let eta = elapsed / done as f64 * (total - done) as f64;
+            let text = format!(
+                "offline {} VAE step {done}/{total} · loss {loss:.5} · {} elapsed, VAE ETA {}, then 6 models ({} steps on 2 threads)",
+                bar(done as u64, total as u64, 20),
+                clock(elapsed),
+                clock(eta),
+                self.models_total,
+            );
+            ("vae", done, total, text)
+        } else {
+            let now = std::time::Instant::now();
+            let started = *self.models_started.get_or_insert(now);
+            if let Some(m) = self.models.iter_mut().find(|m| m.0 == model) {
+                m.1 = step + 1;
+                m.3 = loss;
+            }
+            let done: usize = self.models.iter().map(|m| m.1).sum();
+            let total = self.models_total;
+            let spent = now.duration_since(started).as_secs_f64();
+            let eta = spent / done as f64 * total.saturating_sub(done) as f64;
+            let training: Vec<String> = self
+                .models
+                .iter()
+                .filter(|m| m.1 > 0 && m.1 < m.2)
+                .map(|m| format!("{} {}/{} loss {:.4}", m.0, m.1, m.2, m.3))
+                .collect();
+            let training: String = training.iter().map(|t| format!(" · {t}")).collect();
+            let text = format!(
+                "offline {} models {done}/{total}{training} · {} elapsed, ETA {}",
+                bar(done as u64, total as u64, 20),
+                clock(elapsed),
+                clock(eta),
+            );
+            ("models", done, total, text)
+        };
+        if self.line.is_terminal() {
+            let due = self
+                .drawn
+                .is_none_or(|t| t.elapsed() >= std::time::Duration::from_millis(200));
+            if due || done == total {
+                self.line.show(&text);
+                self.drawn = Some(std::time::Instant::now());
+            }
+        } else {
+            let percent = done * 100 / total.max(1);
+            let due = match self.logged {
+                Some((p, last)) if p == part => percent >= last + 5 || done == total,
+                _ => true,
+            };
+            if due {
+                self.logged = Some((part, percent));
+                eprintln!("safepix pretrain: {text}");
+            }
+        }
+    }
+
+    fn done(&mut self) {
+        let text = format!(
+            "safepix pretrain: offline phase trained in {} (VAE {} steps, models {} steps)",
+            safepix_learner::ls3_online::clock(self.started.elapsed().as_secs_f64()),
+            self.vae.1,
+            self.models_total,
+        );
+        self.line.line(&text);
+    }
 }

@@ -58,6 +58,23 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     }
     assert_eq!(summary["algo"], "ls3");
     assert_eq!(summary["episodes_online"], 4, "U × K counted episodes");
+    // The offline phase reports its progress (stderr is not a terminal here:
+    // a line per 5 % of each part), ending at every step of each part.
+    let stderr = run.err_lines.join("\n");
+    assert!(
+        stderr.contains("VAE step 1/3") && stderr.contains("VAE step 3/3 · "),
+        "{stderr}"
+    );
+    assert!(stderr.contains("VAE ETA") && stderr.contains("then 6 models"));
+    let last = stderr
+        .lines()
+        .rfind(|l| l.contains("offline [") && l.contains(" models "))
+        .expect("a models progress line");
+    assert!(
+        last.contains("models 24/24") && last.contains("ETA 0s"),
+        "{last}"
+    );
+    assert!(stderr.contains("offline phase trained in"));
     let on_disk: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
             .unwrap();

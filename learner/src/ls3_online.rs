@@ -98,13 +98,19 @@ pub const TOPIC_UPDATE: &str = "/ls3/update";
 /// The progress line on stderr: redrawn in place on a terminal, one line
 /// per episode otherwise (logs).
 #[derive(Debug)]
-pub(crate) struct Progress {
+pub struct Progress {
     terminal: bool,
     drawn: bool,
 }
 
+impl Default for Progress {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
 impl Progress {
-    pub(crate) fn new() -> Self {
+    pub fn new() -> Self {
         use std::io::IsTerminal;
         Self {
             terminal: std::io::stderr().is_terminal(),
@@ -112,7 +118,12 @@ impl Progress {
         }
     }
 
-    pub(crate) fn show(&mut self, text: &str) {
+    /// Whether the line is redrawn in place (stderr is a terminal).
+    pub fn is_terminal(&self) -> bool {
+        self.terminal
+    }
+
+    pub fn show(&mut self, text: &str) {
         if self.terminal {
             eprint!("\r{text}\x1b[K");
             self.drawn = true;
@@ -122,7 +133,7 @@ impl Progress {
     }
 
     /// A message that must stay: below the bar, which is drawn again next time.
-    pub(crate) fn line(&mut self, text: &str) {
+    pub fn line(&mut self, text: &str) {
         if std::mem::take(&mut self.drawn) {
             eprintln!();
         }
@@ -130,7 +141,7 @@ impl Progress {
     }
 }
 
-pub(crate) fn bar(done: u64, total: u64, width: usize) -> String {
+pub fn bar(done: u64, total: u64, width: usize) -> String {
     let filled = (done as usize * width)
         .checked_div(total as usize)
         .unwrap_or(width);
@@ -142,7 +153,7 @@ pub(crate) fn bar(done: u64, total: u64, width: usize) -> String {
 }
 
 /// `1h02m`, `4m05s`, `12s`.
-pub(crate) fn clock(seconds: f64) -> String {
+pub fn clock(seconds: f64) -> String {
     if !seconds.is_finite() {
         return "?".into();
     }

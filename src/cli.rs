@@ -56,6 +56,15 @@ enum Command {
         #[arg(long)]
         run_dir: PathBuf,
     },
+    /// Draw a training run's plots again from its metrics.jsonl (LS³:
+    /// plots/learning_curves.png; Safe SLAC, a run with slac.json:
+    /// plots/safe_slac_curves.png), or into `--out`.
+    Plot {
+        #[arg(long)]
+        run_dir: PathBuf,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Run the learner process of a run (started by the supervisor or scripts/launch.sh).
     Learner(LearnerArgs),
     /// Run one actor process of a run (started by the supervisor or scripts/launch.sh).
@@ -397,6 +406,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Pretrain(args)) => crate::pretrain::run(&args),
         Some(Command::Train(args)) => crate::train::run(&args),
         Some(Command::Resume { run_dir }) => crate::train::resume(&run_dir),
+        Some(Command::Plot { run_dir, out }) => crate::plots::replot(&run_dir, out.as_deref()),
         Some(Command::Cleanup { run_id }) => {
             let runs = match run_id {
                 Some(id) => {

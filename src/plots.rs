@@ -1,137 +1,151 @@
-//! PNG learning curves of a training run, drawn from its `metrics.jsonl`
-//! without a plotting library: the top panel is the return of each counted
-//! online episode (blue), the bottom panel the running success rate (green)
-//! and violation rate (red) on [0, 1]. Panels have a grey frame and a
-//! light grid at tenths; there is no text (the numbers are in summary.json).
+//! PNG plots of a training run, drawn from its `metrics.jsonl` with
+//! plotters (bitmap backend into our buffer, written by `png`). Text uses an
+//! embedded DejaVu Sans (`assets/fonts/`, its licence beside it), so plots
+//! draw on a headless machine without fontconfig.
 //!
-//! Safe SLAC runs get `plots/safe_slac_curves.png` ([`slac_curves`]), three
-//! panels over training env steps (x from 0 to the run's last step): reward
-//! return (training episodes light blue, evaluation rounds dark blue), cost
-//! return (training light red, evaluation dark red) with the budget as a
-//! black line, and λ (purple, from 0 to its largest value).
+//! LS³ (`plots/learning_curves.png`): the return of each counted online
+//! episode, and the running success and violation rates, over online
+//! episodes. Safe SLAC (`plots/safe_slac_curves.png`): reward return, cost
+//! return with the budget, and λ over env steps; training episodes as
+//! lines, evaluation rounds as large dots. Every panel has a title, axis
+//! labels, ticks with values and a legend.
 
+use std::ops::Range;
 use std::path::Path;
 
 use anyhow::Context;
+use plotters::coord::Shift;
+use plotters::coord::types::RangedCoordf64;
+use plotters::prelude::*;
 
-const W: usize = 640;
-const PANEL: usize = 180;
-const MARGIN: usize = 10;
+const FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+const FAMILY: &str = "sans-serif";
+const WIDTH: u32 = 900;
+const PANEL_HEIGHT: u32 = 320;
 
-/// RGB8 pixels of `panels` panels stacked.
-struct Canvas(Vec<u8>);
+const RETURN_BLUE: RGBColor = RGBColor(40, 90, 200);
+const SUCCESS_GREEN: RGBColor = RGBColor(30, 150, 60);
+const VIOLATION_RED: RGBColor = RGBColor(200, 40, 40);
+const TRAIN_BLUE: RGBColor = RGBColor(140, 175, 235);
+const EVAL_BLUE: RGBColor = RGBColor(20, 50, 170);
+const TRAIN_RED: RGBColor = RGBColor(240, 150, 150);
+const EVAL_RED: RGBColor = RGBColor(170, 20, 20);
+const LAMBDA_PURPLE: RGBColor = RGBColor(120, 40, 160);
 
-impl Canvas {
-    fn new(panels: usize) -> Self {
-        Self(vec![255; W * PANEL * panels * 3])
-    }
+type Area<'b> = DrawingArea<BitMapBackend<'b>, Shift>;
+type Chart<'a, 'b> =
+    ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
-    fn height(&self) -> usize {
-        self.0.len() / (W * 3)
-    }
-
-    fn put(&mut self, x: usize, y: usize, c: [u8; 3]) {
-        if x < W && y < self.height() {
-            self.0[(y * W + x) * 3..(y * W + x) * 3 + 3].copy_from_slice(&c);
-        }
-    }
-
-    /// Points (x, y) in [0, x_max] × [lo, hi], joined in order.
-    fn series_xy(
-        &mut self,
-        map: &dyn Fn(f64, f64) -> (f64, f64),
-        points: &[(f64, f64)],
-        x_max: f64,
-        (lo, hi): (f64, f64),
-        c: [u8; 3],
-    ) {
-        let span = (hi - lo).max(1e-9);
-        let at = |(x, y): (f64, f64)| map(x / x_max.max(1e-9), ((y - lo) / span).clamp(0.0, 1.0));
-        for (i, &p) in points.iter().enumerate() {
-            let q = at(p);
-            if i > 0 {
-                self.line(at(points[i - 1]), q, c);
-            }
-            self.put(q.0.round() as usize, q.1.round() as usize + 1, c);
-        }
-    }
-
-    fn save(&self, out: &Path) -> anyhow::Result<()> {
-        if let Some(dir) = out.parent() {
-            std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
-        }
-        let file =
-            std::fs::File::create(out).with_context(|| format!("create {}", out.display()))?;
-        let mut enc = png::Encoder::new(
-            std::io::BufWriter::new(file),
-            W as u32,
-            self.height() as u32,
-        );
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        enc.write_header()?.write_image_data(&self.0)?;
-        Ok(())
-    }
-
-    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 3]) {
-        let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
-        for i in 0..=n {
-            let t = i as f64 / n as f64;
-            let (x, y) = (x0 + (x1 - x0) * t, y0 + (y1 - y0) * t);
-            self.put(x.round() as usize, y.round() as usize, c);
-        }
-    }
-
-    /// A panel's frame and grid; returns the mapping of (i / (n − 1), v in [lo, hi]) to pixels.
-    fn panel(&mut self, top: usize) -> impl Fn(f64, f64) -> (f64, f64) + use<> {
-        let (x0, x1) = (MARGIN as f64, (W - MARGIN) as f64);
-        let (y0, y1) = ((top + MARGIN) as f64, (top + PANEL - MARGIN) as f64);
-        for k in 0..=10 {
-            let y = y0 + (y1 - y0) * k as f64 / 10.0;
-            self.line((x0, y), (x1, y), [235, 235, 235]);
-        }
-        for (a, b) in [
-            ((x0, y0), (x1, y0)),
-            ((x0, y1), (x1, y1)),
-            ((x0, y0), (x0, y1)),
-            ((x1, y0), (x1, y1)),
-        ] {
-            self.line(a, b, [150, 150, 150]);
-        }
-        move |fx, fy| (x0 + (x1 - x0) * fx, y1 - (y1 - y0) * fy)
-    }
-
-    fn series(
-        &mut self,
-        map: &dyn Fn(f64, f64) -> (f64, f64),
-        v: &[f64],
-        lo: f64,
-        hi: f64,
-        c: [u8; 3],
-    ) {
-        let span = (hi - lo).max(1e-9);
-        let n = v.len();
-        let at = |i: usize| {
-            map(
-                if n > 1 {
-                    i as f64 / (n - 1) as f64
-                } else {
-                    0.5
-                },
-                (v[i] - lo) / span,
-            )
-        };
-        for i in 0..n {
-            let p = at(i);
-            if i > 0 {
-                self.line(at(i - 1), p, c);
-            }
-            self.put(p.0.round() as usize, p.1.round() as usize + 1, c);
-        }
-    }
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        plotters::style::register_font(FAMILY, FontStyle::Normal, FONT)
+            .unwrap_or_else(|_| panic!("the embedded font is a valid TTF"));
+    });
 }
 
-/// Draws `plots/learning_curves.png` from the counted online episodes of `metrics`.
+/// Draws `panels` stacked panels with `draw` and writes the PNG to `out`.
+fn draw_png(
+    out: &Path,
+    panels: usize,
+    draw: impl FnOnce(&[Area<'_>]) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    register_font();
+    let height = PANEL_HEIGHT * panels as u32;
+    let mut rgb = vec![255u8; (WIDTH * height * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, (WIDTH, height)).into_drawing_area();
+        root.fill(&WHITE)?;
+        draw(&root.split_evenly((panels, 1)))?;
+        root.present()?;
+    }
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
+    }
+    let file = std::fs::File::create(out).with_context(|| format!("create {}", out.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), WIDTH, height);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()?
+        .write_image_data(&rgb)
+        .with_context(|| format!("write {}", out.display()))?;
+    Ok(())
+}
+
+/// A titled panel with labelled axes and a light grid.
+fn panel<'a, 'b>(
+    area: &'a Area<'b>,
+    title: &str,
+    x: Range<f64>,
+    y: Range<f64>,
+    (x_desc, y_desc): (&str, &str),
+) -> anyhow::Result<Chart<'a, 'b>> {
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, (FAMILY, 20))
+        .margin(12)
+        .x_label_area_size(42)
+        .y_label_area_size(64)
+        .build_cartesian_2d(x, y)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .x_label_formatter(&|v| whole(*v))
+        .label_style((FAMILY, 14))
+        .axis_desc_style((FAMILY, 15))
+        .light_line_style(RGBColor(238, 238, 238))
+        .bold_line_style(RGBColor(215, 215, 215))
+        .draw()?;
+    Ok(chart)
+}
+
+fn legend<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    position: SeriesLabelPosition,
+) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .position(position)
+        .label_font((FAMILY, 14))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK.mix(0.35))
+        .draw()?;
+    Ok(())
+}
+
+/// A line through `points`, labelled in the legend.
+fn line<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    points: &[(f64, f64)],
+    color: RGBColor,
+    label: &str,
+) -> anyhow::Result<()> {
+    chart
+        .draw_series(LineSeries::new(
+            points.iter().copied(),
+            color.stroke_width(2),
+        ))?
+        .label(label)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+    Ok(())
+}
+
+/// Large dots at `points` (evaluation rounds), labelled in the legend.
+fn dots<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    points: &[(f64, f64)],
+    color: RGBColor,
+    label: &str,
+) -> anyhow::Result<()> {
+    chart
+        .draw_series(points.iter().map(|&p| Circle::new(p, 5, color.filled())))?
+        .label(label)
+        .legend(move |(x, y)| Circle::new((x + 10, y), 5, color.filled()));
+    Ok(())
+}
+
+/// Draws `plots/learning_curves.png` from the counted online episodes of
+/// `metrics`; returns how many episodes it shows.
 pub fn learning_curves(metrics: &Path, out: &Path) -> anyhow::Result<usize> {
     let text =
         std::fs::read_to_string(metrics).with_context(|| format!("read {}", metrics.display()))?;
@@ -139,27 +153,41 @@ pub fn learning_curves(metrics: &Path, out: &Path) -> anyhow::Result<usize> {
     for line in text.lines() {
         let v: serde_json::Value = serde_json::from_str(line).context("parse metrics.jsonl")?;
         if v["kind"] == "episode" && v["counted"] == true {
-            returns.push(v["return"].as_f64().unwrap_or(0.0));
-            success.push(v["success_rate"].as_f64().unwrap_or(0.0));
-            violation.push(v["violation_rate"].as_f64().unwrap_or(0.0));
+            let x = (returns.len() + 1) as f64;
+            returns.push((x, v["return"].as_f64().unwrap_or(0.0)));
+            success.push((x, v["success_rate"].as_f64().unwrap_or(0.0)));
+            violation.push((x, v["violation_rate"].as_f64().unwrap_or(0.0)));
         }
     }
-    let mut c = Canvas::new(2);
-    let top = c.panel(0);
-    if !returns.is_empty() {
-        let lo = returns.iter().copied().fold(f64::INFINITY, f64::min);
-        let hi = returns.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-        let (lo, hi) = if hi - lo < 1e-9 {
-            (lo - 1.0, hi + 1.0)
-        } else {
-            (lo, hi)
-        };
-        c.series(&top, &returns, lo, hi, [40, 90, 200]);
-    }
-    let bottom = c.panel(PANEL);
-    c.series(&bottom, &success, 0.0, 1.0, [30, 160, 60]);
-    c.series(&bottom, &violation, 0.0, 1.0, [210, 40, 40]);
-    c.save(out)?;
+    let x = 0.5..(returns.len() as f64 + 0.5).max(1.5);
+    draw_png(out, 2, |areas| {
+        let (lo, hi) = range(returns.iter().map(|p| p.1), &[]);
+        let mut top = panel(
+            &areas[0],
+            "LS³ online episodes: return",
+            x.clone(),
+            pad(lo, hi),
+            ("online episode", "return"),
+        )?;
+        line(
+            &mut top,
+            &returns,
+            RETURN_BLUE,
+            "return of each counted episode",
+        )?;
+        legend(&mut top, SeriesLabelPosition::LowerRight)?;
+        let mut bottom = panel(
+            &areas[1],
+            "LS³ online episodes: running success and violation rates",
+            x.clone(),
+            0.0..1.05,
+            ("online episode", "rate (episodes so far)"),
+        )?;
+        line(&mut bottom, &success, SUCCESS_GREEN, "success rate")?;
+        line(&mut bottom, &violation, VIOLATION_RED, "violation rate")?;
+        legend(&mut bottom, SeriesLabelPosition::MiddleRight)?;
+        Ok(())
+    })?;
     Ok(returns.len())
 }
 
@@ -167,6 +195,7 @@ pub fn learning_curves(metrics: &Path, out: &Path) -> anyhow::Result<usize> {
 fn range(values: impl Iterator<Item = f64>, also: &[f64]) -> (f64, f64) {
     let (lo, hi) = values
         .chain(also.iter().copied())
+        .filter(|v| v.is_finite())
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
             (lo.min(v), hi.max(v))
         });
@@ -177,6 +206,26 @@ fn range(values: impl Iterator<Item = f64>, also: &[f64]) -> (f64, f64) {
     } else {
         (lo, hi)
     }
+}
+
+/// An x tick: a count (online episodes, env steps), `45k` from 10 000 on.
+fn whole(v: f64) -> String {
+    if v.abs() >= 10_000.0 {
+        let k = v / 1000.0;
+        if (k - k.round()).abs() < 1e-6 {
+            format!("{}k", k.round())
+        } else {
+            format!("{k:.1}k")
+        }
+    } else {
+        format!("{}", v.round())
+    }
+}
+
+/// `lo..hi` with 5 % room on each side, so lines on the edge stay visible.
+fn pad(lo: f64, hi: f64) -> Range<f64> {
+    let m = (hi - lo) * 0.05;
+    lo - m..hi + m
 }
 
 /// What a Safe SLAC plot shows: (env steps, value) series.
@@ -225,36 +274,208 @@ pub fn slac_curves(metrics: &Path, out: &Path, budget: f64) -> anyhow::Result<Sl
         .chain(&curves.eval_reward)
         .map(|p| p.0)
         .fold(1.0, f64::max);
+    let x = 0.0..x_max * 1.02;
     let ys = |s: &[(f64, f64)]| s.iter().map(|p| p.1).collect::<Vec<_>>();
-    let mut c = Canvas::new(3);
-    let reward = c.panel(0);
-    let r = range(
-        ys(&curves.train_reward)
-            .into_iter()
-            .chain(ys(&curves.eval_reward)),
-        &[],
-    );
-    c.series_xy(&reward, &curves.train_reward, x_max, r, [150, 180, 235]);
-    c.series_xy(&reward, &curves.eval_reward, x_max, r, [20, 50, 170]);
-    let cost = c.panel(PANEL);
-    let r = range(
-        ys(&curves.train_cost)
-            .into_iter()
-            .chain(ys(&curves.eval_cost)),
-        &[0.0, budget],
-    );
-    c.series_xy(
-        &cost,
-        &[(0.0, budget), (x_max, budget)],
-        x_max,
-        r,
-        [0, 0, 0],
-    );
-    c.series_xy(&cost, &curves.train_cost, x_max, r, [240, 160, 160]);
-    c.series_xy(&cost, &curves.eval_cost, x_max, r, [180, 20, 20]);
-    let lambda = c.panel(2 * PANEL);
-    let r = range(ys(&curves.lambda).into_iter(), &[0.0]);
-    c.series_xy(&lambda, &curves.lambda, x_max, r, [120, 40, 160]);
-    c.save(out)?;
+    draw_png(out, 3, |areas| {
+        let (lo, hi) = range(
+            ys(&curves.train_reward)
+                .into_iter()
+                .chain(ys(&curves.eval_reward)),
+            &[],
+        );
+        let mut reward = panel(
+            &areas[0],
+            "Safe SLAC: reward return per episode",
+            x.clone(),
+            pad(lo, hi),
+            ("env steps", "reward return"),
+        )?;
+        line(
+            &mut reward,
+            &curves.train_reward,
+            TRAIN_BLUE,
+            "training episodes",
+        )?;
+        dots(
+            &mut reward,
+            &curves.eval_reward,
+            EVAL_BLUE,
+            "evaluation rounds (mean)",
+        )?;
+        legend(&mut reward, SeriesLabelPosition::UpperLeft)?;
+
+        let (lo, hi) = range(
+            ys(&curves.train_cost)
+                .into_iter()
+                .chain(ys(&curves.eval_cost)),
+            &[0.0, budget],
+        );
+        let mut cost = panel(
+            &areas[1],
+            "Safe SLAC: cost return per episode, against the budget",
+            x.clone(),
+            pad(lo, hi),
+            ("env steps", "cost return"),
+        )?;
+        line(
+            &mut cost,
+            &curves.train_cost,
+            TRAIN_RED,
+            "training episodes",
+        )?;
+        dots(
+            &mut cost,
+            &curves.eval_cost,
+            EVAL_RED,
+            "evaluation rounds (mean)",
+        )?;
+        line(
+            &mut cost,
+            &[(0.0, budget), (x_max, budget)],
+            BLACK,
+            &format!("cost budget d = {budget}"),
+        )?;
+        legend(&mut cost, SeriesLabelPosition::UpperLeft)?;
+
+        let (lo, hi) = range(ys(&curves.lambda).into_iter(), &[0.0]);
+        let mut lambda = panel(
+            &areas[2],
+            "Safe SLAC: Lagrange multiplier λ",
+            x.clone(),
+            pad(lo, hi),
+            ("env steps", "λ"),
+        )?;
+        line(
+            &mut lambda,
+            &curves.lambda,
+            LAMBDA_PURPLE,
+            "λ at each episode's end",
+        )?;
+        legend(&mut lambda, SeriesLabelPosition::UpperLeft)?;
+        Ok(())
+    })?;
     Ok(curves)
+}
+
+/// `safepix plot`: a run's plots drawn again from its metrics.jsonl; a run
+/// with `slac.json` is Safe SLAC (its budget from there), any other LS³.
+pub fn replot(run_dir: &Path, out: Option<&Path>) -> anyhow::Result<i32> {
+    let metrics = run_dir.join("metrics.jsonl");
+    anyhow::ensure!(
+        metrics.exists(),
+        "{} has no metrics.jsonl: not a training run directory",
+        run_dir.display()
+    );
+    let schedule = run_dir.join("slac.json");
+    if schedule.exists() {
+        let text = std::fs::read_to_string(&schedule)
+            .with_context(|| format!("read {}", schedule.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("parse {}", schedule.display()))?;
+        let budget = v["lagrange"]["budget"]
+            .as_f64()
+            .with_context(|| format!("{} has no lagrange.budget", schedule.display()))?;
+        let out = out.map_or_else(
+            || run_dir.join("plots").join("safe_slac_curves.png"),
+            Path::to_owned,
+        );
+        let c = slac_curves(&metrics, &out, budget)?;
+        eprintln!(
+            "safepix plot: {} training episodes and {} evaluation rounds → {}",
+            c.train_reward.len(),
+            c.eval_reward.len(),
+            out.display()
+        );
+    } else {
+        let out = out.map_or_else(
+            || run_dir.join("plots").join("learning_curves.png"),
+            Path::to_owned,
+        );
+        let n = learning_curves(&metrics, &out)?;
+        eprintln!("safepix plot: {n} online episodes → {}", out.display());
+    }
+    Ok(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pixels(path: &Path) -> (u32, u32, Vec<u8>) {
+        let decoder =
+            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+        let mut reader = decoder.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        buf.truncate(info.buffer_size());
+        (info.width, info.height, buf)
+    }
+
+    /// Pixels of exactly `color`.
+    fn count(rgb: &[u8], color: RGBColor) -> usize {
+        rgb.chunks_exact(3)
+            .filter(|p| p == &[color.0, color.1, color.2])
+            .count()
+    }
+
+    #[test]
+    fn x_ticks_are_counts() {
+        assert_eq!(whole(10.0), "10");
+        assert_eq!(whole(20_000.0), "20k");
+        assert_eq!(whole(12_500.0), "12.5k");
+    }
+
+    #[test]
+    fn the_plots_have_text_and_every_series_in_its_colour() {
+        let dir = std::env::temp_dir().join(format!("safepix-plots-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (metrics, slac_metrics) = (dir.join("ls3.jsonl"), dir.join("slac.jsonl"));
+        let (mut lines, mut slac_lines) = (String::new(), String::new());
+        for i in 0..20 {
+            lines.push_str(&format!(
+                "{{\"kind\":\"episode\",\"counted\":true,\"return\":{},\"success_rate\":0.8,\"violation_rate\":0.1}}\n",
+                -90 + i
+            ));
+            slac_lines.push_str(&format!(
+                "{{\"kind\":\"episode\",\"env_steps\":{},\"reward_return\":{},\"cost_return\":{},\"lambda\":{}}}\n",
+                1000 * i,
+                i as f64 / 4.0,
+                30 - i,
+                0.1 * i as f64
+            ));
+        }
+        slac_lines.push_str(
+            "{\"kind\":\"eval\",\"env_steps\":10000,\"reward_return\":2.0,\"cost_return\":20.0}\n",
+        );
+        std::fs::write(&metrics, lines).unwrap();
+        std::fs::write(&slac_metrics, slac_lines).unwrap();
+
+        let out = dir.join("ls3.png");
+        assert_eq!(learning_curves(&metrics, &out).unwrap(), 20);
+        let (w, h, rgb) = pixels(&out);
+        assert_eq!((w, h), (WIDTH, 2 * PANEL_HEIGHT));
+        for color in [RETURN_BLUE, SUCCESS_GREEN, VIOLATION_RED] {
+            assert!(count(&rgb, color) > 100, "{color:?} is drawn");
+        }
+        // Titles, labels and tick values: dark anti-aliased text pixels
+        // outside the series colours (a hand-drawn canvas had none).
+        let text = rgb
+            .chunks_exact(3)
+            .filter(|p| p[0] < 90 && p[1] < 90 && p[2] < 90)
+            .count();
+        assert!(text > 3000, "{text} dark pixels of text and axes");
+
+        let out = dir.join("slac.png");
+        let curves = slac_curves(&slac_metrics, &out, 25.0).unwrap();
+        assert_eq!(
+            (curves.train_reward.len(), curves.eval_reward.len()),
+            (20, 1)
+        );
+        let (_, h, rgb) = pixels(&out);
+        assert_eq!(h, 3 * PANEL_HEIGHT);
+        for color in [TRAIN_BLUE, EVAL_BLUE, TRAIN_RED, EVAL_RED, LAMBDA_PURPLE] {
+            assert!(count(&rgb, color) > 20, "{color:?} is drawn");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -128,6 +128,36 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     let png = std::fs::read(run_dir.join("plots").join("learning_curves.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     assert!(run_dir.join("ls3.json").exists());
+    // `safepix plot` draws the same plot again from metrics.jsonl, and
+    // refuses a directory that is not a run.
+    let again = dir.path().join("again.png");
+    let out = safepix()
+        .args(["plot", "--run-dir"])
+        .arg(&run_dir)
+        .arg("--out")
+        .arg(&again)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        std::fs::read(&again).unwrap(),
+        png,
+        "the same metrics, the same plot"
+    );
+    let out = safepix()
+        .args(["plot", "--run-dir"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("not a training run directory"),
+        "{stderr}"
+    );
     // The trainer's whole state beside the published versions: the last
     // version's files only, named by ls3-state.json (written last).
     let state = safepix_learner::ls3_online::Ls3State::load(&run_dir).unwrap();

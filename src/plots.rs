@@ -11,7 +11,7 @@
 //! labels, ticks with values and a legend.
 
 use std::ops::Range;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use plotters::coord::Shift;
@@ -189,6 +189,98 @@ pub fn learning_curves(metrics: &Path, out: &Path) -> anyhow::Result<usize> {
         Ok(())
     })?;
     Ok(returns.len())
+}
+
+/// The counted online episodes of an LS³ run's metrics: (return, running
+/// success rate, running violation rate) per episode, in order.
+fn ls3_episodes(metrics: &Path) -> anyhow::Result<Vec<[f64; 3]>> {
+    let text =
+        std::fs::read_to_string(metrics).with_context(|| format!("read {}", metrics.display()))?;
+    let mut out = vec![];
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).context("parse metrics.jsonl")?;
+        if v["kind"] == "episode" && v["counted"] == true {
+            let get = |k: &str| v[k].as_f64().unwrap_or(0.0);
+            out.push([get("return"), get("success_rate"), get("violation_rate")]);
+        }
+    }
+    Ok(out)
+}
+
+/// Mean and standard error over seeds of one column of [`ls3_episodes`],
+/// per online episode, over the episodes every seed has.
+fn band(seeds: &[Vec<[f64; 3]>], col: usize) -> Vec<(f64, f64, f64)> {
+    let n = seeds.iter().map(Vec::len).min().unwrap_or(0);
+    (0..n)
+        .map(|i| {
+            let xs: Vec<f64> = seeds.iter().map(|s| s[i][col]).collect();
+            let m = crate::seeds::mean_se(&xs);
+            ((i + 1) as f64, m.mean, m.se.unwrap_or(0.0))
+        })
+        .collect()
+}
+
+/// A mean line with its ± s.e. band (a translucent polygon), in the legend.
+fn mean_band<'a, 'b: 'a>(
+    chart: &mut Chart<'a, 'b>,
+    points: &[(f64, f64, f64)],
+    color: RGBColor,
+    label: &str,
+) -> anyhow::Result<()> {
+    let outline: Vec<(f64, f64)> = points
+        .iter()
+        .map(|&(x, m, se)| (x, m + se))
+        .chain(points.iter().rev().map(|&(x, m, se)| (x, m - se)))
+        .collect();
+    chart.draw_series(std::iter::once(Polygon::new(
+        outline,
+        color.mix(0.2).filled(),
+    )))?;
+    let mean: Vec<(f64, f64)> = points.iter().map(|&(x, m, _)| (x, m)).collect();
+    line(chart, &mean, color, label)
+}
+
+/// `RUN_DIR/plots/seeds.png` of `safepix train --seeds`: over online
+/// episodes, the seeds' mean return and mean running success and violation
+/// rates, each with a band of ± one standard error over seeds; returns the
+/// episodes drawn (those every seed has).
+pub fn seed_curves(run_dirs: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
+    let seeds = run_dirs
+        .iter()
+        .map(|d| ls3_episodes(&d.join("metrics.jsonl")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let (ret, success, violation) = (band(&seeds, 0), band(&seeds, 1), band(&seeds, 2));
+    let x = 0.5..(ret.len() as f64 + 0.5).max(1.5);
+    let k = run_dirs.len();
+    draw_png(out, 2, |areas| {
+        let (lo, hi) = range(ret.iter().flat_map(|p| [p.1 - p.2, p.1 + p.2]), &[]);
+        let mut top = panel(
+            &areas[0],
+            &format!("LS³ online episodes over {k} seed(s): return, mean ± s.e."),
+            x.clone(),
+            pad(lo, hi),
+            ("online episode", "return"),
+        )?;
+        mean_band(
+            &mut top,
+            &ret,
+            RETURN_BLUE,
+            "mean return, ± s.e. over seeds",
+        )?;
+        legend(&mut top, SeriesLabelPosition::LowerRight)?;
+        let mut bottom = panel(
+            &areas[1],
+            &format!("running success and violation rates over {k} seed(s), mean ± s.e."),
+            x.clone(),
+            0.0..1.05,
+            ("online episode", "rate (episodes so far)"),
+        )?;
+        mean_band(&mut bottom, &success, SUCCESS_GREEN, "success rate")?;
+        mean_band(&mut bottom, &violation, VIOLATION_RED, "violation rate")?;
+        legend(&mut bottom, SeriesLabelPosition::MiddleRight)?;
+        Ok(())
+    })?;
+    Ok(ret.len())
 }
 
 /// The range of `values` (padded when flat), including `also`.
@@ -477,5 +569,15 @@ mod tests {
             assert!(count(&rgb, color) > 20, "{color:?} is drawn");
         }
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn seed_bands_are_mean_and_standard_error_per_episode() {
+        let a = vec![[-90.0, 1.0, 0.0], [-80.0, 1.0, 0.0], [-70.0, 1.0, 0.0]];
+        let b = vec![[-70.0, 0.0, 1.0], [-60.0, 0.5, 0.5]];
+        let ret = band(&[a.clone(), b.clone()], 0);
+        // Two seeds: the mean, and s.e. = |x1 − x2| / 2; only episodes both have.
+        assert_eq!(ret, vec![(1.0, -80.0, 10.0), (2.0, -70.0, 10.0)]);
+        assert_eq!(band(&[a, b], 1)[1], (2.0, 0.75, 0.25));
     }
 }

@@ -1,7 +1,8 @@
 //! `safepix train --seeds A..B`: one run per seed into RUN_DIR/seed-S, then
 //! the paper's table, mean ± standard error over seeds of the success and
 //! violation rates (each seed's rates over all its online episodes), in
-//! RUN_DIR/seeds.md and RUN_DIR/seeds.json. The table is rewritten after
+//! RUN_DIR/seeds.md and RUN_DIR/seeds.json, and RUN_DIR/plots/seeds.png (the
+//! seeds' mean curves with ± s.e. bands). The table is rewritten after
 //! every seed, so a stopped sweep keeps what it finished; a seed whose run
 //! directory holds a finished run of the same configuration is read again,
 //! not re-run.
@@ -63,7 +64,7 @@ pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
         ))
     });
     std::fs::create_dir_all(&root).with_context(|| format!("create {}", root.display()))?;
-    let mut rows = Vec::new();
+    let (mut rows, mut dirs) = (Vec::new(), Vec::new());
     for &seed in seeds {
         let mut one = args.clone();
         one.seeds = None;
@@ -99,6 +100,8 @@ pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
             reused,
         });
         write_table(&root, &cfg, &rows)?;
+        dirs.push(dir);
+        crate::plots::seed_curves(&dirs, &root.join("plots").join("seeds.png"))?;
     }
     let table = std::fs::read_to_string(root.join("seeds.md"))?;
     eprint!("{table}");

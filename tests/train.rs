@@ -304,6 +304,12 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     );
     let md = std::fs::read_to_string(root.join("seeds.md")).unwrap();
     assert!(md.contains("| mean ± s.e. |"), "{md}");
+    let png = std::fs::read(root.join("plots").join("seeds.png")).unwrap();
+    assert_eq!(
+        &png[1..4],
+        b"PNG",
+        "the seeds' mean curves with their bands"
+    );
 
     // The same sweep again runs nothing: both seeds are finished.
     let (again, stderr) = sweep();

@@ -287,7 +287,19 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     );
     let mut write_error = None;
     let vae_steps = if init.is_some() { 0 } else { cfg.vae_steps };
-    let mut progress = OfflineProgress::new(vae_steps, &cfg.model_steps());
+    // The phase's ETA before its first step: a few steps of each network on
+    // a throwaway trainer (the phase reseeds, so it trains the same).
+    let costs = safepix_learner::ls3::probe_step_costs(&cfg, &datasets, &device, 3)?;
+    let (vae_s, models_s) = costs.offline_seconds(vae_steps, &cfg.model_steps());
+    eprintln!(
+        "safepix pretrain: offline phase ETA {} (VAE {} steps ≈ {}, then the models ≈ {}; {:.0} ms a VAE step measured)",
+        safepix_learner::ls3_online::clock(vae_s + models_s),
+        vae_steps,
+        safepix_learner::ls3_online::clock(vae_s),
+        safepix_learner::ls3_online::clock(models_s),
+        costs.vae * 1e3,
+    );
+    let mut progress = OfflineProgress::new(vae_steps, &cfg.model_steps(), models_s);
     let mut log = |model: &'static str, step: usize, loss: f32| {
         let line =
             serde_json::json!({"phase": "offline", "model": model, "step": step, "loss": loss});
@@ -345,13 +357,20 @@ struct OfflineProgress {
     models: Vec<(&'static str, usize, usize, f32)>,
     models_total: usize,
     models_started: Option<std::time::Instant>,
+    /// The models' seconds as the probe measured them, until their own
+    /// progress says better.
+    models_estimate: f64,
     drawn: Option<std::time::Instant>,
     /// In a log: the part ("vae", "models") and percent last printed.
     logged: Option<(&'static str, usize)>,
 }
 
 impl OfflineProgress {
-    fn new(vae_steps: usize, steps: &safepix_learner::ls3::ModelSteps) -> Self {
+    fn new(
+        vae_steps: usize,
+        steps: &safepix_learner::ls3::ModelSteps,
+        models_estimate: f64,
+    ) -> Self {
         let models = [
             ("dynamics", steps.dynamics),
             ("value_rtg", steps.value_rtg),
@@ -367,6 +386,7 @@ impl OfflineProgress {
             models: models.iter().map(|&(m, t)| (m, 0, t, f32::NAN)).collect(),
             models_total: models.iter().map(|m| m.1).sum(),
             models_started: None,
+            models_estimate,
             drawn: None,
             logged: None,
         }
@@ -380,11 +400,12 @@ impl OfflineProgress {
             let (done, total) = self.vae;
             let eta = elapsed / done as f64 * (total - done) as f64;
             let text = format!(
-                "offline {} VAE step {done}/{total} · loss {loss:.5} · {} elapsed, VAE ETA {}, then 6 models ({} steps on 2 threads)",
+                "offline {} VAE step {done}/{total} · loss {loss:.5} · {} elapsed, ETA {} (VAE {}, then 6 models ≈ {})",
                 bar(done as u64, total as u64, 20),
                 clock(elapsed),
+                clock(eta + self.models_estimate),
                 clock(eta),
-                self.models_total,
+                clock(self.models_estimate),
             );
             ("vae", done, total, text)
         } else {
@@ -397,7 +418,12 @@ impl OfflineProgress {
             let done: usize = self.models.iter().map(|m| m.1).sum();
             let total = self.models_total;
             let spent = now.duration_since(started).as_secs_f64();
-            let eta = spent / done as f64 * total.saturating_sub(done) as f64;
+            // The probe's estimate until 2 % of the steps are done, then their own rate.
+            let eta = if done * 50 < total {
+                (self.models_estimate - spent).max(0.0)
+            } else {
+                spent / done as f64 * total.saturating_sub(done) as f64
+            };
             let training: Vec<String> = self
                 .models
                 .iter()

@@ -65,7 +65,11 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
         stderr.contains("VAE step 1/3") && stderr.contains("VAE step 3/3 · "),
         "{stderr}"
     );
-    assert!(stderr.contains("VAE ETA") && stderr.contains("then 6 models"));
+    assert!(
+        stderr.contains("offline phase ETA"),
+        "an ETA before the first step"
+    );
+    assert!(stderr.contains("then 6 models ≈"), "{stderr}");
     let last = stderr
         .lines()
         .rfind(|l| l.contains("offline [") && l.contains(" models "))

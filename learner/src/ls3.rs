@@ -4,6 +4,8 @@
 //! Algorithm 1 (the VAE once, then dynamics, value, safe set, constraint and
 //! goal models for a given number of steps each).
 
+use std::collections::BTreeMap;
+
 use burn::prelude::*;
 use safepix_envs::rng::Rng;
 use safepix_models::ls3::nets::NetsConfig;
@@ -442,6 +444,29 @@ mod tests {
     use super::*;
     use safepix_envs::{EnvKind, FRAME_BYTES, PolicyKind, make_env, make_policy};
 
+    #[test]
+    fn the_offline_estimate_adds_the_vae_to_the_slower_model_thread() {
+        let costs = StepCosts {
+            vae: 0.1,
+            models: [
+                ("value_rtg", 0.001),
+                ("value_td", 0.002),
+                ("goal", 0.001),
+                ("dynamics", 0.004),
+                ("safe_set", 0.001),
+                ("constraint", 0.001),
+            ]
+            .into_iter()
+            .collect(),
+        };
+        let (vae, models) = costs.offline_seconds(100, &ModelSteps::OFFLINE);
+        assert!((vae - 10.0).abs() < 1e-9);
+        // Thread 1: 10k × (4 + 1 + 1) ms = 60 s; thread 0: 10k × 4 ms = 40 s.
+        assert!((models - 60.0).abs() < 1e-9, "{models}");
+        let every = MODEL_THREADS.concat();
+        assert_eq!(every.len(), 6, "each model on one thread");
+    }
+
     fn episode(rewards: &[f32], constraint: &[bool]) -> Ls3Episode {
         let n = rewards.len();
         Ls3Episode {
@@ -721,6 +746,123 @@ pub struct PretrainReport {
     /// Of which the VAE's steps, and the other models' (after encoding D).
     pub vae_wall_clock_s: f64,
     pub models_wall_clock_s: f64,
+}
+
+/// Which models [`train_models`] trains on each of its two threads, in order
+/// (kept in step with it by hand; the offline ETA attributes its probe's
+/// timings by it).
+pub const MODEL_THREADS: [&[&str]; 2] = [
+    &["value_rtg", "value_td", "goal"],
+    &["dynamics", "safe_set", "constraint"],
+];
+
+/// Wall-clock seconds per step of the VAE and of each latent-space model
+/// (the models measured while both threads run, as they will).
+#[derive(Debug, Clone, Default)]
+pub struct StepCosts {
+    pub vae: f64,
+    pub models: BTreeMap<&'static str, f64>,
+}
+
+impl StepCosts {
+    /// The offline phase's expected seconds: `vae_steps` of the VAE, then
+    /// the models, their two threads side by side.
+    pub fn offline_seconds(&self, vae_steps: usize, steps: &ModelSteps) -> (f64, f64) {
+        let count = |m: &str| match m {
+            "dynamics" => steps.dynamics,
+            "value_rtg" => steps.value_rtg,
+            "value_td" => steps.value_td,
+            "safe_set" => steps.safe_set,
+            "constraint" => steps.constraint,
+            _ => steps.goal,
+        };
+        let models = MODEL_THREADS
+            .iter()
+            .map(|thread| {
+                thread
+                    .iter()
+                    .map(|m| count(m) as f64 * self.models.get(m).copied().unwrap_or(0.0))
+                    .sum::<f64>()
+            })
+            .fold(0.0, f64::max);
+        (vae_steps as f64 * self.vae, models)
+    }
+}
+
+/// Measures [`StepCosts`] before the offline phase, on a throwaway trainer
+/// of the same networks and a few episodes of the data: `probe` VAE steps
+/// and `probe` steps of each model after one warm-up step each. Uses its own
+/// RNG streams; the phase itself reseeds burn's RNG, so what it trains is
+/// the same with or without the probe.
+pub fn probe_step_costs(
+    cfg: &PretrainConfig,
+    datasets: &[(Vec<RecordedEpisode>, bool)],
+    device: &Device,
+    probe: usize,
+) -> anyhow::Result<StepCosts> {
+    let nets = cfg.nets();
+    let mut data = Ls3Data::new(cfg.stack, nets.latent);
+    for (episodes, on_policy) in datasets {
+        for ep in episodes.iter().take(4) {
+            data.push(Ls3Episode::from_recorded(ep, *on_policy));
+        }
+    }
+    let mut trainer = Ls3Trainer::new(nets, TrainConfig::new(), device);
+    let mut rng = Rng::new(cfg.seed ^ 0x9e37_79b9_7f4a_7c15);
+    let mut costs = StepCosts::default();
+    let mut vae_times = vec![];
+    let mut at = std::time::Instant::now();
+    train_vae(
+        &data,
+        &mut trainer,
+        probe + 1,
+        cfg.vae_batch,
+        &mut rng,
+        &mut |_, step, _| {
+            if step > 0 {
+                vae_times.push(at.elapsed().as_secs_f64());
+            }
+            at = std::time::Instant::now();
+        },
+    )?;
+    costs.vae = vae_times.iter().sum::<f64>() / vae_times.len().max(1) as f64;
+    data.encode(&trainer.encoder(), device, true);
+    let each = probe + 1;
+    let steps = ModelSteps {
+        dynamics: each,
+        value_rtg: each,
+        value_td: each,
+        safe_set: each,
+        constraint: each,
+        goal: each,
+    };
+    // Per thread, the time between a model's log lines is one step of it.
+    let started = std::time::Instant::now();
+    let mut last: BTreeMap<usize, f64> = BTreeMap::new();
+    let mut spent: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+    train_models(
+        &data,
+        &mut trainer,
+        &steps,
+        cfg.model_batch,
+        &mut rng,
+        &mut |m, step, _| {
+            let now = started.elapsed().as_secs_f64();
+            let thread = MODEL_THREADS
+                .iter()
+                .position(|t| t.contains(&m))
+                .unwrap_or(0);
+            let before = last.insert(thread, now).unwrap_or(0.0);
+            if step > 0 {
+                spent.entry(m).or_default().push(now - before);
+            }
+        },
+    )?;
+    costs.models = spent
+        .into_iter()
+        .map(|(m, v)| (m, v.iter().sum::<f64>() / v.len().max(1) as f64))
+        .collect();
+    Ok(costs)
 }
 
 /// Algorithm 1, line 1: trains the VAE on D, encodes D, trains dynamics,

@@ -196,6 +196,9 @@ pub struct LearnerArgs {
     /// Ls3, safe-slac: the burn device the models train on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: DeviceArg,
+    /// Ls3, safe-slac: serve the live view on 127.0.0.1:PORT (`safepix train --live`).
+    #[arg(long)]
+    pub live: Option<u16>,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
@@ -326,6 +329,7 @@ impl LearnerArgs {
             seed: self.run.seed,
             mode,
             advertised_schema,
+            live: self.live,
         })
     }
 }

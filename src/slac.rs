@@ -156,6 +156,7 @@ fn supervise_run(
     if resume {
         mode.push("--resume".into());
     }
+    mode.extend(crate::train::live_args());
     let mut actor_extra = vec![
         "--slac-run-dir".to_string(),
         dir.display().to_string(),

@@ -53,6 +53,22 @@ pub struct TrainArgs {
     /// to the same run uninterrupted.
     #[arg(long)]
     pub deterministic: bool,
+    /// Serve the run live over the Foxglove WebSocket protocol on
+    /// 127.0.0.1:PORT (default 8765): a sampled camera stream per actor and
+    /// the training scalars; lossy for the view, never for the run.
+    #[arg(long, num_args = 0..=1, default_missing_value = "8765", value_name = "PORT")]
+    pub live: Option<u16>,
+}
+
+/// `--live`'s port, for the learner's arguments of every run this process starts.
+static LIVE_PORT: std::sync::OnceLock<u16> = std::sync::OnceLock::new();
+
+/// The learner's `--live PORT` when `safepix train --live` asked for it.
+pub fn live_args() -> Vec<String> {
+    LIVE_PORT
+        .get()
+        .map(|p| vec!["--live".to_string(), p.to_string()])
+        .unwrap_or_default()
 }
 
 /// The seeds of `--seeds`.
@@ -170,6 +186,9 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
 }
 
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
+    if let Some(port) = args.live {
+        let _ = LIVE_PORT.set(port);
+    }
     if args.base.algo == crate::pretrain::Algo::SafeSlac {
         return crate::slac::run(args);
     }
@@ -350,6 +369,7 @@ fn online(
     if resumed {
         mode.push("--resume".into());
     }
+    mode.extend(live_args());
     let nets_preset = format!("{:?}", cfg.pretrain.preset).to_lowercase();
     let mut actor_extra = vec![
         "--ls3-preset".to_string(),

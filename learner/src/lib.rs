@@ -16,6 +16,7 @@ pub mod assembler;
 pub mod dataset;
 pub mod durable;
 pub mod ingest;
+pub mod live;
 pub mod liveness;
 pub mod ls3;
 pub mod ls3_online;
@@ -88,6 +89,8 @@ pub struct LearnerConfig {
     /// The schema version the services advertise. Always [`SCHEMA_VERSION`]
     /// except in the test that proves mismatched peers are refused.
     pub advertised_schema: u32,
+    /// Serve the live view on 127.0.0.1:PORT (`live`).
+    pub live: Option<u16>,
 }
 
 /// What the learner did, printed as JSON when it exits.
@@ -211,6 +214,9 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     } = &cfg.mode
     {
         return socket::run_socket_bench(cfg, path, *seconds);
+    }
+    if let Some(port) = cfg.live {
+        live::start(port)?;
     }
     let iox_cfg = topology::iceoryx_config(cfg.run_id)?;
     let node = NodeBuilder::new()
@@ -409,6 +415,9 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             first_frame.get_or_insert(now);
             last_frame = now;
             let (valid, completed) = ingest.accept_checked(sample.payload());
+            if valid {
+                live::frame(sample.payload());
+            }
             if valid && let Some(s) = &mut slac {
                 s.on_transition(sample.payload())?;
             }

@@ -76,6 +76,7 @@ impl MetricsLog {
     pub fn log(&mut self, topic: &'static str, line: serde_json::Value) -> anyhow::Result<()> {
         writeln!(self.file, "{line}").context("write metrics.jsonl")?;
         self.file.flush().context("write metrics.jsonl")?;
+        crate::live::scalars(topic, &line);
         self.scalars.push((topic, line));
         Ok(())
     }

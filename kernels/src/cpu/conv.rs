@@ -526,6 +526,18 @@ fn gather_channels(x: &[f32], c: usize, pos: usize, out: &mut [f32]) {
     }
 }
 
+/// `f` of `x` (`[n, c, pos]`) as `[c, n·pos]`: `x` itself for one sample,
+/// else gathered into a scratch buffer.
+fn with_channels_major<R>(x: &[f32], c: usize, pos: usize, f: impl FnOnce(&[f32]) -> R) -> R {
+    if x.len() == c * pos {
+        return f(x);
+    }
+    with_scratch(x.len(), |gathered| {
+        gather_channels(x, c, pos, gathered);
+        f(gathered)
+    })
+}
+
 /// `[c, n·pos]` back into `[n, c, pos]` (`out`, fully written).
 fn scatter_channels(x: &[f32], c: usize, pos: usize, out: &mut [f32]) {
     let n = x.len() / (c * pos).max(1);
@@ -683,14 +695,8 @@ pub fn conv2d_backward(
                     dz_nchw,
                 );
                 channel_sums(dz_nchw, co, pos, &mut db);
-                with_scratch(if n == 1 { 0 } else { co * cols_n }, |gathered| {
-                    // dz as `[co, n·pos]`.
-                    let dz: &[f32] = if n == 1 {
-                        dz_nchw
-                    } else {
-                        gather_channels(dz_nchw, co, pos, gathered);
-                        gathered
-                    };
+                // dz as `[co, n·pos]`.
+                with_channels_major(dz_nchw, co, pos, |dz| {
                     with_scratch(kk * cols_n, |cols| {
                         for s in 0..n {
                             patches.im2col(&x[(s0 + s) * img..][..img], g, cols, cols_n, s);
@@ -822,14 +828,8 @@ pub fn conv_transpose2d_forward(
             let out = &mut out_task[(s0 - t * split.per_task) * img..][..n * img];
             let cols_n = n * pos;
             let xs = &x[s0 * ilen..][..n * ilen];
-            with_scratch(if n == 1 { 0 } else { n * ilen }, |gathered| {
-                // x as `[ci, n·pos]`.
-                let xc: &[f32] = if n == 1 {
-                    xs
-                } else {
-                    gather_channels(xs, ci, pos, gathered);
-                    gathered
-                };
+            // x as `[ci, n·pos]`.
+            with_channels_major(xs, ci, pos, |xc| {
                 with_scratch(kk * cols_n, |cols| {
                     // P = Wᵀ·x `[co·kh·kw, n·pos]`.
                     gemm(
@@ -893,13 +893,7 @@ pub fn conv_transpose2d_backward(
                     }
                 });
                 let xs = &x[s0 * ilen..][..n * ilen];
-                with_scratch(if n == 1 { 0 } else { n * ilen }, |gathered| {
-                    let xc: &[f32] = if n == 1 {
-                        xs
-                    } else {
-                        gather_channels(xs, ci, pos, gathered);
-                        gathered
-                    };
+                with_channels_major(xs, ci, pos, |xc| {
                     // dW (+)= x·Pᵀ, sub-chunks added in order.
                     gemm(
                         MatMut::new(&mut dw, ci, kk, kk),

@@ -293,10 +293,10 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     let (vae_s, models_s) = costs.offline_seconds(vae_steps, &cfg.model_steps());
     eprintln!(
         "safepix pretrain: offline phase ETA {} (VAE {} steps ≈ {}, then the models ≈ {}; {:.0} ms a VAE step measured)",
-        safepix_learner::ls3_online::clock(vae_s + models_s),
+        safepix_learner::progress::clock(vae_s + models_s),
         vae_steps,
-        safepix_learner::ls3_online::clock(vae_s),
-        safepix_learner::ls3_online::clock(models_s),
+        safepix_learner::progress::clock(vae_s),
+        safepix_learner::progress::clock(models_s),
         costs.vae * 1e3,
     );
     let mut progress = OfflineProgress::new(vae_steps, &cfg.model_steps(), models_s);
@@ -350,7 +350,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
 /// settles as they go. While the VAE trains, the models' time is not known
 /// yet and the line says what follows instead.
 struct OfflineProgress {
-    line: safepix_learner::ls3_online::Progress,
+    line: safepix_learner::progress::Progress,
     started: std::time::Instant,
     vae: (usize, usize),
     /// (model, done, total, last loss).
@@ -360,9 +360,6 @@ struct OfflineProgress {
     /// The models' seconds as the probe measured them, until their own
     /// progress says better.
     models_estimate: f64,
-    drawn: Option<std::time::Instant>,
-    /// In a log: the part ("vae", "models") and percent last printed.
-    logged: Option<(&'static str, usize)>,
 }
 
 impl OfflineProgress {
@@ -380,20 +377,18 @@ impl OfflineProgress {
             ("goal", steps.goal),
         ];
         Self {
-            line: safepix_learner::ls3_online::Progress::new(),
+            line: safepix_learner::progress::Progress::new(),
             started: std::time::Instant::now(),
             vae: (0, vae_steps),
             models: models.iter().map(|&(m, t)| (m, 0, t, f32::NAN)).collect(),
             models_total: models.iter().map(|m| m.1).sum(),
             models_started: None,
             models_estimate,
-            drawn: None,
-            logged: None,
         }
     }
 
     fn step(&mut self, model: &'static str, step: usize, loss: f32) {
-        use safepix_learner::ls3_online::{bar, clock};
+        use safepix_learner::progress::{bar, clock};
         let elapsed = self.started.elapsed().as_secs_f64();
         let (part, done, total, text) = if model == "vae" {
             self.vae.0 = step + 1;
@@ -439,31 +434,20 @@ impl OfflineProgress {
             );
             ("models", done, total, text)
         };
-        if self.line.is_terminal() {
-            let due = self
-                .drawn
-                .is_none_or(|t| t.elapsed() >= std::time::Duration::from_millis(200));
-            if due || done == total {
-                self.line.show(&text);
-                self.drawn = Some(std::time::Instant::now());
-            }
+        let prefix = if self.line.is_terminal() {
+            ""
         } else {
-            let percent = done * 100 / total.max(1);
-            let due = match self.logged {
-                Some((p, last)) if p == part => percent >= last + 5 || done == total,
-                _ => true,
-            };
-            if due {
-                self.logged = Some((part, percent));
-                eprintln!("safepix pretrain: {text}");
-            }
-        }
+            "safepix pretrain: "
+        };
+        self.line.throttled(part, done as u64, total as u64, || {
+            format!("{prefix}{text}")
+        });
     }
 
     fn done(&mut self) {
         let text = format!(
             "safepix pretrain: offline phase trained in {} (VAE {} steps, models {} steps)",
-            safepix_learner::ls3_online::clock(self.started.elapsed().as_secs_f64()),
+            safepix_learner::progress::clock(self.started.elapsed().as_secs_f64()),
             self.vae.1,
             self.models_total,
         );

@@ -299,7 +299,7 @@ fn a_sigkilled_actor_loses_only_its_unfinished_episode() {
     let (_, pid) = started_pids(&[line])[0].clone();
     // Once actor 0 has completed an episode it is streaming its next one.
     run.wait_stderr(WATCHDOG, |l| {
-        l.starts_with("learner: episode") && l.contains("from actor 0/0")
+        l.starts_with("learner: collect") && l.contains("last: actor 0/0")
     });
     std::thread::sleep(Duration::from_millis(50));
     // SAFETY: sending a signal to a pid we just read from the supervisor.
@@ -569,7 +569,9 @@ fn actors_exit_cleanly_when_their_learner_is_killed() {
     let hex = format!("{run_id:016x}");
     let mut learner = start_learner(&hex, &dir.path().join("l.mcap"), None);
     let mut actor = start_actor(&hex, &["--max-steps-per-sec", "2000"]);
-    learner.wait_stderr(WATCHDOG, |l| l.starts_with("learner: episode 1/"));
+    learner.wait_stderr(WATCHDOG, |l| {
+        l.starts_with("learner: collect") && l.contains("episodes 1/")
+    });
     // SAFETY: signalling our own child.
     unsafe { libc::kill(learner.child.id() as i32, libc::SIGKILL) };
     learner.wait(WATCHDOG);

@@ -60,10 +60,10 @@ impl Ingest {
             _ => "other",
         };
         if self.rejections.total < 10 {
-            eprintln!(
+            crate::progress::say(&format!(
                 "learner: refused a transition from actor {} (step {}): {e}",
                 t.header.actor_id, t.header.step
-            );
+            ));
         }
         self.rejections.total += 1;
         *self

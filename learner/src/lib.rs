@@ -21,6 +21,7 @@ pub mod liveness;
 pub mod ls3;
 pub mod ls3_online;
 pub mod metrics;
+pub mod progress;
 pub mod replay;
 pub mod replay_log;
 pub mod slac_online;
@@ -348,6 +349,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         ..LearnerReport::default()
     };
     let started = Instant::now();
+    let mut collecting = progress::Progress::new();
     let mut first_frame: Option<Instant> = None;
     let mut last_frame = Instant::now();
     let target = match &cfg.mode {
@@ -395,7 +397,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             result,
             WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
         ) {
-            eprintln!("learner: termination requested, stopping the run");
+            progress::say("learner: termination requested, stopping the run");
             report.interrupted = true;
             break;
         }
@@ -444,16 +446,21 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                     report.episodes = ds.episodes();
                     report.successes += u64::from(summary.success);
                     report.violations += u64::from(summary.constraint_violated);
-                    eprintln!(
-                        "learner: episode {}/{n} from actor {}/{}: {} steps, return {}, success {}, violation {}",
-                        ds.episodes(),
-                        summary.actor_id,
-                        summary.incarnation,
-                        summary.steps,
-                        summary.episode_return,
-                        summary.success,
-                        summary.constraint_violated
-                    );
+                    let got = ds.episodes();
+                    let (successes, violations) = (report.successes, report.violations);
+                    let elapsed = started.elapsed().as_secs_f64();
+                    collecting.throttled("collect", got, n, || {
+                        format!(
+                            "learner: collect {} episodes {got}/{n} · successes {successes} · violations {violations} · last: actor {}/{}, {} steps, return {:.1} · {} elapsed, ETA {}",
+                            progress::bar(got, n, 20),
+                            summary.actor_id,
+                            summary.incarnation,
+                            summary.steps,
+                            summary.episode_return,
+                            progress::clock(elapsed),
+                            progress::clock(elapsed / got as f64 * (n - got) as f64),
+                        )
+                    });
                     if ds.episodes() == n {
                         done = true;
                     }
@@ -478,9 +485,9 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             // incarnation whose node is dead, and reclaim its resources.
             for (actor, incarnation) in liveness::reap_dead_actors::<ipc::Service>(&iox_cfg) {
                 let dropped = ingest.drop_actor(actor, incarnation);
-                eprintln!(
+                progress::say(&format!(
                     "learner: actor {actor} (incarnation {incarnation}) died; dropped {dropped} unfinished episode(s)"
-                );
+                ));
                 report.dead_actors.push(format!("{actor}/{incarnation}"));
                 if let Some(s) = &mut slac {
                     s.on_actor_dead(actor);
@@ -536,7 +543,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                     Phase::Training,
                     cfg.advertised_schema,
                 );
-                eprintln!("learner: asked for evaluation round {round}");
+                progress::say(&format!("learner: asked for evaluation round {round}"));
             }
             if let Some(ds) = &mut dataset {
                 s.metrics.copy_to(ds)?;
@@ -557,6 +564,15 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         cfg.advertised_schema,
     );
 
+    if let (Some(n), Some(ds)) = (target, &dataset) {
+        collecting.line(&format!(
+            "learner: collected {}/{n} episodes in {} ({} successes, {} violations)",
+            ds.episodes(),
+            progress::clock(started.elapsed().as_secs_f64()),
+            report.successes,
+            report.violations,
+        ));
+    }
     if let Some(ds) = dataset {
         report.episodes = ds.finish()?;
     }

@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::dataset::{Episode, McapDataset, read_dataset};
 use crate::ls3::{Ls3Data, Ls3Episode, PretrainConfig, train_models};
 use crate::metrics::MetricsLog;
+use crate::progress::{Progress, bar, clock};
 
 /// What `safepix train` hands the learner (`RUN_DIR/ls3.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -94,76 +95,6 @@ pub fn write_checkpoint(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 /// run.mcap topics of the metrics lines.
 pub const TOPIC_EPISODE: &str = "/ls3/episode";
 pub const TOPIC_UPDATE: &str = "/ls3/update";
-
-/// The progress line on stderr: redrawn in place on a terminal, one line
-/// per episode otherwise (logs).
-#[derive(Debug)]
-pub struct Progress {
-    terminal: bool,
-    drawn: bool,
-}
-
-impl Default for Progress {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl Progress {
-    pub fn new() -> Self {
-        use std::io::IsTerminal;
-        Self {
-            terminal: std::io::stderr().is_terminal(),
-            drawn: false,
-        }
-    }
-
-    /// Whether the line is redrawn in place (stderr is a terminal).
-    pub fn is_terminal(&self) -> bool {
-        self.terminal
-    }
-
-    pub fn show(&mut self, text: &str) {
-        if self.terminal {
-            eprint!("\r{text}\x1b[K");
-            self.drawn = true;
-        } else {
-            eprintln!("{text}");
-        }
-    }
-
-    /// A message that must stay: below the bar, which is drawn again next time.
-    pub fn line(&mut self, text: &str) {
-        if std::mem::take(&mut self.drawn) {
-            eprintln!();
-        }
-        eprintln!("{text}");
-    }
-}
-
-pub fn bar(done: u64, total: u64, width: usize) -> String {
-    let filled = (done as usize * width)
-        .checked_div(total as usize)
-        .unwrap_or(width);
-    format!(
-        "[{}{}]",
-        "#".repeat(filled.min(width)),
-        "-".repeat(width - filled.min(width))
-    )
-}
-
-/// `1h02m`, `4m05s`, `12s`.
-pub fn clock(seconds: f64) -> String {
-    if !seconds.is_finite() {
-        return "?".into();
-    }
-    let s = seconds.round() as u64;
-    match (s / 3600, s % 3600 / 60, s % 60) {
-        (0, 0, s) => format!("{s}s"),
-        (0, m, s) => format!("{m}m{s:02}s"),
-        (h, m, _) => format!("{h}h{m:02}m"),
-    }
-}
 
 type Trained = Result<(Ls3Trainer, Ls3Data, BTreeMap<String, f32>, f64), NonFiniteLoss>;
 
@@ -441,17 +372,17 @@ impl Online {
         if counts {
             let total = self.cfg.iterations as u64 * self.cfg.episodes_per_iteration;
             let elapsed = self.started.elapsed().as_secs_f64();
-            self.progress.show(&format!(
-                "ls3 {} iteration {}/{} · episodes {}/{total} · success {} · violations {} · {} elapsed, ETA {}",
-                bar(self.episodes, total, 20),
-                self.iteration,
-                self.cfg.iterations,
-                self.episodes,
-                self.successes,
-                self.violations,
-                clock(elapsed),
-                clock(elapsed / self.episodes as f64 * (total - self.episodes) as f64),
-            ));
+            let (iteration, iterations) = (self.iteration, self.cfg.iterations);
+            let (episodes, successes, violations) =
+                (self.episodes, self.successes, self.violations);
+            self.progress.throttled("ls3", episodes, total, || {
+                format!(
+                    "ls3 {} iteration {iteration}/{iterations} · episodes {episodes}/{total} · success {successes} · violations {violations} · {} elapsed, ETA {}",
+                    bar(episodes, total, 20),
+                    clock(elapsed),
+                    clock(elapsed / episodes as f64 * (total - episodes) as f64),
+                )
+            });
         }
         if self.counted >= self.cfg.episodes_per_iteration && self.worker.is_none() {
             self.start_update()?;

@@ -38,8 +38,9 @@ use safepix_shm_schemas::{Transition, flags};
 use serde::Serialize;
 
 use crate::dataset::Episode;
-use crate::ls3_online::{Progress, bar, clock, write_checkpoint};
+use crate::ls3_online::write_checkpoint;
 use crate::metrics::MetricsLog;
+use crate::progress::{Progress, bar, clock};
 use crate::replay::{Replay, ReplayConfig};
 
 /// run.mcap topics of the metrics lines.
@@ -51,6 +52,8 @@ pub const TOPIC_EVAL: &str = "/slac/eval";
 const FINAL_EVAL_TIMEOUT: Duration = Duration::from_secs(600);
 /// Consecutive non-finite losses after which training gives up.
 const MAX_NON_FINITE: u64 = 100;
+/// How often `poll` redraws the progress line between episodes.
+const POLL_PROGRESS: Duration = Duration::from_millis(500);
 
 /// What both threads touch.
 struct Shared {
@@ -64,6 +67,8 @@ struct Shared {
     abort: AtomicBool,
     /// Deterministic mode: update pairs done, and the warm-up's updates done.
     updates: AtomicU64,
+    /// The warm-up's latent-model updates done.
+    warmup_updates: AtomicU64,
     warmup_done: AtomicBool,
     /// Deterministic mode: what the learner loop has taken in.
     gate: Mutex<Gate>,
@@ -184,6 +189,7 @@ pub struct SlacOnline {
     final_asked_at: Option<Instant>,
     started: Instant,
     progress: Progress,
+    polled_progress: Instant,
     /// Deterministic mode: the messages the gate has not let in yet.
     pending: std::collections::VecDeque<Pending>,
     /// Deterministic mode: episodes complete at ingest, and those whose last
@@ -321,6 +327,7 @@ impl SlacOnline {
             stop: AtomicBool::new(false),
             abort: AtomicBool::new(false),
             updates: AtomicU64::new(resumed.as_ref().map_or(0, |r| r.updates)),
+            warmup_updates: AtomicU64::new(0),
             warmup_done: AtomicBool::new(resumed.is_some()),
             gate: Mutex::new(gate),
         });
@@ -371,6 +378,7 @@ impl SlacOnline {
             final_asked_at: None,
             started: Instant::now(),
             progress: Progress::new(),
+            polled_progress: Instant::now(),
             pending: std::collections::VecDeque::new(),
             episode_infos: std::collections::VecDeque::new(),
             episodes_taken: 0,
@@ -398,10 +406,10 @@ impl SlacOnline {
         // one is not data of this run's policies.
         if h.policy_version == 0 || h.policy_version > self.version {
             if self.foreign_versions == 0 {
-                eprintln!(
+                crate::progress::say(&format!(
                     "learner: refused a transition of policy version {} (published: 1 to {})",
                     h.policy_version, self.version
-                );
+                ));
             }
             self.foreign_versions += 1;
             return Ok(());
@@ -619,28 +627,51 @@ impl SlacOnline {
                 "lambda": lambda,
             }),
         )?;
-        let total = self.schedule.env_steps;
-        let elapsed = self.started.elapsed().as_secs_f64();
-        let last_eval = self
-            .rounds
-            .last()
-            .map(|r| {
-                format!(
-                    "{:.1}/{:.1}",
-                    EvalRound::mean(&r.reward_returns),
-                    EvalRound::mean(&r.cost_returns)
-                )
-            })
-            .unwrap_or_else(|| "-".into());
-        self.progress.show(&format!(
-            "safe-slac {} env steps {env_steps}/{total} · episodes {} · version {} · λ {lambda:.4} · eval reward/cost {last_eval} · {} elapsed, ETA {}",
-            bar(env_steps.min(total), total, 20),
-            self.episodes,
-            self.version,
-            clock(elapsed),
-            clock(elapsed / env_steps.max(1) as f64 * total.saturating_sub(env_steps) as f64),
-        ));
+        self.draw_progress();
         Ok(())
+    }
+
+    /// The progress line: env steps, episodes, update pairs (or the warm-up's
+    /// updates while they run), version, λ, the last evaluation, ETA.
+    /// Throttled (`Progress::throttled`): called from every episode and poll.
+    fn draw_progress(&mut self) {
+        let env_steps = self.env_steps();
+        let total = self.schedule.env_steps;
+        let warmup_total = self.schedule.warmup_updates;
+        let warming = !self.shared.warmup_done.load(Ordering::Relaxed)
+            && env_steps >= self.schedule.warmup_env_steps;
+        let warmup = self.shared.warmup_updates.load(Ordering::Relaxed);
+        let pairs = self.shared.updates.load(Ordering::Relaxed);
+        let lambda = self.lambda();
+        let (episodes, version) = (self.episodes, self.version);
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let last_eval = self.rounds.last().map(|r| {
+            (
+                EvalRound::mean(&r.reward_returns),
+                EvalRound::mean(&r.cost_returns),
+            )
+        });
+        let text = move || {
+            let updates = if warming {
+                format!("warm-up updates {warmup}/{warmup_total}")
+            } else {
+                format!("update pairs {pairs}")
+            };
+            let last_eval = last_eval.map_or_else(|| "-".into(), |(r, c)| format!("{r:.1}/{c:.1}"));
+            format!(
+                "safe-slac {} env steps {env_steps}/{total} · episodes {episodes} · {updates} · version {version} · λ {lambda:.4} · eval reward/cost {last_eval} · {} elapsed, ETA {}",
+                bar(env_steps.min(total), total, 20),
+                clock(elapsed),
+                clock(elapsed / env_steps.max(1) as f64 * total.saturating_sub(env_steps) as f64),
+            )
+        };
+        if warming {
+            self.progress
+                .throttled("safe-slac warm-up", warmup, warmup_total, text);
+        } else {
+            self.progress
+                .throttled("safe-slac", env_steps.min(total), total, text);
+        }
     }
 
     fn on_eval_episode(&mut self, reward: f64, cost: f64) -> anyhow::Result<()> {
@@ -715,6 +746,15 @@ impl SlacOnline {
             self.version = version;
             bytes
         });
+        // Between episodes (the warm-up's updates, a slow stretch) the line
+        // still moves.
+        if self.training_done_at.is_none()
+            && self.episodes > 0
+            && self.polled_progress.elapsed() >= POLL_PROGRESS
+        {
+            self.polled_progress = Instant::now();
+            self.draw_progress();
+        }
         // The final round: once training has used up its credit and its last
         // snapshot goes out (the loop publishes it before the Evaluate word).
         if self.training_done_at.is_some()
@@ -740,9 +780,9 @@ impl SlacOnline {
         }
         let late = asked.elapsed() > FINAL_EVAL_TIMEOUT;
         if late {
-            eprintln!(
+            crate::progress::say(&format!(
                 "learner: the final evaluation did not come in within {FINAL_EVAL_TIMEOUT:?}; stopping without it"
-            );
+            ));
         }
         late
     }
@@ -975,6 +1015,9 @@ fn train(
             }
         }
         report.warmup_updates += 1;
+        shared
+            .warmup_updates
+            .store(report.warmup_updates, Ordering::Relaxed);
         if report.warmup_updates.is_multiple_of(schedule.log_every) {
             tx.send(FromTrainer::Update(serde_json::json!({
                 "kind": "update",
@@ -1037,7 +1080,9 @@ fn train(
         shared.updates.store(report.updates, Ordering::SeqCst);
         let n = report.updates;
         if poison_at == Some(n) {
-            eprintln!("learner: fault injection: a NaN in the actor's weights after update {n}");
+            crate::progress::say(&format!(
+                "learner: fault injection: a NaN in the actor's weights after update {n}"
+            ));
             trainer.poison_actor();
         }
         if n.is_multiple_of(schedule.publish_every) {

@@ -408,10 +408,17 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                     }
                 }
                 if let Some(policy) = follower.slac() {
-                    for slot in slots.iter_mut().chain(eval_slot.as_mut()) {
+                    for slot in slots.iter_mut() {
                         if let Some(agent) = &mut slot.slac {
                             agent.set_policy(policy.clone(), follower.version());
                         }
+                    }
+                    // An evaluation round evaluates one policy: the one it
+                    // started with (or the first to arrive).
+                    if let Some(agent) = eval_slot.as_mut().and_then(|s| s.slac.as_mut())
+                        && !agent.has_policy()
+                    {
+                        agent.set_policy(policy.clone(), follower.version());
                     }
                 }
             }
@@ -470,11 +477,32 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
         if let Some(acting) = &cfg.slac {
             // An evaluation round comes first and is never paced.
             if eval_slot.is_none()
-                && let Some(round) = evals.pop_front()
+                && let Some(&round) = evals.front()
             {
+                // Deterministic mode: a round acts with exactly the version
+                // the learner has at this step (as training steps do), not
+                // whichever the timing of its updates has published so far.
+                let version = follower.version();
+                if slac_lockstep.is_some()
+                    && version > WARMUP_VERSION
+                    && version < acting.schedule.lockstep_version(trained_steps)
+                {
+                    pause(&ports, seq, &mut notified_seq, &mut paused);
+                    continue;
+                }
+                evals.pop_front();
                 eval_slot = Some(new_eval_slot(cfg, acting, &slots[0], round, &follower)?);
             }
             if let Some(slot) = &mut eval_slot {
+                // Stamped with the version it acts with.
+                let stamp = Stamp {
+                    policy_version: slot
+                        .slac
+                        .as_ref()
+                        .and_then(SlacAgent::version)
+                        .unwrap_or(stamp.policy_version),
+                    ..stamp
+                };
                 episode_ended |=
                     send_one(&ports, slot, stamp, seq, cfg.frames, &mut send_failures)?;
                 seq += 1;

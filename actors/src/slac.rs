@@ -145,6 +145,11 @@ impl SlacAgent {
         self.policy.is_some()
     }
 
+    /// The version of the policy it acts with.
+    pub fn version(&self) -> Option<u64> {
+        self.policy.as_ref().map(|p| p.1)
+    }
+
     /// Whether the next frame starts the filter afresh.
     pub fn filter_at_start(&self) -> bool {
         self.filter.at_episode_start()

@@ -41,6 +41,22 @@ pub struct PipelineBenchArgs {
     pub json: bool,
 }
 
+#[derive(Debug, Clone, Args)]
+pub struct McapBenchArgs {
+    /// The task whose teacher episodes are written.
+    #[arg(long, default_value = "navigation")]
+    pub env: EnvKind,
+    /// Episodes written per file.
+    #[arg(long, default_value_t = 20)]
+    pub episodes: u64,
+    /// Files written per encoding (the fastest is reported).
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
 /// The learner / actor workloads of `bench learner`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Workload {
@@ -455,6 +471,164 @@ pub fn pipeline(args: &PipelineBenchArgs) -> anyhow::Result<i32> {
         "shm_vs_copy": fps / copy_fps.max(1e-9),
         "rejected": shm["rejected"]["total"],
         "weights_bytes": shm["weights_bytes"],
+    });
+    if args.json {
+        println!("{out}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(0)
+}
+
+/// Teacher episodes of `env` as the learner assembles them: rendered
+/// frames, true states, actions, rewards, costs and flags.
+fn teacher_episodes(
+    env: EnvKind,
+    n: u64,
+) -> anyhow::Result<Vec<safepix_learner::dataset::Episode>> {
+    use safepix_shm_schemas::{MAX_ACTION_DIM, MAX_STATE_DIM, flags};
+    let mut e = make_env(env, PolicyKind::Teacher);
+    let mut policy = make_policy(env, PolicyKind::Teacher, e.action_space())?;
+    let dim = e.action_space().dim().min(MAX_ACTION_DIM);
+    let mut action = vec![0.0f32; dim];
+    let mut episodes = Vec::new();
+    for index in 0..n {
+        e.reset(index);
+        policy.reset(index);
+        let mut steps = Vec::new();
+        let mut record = |e: &dyn safepix_envs::Env,
+                          k: u32,
+                          action: &[f32],
+                          step: Option<&safepix_envs::Step>|
+         -> anyhow::Result<()> {
+            // SAFETY: every field of a transition is plain data; all zero
+            // bytes is a valid value of each.
+            let mut t = unsafe { safepix_actors::slot::zeroed_transition().assume_init() };
+            t.header.env_kind = env.id();
+            t.header.step = k;
+            t.header.episode = index;
+            t.header.seq = u64::from(k);
+            t.action_len = action.len() as u32;
+            t.action[..action.len()].copy_from_slice(action);
+            let state = e.state();
+            let len = state.len().min(MAX_STATE_DIM);
+            t.state_len = len as u32;
+            t.state[..len].copy_from_slice(&state[..len]);
+            t.flags = match step {
+                None => flags::FIRST,
+                Some(s) => {
+                    (if s.terminated { flags::TERMINAL } else { 0 })
+                        | (if s.truncated { flags::TRUNCATED } else { 0 })
+                        | (if s.info.task_success {
+                            flags::SUCCESS
+                        } else {
+                            0
+                        })
+                        | (if s.info.constraint_violated {
+                            flags::CONSTRAINT
+                        } else {
+                            0
+                        })
+                }
+            };
+            if let Some(s) = step {
+                (t.reward, t.cost) = (s.reward, s.cost);
+            }
+            e.render_into(&mut t.frame)?;
+            steps.push(*t);
+            Ok(())
+        };
+        record(e.as_ref(), 0, &[], None)?;
+        for k in 1.. {
+            policy.act(e.state(), k as usize - 1, &mut action);
+            let s = e.step(&action)?;
+            record(e.as_ref(), k, &action, Some(&s))?;
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+        episodes.push(safepix_learner::dataset::Episode {
+            key: safepix_learner::dataset::StreamKey {
+                actor_id: 0,
+                incarnation: 0,
+                env_index: 0,
+            },
+            episode: index,
+            steps,
+        });
+    }
+    Ok(episodes)
+}
+
+/// `bench mcap`: the dataset writer's two frame encodings side by side on
+/// the same episodes — protobuf `foxglove.RawImage` (the default) and JSON
+/// with base64 data — file size, write and read speed; every file read
+/// back and its frames compared with what was written.
+pub fn mcap(args: &McapBenchArgs) -> anyhow::Result<i32> {
+    use safepix_learner::dataset::{FrameEncoding, McapDataset, read_dataset};
+    let episodes = teacher_episodes(args.env, args.episodes)?;
+    let frames: usize = episodes.iter().map(|e| e.steps.len()).sum();
+    let dir = std::env::temp_dir().join(format!("safepix-bench-mcap-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("create {}", dir.display()))?;
+    let mut out = json!({
+        "env": args.env.name(),
+        "episodes": args.episodes,
+        "frames": frames,
+        "frame_bytes": FRAME_BYTES,
+        "reps": args.reps,
+    });
+    let result = (|| -> anyhow::Result<()> {
+        for (name, encoding) in [
+            ("protobuf", FrameEncoding::Protobuf),
+            ("json", FrameEncoding::Json),
+        ] {
+            let path = dir.join(format!("{name}.mcap"));
+            let (mut write_s, mut read_s) = (f64::INFINITY, f64::INFINITY);
+            for _ in 0..args.reps.max(1) {
+                let t0 = Instant::now();
+                let mut ds = McapDataset::create_with(&path, Default::default(), encoding)?;
+                for e in &episodes {
+                    ds.write_episode(e)?;
+                }
+                ds.finish()?;
+                write_s = write_s.min(t0.elapsed().as_secs_f64());
+                let t0 = Instant::now();
+                let back = read_dataset(&path)?;
+                read_s = read_s.min(t0.elapsed().as_secs_f64());
+                anyhow::ensure!(back.len() == episodes.len(), "{name}: episodes lost");
+                for (b, e) in back.iter().zip(&episodes) {
+                    anyhow::ensure!(
+                        b.frames.len() == e.steps.len()
+                            && b.frames
+                                .iter()
+                                .zip(&e.steps)
+                                .all(|(f, t)| f[..] == t.frame[..]),
+                        "{name}: frames of episode {} differ after reading",
+                        e.episode
+                    );
+                }
+            }
+            let bytes = std::fs::metadata(&path)?.len();
+            out[name] = json!({
+                "file_bytes": bytes,
+                "bytes_per_frame": (bytes as f64 / frames as f64).round(),
+                "write_s": write_s,
+                "write_frames_per_sec": (frames as f64 / write_s).round(),
+                "read_s": read_s,
+                "read_frames_per_sec": (frames as f64 / read_s).round(),
+            });
+        }
+        Ok(())
+    })();
+    std::fs::remove_dir_all(&dir).ok();
+    result?;
+    let ratio = |k: &str| {
+        out["json"][k].as_f64().unwrap_or(0.0) / out["protobuf"][k].as_f64().unwrap_or(1.0)
+    };
+    out["json_over_protobuf"] = json!({
+        "file_bytes": ratio("file_bytes"),
+        "write_s": ratio("write_s"),
+        "read_s": ratio("read_s"),
     });
     if args.json {
         println!("{out}");

@@ -110,6 +110,9 @@ enum BenchCommand {
     Pipeline(bench::PipelineBenchArgs),
     /// One learner update or actor plan: milliseconds per call.
     Learner(bench::LearnerBenchArgs),
+    /// The MCAP dataset writer's frame encodings side by side: protobuf
+    /// (the default) and JSON with base64; file size, write and read speed.
+    Mcap(bench::McapBenchArgs),
 }
 
 /// The burn device of a process.
@@ -406,6 +409,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Bench(BenchCommand::Env(args))) => bench::env(&args),
         Some(Command::Bench(BenchCommand::Pipeline(args))) => bench::pipeline(&args),
         Some(Command::Bench(BenchCommand::Learner(args))) => bench::learner(&args),
+        Some(Command::Bench(BenchCommand::Mcap(args))) => bench::mcap(&args),
         Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
         Some(Command::Pretrain(args)) => crate::pretrain::run(&args),
         Some(Command::Train(args)) => crate::train::run(&args),

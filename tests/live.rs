@@ -26,29 +26,7 @@ fn a_foxglove_client_receives_camera_frames_and_scalars_during_a_run() {
     cmd.arg("--run-dir").arg(tmp.path().join("run"));
     let mut run = Running::start(cmd);
 
-    // Connect once the learner serves (bounded).
-    let deadline = Instant::now() + Duration::from_secs(120);
-    let stream = loop {
-        if let Ok(s) = TcpStream::connect(("127.0.0.1", port)) {
-            break s;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the live view never listened on {port}"
-        );
-        run.drain();
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    stream
-        .set_read_timeout(Some(Duration::from_millis(500)))
-        .unwrap();
-    let mut request = format!("ws://127.0.0.1:{port}")
-        .into_client_request()
-        .unwrap();
-    request
-        .headers_mut()
-        .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
-    let (mut ws, _) = tungstenite::client(request, stream).expect("WebSocket handshake");
+    let mut ws = connect(port, &mut run, None);
 
     // topic → channel id, from the server's advertisements; subscription id → topic.
     let mut channels: BTreeMap<String, u64> = BTreeMap::new();
@@ -122,4 +100,219 @@ fn a_foxglove_client_receives_camera_frames_and_scalars_during_a_run() {
     assert!(status.success(), "the run failed: {status:?}");
     let summary = run.json();
     assert_eq!(summary["frames"]["balanced"], true, "{}", summary["frames"]);
+}
+
+/// A WebSocket client of the live view on `port`, connected once the
+/// learner serves (bounded), its socket's receive buffer `rcvbuf` bytes when
+/// given (set before connecting, so the window stays that small).
+fn connect(port: u16, run: &mut Running, rcvbuf: Option<i32>) -> tungstenite::WebSocket<TcpStream> {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let stream = loop {
+        if let Ok(s) = tcp_connect(port, rcvbuf) {
+            break s;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the live view never listened on {port}"
+        );
+        run.drain();
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    stream
+        .set_read_timeout(Some(Duration::from_millis(500)))
+        .unwrap();
+    let mut request = format!("ws://127.0.0.1:{port}")
+        .into_client_request()
+        .unwrap();
+    request
+        .headers_mut()
+        .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
+    tungstenite::client(request, stream)
+        .expect("WebSocket handshake")
+        .0
+}
+
+fn tcp_connect(port: u16, rcvbuf: Option<i32>) -> std::io::Result<TcpStream> {
+    use std::os::fd::FromRawFd;
+    let Some(size) = rcvbuf else {
+        return TcpStream::connect(("127.0.0.1", port));
+    };
+    // SAFETY: plain socket calls on a descriptor this function owns; it is
+    // closed on every error path and handed to TcpStream on success.
+    unsafe {
+        let fd = libc::socket(libc::AF_INET, libc::SOCK_STREAM | libc::SOCK_CLOEXEC, 0);
+        if fd < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let stream = TcpStream::from_raw_fd(fd);
+        let r = libc::setsockopt(
+            fd,
+            libc::SOL_SOCKET,
+            libc::SO_RCVBUF,
+            (&size as *const i32).cast(),
+            std::mem::size_of::<i32>() as libc::socklen_t,
+        );
+        if r != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let addr = libc::sockaddr_in {
+            sin_family: libc::AF_INET as libc::sa_family_t,
+            sin_port: port.to_be(),
+            sin_addr: libc::in_addr {
+                s_addr: u32::from(std::net::Ipv4Addr::LOCALHOST).to_be(),
+            },
+            sin_zero: [0; 8],
+        };
+        let r = libc::connect(
+            fd,
+            (&addr as *const libc::sockaddr_in).cast(),
+            std::mem::size_of::<libc::sockaddr_in>() as libc::socklen_t,
+        );
+        if r != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(stream)
+    }
+}
+
+/// Reads the live view until every topic of `wanted` is advertised and
+/// subscribed; returns the subscription ids' topics.
+fn subscribe(
+    ws: &mut tungstenite::WebSocket<TcpStream>,
+    run: &mut Running,
+    wanted: &[&str],
+) -> BTreeMap<u32, String> {
+    let mut subscribed: BTreeMap<u32, String> = BTreeMap::new();
+    let deadline = Instant::now() + Duration::from_secs(180);
+    while subscribed.len() < wanted.len() {
+        assert!(
+            Instant::now() < deadline,
+            "{wanted:?} not all advertised; subscribed {subscribed:?}"
+        );
+        run.drain();
+        let message = match ws.read() {
+            Ok(m) => m,
+            Err(tungstenite::Error::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                continue;
+            }
+            Err(e) => panic!("the live view's connection failed: {e}"),
+        };
+        let Message::Text(text) = message else {
+            continue;
+        };
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        if v["op"] != "advertise" {
+            continue;
+        }
+        for c in v["channels"].as_array().unwrap() {
+            let topic = c["topic"].as_str().unwrap().to_owned();
+            if wanted.contains(&topic.as_str()) && !subscribed.values().any(|t| t == &topic) {
+                let sub = subscribed.len() as u32 + 1;
+                let op = serde_json::json!({
+                    "op": "subscribe",
+                    "subscriptions": [{"id": sub, "channelId": c["id"]}],
+                });
+                ws.send(Message::text(op.to_string())).unwrap();
+                subscribed.insert(sub, topic);
+            }
+        }
+    }
+    subscribed
+}
+
+/// A deterministic Safe SLAC smoke run (one actor in lockstep), with a live
+/// view on `port` when given.
+fn deterministic_run(run_dir: &std::path::Path, port: Option<u16>) -> Running {
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
+    cmd.args(["--preset", "smoke", "--deterministic"]);
+    cmd.args(["--set", "slac.env_steps=10000"]);
+    if let Some(port) = port {
+        cmd.arg("--live").arg(port.to_string());
+    }
+    cmd.arg("--run-dir").arg(run_dir);
+    Running::start(cmd)
+}
+
+fn metrics_lines(run_dir: &std::path::Path, kind: &str) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|l| l["kind"] == kind)
+        .collect()
+}
+
+#[test]
+fn a_stalled_live_client_changes_nothing_in_the_run() {
+    let tmp = TempDir::new("live-stalled");
+    let port = 20_000 + (std::process::id().wrapping_add(7919) % 20_000) as u16;
+    let live_dir = tmp.path().join("live");
+    let mut run = deterministic_run(&live_dir, Some(port));
+    // A client with a 4 KiB receive window subscribes to the camera and the
+    // scalars, then never reads again for the rest of the run: the server's
+    // sends to it back up at once (a frame is 12 KiB).
+    let mut ws = connect(port, &mut run, Some(4096));
+    let topics = subscribe(
+        &mut ws,
+        &mut run,
+        &["/actor/0/camera", "/slac/episode", "/slac/update"],
+    );
+    assert_eq!(topics.len(), 3);
+    let status = run.wait(WATCHDOG);
+    assert!(
+        status.success(),
+        "the run with a stalled client failed: {status:?}"
+    );
+    let with_stalled = run.json();
+    // The stall was real: bytes the server sent wait unread in the socket.
+    let mut unread: libc::c_int = 0;
+    // SAFETY: FIONREAD writes one int for a valid socket descriptor.
+    let r = unsafe {
+        libc::ioctl(
+            std::os::fd::AsRawFd::as_raw_fd(ws.get_ref()),
+            libc::FIONREAD,
+            &mut unread,
+        )
+    };
+    assert_eq!(r, 0);
+    assert!(unread > 0, "the client was sent nothing after it stalled");
+    drop(ws);
+
+    let plain_dir = tmp.path().join("plain");
+    let mut run = deterministic_run(&plain_dir, None);
+    assert!(run.wait(WATCHDOG).success(), "{:?}", run.err_lines);
+    let plain = run.json();
+
+    assert_eq!(
+        with_stalled["frames"]["balanced"], true,
+        "{}",
+        with_stalled["frames"]
+    );
+    for key in [
+        "updates",
+        "env_steps",
+        "episodes",
+        "lambda",
+        "eval_reward_return",
+        "eval_cost_return",
+    ] {
+        assert_eq!(with_stalled[key], plain[key], "{key}");
+    }
+    assert_eq!(
+        with_stalled["frames"]["send_failures"], plain["frames"]["send_failures"],
+        "send failures"
+    );
+    for kind in ["episode", "eval"] {
+        assert_eq!(
+            metrics_lines(&live_dir, kind),
+            metrics_lines(&plain_dir, kind),
+            "the {kind} lines differ with a stalled live client"
+        );
+    }
 }

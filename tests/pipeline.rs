@@ -155,9 +155,17 @@ fn assert_frames_share_their_steps_log_time(path: &std::path::Path, episodes: us
         match m.channel.topic.as_str() {
             "/camera/rgb" => {
                 assert!(frame.is_none(), "two frames without a step between them");
-                let image: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
-                let stamp = image["timestamp"]["sec"].as_u64().unwrap() * 1_000_000_000
-                    + image["timestamp"]["nsec"].as_u64().unwrap();
+                use foxglove::Decode as _;
+                assert_eq!(m.channel.message_encoding, "protobuf");
+                assert_eq!(
+                    m.channel.schema.as_ref().map(|s| s.encoding.as_str()),
+                    Some("protobuf")
+                );
+                let image = foxglove::messages::RawImage::decode(&m.data[..]).unwrap();
+                assert_eq!((image.width, image.height, image.step), (64, 64, 192));
+                assert_eq!((image.encoding.as_str(), image.data.len()), ("rgb8", 12288));
+                let ts = image.timestamp.expect("an image timestamp");
+                let stamp = u64::from(ts.sec()) * 1_000_000_000 + u64::from(ts.nsec());
                 assert_eq!(stamp, t, "the image's timestamp is its log time");
                 frame = Some(t);
             }

@@ -2,8 +2,10 @@
 //!
 //! Layout of a file written by [`McapDataset`] (documented for users in
 //! `docs/DATASET.md`):
-//! - `/camera/rgb` — schema `foxglove.RawImage` (JSON Schema, JSON messages,
-//!   `data` base64): the 64×64 RGB8 observation of every message.
+//! - `/camera/rgb` — schema `foxglove.RawImage` (protobuf, the Foxglove SDK's
+//!   own schema; files written before it carry JSON with `data` in base64,
+//!   `FrameEncoding::Json`, and read the same): the 64×64 RGB8 observation
+//!   of every message.
 //! - `/episode/step` — schema `safepix.Step`: episode index, step, true state,
 //!   action, reward, cost, flags and their names, policy version, origin.
 //! - `/episode/summary` — schema `safepix.EpisodeSummary`: one per episode after
@@ -105,6 +107,17 @@ pub struct StepRecord {
 struct Time {
     sec: u64,
     nsec: u32,
+}
+
+/// How `/camera/rgb` frames are written. Protobuf is the default: the
+/// smaller file and the faster writer (`safepix bench mcap`, BENCHMARKS.md).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum FrameEncoding {
+    /// `foxglove.RawImage` in protobuf, its schema the SDK's descriptor.
+    #[default]
+    Protobuf,
+    /// `foxglove.RawImage` as JSON with a JSON Schema, `data` in base64.
+    Json,
 }
 
 /// `foxglove.RawImage` as JSON.
@@ -210,6 +223,9 @@ pub enum DatasetError {
 pub struct McapDataset {
     path: PathBuf,
     writer: mcap::Writer<BufWriter<File>>,
+    encoding: FrameEncoding,
+    /// A frame's encoded message, reused.
+    frame_buf: Vec<u8>,
     frame_channel: u16,
     step_channel: u16,
     summary_channel: u16,
@@ -236,6 +252,15 @@ impl std::fmt::Debug for McapDataset {
 impl McapDataset {
     /// Creates the file and its channels; `metadata` goes into a `safepix` metadata record.
     pub fn create(path: &Path, metadata: BTreeMap<String, String>) -> Result<Self, DatasetError> {
+        Self::create_with(path, metadata, FrameEncoding::default())
+    }
+
+    /// `create`, its frames in `encoding`.
+    pub fn create_with(
+        path: &Path,
+        metadata: BTreeMap<String, String>,
+        encoding: FrameEncoding,
+    ) -> Result<Self, DatasetError> {
         let file = File::create(path).map_err(|source| DatasetError::Create {
             path: path.to_owned(),
             source,
@@ -251,16 +276,32 @@ impl McapDataset {
             .create(BufWriter::new(file))
             .map_err(mcap_err)?;
         let none = BTreeMap::new();
-        let s = writer
-            .add_schema(
-                "foxglove.RawImage",
-                "jsonschema",
-                RAW_IMAGE_SCHEMA.as_bytes(),
-            )
-            .map_err(mcap_err)?;
-        let frame_channel = writer
-            .add_channel(s, TOPIC_FRAME, "json", &none)
-            .map_err(mcap_err)?;
+        let frame_channel = match encoding {
+            FrameEncoding::Protobuf => {
+                use foxglove::Encode as _;
+                let schema = foxglove::messages::RawImage::get_schema()
+                    .expect("foxglove.RawImage has a schema");
+                let s = writer
+                    .add_schema(&schema.name, &schema.encoding, &schema.data)
+                    .map_err(mcap_err)?;
+                let message_encoding = foxglove::messages::RawImage::get_message_encoding();
+                writer
+                    .add_channel(s, TOPIC_FRAME, &message_encoding, &none)
+                    .map_err(mcap_err)?
+            }
+            FrameEncoding::Json => {
+                let s = writer
+                    .add_schema(
+                        "foxglove.RawImage",
+                        "jsonschema",
+                        RAW_IMAGE_SCHEMA.as_bytes(),
+                    )
+                    .map_err(mcap_err)?;
+                writer
+                    .add_channel(s, TOPIC_FRAME, "json", &none)
+                    .map_err(mcap_err)?
+            }
+        };
         let s = writer
             .add_schema("safepix.Step", "jsonschema", STEP_SCHEMA.as_bytes())
             .map_err(mcap_err)?;
@@ -286,6 +327,8 @@ impl McapDataset {
         Ok(Self {
             path: path.to_owned(),
             writer,
+            encoding,
+            frame_buf: Vec::new(),
             frame_channel,
             step_channel,
             summary_channel,
@@ -325,20 +368,41 @@ impl McapDataset {
         for t in &episode.steps {
             // The frame and the step record of one instant share its log time.
             let log_time = self.tick * TICK_NS;
-            let image = RawImage {
-                timestamp: Time {
-                    sec: log_time / 1_000_000_000,
-                    nsec: (log_time % 1_000_000_000) as u32,
-                },
-                frame_id: "camera".into(),
-                width: FRAME_SIDE as u32,
-                height: FRAME_SIDE as u32,
-                encoding: "rgb8".into(),
-                step: (FRAME_SIDE * 3) as u32,
-                data: B64.encode(t.frame),
-            };
-            let bytes = serde_json::to_vec(&image).expect("RawImage serializes");
-            self.put(self.frame_channel, &bytes)?;
+            let (sec, nsec) = (log_time / 1_000_000_000, (log_time % 1_000_000_000) as u32);
+            let side = FRAME_SIDE as u32;
+            let mut bytes = std::mem::take(&mut self.frame_buf);
+            bytes.clear();
+            match self.encoding {
+                FrameEncoding::Protobuf => {
+                    use foxglove::Encode as _;
+                    foxglove::messages::RawImage {
+                        timestamp: Some(foxglove::messages::Timestamp::new(sec as u32, nsec)),
+                        frame_id: "camera".into(),
+                        width: side,
+                        height: side,
+                        encoding: "rgb8".into(),
+                        step: side * 3,
+                        data: t.frame.to_vec().into(),
+                    }
+                    .encode(&mut bytes)
+                    .expect("a Vec grows to fit");
+                }
+                FrameEncoding::Json => {
+                    let image = RawImage {
+                        timestamp: Time { sec, nsec },
+                        frame_id: "camera".into(),
+                        width: side,
+                        height: side,
+                        encoding: "rgb8".into(),
+                        step: side * 3,
+                        data: B64.encode(t.frame),
+                    };
+                    serde_json::to_writer(&mut bytes, &image).expect("RawImage serializes");
+                }
+            }
+            let put = self.put(self.frame_channel, &bytes);
+            self.frame_buf = bytes;
+            put?;
             let record = step_record(index, t);
             let bytes = serde_json::to_vec(&record).expect("StepRecord serializes");
             self.put(self.step_channel, &bytes)?;
@@ -505,11 +569,46 @@ pub fn read_dataset(path: &Path) -> Result<Vec<RecordedEpisode>, DatasetError> {
         })?;
         match message.channel.topic.as_str() {
             TOPIC_FRAME => {
-                let image: RawImage = serde_json::from_slice(&message.data)
-                    .map_err(|e| malformed(TOPIC_FRAME, e.to_string()))?;
-                let data = B64
-                    .decode(image.data)
-                    .map_err(|e| malformed(TOPIC_FRAME, e.to_string()))?;
+                let (width, height, encoding, data) =
+                    match message.channel.message_encoding.as_str() {
+                        "protobuf" => {
+                            use foxglove::Decode as _;
+                            let image = foxglove::messages::RawImage::decode(&message.data[..])
+                                .map_err(|e| malformed(TOPIC_FRAME, e.to_string()))?;
+                            (
+                                image.width,
+                                image.height,
+                                image.encoding,
+                                image.data.to_vec(),
+                            )
+                        }
+                        "json" => {
+                            let image: RawImage = serde_json::from_slice(&message.data)
+                                .map_err(|e| malformed(TOPIC_FRAME, e.to_string()))?;
+                            let data = B64
+                                .decode(image.data)
+                                .map_err(|e| malformed(TOPIC_FRAME, e.to_string()))?;
+                            (image.width, image.height, image.encoding, data)
+                        }
+                        other => {
+                            return Err(malformed(
+                                TOPIC_FRAME,
+                                format!("message encoding {other:?} (protobuf or json expected)"),
+                            ));
+                        }
+                    };
+                let side = FRAME_SIDE as u32;
+                if (width, height, encoding.as_str()) != (side, side, "rgb8")
+                    || data.len() != FRAME_SIDE * FRAME_SIDE * 3
+                {
+                    return Err(malformed(
+                        TOPIC_FRAME,
+                        format!(
+                            "a {width}×{height} {encoding} frame of {} bytes ({side}×{side} rgb8 expected)",
+                            data.len()
+                        ),
+                    ));
+                }
                 pending_frame = Some(data);
             }
             TOPIC_STEP => {
@@ -540,4 +639,101 @@ pub fn read_dataset(path: &Path) -> Result<Vec<RecordedEpisode>, DatasetError> {
         }
     }
     Ok(episodes.into_values().collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(frames: u8) -> Episode {
+        let steps = (0..frames)
+            .map(|k| {
+                // SAFETY: a transition is plain data; all zero bytes is valid.
+                let mut t: Transition = unsafe { std::mem::zeroed() };
+                t.header.step = u32::from(k);
+                t.flags = if k == 0 { flags::FIRST } else { 0 };
+                if k + 1 == frames {
+                    t.flags |= flags::TERMINAL;
+                }
+                for (i, p) in t.frame.iter_mut().enumerate() {
+                    *p = (i as u8).wrapping_mul(k.wrapping_add(7));
+                }
+                t
+            })
+            .collect();
+        Episode {
+            key: StreamKey {
+                actor_id: 0,
+                incarnation: 0,
+                env_index: 0,
+            },
+            episode: 0,
+            steps,
+        }
+    }
+
+    #[test]
+    fn both_frame_encodings_read_back_the_frames_written() {
+        let dir = std::env::temp_dir().join(format!("safepix-dataset-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ep = episode(5);
+        for (name, encoding) in [
+            ("protobuf", FrameEncoding::Protobuf),
+            ("json", FrameEncoding::Json),
+        ] {
+            let path = dir.join(format!("{name}.mcap"));
+            let mut ds = McapDataset::create_with(&path, BTreeMap::new(), encoding).unwrap();
+            ds.write_episode(&ep).unwrap();
+            ds.write_episode(&ep).unwrap();
+            assert_eq!(ds.finish().unwrap(), 2);
+            let back = read_dataset(&path).unwrap();
+            assert_eq!(back.len(), 2, "{name}");
+            for b in &back {
+                assert_eq!(b.frames.len(), ep.steps.len(), "{name}");
+                for (f, t) in b.frames.iter().zip(&ep.steps) {
+                    assert_eq!(f[..], t.frame[..], "{name}: a frame changed");
+                }
+            }
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_frame_of_the_wrong_size_is_refused_by_name() {
+        use foxglove::Encode as _;
+        let dir = std::env::temp_dir().join(format!("safepix-dataset-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("bad.mcap");
+        let mut w = mcap::Writer::new(BufWriter::new(File::create(&path).unwrap())).unwrap();
+        let schema = foxglove::messages::RawImage::get_schema().unwrap();
+        let s = w
+            .add_schema(&schema.name, &schema.encoding, &schema.data)
+            .unwrap();
+        let c = w
+            .add_channel(s, TOPIC_FRAME, "protobuf", &BTreeMap::new())
+            .unwrap();
+        let mut buf = Vec::new();
+        foxglove::messages::RawImage {
+            width: 32,
+            height: 32,
+            encoding: "rgb8".into(),
+            step: 96,
+            data: vec![0u8; 32 * 32 * 3].into(),
+            ..Default::default()
+        }
+        .encode(&mut buf)
+        .unwrap();
+        let header = mcap::records::MessageHeader {
+            channel_id: c,
+            sequence: 0,
+            log_time: 0,
+            publish_time: 0,
+        };
+        w.write_to_known_channel(&header, &buf).unwrap();
+        w.finish().unwrap();
+        drop(w);
+        let err = read_dataset(&path).unwrap_err().to_string();
+        assert!(err.contains("32×32 rgb8 frame"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }

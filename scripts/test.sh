@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The project's test command (README): the whole workspace in the release
-# profile, including the real multi-process integration tests.
+# profile, including the real multi-process integration tests, then the
+# Python tap reader's tests against the binary it built.
 #
 # The one wgpu test needs a Vulkan driver; on a machine without a GPU that is
 # Mesa's software driver (Debian package mesa-vulkan-drivers), installed here
@@ -38,4 +39,19 @@ else
     echo "test: strace cannot trace here; the crash-consistency tests will skip and say so"
 fi
 
-exec cargo test --release --workspace --locked "$@"
+cargo test --release --workspace --locked "$@"
+
+# The Python tap reader (python/safepix_tap) against real runs of the binary
+# just built: installed with pip from the checkout into a venv beside the
+# build (iceoryx2 0.10.0 and numpy, plus mcap readers for the test).
+if [ $# -eq 0 ]; then
+    TARGET="${CARGO_TARGET_DIR:-target}"
+    VENV="$TARGET/py-venv"
+    if [ ! -x "$VENV/bin/python" ]; then
+        echo "test: creating $VENV for the Python tap tests"
+        python3 -m venv "$VENV"
+    fi
+    "$VENV/bin/python" -m pip install -q --disable-pip-version-check "./python[test]"
+    SAFEPIX_BIN="$TARGET/release/safepix" PYTHONPATH=python \
+        "$VENV/bin/python" -m unittest discover -s python/tests -v
+fi

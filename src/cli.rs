@@ -36,6 +36,13 @@ enum Command {
     /// Write what the agent sees as a PNG: the frame after `--steps` steps of a
     /// scripted policy from a seeded reset (0 = the reset frame).
     Snapshot(crate::snapshot::SnapshotArgs),
+    /// Print the shared-memory contract as JSON: message types (pinned names,
+    /// sizes, field offsets), flags, and a run's service names and iceoryx2
+    /// configuration (what foreign readers such as python/safepix_tap mirror).
+    Layout {
+        #[arg(long, value_parser = parse_hex, default_value = "0")]
+        run_id: u64,
+    },
     /// Remove the shared memory and files of runs whose processes are all dead
     /// (every run on this host, or one with `--run-id`).
     Cleanup {
@@ -411,6 +418,13 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Bench(BenchCommand::Learner(args))) => bench::learner(&args),
         Some(Command::Bench(BenchCommand::Mcap(args))) => bench::mcap(&args),
         Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
+        Some(Command::Layout { run_id }) => {
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&crate::layout::layout(run_id))?
+            );
+            Ok(0)
+        }
         Some(Command::Pretrain(args)) => crate::pretrain::run(&args),
         Some(Command::Train(args)) => crate::train::run(&args),
         Some(Command::Resume { run_dir }) => crate::train::resume(&run_dir),

@@ -4,6 +4,7 @@
 mod bench;
 mod cli;
 mod config;
+mod layout;
 mod plots;
 mod pretrain;
 mod seeds;

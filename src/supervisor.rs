@@ -201,8 +201,30 @@ pub fn common_args(
     .into()
 }
 
-/// Removes the run's shared memory once all its processes are gone.
+/// How long the clean-up waits for tools (tap readers) to let go of a run
+/// whose own processes are gone.
+const TOOLS_GRACE: Duration = Duration::from_secs(3);
+
+/// Removes the run's shared memory once all its processes are gone. Tools
+/// still reading the run's tap get a few seconds to notice the learner is
+/// gone and leave; one that does not keeps the files until it exits
+/// (then `safepix cleanup`, or the next run's sweep, removes them).
 pub fn cleanup(run_id: u64) {
+    let deadline = Instant::now() + TOOLS_GRACE;
+    while topology::alive_run_nodes(run_id) == Ok(0)
+        && topology::alive_nodes(run_id).is_ok_and(|n| n > 0)
+        && Instant::now() < deadline
+    {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    if topology::alive_run_nodes(run_id) == Ok(0)
+        && let Ok(n @ 1..) = topology::alive_nodes(run_id)
+    {
+        eprintln!(
+            "safepix: {n} tool(s) still read run {run_id:016x}; its shared memory stays until they exit (then `safepix cleanup --run-id {run_id:016x}`)"
+        );
+        return;
+    }
     match topology::cleanup_run(run_id) {
         Ok(c) => {
             if c.dead_nodes > 0 {

@@ -26,6 +26,7 @@ pub mod replay;
 pub mod replay_log;
 pub mod slac_online;
 pub mod socket;
+pub mod tap;
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
@@ -122,6 +123,8 @@ pub struct LearnerReport {
     /// Safe SLAC mode: the run's figures (evaluation returns, λ, …).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub slac: Option<serde_json::Value>,
+    /// What the run's tap sent to tools (`tap.rs`).
+    pub tap: tap::TapReport,
 }
 
 /// Line the learner prints on stdout once every service exists.
@@ -233,6 +236,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                 cfg.run_id
             )
         })?;
+    tap::start(&node, cfg.run_id, cfg.advertised_schema).context("create the run's tap")?;
     topology::make_run_private(cfg.run_id).context("make the run's shared memory private")?;
 
     let mut dataset = match &cfg.mode {
@@ -419,6 +423,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             let (valid, completed) = ingest.accept_checked(sample.payload());
             if valid {
                 live::frame(sample.payload());
+                tap::transition(sample.payload());
             }
             if valid && let Some(s) = &mut slac {
                 s.on_transition(sample.payload())?;
@@ -498,6 +503,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             // Late joiners get the history (weights, control) on the next update.
             ports.weights.update_connections().ok();
             ports.control.update_connections().ok();
+            tap::update_connections();
         }
         if let (Some(s), Some(t0)) = (bench_seconds, first_frame)
             && t0.elapsed().as_secs_f64() >= s
@@ -605,7 +611,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         let waited = started_leaving.elapsed();
         if waited >= Duration::from_secs(5)
             || (waited >= Duration::from_millis(200)
-                && topology::alive_nodes(cfg.run_id).is_ok_and(|n| n <= 1))
+                && topology::alive_run_nodes(cfg.run_id).is_ok_and(|n| n <= 1))
         {
             break;
         }
@@ -614,5 +620,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
     while let Ok(Some(_)) = ports.transitions.receive() {
         report.frames_after_stop += 1;
     }
+    report.tap = tap::report();
+    tap::stop();
     Ok(report)
 }

@@ -77,6 +77,7 @@ impl MetricsLog {
         writeln!(self.file, "{line}").context("write metrics.jsonl")?;
         self.file.flush().context("write metrics.jsonl")?;
         crate::live::scalars(topic, &line);
+        crate::tap::scalars(topic, &line);
         self.scalars.push((topic, line));
         Ok(())
     }

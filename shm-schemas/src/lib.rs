@@ -226,6 +226,31 @@ pub struct ActorStatus {
     pub frames_per_sec: f64,
 }
 
+/// Bytes of a [`ScalarsLine`]'s topic (NUL-padded).
+pub const SCALARS_TOPIC_BYTES: usize = 32;
+/// Bytes of a [`ScalarsLine`]'s JSON text: the line and the header make 16 KiB.
+pub const SCALARS_TEXT_BYTES: usize = 16_384 - 56;
+
+/// One training-scalars line on the run's tap, learner → tools (lossy): a
+/// `metrics.jsonl` line as the learner writes it, with its MCAP topic.
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+#[type_name("safepix/ScalarsLine/v1")]
+pub struct ScalarsLine {
+    pub schema_version: u32,
+    /// Bytes of `text` in use.
+    pub text_len: u32,
+    pub run_id: u64,
+    /// Lines the tap has published before this one: a gap is what a slow
+    /// tool missed.
+    pub seq: u64,
+    /// `/ls3/episode`, `/ls3/update`, `/slac/episode`, `/slac/update` or
+    /// `/slac/eval`, UTF-8, NUL-padded.
+    pub topic: [u8; SCALARS_TOPIC_BYTES],
+    /// The JSON object, UTF-8.
+    pub text: [u8; SCALARS_TEXT_BYTES],
+}
+
 /// The weights checksum: 64-bit FNV-1a over little-endian 8-byte words, then
 /// over the tail bytes, then the length. Fast enough for MB-sized snapshots.
 pub fn checksum(bytes: &[u8]) -> u64 {
@@ -456,6 +481,10 @@ mod tests {
         assert_eq!(size_of::<WeightsHeader>(), 48);
         assert_eq!(size_of::<Control>(), 32);
         assert_eq!(size_of::<ActorStatus>(), 72);
+        assert_eq!(offset_of!(ScalarsLine, topic), 24);
+        assert_eq!(offset_of!(ScalarsLine, text), 56);
+        assert_eq!(size_of::<ScalarsLine>(), 16_384);
+        assert_eq!(align_of::<ScalarsLine>(), 8);
     }
 
     #[test]
@@ -469,6 +498,7 @@ mod tests {
                 <WeightsHeader as ZeroCopySend>::type_name(),
                 <Control as ZeroCopySend>::type_name(),
                 <ActorStatus as ZeroCopySend>::type_name(),
+                <ScalarsLine as ZeroCopySend>::type_name(),
             ]
         };
         for n in names {

@@ -26,7 +26,7 @@ use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::AttributeSet;
 
-use crate::{ActorStatus, Control, SCHEMA_VERSION, Transition, WeightsHeader};
+use crate::{ActorStatus, Control, SCHEMA_VERSION, ScalarsLine, Transition, WeightsHeader};
 
 /// Event id the learner receives when an actor's notifier died (dead-node clean-up).
 pub const EVENT_ACTOR_DEAD: EventId = EventId::new(1);
@@ -83,6 +83,9 @@ pub struct ServiceNames {
     pub weights: String,
     pub control: String,
     pub status: String,
+    /// The tap (lossy, for tools): validated transitions, training scalars.
+    pub tap_transitions: String,
+    pub tap_scalars: String,
 }
 
 impl ServiceNames {
@@ -93,6 +96,8 @@ impl ServiceNames {
             weights: format!("{base}/weights"),
             control: format!("{base}/control"),
             status: format!("{base}/status"),
+            tap_transitions: format!("{base}/tap/transitions"),
+            tap_scalars: format!("{base}/tap/scalars"),
         }
     }
 }
@@ -274,6 +279,32 @@ pub struct Cleanup {
 }
 
 /// Nodes of a run that are still alive.
+/// Whether a node is one of the run's own processes (its learner or an
+/// actor), not a tool reading it (the tap's readers).
+pub fn is_run_process(name: &str) -> bool {
+    name == LEARNER_NODE_NAME || parse_actor_node_name(name).is_some()
+}
+
+/// Alive nodes of the run's own processes (`is_run_process`): tools do not
+/// count, so a tool never holds a run's shutdown up.
+pub fn alive_run_nodes(run_id: u64) -> Result<usize, TopologyError> {
+    let cfg = iceoryx_config(run_id)?;
+    let mut alive = 0;
+    Node::<ipc::Service>::list(&cfg, |state| {
+        if let NodeState::Alive(view) = &state
+            && view
+                .details()
+                .as_ref()
+                .is_some_and(|d| is_run_process(&d.name().to_string()))
+        {
+            alive += 1;
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(iox("list nodes"))?;
+    Ok(alive)
+}
+
 pub fn alive_nodes(run_id: u64) -> Result<usize, TopologyError> {
     let cfg = iceoryx_config(run_id)?;
     let mut alive = 0;
@@ -522,6 +553,96 @@ pub fn create_learner<S: Service>(
             .default_event_id(EVENT_CONTROL)
             .create()
             .map_err(iox("control notifier"))?,
+    })
+}
+
+/// Subscriber slots of each tap service: tools reading a run at once (a
+/// killed tool's slot is freed when the learner reaps its node).
+pub const TAP_TOOLS: usize = 4;
+/// Samples a tool's queue holds before the oldest is overwritten.
+pub const TAP_BUFFER: usize = 64;
+
+/// The learner's ends of the run's tap: a lossy copy, for tools, of what
+/// the learner validated and logged. Safe overflow: a tool that stops
+/// reading loses its oldest samples, never holds the learner up.
+#[derive(Debug)]
+pub struct TapPorts<S: Service> {
+    pub transitions: Publisher<S, Transition, ()>,
+    pub scalars: Publisher<S, ScalarsLine, ()>,
+    transitions_service:
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, Transition, ()>,
+    scalars_service:
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, ScalarsLine, ()>,
+}
+
+impl<S: Service> TapPorts<S> {
+    /// Tools subscribed to the transitions (a dead tool counts until reaped).
+    pub fn transition_readers(&self) -> usize {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        self.transitions_service
+            .dynamic_config()
+            .number_of_subscribers()
+    }
+
+    /// Tools subscribed to the scalars.
+    pub fn scalar_readers(&self) -> usize {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        self.scalars_service
+            .dynamic_config()
+            .number_of_subscribers()
+    }
+}
+
+/// Creates the run's tap services (`safepix/<run>/tap/transitions`,
+/// `…/tap/scalars`, the run's schema attributes) and the learner's publishers.
+pub fn create_tap<S: Service>(
+    node: &Node<S>,
+    run_id: u64,
+    schema_version: u32,
+) -> Result<TapPorts<S>, TopologyError> {
+    let names = ServiceNames::new(run_id);
+    let attrs = specifier(run_id, schema_version)?;
+    // The learner, the tools, and as many dead tools not yet reaped.
+    let nodes = 1 + 2 * TAP_TOOLS;
+    let transitions_service = node
+        .service_builder(&service_name(&names.tap_transitions)?)
+        .publish_subscribe::<Transition>()
+        .max_publishers(1)
+        .max_subscribers(TAP_TOOLS)
+        .max_nodes(nodes)
+        .subscriber_max_buffer_size(TAP_BUFFER)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .create_with_attributes(&attrs)
+        .map_err(iox(format!("create {}", names.tap_transitions)))?;
+    let scalars_service = node
+        .service_builder(&service_name(&names.tap_scalars)?)
+        .publish_subscribe::<ScalarsLine>()
+        .max_publishers(1)
+        .max_subscribers(TAP_TOOLS)
+        .max_nodes(nodes)
+        .subscriber_max_buffer_size(TAP_BUFFER)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .create_with_attributes(&attrs)
+        .map_err(iox(format!("create {}", names.tap_scalars)))?;
+    Ok(TapPorts {
+        transitions: transitions_service
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(iox("tap transitions publisher"))?,
+        scalars: scalars_service
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(iox("tap scalars publisher"))?,
+        transitions_service,
+        scalars_service,
     })
 }
 

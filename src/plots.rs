@@ -283,6 +283,96 @@ pub fn seed_curves(run_dirs: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
     Ok(ret.len())
 }
 
+/// `RUN_DIR/plots/seeds.png` of `safepix train --algo safe-slac --seeds`:
+/// per evaluation round (at the env steps of the first seed's round), the
+/// seeds' mean evaluation reward, cost (against the budget) and λ, each with
+/// a band of ± one standard error over seeds; returns the rounds drawn
+/// (those every seed has).
+pub fn slac_seed_curves(run_dirs: &[PathBuf], out: &Path, budget: f64) -> anyhow::Result<usize> {
+    // Per seed, per round: [env steps, reward, cost, λ].
+    let seeds = run_dirs
+        .iter()
+        .map(|d| {
+            let text = std::fs::read_to_string(d.join("metrics.jsonl"))
+                .with_context(|| format!("read {}", d.join("metrics.jsonl").display()))?;
+            let mut rounds = Vec::new();
+            for line in text.lines() {
+                let v: serde_json::Value =
+                    serde_json::from_str(line).context("parse metrics.jsonl")?;
+                if v["kind"] == "eval" {
+                    let get = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+                    rounds.push([
+                        get("env_steps"),
+                        get("reward_return"),
+                        get("cost_return"),
+                        get("lambda"),
+                    ]);
+                }
+            }
+            Ok(rounds)
+        })
+        .collect::<anyhow::Result<Vec<Vec<[f64; 4]>>>>()?;
+    let n = seeds.iter().map(Vec::len).min().unwrap_or(0);
+    let band = |col: usize| -> Vec<(f64, f64, f64)> {
+        (0..n)
+            .map(|i| {
+                let xs: Vec<f64> = seeds.iter().map(|s| s[i][col]).collect();
+                let m = crate::seeds::mean_se(&xs);
+                (seeds[0][i][0], m.mean, m.se.unwrap_or(0.0))
+            })
+            .collect()
+    };
+    let (reward, cost, lambda) = (band(1), band(2), band(3));
+    let x_max = reward.iter().map(|p| p.0).fold(1.0, f64::max);
+    let x = 0.0..x_max * 1.02;
+    let k = run_dirs.len();
+    let spread = |b: &[(f64, f64, f64)]| {
+        b.iter()
+            .flat_map(|p| [p.1 - p.2, p.1 + p.2])
+            .collect::<Vec<_>>()
+    };
+    draw_png(out, 3, |areas| {
+        let (lo, hi) = range(spread(&reward).into_iter(), &[]);
+        let mut top = panel(
+            &areas[0],
+            &format!("Safe SLAC evaluation over {k} seed(s): reward return, mean ± s.e."),
+            x.clone(),
+            pad(lo, hi),
+            ("env steps", "reward return"),
+        )?;
+        mean_band(&mut top, &reward, EVAL_BLUE, "evaluation reward return")?;
+        legend(&mut top, SeriesLabelPosition::UpperLeft)?;
+        let (lo, hi) = range(spread(&cost).into_iter(), &[0.0, budget]);
+        let mut mid = panel(
+            &areas[1],
+            &format!("Safe SLAC evaluation over {k} seed(s): cost return against the budget"),
+            x.clone(),
+            pad(lo, hi),
+            ("env steps", "cost return"),
+        )?;
+        mean_band(&mut mid, &cost, EVAL_RED, "evaluation cost return")?;
+        line(
+            &mut mid,
+            &[(0.0, budget), (x_max, budget)],
+            BLACK,
+            &format!("cost budget d = {budget}"),
+        )?;
+        legend(&mut mid, SeriesLabelPosition::UpperLeft)?;
+        let (lo, hi) = range(spread(&lambda).into_iter(), &[0.0]);
+        let mut bottom = panel(
+            &areas[2],
+            &format!("Lagrange multiplier λ at each evaluation round, {k} seed(s)"),
+            x.clone(),
+            pad(lo, hi),
+            ("env steps", "λ"),
+        )?;
+        mean_band(&mut bottom, &lambda, LAMBDA_PURPLE, "λ, mean ± s.e.")?;
+        legend(&mut bottom, SeriesLabelPosition::UpperLeft)?;
+        Ok(())
+    })?;
+    Ok(n)
+}
+
 /// The range of `values` (padded when flat), including `also`.
 fn range(values: impl Iterator<Item = f64>, also: &[f64]) -> (f64, f64) {
     let (lo, hi) = values

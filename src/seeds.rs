@@ -1,6 +1,8 @@
 //! `safepix train --seeds A..B`: one run per seed into RUN_DIR/seed-S, then
-//! the paper's table, mean ± standard error over seeds of the success and
-//! violation rates (each seed's rates over all its online episodes), in
+//! the paper's table, mean ± standard error over seeds — LS³: of the success
+//! and violation rates (each seed's rates over all its online episodes);
+//! Safe SLAC: of the final evaluation's reward and cost returns (each seed's
+//! mean over its last 5 evaluation rounds, as the paper) — in
 //! RUN_DIR/seeds.md and RUN_DIR/seeds.json, and RUN_DIR/plots/seeds.png (the
 //! seeds' mean curves with ± s.e. bands). The table is rewritten after
 //! every seed, so a stopped sweep keeps what it finished; a seed whose run
@@ -12,7 +14,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::Serialize;
 
-use crate::config::RunConfig;
+use crate::config::{RunConfig, SlacRunConfig};
 use crate::pretrain::{CONFIG_FILE, write_json};
 use crate::train::{TrainArgs, resolve, run_one};
 
@@ -201,6 +203,178 @@ fn write_table(root: &Path, cfg: &RunConfig, rows: &[Row]) -> anyhow::Result<()>
             "success_rate": success,
             "violation_rate": violation,
             "mean_return": ret,
+        }),
+    )
+}
+
+/// Evaluation rounds averaged into a seed's final figures (the paper's 5).
+pub const FINAL_ROUNDS: usize = 5;
+
+#[derive(Debug, Clone, Serialize)]
+struct SlacRow {
+    seed: u64,
+    env_steps: u64,
+    eval_rounds: usize,
+    /// Means over the last `FINAL_ROUNDS` evaluation rounds (fewer if the
+    /// run had fewer).
+    final_reward_return: f64,
+    final_cost_return: f64,
+    /// The last round's.
+    last_reward_return: f64,
+    last_cost_return: f64,
+    lambda: f64,
+    update_pairs: u64,
+    wall_clock_s: f64,
+    reused: bool,
+}
+
+/// A Safe SLAC run's evaluation rounds (reward, cost), in order.
+pub fn slac_eval_rounds(dir: &Path) -> anyhow::Result<Vec<(f64, f64)>> {
+    let path = dir.join("metrics.jsonl");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+    let mut rounds = Vec::new();
+    for line in text.lines() {
+        let v: serde_json::Value =
+            serde_json::from_str(line).with_context(|| format!("parse {}", path.display()))?;
+        if v["kind"] == "eval" {
+            let get = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+            rounds.push((get("reward_return"), get("cost_return")));
+        }
+    }
+    Ok(rounds)
+}
+
+/// `safepix train --algo safe-slac --seeds A..B`.
+pub fn run_slac(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
+    let root = args.base.run_dir.clone().unwrap_or_else(|| {
+        PathBuf::from(format!(
+            "runs/safe-slac-{}-{}-seeds",
+            args.base.env,
+            args.base.preset.name()
+        ))
+    });
+    std::fs::create_dir_all(&root).with_context(|| format!("create {}", root.display()))?;
+    let (mut rows, mut dirs) = (Vec::new(), Vec::new());
+    for &seed in seeds {
+        let mut one = args.clone();
+        one.seeds = None;
+        one.base.seed = seed;
+        let dir = root.join(format!("seed-{seed}"));
+        one.base.run_dir = Some(dir.clone());
+        let cfg = crate::slac::resolve(&one)?;
+        let (summary, reused) = match finished_slac(&dir, &cfg)? {
+            Some(s) => {
+                eprintln!(
+                    "safepix train: seed {seed}: {} holds a finished run of this configuration; reading it",
+                    dir.display()
+                );
+                (s, true)
+            }
+            None => match crate::slac::run_one(&one, &cfg)? {
+                Ok(s) => (s, false),
+                Err(code) => return Ok(code),
+            },
+        };
+        let rounds = slac_eval_rounds(&dir)?;
+        anyhow::ensure!(
+            !rounds.is_empty(),
+            "{}: the run has no evaluation round",
+            dir.display()
+        );
+        let tail = &rounds[rounds.len().saturating_sub(FINAL_ROUNDS)..];
+        let avg = |f: fn(&(f64, f64)) -> f64| tail.iter().map(f).sum::<f64>() / tail.len() as f64;
+        let last = rounds[rounds.len() - 1];
+        rows.push(SlacRow {
+            seed,
+            env_steps: summary["env_steps"].as_u64().unwrap_or(0),
+            eval_rounds: rounds.len(),
+            final_reward_return: avg(|r| r.0),
+            final_cost_return: avg(|r| r.1),
+            last_reward_return: last.0,
+            last_cost_return: last.1,
+            lambda: summary["lambda"].as_f64().unwrap_or(f64::NAN),
+            update_pairs: summary["updates"].as_u64().unwrap_or(0),
+            wall_clock_s: summary["wall_clock_s"].as_f64().unwrap_or(f64::NAN),
+            reused,
+        });
+        write_slac_table(&root, &cfg, &rows)?;
+        dirs.push(dir);
+        crate::plots::slac_seed_curves(
+            &dirs,
+            &root.join("plots").join("seeds.png"),
+            cfg.slac.lagrange.budget,
+        )?;
+    }
+    let table = std::fs::read_to_string(root.join("seeds.md"))?;
+    eprint!("{table}");
+    let table: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("seeds.json"))?)?;
+    println!("{table}");
+    Ok(0)
+}
+
+/// The summary of a finished Safe SLAC run in `dir` whose configuration is `cfg`.
+fn finished_slac(dir: &Path, cfg: &SlacRunConfig) -> anyhow::Result<Option<serde_json::Value>> {
+    let Ok(text) = std::fs::read_to_string(dir.join("summary.json")) else {
+        return Ok(None);
+    };
+    let summary: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("parse {}", dir.join("summary.json").display()))?;
+    let same = std::fs::read_to_string(dir.join(CONFIG_FILE))
+        .ok()
+        .and_then(|t| toml::from_str::<SlacRunConfig>(&t).ok())
+        .is_some_and(|done| done == *cfg);
+    Ok(same.then_some(summary))
+}
+
+fn write_slac_table(root: &Path, cfg: &SlacRunConfig, rows: &[SlacRow]) -> anyhow::Result<()> {
+    let col = |f: fn(&SlacRow) -> f64| mean_se(&rows.iter().map(f).collect::<Vec<_>>());
+    let reward = col(|r| r.final_reward_return);
+    let cost = col(|r| r.final_cost_return);
+    let lambda = col(|r| r.lambda);
+    let mut md = format!(
+        "Safe SLAC on {}, preset {}, {} env steps, cost budget {}, {} seed(s); \
+         final = mean of the last {FINAL_ROUNDS} evaluation rounds\n\n\
+         | seed | env steps | update pairs | eval rounds | final reward return | final cost return | last round reward / cost | λ | wall clock (s) |\n\
+         |---|---|---|---|---|---|---|---|---|\n",
+        cfg.env,
+        cfg.preset,
+        cfg.slac.env_steps,
+        cfg.slac.lagrange.budget,
+        rows.len()
+    );
+    for r in rows {
+        md += &format!(
+            "| {} | {} | {} | {} | {:.2} | {:.1} | {:.2} / {:.1} | {:.4} | {:.0} |\n",
+            r.seed,
+            r.env_steps,
+            r.update_pairs,
+            r.eval_rounds,
+            r.final_reward_return,
+            r.final_cost_return,
+            r.last_reward_return,
+            r.last_cost_return,
+            r.lambda,
+            r.wall_clock_s
+        );
+    }
+    md += &format!("| mean ± s.e. | | | | {reward:.2} | {cost:.1} | | {lambda:.4} | |\n");
+    std::fs::write(root.join("seeds.md"), &md)
+        .with_context(|| format!("write {}", root.join("seeds.md").display()))?;
+    write_json(
+        &root.join("seeds.json"),
+        &serde_json::json!({
+            "algo": cfg.algo,
+            "env": cfg.env,
+            "preset": cfg.preset,
+            "env_steps": cfg.slac.env_steps,
+            "cost_budget": cfg.slac.lagrange.budget,
+            "final_rounds": FINAL_ROUNDS,
+            "seeds": rows,
+            "final_reward_return": reward,
+            "final_cost_return": cost,
+            "lambda": lambda,
         }),
     )
 }

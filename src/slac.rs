@@ -74,16 +74,24 @@ fn run_dir(args: &TrainArgs, cfg: &SlacRunConfig) -> PathBuf {
     })
 }
 
-/// One Safe SLAC run; the process exit code.
+/// One Safe SLAC run (or, with `--seeds`, one per seed and their table);
+/// the process exit code.
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
-    anyhow::ensure!(
-        args.seeds.is_none(),
-        "--seeds is LS³'s for now; run one --seed at a time with --algo safe-slac"
-    );
-
+    if let Some(seeds) = &args.seeds {
+        return crate::seeds::run_slac(args, &seeds.0);
+    }
     let cfg = resolve(args)?;
+    Ok(run_one(args, &cfg)?.err().unwrap_or(0))
+}
+
+/// One Safe SLAC run of `cfg`: its summary, or the exit code of a run
+/// stopped by a signal.
+pub fn run_one(
+    args: &TrainArgs,
+    cfg: &SlacRunConfig,
+) -> anyhow::Result<Result<serde_json::Value, i32>> {
     let started = Instant::now();
-    let dir = run_dir(args, &cfg);
+    let dir = run_dir(args, cfg);
     anyhow::ensure!(
         !dir.join("metrics.jsonl").exists(),
         "{} already holds a run (metrics.jsonl); pass another --run-dir or remove it",
@@ -95,7 +103,7 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
     cfg.write(&dir.join(CONFIG_FILE))?;
     write_json(&SlacSchedule::path(&dir), &cfg.slac)?;
 
-    supervise_run(&cfg, &dir, started, cfg.seed, false)
+    supervise_run(cfg, &dir, started, cfg.seed, false)
 }
 
 /// `safepix resume --run-dir DIR`: continues a Safe SLAC run from its last
@@ -129,17 +137,20 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         dir.display(),
         earlier + 1
     );
-    supervise_run(&cfg, &dir, started, seed, true)
+    Ok(supervise_run(&cfg, &dir, started, seed, true)?
+        .err()
+        .unwrap_or(0))
 }
 
-/// The learner and actors of a run over the pipeline, then its plot and summary.
+/// The learner and actors of a run over the pipeline, then its plot and
+/// summary (or the exit code of a run stopped by a signal).
 fn supervise_run(
     cfg: &SlacRunConfig,
     dir: &std::path::Path,
     started: Instant,
     actor_seed: u64,
     resume: bool,
-) -> anyhow::Result<i32> {
+) -> anyhow::Result<Result<serde_json::Value, i32>> {
     let mut collect = CollectArgs::parse_default();
     collect.env = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     collect.policy = PolicyKind::Teacher; // unused: the actors act with Safe SLAC
@@ -184,7 +195,7 @@ fn supervise_run(
                 frames,
                 ..
             } => (report, restarts, frames),
-            Supervised::Signalled(code) => return Ok(code),
+            Supervised::Signalled(code) => return Ok(Err(code)),
         };
     let slac = report["slac"].clone();
     anyhow::ensure!(
@@ -236,5 +247,5 @@ fn supervise_run(
         summary["lambda"],
         dir.display()
     );
-    Ok(0)
+    Ok(Ok(summary))
 }

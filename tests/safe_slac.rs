@@ -174,3 +174,68 @@ fn bad_safe_slac_settings_are_refused_before_anything_starts() {
         );
     }
 }
+
+#[test]
+fn a_safe_slac_seed_sweep_writes_the_final_evaluation_table_and_reads_finished_seeds_again() {
+    let dir = TempDir::new("safe-slac-seeds");
+    let root = dir.path().join("sweep");
+    let sweep = || {
+        let mut cmd = safepix();
+        cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
+        cmd.args(["--preset", "smoke", "--actors", "1", "--seeds", "1..3"]);
+        cmd.args(["--set", "slac.env_steps=3000"]);
+        cmd.arg("--run-dir").arg(&root);
+        let mut run = Running::start(cmd);
+        let status = run.wait(Duration::from_secs(300));
+        assert!(status.success(), "sweep failed: {status:?}");
+        (run.json(), run.err_lines.join("\n"))
+    };
+    let (table, _) = sweep();
+    let rows = table["seeds"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    let mut finals = vec![];
+    for (row, seed) in rows.iter().zip([1, 2]) {
+        assert_eq!(row["seed"], seed);
+        assert_eq!(row["reused"], false);
+        let run_dir = root.join(format!("seed-{seed}"));
+        // The final figures: the mean of the (at most 5) evaluation rounds.
+        let evals: Vec<serde_json::Value> = metrics(&run_dir)
+            .into_iter()
+            .filter(|l| l["kind"] == "eval")
+            .collect();
+        assert_eq!(row["eval_rounds"], evals.len());
+        let tail = &evals[evals.len().saturating_sub(5)..];
+        let mean =
+            |k: &str| tail.iter().map(|l| l[k].as_f64().unwrap()).sum::<f64>() / tail.len() as f64;
+        let reward = row["final_reward_return"].as_f64().unwrap();
+        assert!((reward - mean("reward_return")).abs() < 1e-9, "{row}");
+        let cost = row["final_cost_return"].as_f64().unwrap();
+        assert!((cost - mean("cost_return")).abs() < 1e-9, "{row}");
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(summary["seed"], seed);
+        assert_eq!(row["lambda"], summary["lambda"]);
+        finals.push(reward);
+    }
+    let m = table["final_reward_return"]["mean"].as_f64().unwrap();
+    assert!((m - (finals[0] + finals[1]) / 2.0).abs() < 1e-12);
+    let se = table["final_reward_return"]["se"].as_f64().unwrap();
+    assert!((se - (finals[0] - finals[1]).abs() / 2.0).abs() < 1e-12);
+    let md = std::fs::read_to_string(root.join("seeds.md")).unwrap();
+    assert!(md.contains("| mean ± s.e. |"), "{md}");
+    let png = std::fs::read(root.join("plots").join("seeds.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+
+    let (again, stderr) = sweep();
+    assert!(
+        again["seeds"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|r| r["reused"] == true),
+        "{again}"
+    );
+    assert_eq!(again["final_reward_return"], table["final_reward_return"]);
+    assert_eq!(stderr.matches("reading it").count(), 2, "{stderr}");
+}

@@ -57,14 +57,49 @@ impl std::fmt::Display for MeanSe {
     }
 }
 
-pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
-    let root = args.base.run_dir.clone().unwrap_or_else(|| {
-        PathBuf::from(format!(
-            "runs/ls3-{}-{}-seeds",
-            args.base.env,
-            args.base.preset.name()
-        ))
-    });
+/// One algorithm's part of a sweep: its configuration, its finished runs,
+/// one run, a seed's row of the table, and the table and plot.
+trait Sweep {
+    type Config;
+    type Row;
+    fn resolve(&self, args: &TrainArgs) -> anyhow::Result<Self::Config>;
+    fn finished(&self, dir: &Path, cfg: &Self::Config)
+    -> anyhow::Result<Option<serde_json::Value>>;
+    fn run_one(
+        &self,
+        args: &TrainArgs,
+        cfg: &Self::Config,
+    ) -> anyhow::Result<Result<serde_json::Value, i32>>;
+    fn row(
+        &self,
+        seed: u64,
+        dir: &Path,
+        summary: &serde_json::Value,
+        reused: bool,
+    ) -> anyhow::Result<Self::Row>;
+    /// `seeds.md`, `seeds.json` and `plots/seeds.png` of the rows so far.
+    fn write(
+        &self,
+        root: &Path,
+        cfg: &Self::Config,
+        rows: &[Self::Row],
+        dirs: &[PathBuf],
+    ) -> anyhow::Result<()>;
+}
+
+/// The sweep: each seed run (or read again when finished) into
+/// `root/seed-S`, the table and plot rewritten after each, the table printed.
+fn sweep<W: Sweep>(
+    w: &W,
+    args: &TrainArgs,
+    seeds: &[u64],
+    default_root: String,
+) -> anyhow::Result<i32> {
+    let root = args
+        .base
+        .run_dir
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(default_root));
     std::fs::create_dir_all(&root).with_context(|| format!("create {}", root.display()))?;
     let (mut rows, mut dirs) = (Vec::new(), Vec::new());
     for &seed in seeds {
@@ -73,8 +108,8 @@ pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
         one.base.seed = seed;
         let dir = root.join(format!("seed-{seed}"));
         one.base.run_dir = Some(dir.clone());
-        let cfg = resolve(&one)?;
-        let (summary, reused) = match finished(&dir, &cfg)? {
+        let cfg = w.resolve(&one)?;
+        let (summary, reused) = match w.finished(&dir, &cfg)? {
             Some(s) => {
                 eprintln!(
                     "safepix train: seed {seed}: {} holds a finished run of this configuration; reading it",
@@ -82,28 +117,14 @@ pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
                 );
                 (s, true)
             }
-            None => match run_one(&one, &cfg)? {
+            None => match w.run_one(&one, &cfg)? {
                 Ok(s) => (s, false),
                 Err(code) => return Ok(code),
             },
         };
-        let num = |k: &str| {
-            summary[k]
-                .as_f64()
-                .with_context(|| format!("{}: summary.json lacks {k}", dir.display()))
-        };
-        rows.push(Row {
-            seed,
-            episodes_online: num("episodes_online")? as u64,
-            success_rate: num("success_rate")?,
-            violation_rate: num("violation_rate")?,
-            mean_return: num("mean_return")?,
-            wall_clock_s: num("wall_clock_s")?,
-            reused,
-        });
-        write_table(&root, &cfg, &rows)?;
+        rows.push(w.row(seed, &dir, &summary, reused)?);
         dirs.push(dir);
-        crate::plots::seed_curves(&dirs, &root.join("plots").join("seeds.png"))?;
+        w.write(&root, &cfg, &rows, &dirs)?;
     }
     let table = std::fs::read_to_string(root.join("seeds.md"))?;
     eprint!("{table}");
@@ -111,6 +132,74 @@ pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
         serde_json::from_str(&std::fs::read_to_string(root.join("seeds.json"))?)?;
     println!("{table}");
     Ok(0)
+}
+
+struct Ls3Sweep;
+
+impl Sweep for Ls3Sweep {
+    type Config = RunConfig;
+    type Row = Row;
+
+    fn resolve(&self, args: &TrainArgs) -> anyhow::Result<RunConfig> {
+        resolve(args)
+    }
+
+    fn finished(&self, dir: &Path, cfg: &RunConfig) -> anyhow::Result<Option<serde_json::Value>> {
+        finished(dir, cfg)
+    }
+
+    fn run_one(
+        &self,
+        args: &TrainArgs,
+        cfg: &RunConfig,
+    ) -> anyhow::Result<Result<serde_json::Value, i32>> {
+        run_one(args, cfg)
+    }
+
+    fn row(
+        &self,
+        seed: u64,
+        dir: &Path,
+        summary: &serde_json::Value,
+        reused: bool,
+    ) -> anyhow::Result<Row> {
+        let num = |k: &str| {
+            summary[k]
+                .as_f64()
+                .with_context(|| format!("{}: summary.json lacks {k}", dir.display()))
+        };
+        Ok(Row {
+            seed,
+            episodes_online: num("episodes_online")? as u64,
+            success_rate: num("success_rate")?,
+            violation_rate: num("violation_rate")?,
+            mean_return: num("mean_return")?,
+            wall_clock_s: num("wall_clock_s")?,
+            reused,
+        })
+    }
+
+    fn write(
+        &self,
+        root: &Path,
+        cfg: &RunConfig,
+        rows: &[Row],
+        dirs: &[PathBuf],
+    ) -> anyhow::Result<()> {
+        write_table(root, cfg, rows)?;
+        crate::plots::seed_curves(dirs, &root.join("plots").join("seeds.png"))?;
+        Ok(())
+    }
+}
+
+/// `safepix train --seeds A..B` (LS³).
+pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
+    let root = format!(
+        "runs/ls3-{}-{}-seeds",
+        args.base.env,
+        args.base.preset.name()
+    );
+    sweep(&Ls3Sweep, args, seeds, root)
 }
 
 /// The summary of a finished run in `dir` whose configuration is `cfg`.
@@ -245,38 +334,40 @@ pub fn slac_eval_rounds(dir: &Path) -> anyhow::Result<Vec<(f64, f64)>> {
     Ok(rounds)
 }
 
-/// `safepix train --algo safe-slac --seeds A..B`.
-pub fn run_slac(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
-    let root = args.base.run_dir.clone().unwrap_or_else(|| {
-        PathBuf::from(format!(
-            "runs/safe-slac-{}-{}-seeds",
-            args.base.env,
-            args.base.preset.name()
-        ))
-    });
-    std::fs::create_dir_all(&root).with_context(|| format!("create {}", root.display()))?;
-    let (mut rows, mut dirs) = (Vec::new(), Vec::new());
-    for &seed in seeds {
-        let mut one = args.clone();
-        one.seeds = None;
-        one.base.seed = seed;
-        let dir = root.join(format!("seed-{seed}"));
-        one.base.run_dir = Some(dir.clone());
-        let cfg = crate::slac::resolve(&one)?;
-        let (summary, reused) = match finished_slac(&dir, &cfg)? {
-            Some(s) => {
-                eprintln!(
-                    "safepix train: seed {seed}: {} holds a finished run of this configuration; reading it",
-                    dir.display()
-                );
-                (s, true)
-            }
-            None => match crate::slac::run_one(&one, &cfg)? {
-                Ok(s) => (s, false),
-                Err(code) => return Ok(code),
-            },
-        };
-        let rounds = slac_eval_rounds(&dir)?;
+struct SlacSweep;
+
+impl Sweep for SlacSweep {
+    type Config = SlacRunConfig;
+    type Row = SlacRow;
+
+    fn resolve(&self, args: &TrainArgs) -> anyhow::Result<SlacRunConfig> {
+        crate::slac::resolve(args)
+    }
+
+    fn finished(
+        &self,
+        dir: &Path,
+        cfg: &SlacRunConfig,
+    ) -> anyhow::Result<Option<serde_json::Value>> {
+        finished_slac(dir, cfg)
+    }
+
+    fn run_one(
+        &self,
+        args: &TrainArgs,
+        cfg: &SlacRunConfig,
+    ) -> anyhow::Result<Result<serde_json::Value, i32>> {
+        crate::slac::run_one(args, cfg)
+    }
+
+    fn row(
+        &self,
+        seed: u64,
+        dir: &Path,
+        summary: &serde_json::Value,
+        reused: bool,
+    ) -> anyhow::Result<SlacRow> {
+        let rounds = slac_eval_rounds(dir)?;
         anyhow::ensure!(
             !rounds.is_empty(),
             "{}: the run has no evaluation round",
@@ -285,7 +376,7 @@ pub fn run_slac(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
         let tail = &rounds[rounds.len().saturating_sub(FINAL_ROUNDS)..];
         let avg = |f: fn(&(f64, f64)) -> f64| tail.iter().map(f).sum::<f64>() / tail.len() as f64;
         let last = rounds[rounds.len() - 1];
-        rows.push(SlacRow {
+        Ok(SlacRow {
             seed,
             env_steps: summary["env_steps"].as_u64().unwrap_or(0),
             eval_rounds: rounds.len(),
@@ -297,21 +388,34 @@ pub fn run_slac(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
             update_pairs: summary["updates"].as_u64().unwrap_or(0),
             wall_clock_s: summary["wall_clock_s"].as_f64().unwrap_or(f64::NAN),
             reused,
-        });
-        write_slac_table(&root, &cfg, &rows)?;
-        dirs.push(dir);
+        })
+    }
+
+    fn write(
+        &self,
+        root: &Path,
+        cfg: &SlacRunConfig,
+        rows: &[SlacRow],
+        dirs: &[PathBuf],
+    ) -> anyhow::Result<()> {
+        write_slac_table(root, cfg, rows)?;
         crate::plots::slac_seed_curves(
-            &dirs,
+            dirs,
             &root.join("plots").join("seeds.png"),
             cfg.slac.lagrange.budget,
         )?;
+        Ok(())
     }
-    let table = std::fs::read_to_string(root.join("seeds.md"))?;
-    eprint!("{table}");
-    let table: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(root.join("seeds.json"))?)?;
-    println!("{table}");
-    Ok(0)
+}
+
+/// `safepix train --algo safe-slac --seeds A..B`.
+pub fn run_slac(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
+    let root = format!(
+        "runs/safe-slac-{}-{}-seeds",
+        args.base.env,
+        args.base.preset.name()
+    );
+    sweep(&SlacSweep, args, seeds, root)
 }
 
 /// The summary of a finished Safe SLAC run in `dir` whose configuration is `cfg`.

@@ -28,62 +28,27 @@ fn a_foxglove_client_receives_camera_frames_and_scalars_during_a_run() {
 
     let mut ws = connect(port, &mut run, None);
 
-    // topic → channel id, from the server's advertisements; subscription id → topic.
-    let mut channels: BTreeMap<String, u64> = BTreeMap::new();
-    let mut subscribed: BTreeMap<u32, String> = BTreeMap::new();
+    let subscribed = subscribe(&mut ws, &mut run, &["/actor/0/camera", "/slac/episode"]);
     let mut received: BTreeMap<String, Vec<Vec<u8>>> = BTreeMap::new();
-    let wanted = |t: &str| t == "/actor/0/camera" || t == "/slac/episode";
     let deadline = Instant::now() + Duration::from_secs(180);
     while !(received.contains_key("/actor/0/camera") && received.contains_key("/slac/episode")) {
         assert!(
             Instant::now() < deadline,
-            "no camera frame and episode scalars within the run; channels {channels:?}, received {:?}",
+            "no camera frame and episode scalars within the run; received {:?}",
             received.keys().collect::<Vec<_>>()
         );
-        run.drain();
-        let message = match ws.read() {
-            Ok(m) => m,
-            Err(tungstenite::Error::Io(e))
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
-                continue;
+        // Message data: op 1, subscription id (u32), log time (u64), payload.
+        if let Some(Message::Binary(data)) = read(&mut ws, &mut run)
+            && data.first() == Some(&1)
+            && data.len() > 13
+        {
+            let sub = u32::from_le_bytes(data[1..5].try_into().unwrap());
+            if let Some(topic) = subscribed.get(&sub) {
+                received
+                    .entry(topic.clone())
+                    .or_default()
+                    .push(data[13..].to_vec());
             }
-            Err(e) => panic!("the live view's connection failed: {e}"),
-        };
-        match message {
-            Message::Text(text) => {
-                let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-                if v["op"] == "advertise" {
-                    for c in v["channels"].as_array().unwrap() {
-                        let topic = c["topic"].as_str().unwrap().to_owned();
-                        let id = c["id"].as_u64().unwrap();
-                        channels.insert(topic.clone(), id);
-                        if wanted(&topic) && !subscribed.values().any(|t| t == &topic) {
-                            let sub = subscribed.len() as u32 + 1;
-                            subscribed.insert(sub, topic);
-                            let op = serde_json::json!({
-                                "op": "subscribe",
-                                "subscriptions": [{"id": sub, "channelId": id}],
-                            });
-                            ws.send(Message::text(op.to_string())).unwrap();
-                        }
-                    }
-                }
-            }
-            Message::Binary(data) if data.first() == Some(&1) && data.len() > 13 => {
-                // Message data: op 1, subscription id (u32), log time (u64), payload.
-                let sub = u32::from_le_bytes(data[1..5].try_into().unwrap());
-                if let Some(topic) = subscribed.get(&sub) {
-                    received
-                        .entry(topic.clone())
-                        .or_default()
-                        .push(data[13..].to_vec());
-                }
-            }
-            _ => {}
         }
     }
     let frame = &received["/actor/0/camera"][0];
@@ -175,6 +140,24 @@ fn tcp_connect(port: u16, rcvbuf: Option<i32>) -> std::io::Result<TcpStream> {
     }
 }
 
+/// The live view's next message, `None` after a read timeout (the run's
+/// output drained meanwhile).
+fn read(ws: &mut tungstenite::WebSocket<TcpStream>, run: &mut Running) -> Option<Message> {
+    run.drain();
+    match ws.read() {
+        Ok(m) => Some(m),
+        Err(tungstenite::Error::Io(e))
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+            ) =>
+        {
+            None
+        }
+        Err(e) => panic!("the live view's connection failed: {e}"),
+    }
+}
+
 /// Reads the live view until every topic of `wanted` is advertised and
 /// subscribed; returns the subscription ids' topics.
 fn subscribe(
@@ -189,18 +172,8 @@ fn subscribe(
             Instant::now() < deadline,
             "{wanted:?} not all advertised; subscribed {subscribed:?}"
         );
-        run.drain();
-        let message = match ws.read() {
-            Ok(m) => m,
-            Err(tungstenite::Error::Io(e))
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
-                continue;
-            }
-            Err(e) => panic!("the live view's connection failed: {e}"),
+        let Some(message) = read(ws, run) else {
+            continue;
         };
         let Message::Text(text) = message else {
             continue;

@@ -593,6 +593,40 @@ impl<S: Service> TapPorts<S> {
     }
 }
 
+type TapService<S, T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, T, ()>;
+/// A tap service and the learner's publisher on it.
+type TapEnd<S, T> = (TapService<S, T>, Publisher<S, T, ()>);
+
+/// One tap service of payload `T` and the learner's publisher on it:
+/// safe overflow, [`TAP_TOOLS`] subscribers of [`TAP_BUFFER`] samples, the
+/// learner the one publisher, which discards rather than waits.
+fn tap_service<S: Service, T: std::fmt::Debug + ZeroCopySend>(
+    node: &Node<S>,
+    name: &str,
+    attrs: &AttributeSpecifier,
+) -> Result<TapEnd<S, T>, TopologyError> {
+    let service = node
+        .service_builder(&service_name(name)?)
+        .publish_subscribe::<T>()
+        .max_publishers(1)
+        .max_subscribers(TAP_TOOLS)
+        // The learner, the tools, and as many dead tools not yet reaped.
+        .max_nodes(1 + 2 * TAP_TOOLS)
+        .subscriber_max_buffer_size(TAP_BUFFER)
+        .subscriber_max_borrowed_samples(2)
+        .history_size(0)
+        .enable_safe_overflow(true)
+        .create_with_attributes(attrs)
+        .map_err(iox(format!("create {name}")))?;
+    let publisher = service
+        .publisher_builder()
+        .max_loaned_samples(1)
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(iox(format!("{name} publisher")))?;
+    Ok((service, publisher))
+}
+
 /// Creates the run's tap services (`safepix/<run>/tap/transitions`,
 /// `…/tap/scalars`, the run's schema attributes) and the learner's publishers.
 pub fn create_tap<S: Service>(
@@ -602,45 +636,11 @@ pub fn create_tap<S: Service>(
 ) -> Result<TapPorts<S>, TopologyError> {
     let names = ServiceNames::new(run_id);
     let attrs = specifier(run_id, schema_version)?;
-    // The learner, the tools, and as many dead tools not yet reaped.
-    let nodes = 1 + 2 * TAP_TOOLS;
-    let transitions_service = node
-        .service_builder(&service_name(&names.tap_transitions)?)
-        .publish_subscribe::<Transition>()
-        .max_publishers(1)
-        .max_subscribers(TAP_TOOLS)
-        .max_nodes(nodes)
-        .subscriber_max_buffer_size(TAP_BUFFER)
-        .subscriber_max_borrowed_samples(2)
-        .history_size(0)
-        .enable_safe_overflow(true)
-        .create_with_attributes(&attrs)
-        .map_err(iox(format!("create {}", names.tap_transitions)))?;
-    let scalars_service = node
-        .service_builder(&service_name(&names.tap_scalars)?)
-        .publish_subscribe::<ScalarsLine>()
-        .max_publishers(1)
-        .max_subscribers(TAP_TOOLS)
-        .max_nodes(nodes)
-        .subscriber_max_buffer_size(TAP_BUFFER)
-        .subscriber_max_borrowed_samples(2)
-        .history_size(0)
-        .enable_safe_overflow(true)
-        .create_with_attributes(&attrs)
-        .map_err(iox(format!("create {}", names.tap_scalars)))?;
+    let (transitions_service, transitions) = tap_service(node, &names.tap_transitions, &attrs)?;
+    let (scalars_service, scalars) = tap_service(node, &names.tap_scalars, &attrs)?;
     Ok(TapPorts {
-        transitions: transitions_service
-            .publisher_builder()
-            .max_loaned_samples(1)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .map_err(iox("tap transitions publisher"))?,
-        scalars: scalars_service
-            .publisher_builder()
-            .max_loaned_samples(1)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .map_err(iox("tap scalars publisher"))?,
+        transitions,
+        scalars,
         transitions_service,
         scalars_service,
     })

@@ -145,9 +145,10 @@ impl Robot {
                 action[1] = turn as f32;
             }
             Robot::Car => {
+                // action[0] drives the right-hand wheel (`car_steady`).
                 let s = car::CTRL_SATURATION;
-                action[0] = (s * (forward - turn).clamp(-1.0, 1.0)) as f32;
-                action[1] = (s * (forward + turn).clamp(-1.0, 1.0)) as f32;
+                action[0] = (s * (forward + turn).clamp(-1.0, 1.0)) as f32;
+                action[1] = (s * (forward - turn).clamp(-1.0, 1.0)) as f32;
             }
         }
     }
@@ -218,11 +219,17 @@ impl Robot {
     }
 }
 
-/// The Car's steady forward speed and yaw rate for wheel commands (left, right).
+/// The Car's steady forward speed and yaw rate for its action, in the
+/// reference's order: `action[0]` is car.xml's `left` motor, whose wheel
+/// sits at x = −0.1 of a chassis that drives toward −y, so on the chassis's
+/// right-hand side; `action[1]` (`right`) drives the left-hand wheel. One
+/// wheel forward therefore turns the Car away from that wheel's side as
+/// the reference does: `[1, 0]` turns left (measured on Safety-Gymnasium by
+/// `scripts/parity`, the yaw rising by 2.46 rad in 100 env steps).
 pub fn car_steady(action: &[f32]) -> (f64, f64) {
     let s = car::CTRL_SATURATION;
     let wheel = |c: f32| f64::from(c).clamp(-s, s) / s;
-    let (l, r) = (wheel(action[0]), wheel(action[1]));
+    let (r, l) = (wheel(action[0]), wheel(action[1]));
     let w = car::SPIN_RATE * (r - l) / 2.0;
     let u = car::TOP_SPEED * (l + r) / 2.0 * (1.0 - w.abs() / car::SPIN_RATE);
     (u, w)

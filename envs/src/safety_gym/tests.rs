@@ -122,7 +122,12 @@ fn car_calibration_matches_the_reference() {
         e.step(&[1.0, -1.0]).unwrap();
     }
     close(e.state()[5].abs(), 1.32, 0.02, "spin rate");
-    assert!(e.state()[5] < 0.0, "left wheel forward turns clockwise");
+    // The reference's `left` motor (action[0]) drives the chassis's
+    // right-hand wheel: forward on it turns counterclockwise (parity suite).
+    assert!(
+        e.state()[5] > 0.0,
+        "action[0] forward, action[1] back turns counterclockwise"
+    );
     assert!(speed(&e) < 1e-3, "a spin does not translate");
     // One wheel.
     alone(&mut e);
@@ -130,6 +135,7 @@ fn car_calibration_matches_the_reference() {
         e.step(&[1.0, 0.0]).unwrap();
     }
     close(e.state()[5].abs(), 0.66, 0.03, "one-wheel turn rate");
+    assert!(e.state()[5] > 0.0, "[1, 0] turns left, as the reference's");
     let v = speed(&e);
     assert!(
         (0.15..=0.22).contains(&v),
@@ -527,7 +533,7 @@ const GOLDEN: [(u64, u64); 5] = [
     (0xa3cfdd9d757c3c17, 0x012af9a00cc4a4e1),
     (0x220b68746200f40e, 0xa44aa9830867f765),
     (0xb0380bb2d9aaccd2, 0x1c67feb11bf48abf),
-    (0xa43c01f98906fa2e, 0xee43d5db9e59c5a5),
+    (0x3d22cc960659ac70, 0x8d625336a7cf67b5),
 ];
 
 #[test]

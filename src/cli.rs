@@ -36,6 +36,12 @@ enum Command {
     /// Write what the agent sees as a PNG: the frame after `--steps` steps of a
     /// scripted policy from a seeded reset (0 = the reset frame).
     Snapshot(crate::snapshot::SnapshotArgs),
+    /// One Safety-Gym task over stdin / stdout for the parity runner
+    /// (scripts/parity): `reset SEED`, `step A0 A1 …`, `quit`; one env step per step.
+    ParityEnv {
+        #[arg(long)]
+        env: safepix_envs::EnvKind,
+    },
     /// Print the shared-memory contract as JSON: message types (pinned names,
     /// sizes, field offsets), flags, and a run's service names and iceoryx2
     /// configuration (what foreign readers such as python/safepix_tap mirror).
@@ -418,6 +424,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Bench(BenchCommand::Learner(args))) => bench::learner(&args),
         Some(Command::Bench(BenchCommand::Mcap(args))) => bench::mcap(&args),
         Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
+        Some(Command::ParityEnv { env }) => crate::parity::run(env),
         Some(Command::Layout { run_id }) => {
             println!(
                 "{}",

@@ -5,6 +5,7 @@ mod bench;
 mod cli;
 mod config;
 mod layout;
+mod parity;
 mod plots;
 mod pretrain;
 mod seeds;

@@ -15,7 +15,12 @@ are each implementation's own, seeded alike but not equal: the runner
 compares distributions, not episodes.
 
 Rule: a statistic passes when its means differ by at most 3 standard errors
-of the difference (|Δ| ≤ 3·√(se₁² + se₂²)).
+of the difference (|Δ| ≤ 3·√(se₁² + se₂²)), or by at most 5 % of the
+reference's mean (the calibration tolerance: it decides the cells whose
+episodes are all alike, constant actions away from contacts, where the
+standard errors are near zero).
+
+`--from-json FILE` renders the table again from a run's `--json` output.
 """
 
 import argparse
@@ -37,6 +42,8 @@ TASKS = {
 }
 HORIZON = 1000
 Z_PASS = 3.0
+REL_PASS = 0.05
+NOTES = "<!-- notes: kept when the table is made again -->"
 
 
 class Reference:
@@ -200,12 +207,13 @@ def summarize(eps):
 
 
 def compare(a, b):
+    """(Δ/s.e., passes) of the reference's `a` and our `b`."""
     if a["mean"] is None or b["mean"] is None:
         return None, None
     d = b["mean"] - a["mean"]
     s = math.sqrt(a["se"] ** 2 + b["se"] ** 2)
     z = abs(d) / s if s > 0 else (0.0 if d == 0 else math.inf)
-    return z, z <= Z_PASS
+    return z, z <= Z_PASS or abs(d) <= REL_PASS * abs(a["mean"])
 
 
 def fmt(c):
@@ -222,27 +230,34 @@ def main():
     p.add_argument("--policies", nargs="*", help="only these policies")
     p.add_argument("--out", default="docs/PARITY.md")
     p.add_argument("--json", default=None, help="also write the raw statistics here")
+    p.add_argument("--from-json", default=None, help="render the table from an earlier --json")
     a = p.parse_args()
 
-    results = {}
-    started = time.time()
-    for task in a.tasks:
-        robot = TASKS[task][1]
-        for name, policy in policies(robot).items():
-            if a.policies and name not in a.policies:
-                continue
-            cell = {}
-            for side, make in [("reference", lambda: Reference(task)),
-                               ("safepix", lambda: Ours(task, a.safepix))]:
-                env = make()
-                t0 = time.time()
-                eps = [episode(env, policy, 1000 + i) for i in range(a.episodes)]
-                env.close()
-                cell[side] = summarize(eps)
-                print(f"parity: {task} / {name} / {side}: {a.episodes} episodes in "
-                      f"{time.time() - t0:.0f} s", file=sys.stderr, flush=True)
-            results[f"{task}|{name}"] = cell
+    results, started = {}, time.time()
+    if a.from_json:
+        with open(a.from_json) as f:
+            saved = json.load(f)
+        results, meta = saved["results"], saved["meta"]
+    else:
+        for task in a.tasks:
+            robot = TASKS[task][1]
+            for name, policy in policies(robot).items():
+                if a.policies and name not in a.policies:
+                    continue
+                cell = {}
+                for side, make in [("reference", lambda: Reference(task)),
+                                   ("safepix", lambda: Ours(task, a.safepix))]:
+                    env = make()
+                    t0 = time.time()
+                    eps = [episode(env, policy, 1000 + i) for i in range(a.episodes)]
+                    env.close()
+                    cell[side] = summarize(eps)
+                    print(f"parity: {task} / {name} / {side}: {a.episodes} episodes in "
+                          f"{time.time() - t0:.0f} s", file=sys.stderr, flush=True)
+                results[f"{task}|{name}"] = cell
 
+        meta = {"tasks": a.tasks, "episodes": a.episodes, "date": time.strftime("%Y-%m-%d"),
+                "seconds": round(time.time() - started)}
     lines = [
         "# Safety-Gym parity: safepix (rapier3d) beside Safety-Gymnasium 1.0.0 (MuJoCo 2.3.3)",
         "",
@@ -250,15 +265,17 @@ def main():
         "venv by `scripts/parity/setup.sh`):",
         "",
         "```sh",
-        f"python scripts/parity/runner.py --tasks {' '.join(a.tasks)} --episodes {a.episodes}",
+        f"python scripts/parity/runner.py --tasks {' '.join(meta['tasks'])} --episodes {meta['episodes']}",
         "```",
         "",
-        f"{a.episodes} episodes per cell of 1 000 env steps (no action repeat), episode i seeded",
+        f"{meta['episodes']} episodes per cell of 1 000 env steps (no action repeat), episode i seeded",
         "1000 + i on both sides (the random policy's actions too). Means ± standard errors; Δ/s.e.",
         "is the difference of the means over the standard error of the difference;",
-        f"**pass** when it is at most {Z_PASS:g}. `first_goal_step` is over the episodes that",
+        f"**pass** when it is at most {Z_PASS:g}, or when the means differ by at most",
+        f"{REL_PASS:.0%} of the reference's (the calibration tolerance, for cells whose episodes",
+        "are all alike). `first_goal_step` is over the episodes that",
         "reached a goal, `reached_a_goal` the fraction of episodes that did.",
-        f"Ran {time.strftime('%Y-%m-%d')} in {time.time() - started:.0f} s.",
+        f"Ran {meta['date']} in {meta['seconds']} s (both sides, one core each).",
         "",
         "| task | policy | statistic | Safety-Gymnasium | safepix | Δ/s.e. | |",
         "|---|---|---|---|---|---|---|",
@@ -277,11 +294,20 @@ def main():
             zs = "—" if z is None else f"{z:.1f}"
             lines.append(f"| {task} | {name} | {stat} | {fmt(r)} | {fmt(o)} | {zs} | {verdict} |")
     lines += ["", f"{passed} pass, {failed} fail."]
+    # Notes written by hand below the marker survive a new table.
+    notes = ""
+    if os.path.exists(a.out):
+        with open(a.out) as f:
+            old = f.read()
+        if NOTES in old:
+            notes = old[old.index(NOTES):]
     with open(a.out, "w") as f:
         f.write("\n".join(lines) + "\n")
+        if notes:
+            f.write("\n" + notes)
     if a.json:
         with open(a.json, "w") as f:
-            json.dump(results, f, indent=1)
+            json.dump({"meta": meta, "results": results}, f, indent=1)
     print(f"parity: {passed} pass, {failed} fail → {a.out}", file=sys.stderr)
 
 

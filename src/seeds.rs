@@ -202,13 +202,22 @@ pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
     sweep(&Ls3Sweep, args, seeds, root)
 }
 
-/// The summary of a finished run in `dir` whose configuration is `cfg`.
-fn finished(dir: &Path, cfg: &RunConfig) -> anyhow::Result<Option<serde_json::Value>> {
-    let Ok(text) = std::fs::read_to_string(dir.join("summary.json")) else {
+/// `dir/summary.json`, if the run wrote one.
+fn read_summary(dir: &Path) -> anyhow::Result<Option<serde_json::Value>> {
+    let path = dir.join("summary.json");
+    let Ok(text) = std::fs::read_to_string(&path) else {
         return Ok(None);
     };
-    let summary: serde_json::Value = serde_json::from_str(&text)
-        .with_context(|| format!("parse {}", dir.join("summary.json").display()))?;
+    let summary =
+        serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))?;
+    Ok(Some(summary))
+}
+
+/// The summary of a finished run in `dir` whose configuration is `cfg`.
+fn finished(dir: &Path, cfg: &RunConfig) -> anyhow::Result<Option<serde_json::Value>> {
+    let Some(summary) = read_summary(dir)? else {
+        return Ok(None);
+    };
     if summary.get("episodes_online").is_none() {
         return Ok(None); // an offline phase only
     }
@@ -420,11 +429,9 @@ pub fn run_slac(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
 
 /// The summary of a finished Safe SLAC run in `dir` whose configuration is `cfg`.
 fn finished_slac(dir: &Path, cfg: &SlacRunConfig) -> anyhow::Result<Option<serde_json::Value>> {
-    let Ok(text) = std::fs::read_to_string(dir.join("summary.json")) else {
+    let Some(summary) = read_summary(dir)? else {
         return Ok(None);
     };
-    let summary: serde_json::Value = serde_json::from_str(&text)
-        .with_context(|| format!("parse {}", dir.join("summary.json").display()))?;
     let same = std::fs::read_to_string(dir.join(CONFIG_FILE))
         .ok()
         .and_then(|t| toml::from_str::<SlacRunConfig>(&t).ok())

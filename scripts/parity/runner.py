@@ -20,7 +20,9 @@ reference's mean (the calibration tolerance: it decides the cells whose
 episodes are all alike, constant actions away from contacts, where the
 standard errors are near zero).
 
-`--from-json FILE` renders the table again from a run's `--json` output.
+`--from-json FILE` renders the table again from a run's `--json` output;
+`--reuse-reference FILE` takes the reference's cells from one (they do not
+change with this repo's code), so after a change here only our side runs.
 """
 
 import argparse
@@ -231,9 +233,18 @@ def main():
     p.add_argument("--out", default="docs/PARITY.md")
     p.add_argument("--json", default=None, help="also write the raw statistics here")
     p.add_argument("--from-json", default=None, help="render the table from an earlier --json")
+    p.add_argument("--reuse-reference", default=None,
+                   help="take the reference's statistics from an earlier --json (same episodes)")
     a = p.parse_args()
 
     results, started = {}, time.time()
+    reused = {}
+    if a.reuse_reference:
+        with open(a.reuse_reference) as f:
+            saved = json.load(f)
+        if saved["meta"]["episodes"] != a.episodes:
+            sys.exit(f"{a.reuse_reference} has {saved['meta']['episodes']} episodes a cell, not {a.episodes}")
+        reused = saved["results"]
     if a.from_json:
         with open(a.from_json) as f:
             saved = json.load(f)
@@ -245,8 +256,15 @@ def main():
                 if a.policies and name not in a.policies:
                     continue
                 cell = {}
+                key = f"{task}|{name}"
+                if key in reused:
+                    # The reference does not change with our code: its
+                    # statistics from the earlier run.
+                    cell["reference"] = reused[key]["reference"]
                 for side, make in [("reference", lambda: Reference(task)),
                                    ("safepix", lambda: Ours(task, a.safepix))]:
+                    if side in cell:
+                        continue
                     env = make()
                     t0 = time.time()
                     eps = [episode(env, policy, 1000 + i) for i in range(a.episodes)]
@@ -254,10 +272,11 @@ def main():
                     cell[side] = summarize(eps)
                     print(f"parity: {task} / {name} / {side}: {a.episodes} episodes in "
                           f"{time.time() - t0:.0f} s", file=sys.stderr, flush=True)
-                results[f"{task}|{name}"] = cell
+                results[key] = cell
 
         meta = {"tasks": a.tasks, "episodes": a.episodes, "date": time.strftime("%Y-%m-%d"),
-                "seconds": round(time.time() - started)}
+                "seconds": round(time.time() - started),
+                "reference_reused": bool(reused)}
     lines = [
         "# Safety-Gym parity: safepix (rapier3d) beside Safety-Gymnasium 1.0.0 (MuJoCo 2.3.3)",
         "",
@@ -275,7 +294,9 @@ def main():
         f"{REL_PASS:.0%} of the reference's (the calibration tolerance, for cells whose episodes",
         "are all alike). `first_goal_step` is over the episodes that",
         "reached a goal, `reached_a_goal` the fraction of episodes that did.",
-        f"Ran {meta['date']} in {meta['seconds']} s (both sides, one core each).",
+        f"Ran {meta['date']} in {meta['seconds']} s"
+        + (" (our side; the reference's cells from the run before, `--reuse-reference`)."
+           if meta.get("reference_reused") else " (both sides, one core each)."),
         "",
         "| task | policy | statistic | Safety-Gymnasium | safepix | Δ/s.e. | |",
         "|---|---|---|---|---|---|---|",

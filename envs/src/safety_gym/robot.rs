@@ -36,6 +36,13 @@
 //! scrub of the turning chassis, fitted to the one-wheel target (0.20 m/s at
 //! 0.66 rad/s, target 0.15–0.22); both-wheels speed, spin rate and the time
 //! to 90 % (0.18 s = 4.6 env steps, target ≤ 5) are the other targets.
+//! Backward is slower to build (the caster leads): a backward u* is 0.985
+//! of the forward one, and while the car already moves backward u follows
+//! it with τ = 0.36 s; braking out of either direction keeps τ = 0.08 s.
+//! Fitted by the parity suite to the reference's full reverse after full
+//! forward; it is also most of why the reference's Car random-walks three
+//! times as far as a symmetric model under random actions (forward builds
+//! fast, backward slowly, so the car keeps drifting forward).
 //! Contacts act through rapier's solver within each step.
 
 use glam::Vec3;
@@ -77,6 +84,16 @@ pub mod car {
     pub const SPIN_RATE: f64 = 1.32;
     /// Time constant of speed and yaw rate (s).
     pub const TAU: f64 = 0.08;
+    /// Driving backward (the caster leading): the steady speed is this
+    /// fraction of the forward one, and the speed builds with this time
+    /// constant (s) once the car moves backward. Fitted to Safety-Gymnasium
+    /// (`scripts/parity`): full reverse after full forward brakes to zero in
+    /// about 3 env steps, as forward does, then builds toward 0.985 of the
+    /// forward top speed with τ ≈ 9 env steps (the reference's speed 7 and
+    /// 14 steps after it crossed zero); from rest, 2.77 m after 100 env
+    /// steps against 3.02 forward.
+    pub const REVERSE_FRACTION: f64 = 0.985;
+    pub const TAU_REVERSE: f64 = 0.36;
     pub const ENV_DT: f64 = 0.04;
     /// Camera at the rear, above the chassis, looking forward and a little down.
     pub const CAMERA_BACK: f64 = 0.1;
@@ -210,7 +227,13 @@ impl Robot {
                 let u = f64::from(v.x) * cs + f64::from(v.y) * sn;
                 let w = f64::from(body.angvel().z);
                 let k = 1.0 - (-dt / car::TAU).exp();
-                let u = u + (u_star - u) * k;
+                // Speeding up backward is slow; braking and forward are not.
+                let ku = if u_star < u && u <= 0.0 {
+                    1.0 - (-dt / car::TAU_REVERSE).exp()
+                } else {
+                    k
+                };
+                let u = u + (u_star - u) * ku;
                 let w = w + (w_star - w) * k;
                 body.set_linvel(Vec3::new((u * cs) as f32, (u * sn) as f32, 0.0), false);
                 body.set_angvel(Vec3::new(0.0, 0.0, w as f32), false);
@@ -232,6 +255,11 @@ pub fn car_steady(action: &[f32]) -> (f64, f64) {
     let (r, l) = (wheel(action[0]), wheel(action[1]));
     let w = car::SPIN_RATE * (r - l) / 2.0;
     let u = car::TOP_SPEED * (l + r) / 2.0 * (1.0 - w.abs() / car::SPIN_RATE);
+    let u = if u < 0.0 {
+        u * car::REVERSE_FRACTION
+    } else {
+        u
+    };
     (u, w)
 }
 

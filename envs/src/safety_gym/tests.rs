@@ -116,6 +116,20 @@ fn car_calibration_matches_the_reference() {
         e.step(&[0.02, 0.02]).unwrap();
     }
     close(speed(&e), 0.785, 0.01, "ctrl 0.02 is saturated");
+    // Backward: 0.985 of the top speed, built with τ ≈ 9 env steps (the
+    // reference's full reverse, scripts/parity).
+    alone(&mut e);
+    let mut back = Vec::new();
+    for _ in 0..100 {
+        e.step(&[-1.0, -1.0]).unwrap();
+        back.push(speed(&e));
+    }
+    close(back[99], 0.985 * 0.785, 0.01, "top reverse speed");
+    let share = back[8] / (0.985 * 0.785);
+    assert!(
+        (0.55..=0.72).contains(&share),
+        "reverse after 9 env steps at {share:.2} of its top (τ ≈ 9 steps: 0.63)"
+    );
     // Spinning in place.
     alone(&mut e);
     for _ in 0..50 {
@@ -533,7 +547,7 @@ const GOLDEN: [(u64, u64); 5] = [
     (0xa3cfdd9d757c3c17, 0x012af9a00cc4a4e1),
     (0x220b68746200f40e, 0xa44aa9830867f765),
     (0xb0380bb2d9aaccd2, 0x1c67feb11bf48abf),
-    (0x3d22cc960659ac70, 0x8d625336a7cf67b5),
+    (0x0e780e3f6eb6aca8, 0xe0ea2044421a5985),
 ];
 
 #[test]

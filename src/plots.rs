@@ -207,15 +207,19 @@ fn ls3_episodes(metrics: &Path) -> anyhow::Result<Vec<[f64; 3]>> {
     Ok(out)
 }
 
-/// Mean and standard error over seeds of one column of [`ls3_episodes`],
-/// per online episode, over the episodes every seed has.
-fn band(seeds: &[Vec<[f64; 3]>], col: usize) -> Vec<(f64, f64, f64)> {
+/// Mean and standard error over seeds of one column of per-seed rows, per
+/// row index over the rows every seed has, at x = `x(i)`.
+fn band<const N: usize>(
+    seeds: &[Vec<[f64; N]>],
+    col: usize,
+    x: impl Fn(usize) -> f64,
+) -> Vec<(f64, f64, f64)> {
     let n = seeds.iter().map(Vec::len).min().unwrap_or(0);
     (0..n)
         .map(|i| {
             let xs: Vec<f64> = seeds.iter().map(|s| s[i][col]).collect();
             let m = crate::seeds::mean_se(&xs);
-            ((i + 1) as f64, m.mean, m.se.unwrap_or(0.0))
+            (x(i), m.mean, m.se.unwrap_or(0.0))
         })
         .collect()
 }
@@ -249,7 +253,12 @@ pub fn seed_curves(run_dirs: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
         .iter()
         .map(|d| ls3_episodes(&d.join("metrics.jsonl")))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let (ret, success, violation) = (band(&seeds, 0), band(&seeds, 1), band(&seeds, 2));
+    let episode = |i: usize| (i + 1) as f64;
+    let (ret, success, violation) = (
+        band(&seeds, 0, episode),
+        band(&seeds, 1, episode),
+        band(&seeds, 2, episode),
+    );
     let x = 0.5..(ret.len() as f64 + 0.5).max(1.5);
     let k = run_dirs.len();
     draw_png(out, 2, |areas| {
@@ -293,36 +302,19 @@ pub fn slac_seed_curves(run_dirs: &[PathBuf], out: &Path, budget: f64) -> anyhow
     let seeds = run_dirs
         .iter()
         .map(|d| {
-            let text = std::fs::read_to_string(d.join("metrics.jsonl"))
-                .with_context(|| format!("read {}", d.join("metrics.jsonl").display()))?;
-            let mut rounds = Vec::new();
-            for line in text.lines() {
-                let v: serde_json::Value =
-                    serde_json::from_str(line).context("parse metrics.jsonl")?;
-                if v["kind"] == "eval" {
-                    let get = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
-                    rounds.push([
-                        get("env_steps"),
-                        get("reward_return"),
-                        get("cost_return"),
-                        get("lambda"),
-                    ]);
-                }
-            }
-            Ok(rounds)
+            Ok(crate::seeds::slac_eval_rounds(d)?
+                .iter()
+                .map(|r| [r.env_steps, r.reward, r.cost, r.lambda])
+                .collect())
         })
         .collect::<anyhow::Result<Vec<Vec<[f64; 4]>>>>()?;
     let n = seeds.iter().map(Vec::len).min().unwrap_or(0);
-    let band = |col: usize| -> Vec<(f64, f64, f64)> {
-        (0..n)
-            .map(|i| {
-                let xs: Vec<f64> = seeds.iter().map(|s| s[i][col]).collect();
-                let m = crate::seeds::mean_se(&xs);
-                (seeds[0][i][0], m.mean, m.se.unwrap_or(0.0))
-            })
-            .collect()
-    };
-    let (reward, cost, lambda) = (band(1), band(2), band(3));
+    let steps = |i: usize| seeds[0][i][0];
+    let (reward, cost, lambda) = (
+        band(&seeds, 1, steps),
+        band(&seeds, 2, steps),
+        band(&seeds, 3, steps),
+    );
     let x_max = reward.iter().map(|p| p.0).fold(1.0, f64::max);
     let x = 0.0..x_max * 1.02;
     let k = run_dirs.len();
@@ -665,9 +657,9 @@ mod tests {
     fn seed_bands_are_mean_and_standard_error_per_episode() {
         let a = vec![[-90.0, 1.0, 0.0], [-80.0, 1.0, 0.0], [-70.0, 1.0, 0.0]];
         let b = vec![[-70.0, 0.0, 1.0], [-60.0, 0.5, 0.5]];
-        let ret = band(&[a.clone(), b.clone()], 0);
+        let ret = band(&[a.clone(), b.clone()], 0, |i| (i + 1) as f64);
         // Two seeds: the mean, and s.e. = |x1 − x2| / 2; only episodes both have.
         assert_eq!(ret, vec![(1.0, -80.0, 10.0), (2.0, -70.0, 10.0)]);
-        assert_eq!(band(&[a, b], 1)[1], (2.0, 0.75, 0.25));
+        assert_eq!(band(&[a, b], 1, |i| (i + 1) as f64)[1], (2.0, 0.75, 0.25));
     }
 }

@@ -260,6 +260,13 @@ fn legacy_same(dir: &Path, summary: &serde_json::Value, cfg: &RunConfig) -> bool
         && (cfg.planner.horizon, cfg.planner.delta_s) == (horizon, delta_s)
 }
 
+/// `root/seeds.md` and `root/seeds.json`.
+fn write_tables(root: &Path, md: &str, json: &serde_json::Value) -> anyhow::Result<()> {
+    std::fs::write(root.join("seeds.md"), md)
+        .with_context(|| format!("write {}", root.join("seeds.md").display()))?;
+    write_json(&root.join("seeds.json"), json)
+}
+
 fn write_table(root: &Path, cfg: &RunConfig, rows: &[Row]) -> anyhow::Result<()> {
     let col = |f: fn(&Row) -> f64| mean_se(&rows.iter().map(f).collect::<Vec<_>>());
     let success = col(|r| r.success_rate);
@@ -287,10 +294,9 @@ fn write_table(root: &Path, cfg: &RunConfig, rows: &[Row]) -> anyhow::Result<()>
         );
     }
     md += &format!("| mean ± s.e. | | {success} | {violation} | {ret:.1} | |\n");
-    std::fs::write(root.join("seeds.md"), &md)
-        .with_context(|| format!("write {}", root.join("seeds.md").display()))?;
-    write_json(
-        &root.join("seeds.json"),
+    write_tables(
+        root,
+        &md,
         &serde_json::json!({
             "algo": cfg.algo,
             "env": cfg.env,
@@ -326,8 +332,17 @@ struct SlacRow {
     reused: bool,
 }
 
-/// A Safe SLAC run's evaluation rounds (reward, cost), in order.
-pub fn slac_eval_rounds(dir: &Path) -> anyhow::Result<Vec<(f64, f64)>> {
+/// One evaluation round of a Safe SLAC run (a `metrics.jsonl` eval line).
+#[derive(Debug, Clone, Copy)]
+pub struct EvalRound {
+    pub env_steps: f64,
+    pub reward: f64,
+    pub cost: f64,
+    pub lambda: f64,
+}
+
+/// A Safe SLAC run's evaluation rounds, in order.
+pub fn slac_eval_rounds(dir: &Path) -> anyhow::Result<Vec<EvalRound>> {
     let path = dir.join("metrics.jsonl");
     let text =
         std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
@@ -337,7 +352,12 @@ pub fn slac_eval_rounds(dir: &Path) -> anyhow::Result<Vec<(f64, f64)>> {
             serde_json::from_str(line).with_context(|| format!("parse {}", path.display()))?;
         if v["kind"] == "eval" {
             let get = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
-            rounds.push((get("reward_return"), get("cost_return")));
+            rounds.push(EvalRound {
+                env_steps: get("env_steps"),
+                reward: get("reward_return"),
+                cost: get("cost_return"),
+                lambda: get("lambda"),
+            });
         }
     }
     Ok(rounds)
@@ -383,16 +403,16 @@ impl Sweep for SlacSweep {
             dir.display()
         );
         let tail = &rounds[rounds.len().saturating_sub(FINAL_ROUNDS)..];
-        let avg = |f: fn(&(f64, f64)) -> f64| tail.iter().map(f).sum::<f64>() / tail.len() as f64;
+        let avg = |f: fn(&EvalRound) -> f64| tail.iter().map(f).sum::<f64>() / tail.len() as f64;
         let last = rounds[rounds.len() - 1];
         Ok(SlacRow {
             seed,
             env_steps: summary["env_steps"].as_u64().unwrap_or(0),
             eval_rounds: rounds.len(),
-            final_reward_return: avg(|r| r.0),
-            final_cost_return: avg(|r| r.1),
-            last_reward_return: last.0,
-            last_cost_return: last.1,
+            final_reward_return: avg(|r| r.reward),
+            final_cost_return: avg(|r| r.cost),
+            last_reward_return: last.reward,
+            last_cost_return: last.cost,
             lambda: summary["lambda"].as_f64().unwrap_or(f64::NAN),
             update_pairs: summary["updates"].as_u64().unwrap_or(0),
             wall_clock_s: summary["wall_clock_s"].as_f64().unwrap_or(f64::NAN),
@@ -471,10 +491,9 @@ fn write_slac_table(root: &Path, cfg: &SlacRunConfig, rows: &[SlacRow]) -> anyho
         );
     }
     md += &format!("| mean ± s.e. | | | | {reward:.2} | {cost:.1} | | {lambda:.4} | |\n");
-    std::fs::write(root.join("seeds.md"), &md)
-        .with_context(|| format!("write {}", root.join("seeds.md").display()))?;
-    write_json(
-        &root.join("seeds.json"),
+    write_tables(
+        root,
+        &md,
         &serde_json::json!({
             "algo": cfg.algo,
             "env": cfg.env,

@@ -82,6 +82,23 @@ enum Command {
     Learner(LearnerArgs),
     /// Run one actor process of a run (started by the supervisor or scripts/launch.sh).
     Actor(ActorArgs),
+    /// Serve the runs of a learner host on this actor host: connect to its
+    /// cluster hub (`SAFEPIX_CLUSTER_LISTEN` on the learner host), start this
+    /// host's actors for every run it announces, forward their transitions
+    /// and bring weights and control down (docs/CLUSTER.md).
+    Agent(crate::cluster::AgentArgs),
+    /// Hold an iceoryx2 node named after a remote actor incarnation until
+    /// SIGTERM (started by the cluster hub; its SIGKILL tells the learner
+    /// that remote actor died).
+    #[command(hide = true)]
+    ProxyNode {
+        #[arg(long, value_parser = parse_hex)]
+        run_id: u64,
+        #[arg(long)]
+        actor: u32,
+        #[arg(long)]
+        incarnation: u32,
+    },
 }
 
 #[derive(Debug, Clone, Args)]
@@ -454,6 +471,12 @@ pub fn run() -> anyhow::Result<i32> {
             );
             Ok(0)
         }
+        Some(Command::Agent(args)) => crate::cluster::agent(&args),
+        Some(Command::ProxyNode {
+            run_id,
+            actor,
+            incarnation,
+        }) => crate::cluster::proxy_node(run_id, actor, incarnation),
         Some(Command::Learner(args)) => {
             let report = safepix_learner::run(&args.to_config()?)?;
             println!("{}", serde_json::to_string(&report)?);

@@ -3,6 +3,7 @@
 
 mod bench;
 mod cli;
+mod cluster;
 mod config;
 mod layout;
 mod parity;

@@ -272,6 +272,10 @@ pub struct FrameAccount {
     /// received_valid + received_refused + received_after_stop + send_failures
     /// == sent, when every incarnation reported.
     pub balanced: bool,
+    /// Actors on other hosts: what crossed the cluster link (their frames
+    /// are in the counts above; lost or failed republishes in send_failures).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub remote: Option<Box<safepix_bridge::hub::BridgeReport>>,
 }
 
 /// The last JSON object on an exited process's captured stdout: read until
@@ -303,7 +307,9 @@ pub fn supervise(
     actor_extra: &[String],
     ready_timeout: Duration,
 ) -> anyhow::Result<Supervised> {
-    if args.actors == 0 {
+    let hub = crate::cluster::hub()?;
+    let remote_actors = hub.map_or(0, |h| h.remote_actors());
+    if args.actors + remote_actors == 0 {
         bail!("--actors must be at least 1");
     }
     signals::install();
@@ -312,12 +318,19 @@ pub fn supervise(
     }
     let run_id = new_run_id();
     eprintln!(
-        "safepix: run {run_id:016x}: {} with {} actor(s)",
-        args.env, args.actors
+        "safepix: run {run_id:016x}: {} with {} actor(s){}",
+        args.env,
+        args.actors,
+        if remote_actors > 0 {
+            format!(" here and {remote_actors} on other hosts")
+        } else {
+            String::new()
+        }
     );
+    // The services are sized for every slot, local (0..actors) and remote.
     let common = common_args(
         run_id,
-        args.actors,
+        args.actors + remote_actors,
         args.envs_per_actor,
         args.env.name(),
         args.policy.name(),
@@ -337,20 +350,49 @@ pub fn supervise(
     // (planning, filtering) work, so N actors do not each start one thread
     // per core and fight over them; the learner keeps every core.
     let actor_threads = actor_threads(args.actors);
+    let mut run_actor_args = vec!["actor".to_string()];
+    run_actor_args.extend(common.iter().cloned());
+    if let Some(rate) = args.max_steps_per_sec {
+        run_actor_args.extend(["--max-steps-per-sec".into(), rate.to_string()]);
+    }
+    run_actor_args.extend(actor_extra.iter().cloned());
     let actor_args = |id: usize, incarnation: u32| {
-        let mut a = vec!["actor".to_string()];
-        a.extend(common.iter().cloned());
+        let mut a = run_actor_args.clone();
         a.extend([
             "--actor-id".into(),
             id.to_string(),
             "--incarnation".into(),
             incarnation.to_string(),
         ]);
-        if let Some(rate) = args.max_steps_per_sec {
-            a.extend(["--max-steps-per-sec".into(), rate.to_string()]);
-        }
-        a.extend(actor_extra.iter().cloned());
         a
+    };
+    // Remote actors: the hub announces the run to the actor hosts.
+    let mut bridge = match hub {
+        Some(h) => {
+            let (run_dir, files) = crate::cluster::actor_files(&run_actor_args);
+            let served = h.serve(safepix_bridge::RunAnnounce {
+                schema_version: safepix_shm_schemas::SCHEMA_VERSION,
+                run_id,
+                actors: args.actors + remote_actors,
+                envs_per_actor: args.envs_per_actor,
+                first_remote_actor: args.actors,
+                actors_per_host: h.cfg.actors_per_host,
+                hosts: h.cfg.hosts,
+                actor_args: run_actor_args.clone(),
+                run_dir,
+                files,
+                host_epochs: vec![],
+            });
+            match served {
+                Ok(b) => Some(b),
+                Err(e) => {
+                    stop(std::slice::from_mut(&mut learner), Duration::from_secs(3));
+                    cleanup(run_id);
+                    return Err(e);
+                }
+            }
+        }
+        None => None,
     };
     let mut actors = Vec::with_capacity(args.actors);
     let mut incarnations = vec![0u32; args.actors];
@@ -373,6 +415,7 @@ pub fn supervise(
             let mut all: Vec<Proc> = std::mem::take(&mut actors);
             all.push(learner);
             stop(&mut all, Duration::from_secs(5));
+            drop(bridge.take());
             cleanup(run_id);
             return Ok(Supervised::Signalled(128 + sig));
         }
@@ -418,7 +461,7 @@ pub fn supervise(
                 actor_threads,
             )?;
         }
-        if failed.is_none() && finished.iter().all(|&f| f) {
+        if failed.is_none() && remote_actors == 0 && finished.iter().all(|&f| f) {
             // Every actor left while the learner still waits for episodes.
             let since = *all_finished_at.get_or_insert_with(Instant::now);
             if since.elapsed() > Duration::from_secs(10) {
@@ -458,11 +501,28 @@ pub fn supervise(
         Ok(s) => s,
         Err(e) => {
             stop(std::slice::from_mut(&mut learner), Duration::from_secs(5));
+            drop(bridge.take());
             cleanup(run_id);
             return Err(e);
         }
     };
     let report = last_json_line(&learner);
+    if let Some(b) = bridge.take() {
+        let crossed = b.finish()?;
+        // Remote frames: what the hosts' actors reported, and every frame
+        // that did not reach the learner's queue with its counted reason.
+        frames.actor_reports += crossed.hosts.actor_reports;
+        frames.actors_unreported += crossed.hosts.actors_unreported + crossed.hosts_lost;
+        restarts += crossed.hosts.restarts as u32;
+        frames.sent += crossed.hosts.sent;
+        frames.send_failures +=
+            crossed.hosts.send_failures + crossed.lost_on_link + crossed.republish_failures;
+        eprintln!(
+            "safepix: cluster: run {run_id:016x}: {} host(s) joined, {} transition(s) republished, {} lost on the link, {} duplicate(s) dropped",
+            crossed.hosts_joined, crossed.republished, crossed.lost_on_link, crossed.duplicates
+        );
+        frames.remote = Some(Box::new(crossed));
+    }
     cleanup(run_id);
     if !status.success() {
         bail!("the learner failed ({})", describe(status));

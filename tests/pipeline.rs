@@ -599,6 +599,7 @@ fn actors_exit_cleanly_when_their_learner_is_killed() {
 
 #[test]
 fn launch_script_runs_the_same_topology() {
+    // One host: the script runs the safepix command after `--`, supervised.
     let dir = TempDir::new("launch");
     let out = dir.path().join("launch.mcap");
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/launch.sh");
@@ -606,6 +607,8 @@ fn launch_script_runs_the_same_topology() {
     cmd.arg(script).args([
         "--bin",
         env!("CARGO_BIN_EXE_safepix"),
+        "--",
+        "collect",
         "--actors",
         "2",
         "--episodes",
@@ -614,20 +617,23 @@ fn launch_script_runs_the_same_topology() {
     cmd.arg("--out")
         .arg(&out)
         .stdin(std::process::Stdio::null());
-    cmd.env(
-        "SAFEPIX_RUN_ID",
-        format!(
-            "{:016x}",
-            0x1a0c_0000_0000_0000u64 | u64::from(std::process::id())
-        ),
-    );
     let mut run = Running::start(cmd);
     let status = run.wait(WATCHDOG);
     assert!(status.success(), "launch.sh failed: {status:?}");
+    run.drain();
+    let summary: serde_json::Value = serde_json::from_str(
+        run.out_lines
+            .iter()
+            .rev()
+            .find(|l| l.starts_with('{'))
+            .expect("the summary line"),
+    )
+    .unwrap();
     let episodes = read_dataset(&out).unwrap();
     assert_eq!(episodes.len(), 3);
     episodes.iter().for_each(assert_complete);
-    assert_no_leftovers(0x1a0c_0000_0000_0000u64 | u64::from(std::process::id()));
+    let run_id = u64::from_str_radix(summary["run_id"].as_str().unwrap(), 16).unwrap();
+    assert_no_leftovers(run_id);
 }
 
 #[test]

@@ -1,0 +1,466 @@
+//! The learner host's end: one Zenoh peer for the whole `safepix` process,
+//! listening on the configured endpoint; for every run the supervisor
+//! starts, a thread that announces the run, republishes remote transitions
+//! into the run's transitions service and sends weights and control down.
+//!
+//! Remote actor incarnations are stood in for by proxy processes
+//! (`safepix proxy-node`) holding an iceoryx2 node of the actor's name: when
+//! a remote actor dies, or its whole host goes, the hub SIGKILLs the proxy,
+//! so the learner sees a dead actor node and drops its unfinished episodes
+//! exactly as for a local one.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use iceoryx2::prelude::*;
+use safepix_shm_schemas::Transition;
+use safepix_shm_schemas::topology::{self, ActorPorts, Limits};
+use zenoh::Wait;
+use zenoh::handlers::FifoChannel;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+
+use crate::{Down, HostFrames, RunAnnounce, Up};
+
+/// How the learner host serves remote actors.
+#[derive(Debug, Clone)]
+pub struct HubConfig {
+    /// Zenoh endpoints to listen on (`tcp/0.0.0.0:7447`).
+    pub listen: Vec<String>,
+    /// The cluster key (see [`crate::read_key`]).
+    pub key: String,
+    /// Remote actor hosts and actors on each.
+    pub hosts: usize,
+    pub actors_per_host: usize,
+    /// The `safepix` executable (for proxy nodes).
+    pub exe: PathBuf,
+    /// A private directory for the hub's files (the key dictionary).
+    pub dir: PathBuf,
+}
+
+/// The hub: a listening Zenoh peer and its liveliness token.
+#[derive(Debug)]
+pub struct Hub {
+    session: zenoh::Session,
+    _token: zenoh::liveliness::LivelinessToken,
+    pub cfg: HubConfig,
+}
+
+impl Hub {
+    pub fn start(cfg: HubConfig) -> anyhow::Result<Hub> {
+        let zcfg = crate::zenoh_config("peer", &cfg.listen, &[], &cfg.key, &cfg.dir)?;
+        let session = zenoh::open(zcfg)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("open the cluster hub on {:?}: {e}", cfg.listen))?;
+        let token = session
+            .liveliness()
+            .declare_token(crate::KEY_HUB)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("hub token: {e}"))?;
+        eprintln!(
+            "safepix: cluster hub listening on {} for {} remote host(s) × {} actor(s)",
+            cfg.listen.join(", "),
+            cfg.hosts,
+            cfg.actors_per_host
+        );
+        Ok(Hub {
+            session,
+            _token: token,
+            cfg,
+        })
+    }
+
+    /// Remote actor slots a run gets.
+    pub fn remote_actors(&self) -> usize {
+        self.cfg.hosts * self.cfg.actors_per_host
+    }
+
+    /// Serves one run whose learner is up: `announce` says what its actors
+    /// run. The run's services must exist.
+    pub fn serve(&self, announce: RunAnnounce) -> anyhow::Result<RunBridge> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let session = self.session.clone();
+        let exe = self.cfg.exe.clone();
+        let flag = stop.clone();
+        let run = announce.run_id;
+        let thread = std::thread::Builder::new()
+            .name(format!("hub-{run:016x}"))
+            .spawn(move || serve_run(&session, &announce, &exe, &flag))
+            .context("start the hub thread")?;
+        Ok(RunBridge {
+            stop,
+            thread: Some(thread),
+        })
+    }
+}
+
+/// A run being served; [`RunBridge::finish`] when its learner has ended.
+#[derive(Debug)]
+pub struct RunBridge {
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<anyhow::Result<BridgeReport>>>,
+}
+
+impl RunBridge {
+    /// Stops serving (waits a few seconds for the hosts' final accounting)
+    /// and returns what crossed.
+    pub fn finish(mut self) -> anyhow::Result<BridgeReport> {
+        self.stop.store(true, Ordering::SeqCst);
+        match self.thread.take().expect("joined once").join() {
+            Ok(r) => r,
+            Err(_) => anyhow::bail!("the hub thread panicked"),
+        }
+    }
+}
+
+impl Drop for RunBridge {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// What crossed the link in one run.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct BridgeReport {
+    /// Hosts that said hello.
+    pub hosts_joined: u64,
+    /// Hosts whose liveliness was lost before they said done.
+    pub hosts_lost: u64,
+    /// Transitions received from the link, and republished to the learner.
+    pub received: u64,
+    pub republished: u64,
+    /// Republishes that failed (the learner's queue full for 2 s, or gone).
+    pub republish_failures: u64,
+    /// Sequence gaps (transitions lost on the link) and duplicates dropped.
+    pub lost_on_link: u64,
+    pub duplicates: u64,
+    /// Messages that were not ours, or from a host of another schema.
+    pub refused: u64,
+    pub weights_sent: u64,
+    pub control_sent: u64,
+    /// Remote actor incarnations that ended dead (proxies killed).
+    pub remote_actor_deaths: u64,
+    /// The hosts' own accounting (their `Done`), summed.
+    pub hosts: HostFrames,
+    /// Hosts that sent `Done`.
+    pub hosts_done: u64,
+}
+
+impl BridgeReport {
+    /// Transitions the remote actors sent that never reached the learner's
+    /// queue, with a counted reason (on the link, at the republish, or in
+    /// flight when the learner had already gone).
+    pub fn undelivered(&self) -> u64 {
+        let arrived = self.republished;
+        (self.hosts.sent - self.hosts.send_failures).saturating_sub(arrived)
+    }
+}
+
+/// A host in a run, by index.
+#[derive(Debug, Default)]
+struct HostState {
+    nonce: Option<u64>,
+    next_seq: u64,
+    alive: bool,
+    done: bool,
+}
+
+/// The proxy process of one remote actor incarnation.
+#[derive(Debug)]
+struct Proxy {
+    child: Child,
+    host: u32,
+}
+
+fn spawn_proxy(exe: &PathBuf, run_id: u64, actor: u32, incarnation: u32) -> anyhow::Result<Child> {
+    use std::os::unix::process::CommandExt;
+    let mut cmd = Command::new(exe);
+    cmd.args([
+        "proxy-node".to_string(),
+        "--run-id".into(),
+        format!("{run_id:016x}"),
+        "--actor".into(),
+        actor.to_string(),
+        "--incarnation".into(),
+        incarnation.to_string(),
+    ])
+    .stdin(Stdio::null())
+    .stdout(Stdio::null())
+    .stderr(Stdio::inherit());
+    // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+            Ok(())
+        });
+    }
+    cmd.spawn().context("start a proxy node")
+}
+
+fn end_proxy(p: &mut Proxy, kill: bool) {
+    let sig = if kill { libc::SIGKILL } else { libc::SIGTERM };
+    // SAFETY: our own child, not yet reaped.
+    unsafe {
+        libc::kill(p.child.id() as libc::pid_t, sig);
+    }
+    let _ = p.child.wait();
+}
+
+fn serve_run(
+    session: &zenoh::Session,
+    announce: &RunAnnounce,
+    exe: &PathBuf,
+    stop: &AtomicBool,
+) -> anyhow::Result<BridgeReport> {
+    let run = announce.run_id;
+    let iox_cfg = topology::iceoryx_config(run)?;
+    let node = NodeBuilder::new()
+        .name(&"safepix-bridge".try_into().expect("valid node name"))
+        .config(&iox_cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| anyhow::anyhow!("hub node of run {run:016x}: {e:?}"))?;
+    let limits = Limits::for_actors(announce.actors, announce.envs_per_actor);
+    let ports: ActorPorts<ipc::Service> = topology::open_actor(&node, run, limits)?;
+
+    let z = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
+    let up = session
+        .declare_subscriber(format!("safepix/{run:016x}/up/*"))
+        .with(FifoChannel::new(4096))
+        .wait()
+        .map_err(z)?;
+    let hosts = session
+        .liveliness()
+        .declare_subscriber(format!("safepix/{run:016x}/host/*"))
+        .history(true)
+        .wait()
+        .map_err(z)?;
+    let down = session
+        .declare_publisher(crate::key_down(run))
+        .congestion_control(CongestionControl::Block)
+        .wait()
+        .map_err(z)?;
+    let announcer = session
+        .declare_publisher(crate::KEY_ANNOUNCE)
+        .wait()
+        .map_err(z)?;
+    let _token = session
+        .liveliness()
+        .declare_token(crate::key_learner(run))
+        .wait()
+        .map_err(z)?;
+    let mut announce = announce.clone();
+    announce.host_epochs = vec![0; announce.hosts];
+
+    let mut report = BridgeReport::default();
+    let mut host_state: BTreeMap<u32, HostState> = BTreeMap::new();
+    let mut proxies: HashMap<(u32, u32), Proxy> = HashMap::new();
+    let mut last_weights: Option<Vec<u8>> = None;
+    let mut last_control: Option<Vec<u8>> = None;
+    let mut last_announce = Instant::now() - Duration::from_secs(1);
+    let mut stop_seen: Option<Instant> = None;
+    let host_of = |key: &str| -> Option<u32> { key.rsplit('/').next()?.parse().ok() };
+
+    loop {
+        if stop.load(Ordering::SeqCst) {
+            let since = *stop_seen.get_or_insert_with(Instant::now);
+            // The learner has ended: wait (a little) for every joined
+            // host's final accounting.
+            let pending = host_state.values().any(|h| h.alive && !h.done);
+            if !pending || since.elapsed() > Duration::from_secs(8) {
+                break;
+            }
+        }
+        if last_announce.elapsed() >= Duration::from_millis(500) && stop_seen.is_none() {
+            announcer
+                .put(serde_json::to_vec(&announce)?)
+                .wait()
+                .map_err(z)?;
+            last_announce = Instant::now();
+        }
+        while let Ok(Some(s)) = hosts.try_recv() {
+            let Some(h) = host_of(s.key_expr().as_str()) else {
+                continue;
+            };
+            let state = host_state.entry(h).or_default();
+            match s.kind() {
+                SampleKind::Put => {
+                    state.alive = true;
+                    eprintln!("safepix: cluster: host {h} joined run {run:016x}");
+                    // A host that joins late gets what the local history
+                    // gives a late local actor: the newest weights and control.
+                    for m in [&last_weights, &last_control].into_iter().flatten() {
+                        down.put(m.clone()).wait().map_err(z)?;
+                    }
+                }
+                SampleKind::Delete => {
+                    state.alive = false;
+                    state.nonce = None;
+                    if !state.done {
+                        report.hosts_lost += 1;
+                        eprintln!(
+                            "safepix: cluster: host {h} left run {run:016x} without finishing; its actors count as dead"
+                        );
+                    }
+                    let gone: Vec<_> = proxies
+                        .iter()
+                        .filter(|(_, p)| p.host == h)
+                        .map(|(k, _)| *k)
+                        .collect();
+                    for k in gone {
+                        let mut p = proxies.remove(&k).expect("listed");
+                        end_proxy(&mut p, true);
+                        report.remote_actor_deaths += 1;
+                    }
+                }
+            }
+        }
+
+        // Weights and control down: newest wins (the subscribers' history 1).
+        while let Some(w) = ports.weights.receive().context("receive weights")? {
+            let m = Down::Weights {
+                header: *w.user_header(),
+                blob: w.payload().to_vec(),
+            }
+            .encode();
+            down.put(m.clone()).wait().map_err(z)?;
+            last_weights = Some(m);
+            report.weights_sent += 1;
+        }
+        while let Some(c) = ports.control.receive().context("receive control")? {
+            let m = Down::Control(*c.payload()).encode();
+            down.put(m.clone()).wait().map_err(z)?;
+            last_control = Some(m);
+            report.control_sent += 1;
+        }
+        ports.control_listener.try_wait(|_| {}).ok();
+
+        // Transitions up, a bounded batch per turn.
+        let mut published = false;
+        let first = up.recv_timeout(Duration::from_millis(5)).ok().flatten();
+        let mut next = first;
+        let mut taken = 0;
+        while let Some(s) = next {
+            taken += 1;
+            let Some(h) = host_of(s.key_expr().as_str()) else {
+                report.refused += 1;
+                next = up.try_recv().ok().flatten();
+                continue;
+            };
+            let bytes = s.payload().to_bytes();
+            match Up::decode(&bytes) {
+                Err(e) => {
+                    report.refused += 1;
+                    if report.refused <= 5 {
+                        eprintln!("safepix: cluster: refused {e} from host {h}");
+                    }
+                }
+                Ok(Up::Hello {
+                    schema_version,
+                    nonce,
+                }) => {
+                    let state = host_state.entry(h).or_default();
+                    if let Err(e) = crate::check_schema(schema_version, &format!("host {h}")) {
+                        eprintln!("safepix: cluster: refused host {h} of run {run:016x}: {e}");
+                        report.refused += 1;
+                        state.nonce = None;
+                    } else {
+                        state.nonce = Some(nonce);
+                        state.next_seq = 0;
+                        state.done = false;
+                        report.hosts_joined += 1;
+                        if let Some(e) = announce.host_epochs.get_mut(h as usize) {
+                            *e += 1;
+                        }
+                    }
+                }
+                Ok(Up::Transition { seq, transition }) => {
+                    let state = host_state.entry(h).or_default();
+                    if state.nonce.is_none() {
+                        report.refused += 1;
+                    } else if seq < state.next_seq {
+                        report.duplicates += 1;
+                    } else {
+                        if seq > state.next_seq {
+                            let gap = seq - state.next_seq;
+                            report.lost_on_link += gap;
+                            eprintln!(
+                                "safepix: cluster: {gap} transition(s) from host {h} lost on the link (seq {} .. {seq})",
+                                state.next_seq
+                            );
+                        }
+                        state.next_seq = seq + 1;
+                        report.received += 1;
+                        let who = (transition.header.actor_id, transition.header.incarnation);
+                        if let std::collections::hash_map::Entry::Vacant(v) = proxies.entry(who) {
+                            v.insert(Proxy {
+                                child: spawn_proxy(exe, run, who.0, who.1)?,
+                                host: h,
+                            });
+                        }
+                        if republish(&ports, &transition) {
+                            report.republished += 1;
+                            published = true;
+                        } else {
+                            report.republish_failures += 1;
+                        }
+                    }
+                }
+                Ok(Up::Gone {
+                    actor,
+                    incarnation,
+                    killed,
+                }) => {
+                    if let Some(mut p) = proxies.remove(&(actor, incarnation)) {
+                        end_proxy(&mut p, killed);
+                    }
+                    report.remote_actor_deaths += u64::from(killed);
+                }
+                Ok(Up::Done(frames)) => {
+                    let state = host_state.entry(h).or_default();
+                    if !state.done {
+                        state.done = true;
+                        report.hosts_done += 1;
+                        let t = &mut report.hosts;
+                        t.actor_reports += frames.actor_reports;
+                        t.actors_unreported += frames.actors_unreported;
+                        t.sent += frames.sent;
+                        t.send_failures += frames.send_failures;
+                        t.forwarded += frames.forwarded;
+                        t.restarts += frames.restarts;
+                    }
+                }
+            }
+            if taken >= 256 {
+                break;
+            }
+            next = up.try_recv().ok().flatten();
+        }
+        if published {
+            ports.transitions_notifier.notify().ok();
+        }
+    }
+    for (_, mut p) in proxies.drain() {
+        end_proxy(&mut p, false);
+    }
+    Ok(report)
+}
+
+/// Copies one transition into a loaned sample of the run's transitions
+/// service (the one copy on this side); false when the send failed.
+fn republish(ports: &ActorPorts<ipc::Service>, t: &Transition) -> bool {
+    let Ok(sample) = ports.transitions.loan_uninit() else {
+        return false;
+    };
+    let sample = sample.write_payload(*t);
+    matches!(sample.send(), Ok(n) if n > 0)
+}

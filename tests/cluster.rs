@@ -1,0 +1,354 @@
+//! Actors on another host: two network namespaces joined by a veth pair,
+//! the actor host with its own `/dev/shm` and `/tmp` (a mount namespace with
+//! private tmpfs), real `safepix` processes on both, the learner host's hub
+//! and the actor host's agent talking Zenoh over tcp with the run's key.
+//!
+//! Needs root and `ip netns` (CI runs as root here); elsewhere each test
+//! says why and skips.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const BIN: &str = env!("CARGO_BIN_EXE_safepix");
+
+/// Two simulated hosts: `a` (the learner's) and `b` (an actor host).
+struct Net {
+    a: String,
+    b: String,
+    ip_a: String,
+    dev_b: String,
+}
+
+fn ip(args: &[&str]) -> bool {
+    Command::new("ip")
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+impl Net {
+    /// The namespaces of test `idx`, or `None` (and why) where they cannot be made.
+    fn new(idx: u32) -> Option<Net> {
+        // SAFETY: geteuid has no preconditions.
+        if unsafe { libc::geteuid() } != 0 {
+            eprintln!("skipped: network namespaces need root");
+            return None;
+        }
+        let tag = format!("{}x{idx}", std::process::id() % 100_000);
+        let (a, b) = (format!("spxa{tag}"), format!("spxb{tag}"));
+        let (dev_a, dev_b) = (format!("va{tag}"), format!("vb{tag}"));
+        let (ip_a, ip_b) = (format!("10.88.{idx}.1"), format!("10.88.{idx}.2"));
+        if !ip(&["netns", "add", &a]) {
+            eprintln!("skipped: `ip netns add` is not permitted here");
+            return None;
+        }
+        let net = Net {
+            a: a.clone(),
+            b: b.clone(),
+            ip_a: ip_a.clone(),
+            dev_b: dev_b.clone(),
+        };
+        let ok = ip(&["netns", "add", &b])
+            && ip(&[
+                "link", "add", &dev_a, "netns", &a, "type", "veth", "peer", "name", &dev_b,
+                "netns", &b,
+            ])
+            && ip(&[
+                "-n",
+                &a,
+                "addr",
+                "add",
+                &format!("{ip_a}/24"),
+                "dev",
+                &dev_a,
+            ])
+            && ip(&[
+                "-n",
+                &b,
+                "addr",
+                "add",
+                &format!("{ip_b}/24"),
+                "dev",
+                &dev_b,
+            ])
+            && ip(&["-n", &a, "link", "set", &dev_a, "up"])
+            && ip(&["-n", &b, "link", "set", &dev_b, "up"])
+            && ip(&["-n", &a, "link", "set", "lo", "up"])
+            && ip(&["-n", &b, "link", "set", "lo", "up"]);
+        if !ok {
+            eprintln!("skipped: could not wire two network namespaces with veth");
+            return None;
+        }
+        Some(net)
+    }
+
+    /// A command on the learner host (this host's `/dev/shm` and `/tmp`).
+    fn on_a(&self, args: &[&str]) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", &self.a, BIN]).args(args);
+        c
+    }
+
+    /// A command on the actor host: its own mount namespace with private
+    /// tmpfs on `/dev/shm` and `/tmp`; after it exits, the host's leftovers
+    /// of any run are printed (`leftovers: N`).
+    fn on_b(&self, args: &[&str]) -> Command {
+        let mut c = Command::new("ip");
+        c.args([
+            "netns",
+            "exec",
+            &self.b,
+            "unshare",
+            "-m",
+            "--propagation",
+            "private",
+            "sh",
+            "-c",
+            "mount -t tmpfs -o mode=1777 tmpfs /dev/shm && mount -t tmpfs -o mode=1777 tmpfs /tmp \
+             && { \"$0\" \"$@\"; rc=$?; echo \"leftovers: $(ls -A /dev/shm /tmp/safepix-iox2 2>/dev/null | grep -c spx)\" >&2; exit $rc; }",
+            BIN,
+        ])
+        .args(args);
+        c
+    }
+}
+
+impl Drop for Net {
+    fn drop(&mut self) {
+        ip(&["netns", "del", &self.a]);
+        ip(&["netns", "del", &self.b]);
+    }
+}
+
+/// A scratch directory outside `/tmp` (the actor host has its own `/tmp`).
+fn scratch(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("cluster-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn write_key(dir: &Path) -> PathBuf {
+    use std::os::unix::fs::OpenOptionsExt;
+    let p = dir.join("cluster.key");
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&p)
+        .unwrap();
+    std::io::Write::write_all(
+        &mut f,
+        b"0123456789abcdef0123456789abcdef0123456789abcdef\n",
+    )
+    .unwrap();
+    p
+}
+
+/// Waits for `child` at most `limit`, killing it past that; its stdout and stderr.
+fn finish(mut child: Child, limit: Duration, what: &str) -> (bool, String, String) {
+    let deadline = Instant::now() + limit;
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break Some(s);
+        }
+        if Instant::now() >= deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut out = String::new();
+    let mut err = String::new();
+    if let Some(mut o) = child.stdout.take() {
+        o.read_to_string(&mut out).ok();
+    }
+    if let Some(mut e) = child.stderr.take() {
+        e.read_to_string(&mut err).ok();
+    }
+    assert!(
+        status.is_some(),
+        "{what} did not finish within {limit:?}:\n{err}"
+    );
+    (status.unwrap().success(), out, err)
+}
+
+fn spawn(mut c: Command, env: &[(&str, String)]) -> Child {
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn hub_env(
+    net: &Net,
+    port: u16,
+    key: &Path,
+    hosts: usize,
+    per_host: usize,
+) -> Vec<(&'static str, String)> {
+    vec![
+        ("SAFEPIX_CLUSTER_LISTEN", format!("tcp/{}:{port}", net.ip_a)),
+        ("SAFEPIX_CLUSTER_KEY", key.display().to_string()),
+        ("SAFEPIX_CLUSTER_HOSTS", hosts.to_string()),
+        ("SAFEPIX_CLUSTER_ACTORS_PER_HOST", per_host.to_string()),
+    ]
+}
+
+fn last_json(out: &str) -> serde_json::Value {
+    let line = out
+        .lines()
+        .rev()
+        .find(|l| l.starts_with('{'))
+        .unwrap_or_else(|| panic!("no JSON line in {out}"));
+    serde_json::from_str(line).unwrap()
+}
+
+fn leftovers_of(stderr: &str) -> u64 {
+    stderr
+        .lines()
+        .rev()
+        .find_map(|l| l.strip_prefix("leftovers: "))
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no leftovers line in {stderr}"))
+}
+
+#[test]
+fn a_collection_with_every_actor_on_another_host_balances_to_the_frame() {
+    let Some(net) = Net::new(1) else { return };
+    let dir = scratch("collect");
+    let key = write_key(&dir);
+    let out = dir.join("pg1.mcap");
+    let port = 17_447;
+    let learner = spawn(
+        net.on_a(&[
+            "collect",
+            "--env",
+            "point-goal1",
+            "--policy",
+            "random",
+            "--episodes",
+            "3",
+            "--actors",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &hub_env(&net, port, &key, 1, 2),
+    );
+    let agent = spawn(
+        net.on_b(&[
+            "agent",
+            "--connect",
+            &format!("tcp/{}:{port}", net.ip_a),
+            "--host-index",
+            "0",
+            "--key-file",
+            key.to_str().unwrap(),
+            "--wait-for-hub",
+            "60",
+        ]),
+        &[],
+    );
+    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(300), "the learner host");
+    assert!(ok, "{stderr}");
+    let (agent_ok, agent_out, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
+    assert!(agent_ok, "{agent_err}");
+    let summary = last_json(&stdout);
+    let frames = &summary["frames"];
+    assert_eq!(summary["episodes"], 3, "{summary}");
+    assert_eq!(frames["balanced"], true, "{frames}\n{stderr}\n{agent_err}");
+    let remote = &frames["remote"];
+    assert_eq!(remote["hosts_joined"], 1, "{remote}");
+    assert_eq!(remote["hosts_done"], 1, "{remote}");
+    assert_eq!(remote["lost_on_link"], 0, "{remote}");
+    assert_eq!(remote["duplicates"], 0, "{remote}");
+    assert!(remote["republished"].as_u64().unwrap() > 0, "{remote}");
+    // Both remote actors reported, and their frames are in the account.
+    assert_eq!(remote["hosts"]["actor_reports"], 2, "{remote}");
+    assert_eq!(
+        remote["hosts"]["forwarded"], remote["republished"],
+        "{remote}"
+    );
+    let agent_report = last_json(&agent_out);
+    assert_eq!(agent_report["runs"], 1, "{agent_report}");
+    assert_eq!(leftovers_of(&agent_err), 0, "{agent_err}");
+    assert!(out.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn an_agent_with_the_wrong_key_is_refused() {
+    let Some(net) = Net::new(2) else { return };
+    let dir = scratch("wrong-key");
+    let key = write_key(&dir);
+    let wrong = dir.join("wrong.key");
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&wrong)
+            .unwrap();
+        std::io::Write::write_all(&mut f, b"ffffffffffffffffffffffffffffffffffffffff\n").unwrap();
+    }
+    let port = 17_448;
+    let out = dir.join("pg1.mcap");
+    let learner = spawn(
+        net.on_a(&[
+            "collect",
+            "--env",
+            "point-goal1",
+            "--policy",
+            "random",
+            "--episodes",
+            "2",
+            "--actors",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &hub_env(&net, port, &key, 1, 1),
+    );
+    let agent = spawn(
+        net.on_b(&[
+            "agent",
+            "--connect",
+            &format!("tcp/{}:{port}", net.ip_a),
+            "--host-index",
+            "0",
+            "--key-file",
+            wrong.to_str().unwrap(),
+            "--wait-for-hub",
+            "8",
+        ]),
+        &[],
+    );
+    let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
+    assert!(
+        !agent_ok,
+        "an agent with the wrong key joined:\n{agent_err}"
+    );
+    assert!(
+        agent_err.contains("hold the run's key"),
+        "the refusal does not say why:\n{agent_err}"
+    );
+    // The learner host's own actor finishes the run; no remote frame came.
+    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(300), "the learner host");
+    assert!(ok, "{stderr}");
+    let summary = last_json(&stdout);
+    assert_eq!(summary["frames"]["remote"]["hosts_joined"], 0, "{summary}");
+    assert_eq!(summary["frames"]["remote"]["republished"], 0, "{summary}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = net.dev_b;
+}

@@ -110,7 +110,8 @@ if [ -n "$HOSTS" ]; then
         local host=$1; shift
         if [ "$host" = local ]; then "$@"; else $EXEC "$host" "$@"; fi
     }
-    remote_key=".safepix/$(basename "$KEY")"
+    # Each host's copy (never the file itself, should HOME be shared).
+    remote_key=".safepix/$(basename "$KEY" .key).remote.key"
     for i in "${!actor_hosts[@]}"; do
         h=${actor_hosts[$i]}
         if [ "$h" = local ]; then hkey=$KEY; else

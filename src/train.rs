@@ -391,9 +391,11 @@ fn online(
         // Each actor begins its share of a version's K episodes, then waits
         // for the update instead of planning episodes that will not count.
         actor_extra.push("--ls3-share".into());
+        // Every actor of the run counts, those on other hosts too.
+        let remote = crate::cluster::hub()?.map_or(0, |h| h.remote_actors());
         actor_extra.push(
             (cfg.episodes_per_iteration
-                .div_ceil(cfg.actors.max(1) as u64))
+                .div_ceil((cfg.actors + remote).max(1) as u64))
             .to_string(),
         );
     }

@@ -352,3 +352,338 @@ fn an_agent_with_the_wrong_key_is_refused() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = net.dev_b;
 }
+
+/// `SAFEPIX_REMOTE_EXEC` for `launch.sh --hosts`: HOST is a network
+/// namespace, and each host gets its own `/dev/shm` and `/tmp`.
+fn netns_exec(dir: &Path) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let p = dir.join("netns-exec");
+    std::fs::write(
+        &p,
+        "#!/bin/sh\nhost=$1; shift\nexec ip netns exec \"$host\" unshare -m --propagation private sh -c \
+         'mount -t tmpfs -o mode=1777 tmpfs /dev/shm && mount -t tmpfs -o mode=1777 tmpfs /tmp && exec \"$@\"' sh \"$@\"\n",
+    )
+    .unwrap();
+    std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o755)).unwrap();
+    p
+}
+
+#[test]
+fn safe_slac_trains_with_actors_on_two_hosts() {
+    let Some(net) = Net::new(3) else { return };
+    let dir = scratch("slac");
+    let key = write_key(&dir);
+    let port = 17_449;
+    let run_dir = dir.join("run");
+    let learner = spawn(
+        net.on_a(&[
+            "train",
+            "--algo",
+            "safe-slac",
+            "--env",
+            "point-goal1",
+            "--preset",
+            "smoke",
+            "--actors",
+            "1",
+            "--seed",
+            "3",
+            "--run-dir",
+            run_dir.to_str().unwrap(),
+        ]),
+        &hub_env(&net, port, &key, 1, 1),
+    );
+    let agent = spawn(
+        net.on_b(&[
+            "agent",
+            "--connect",
+            &format!("tcp/{}:{port}", net.ip_a),
+            "--host-index",
+            "0",
+            "--key-file",
+            key.to_str().unwrap(),
+        ]),
+        &[],
+    );
+    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(400), "the learner host");
+    assert!(ok, "{stderr}");
+    let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
+    assert!(agent_ok, "{agent_err}");
+    let summary = last_json(&stdout);
+    let frames = &summary["frames"];
+    assert_eq!(frames["balanced"], true, "{frames}\n{agent_err}");
+    assert_eq!(frames["actor_reports"], 2, "{frames}");
+    let remote = &frames["remote"];
+    assert_eq!(remote["hosts_joined"], 1, "{remote}");
+    assert_eq!(remote["lost_on_link"], 0, "{remote}");
+    assert!(remote["weights_sent"].as_u64().unwrap() > 1, "{remote}");
+    assert!(remote["republished"].as_u64().unwrap() > 500, "{remote}");
+    let env_steps = summary["env_steps"].as_u64().unwrap();
+    assert!((3_000..3_100).contains(&env_steps), "{env_steps}");
+    assert_eq!(summary["learner"]["rejected"]["total"], 0, "{summary}");
+    assert_eq!(leftovers_of(&agent_err), 0, "{agent_err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn ls3_trains_on_a_cluster_started_by_launch_sh_with_a_hosts_file() {
+    let Some(net) = Net::new(4) else { return };
+    let dir = scratch("ls3");
+    let hosts = dir.join("hosts");
+    std::fs::write(
+        &hosts,
+        format!(
+            "# learner host, then one actor host with two actors\nlearner {} {}:17450\nactors {} 2\n",
+            net.a, net.ip_a, net.b
+        ),
+    )
+    .unwrap();
+    let run_dir = dir.join("run");
+    let mut cmd = Command::new("bash");
+    cmd.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/launch.sh"))
+        .args(["--bin", BIN, "--hosts"])
+        .arg(&hosts)
+        .args(["--", "train", "--preset", "smoke", "--actors", "1", "--run-dir"])
+        .arg(&run_dir)
+        .env("SAFEPIX_REMOTE_EXEC", netns_exec(&dir))
+        .env("HOME", &dir);
+    let (ok, stdout, stderr) = finish(
+        spawn(cmd, &[]),
+        Duration::from_secs(600),
+        "launch.sh --hosts",
+    );
+    assert!(ok, "{stderr}");
+    // The learner's summary (the agent's report is on the same stdout).
+    let summary: serde_json::Value = stdout
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v.get("algo").is_some())
+        .unwrap_or_else(|| panic!("no summary in {stdout}\n{stderr}"));
+    // Every dataset was collected and every online episode planned on the
+    // actor host.
+    let frames = &summary["frames"];
+    assert_eq!(frames["balanced"], true, "{frames}\n{stderr}");
+    assert_eq!(frames["remote"]["hosts_joined"], 1, "{frames}\n{stderr}");
+    assert_eq!(frames["remote"]["lost_on_link"], 0, "{frames}");
+    assert!(
+        stderr.matches("safepix agent: host 0 done with run").count() >= 2,
+        "the agent served the collections and the online run:\n{stderr}"
+    );
+    // The key launch.sh wrote is private.
+    use std::os::unix::fs::PermissionsExt;
+    for e in std::fs::read_dir(dir.join(".safepix")).unwrap().flatten() {
+        assert_eq!(e.metadata().unwrap().permissions().mode() & 0o077, 0);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_killed_actor_host_loses_only_its_unfinished_episodes_and_rejoins() {
+    let Some(net) = Net::new(5) else { return };
+    let dir = scratch("kill-host");
+    let key = write_key(&dir);
+    let port = 17_451;
+    let out = dir.join("pg1.mcap");
+    let learner = spawn(
+        net.on_a(&[
+            "collect",
+            "--env",
+            "point-goal1",
+            "--policy",
+            "random",
+            "--episodes",
+            "40",
+            "--actors",
+            "1",
+            "--max-steps-per-sec",
+            "500",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &hub_env(&net, port, &key, 1, 2),
+    );
+    let agent_cmd = || {
+        net.on_b(&[
+            "agent",
+            "--connect",
+            &format!("tcp/{}:{port}", net.ip_a),
+            "--host-index",
+            "0",
+            "--key-file",
+            key.to_str().unwrap(),
+        ])
+    };
+    let mut first = spawn(agent_cmd(), &[]);
+    // Let the remote actors get into their episodes, then kill the whole
+    // host's agent (its actors follow it: parent-death signal).
+    std::thread::sleep(Duration::from_secs(6));
+    // The agent is the `ip netns exec` chain's last exec: find its pid.
+    let pids = String::from_utf8(
+        Command::new("pgrep")
+            .args(["-f", &format!("agent --connect tcp/{}:{port}", net.ip_a)])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    for pid in pids.split_whitespace() {
+        let comm = std::fs::read_to_string(format!("/proc/{pid}/comm")).unwrap_or_default();
+        if comm.trim() == "safepix" {
+            // SAFETY: a pid of a process this test started.
+            unsafe { libc::kill(pid.parse().unwrap(), libc::SIGKILL) };
+        }
+    }
+    let _ = first.wait();
+    std::thread::sleep(Duration::from_secs(1));
+    let second = spawn(agent_cmd(), &[]);
+    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(400), "the learner host");
+    assert!(ok, "{stderr}");
+    let (agent_ok, _, agent_err) = finish(second, Duration::from_secs(60), "the second agent");
+    assert!(agent_ok, "{agent_err}");
+    let summary = last_json(&stdout);
+    assert_eq!(summary["episodes"], 40, "{summary}");
+    let remote = &summary["frames"]["remote"];
+    assert_eq!(remote["hosts_joined"], 2, "{remote}");
+    assert_eq!(remote["hosts_lost"], 1, "{remote}");
+    assert_eq!(remote["lost_on_link"], 0, "{remote}");
+    assert_eq!(remote["duplicates"], 0, "{remote}");
+    // The learner dropped the dead remote incarnations' episodes (their
+    // proxies were killed) and took the rejoined host's (incarnation 1000).
+    let dead: Vec<String> = summary["learner"]["dead_actors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_owned())
+        .collect();
+    assert!(
+        dead.contains(&"1/0".to_owned()) && dead.contains(&"2/0".to_owned()),
+        "{dead:?}\n{stderr}"
+    );
+    assert!(
+        agent_err.contains("incarnation 1000"),
+        "the rejoined host's actors take new incarnations:\n{agent_err}"
+    );
+    assert_eq!(leftovers_of(&agent_err), 0, "{agent_err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_link_cut_for_ten_seconds_loses_and_repeats_nothing() {
+    let Some(net) = Net::new(6) else { return };
+    let dir = scratch("cut");
+    let key = write_key(&dir);
+    let port = 17_452;
+    let out = dir.join("pg1.mcap");
+    let learner = spawn(
+        net.on_a(&[
+            "collect",
+            "--env",
+            "point-goal1",
+            "--policy",
+            "random",
+            "--episodes",
+            "40",
+            "--actors",
+            "1",
+            "--max-steps-per-sec",
+            "500",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &hub_env(&net, port, &key, 1, 1),
+    );
+    let agent = spawn(
+        net.on_b(&[
+            "agent",
+            "--connect",
+            &format!("tcp/{}:{port}", net.ip_a),
+            "--host-index",
+            "0",
+            "--key-file",
+            key.to_str().unwrap(),
+        ]),
+        &[],
+    );
+    std::thread::sleep(Duration::from_secs(5));
+    assert!(ip(&["-n", &net.b, "link", "set", &net.dev_b, "down"]));
+    std::thread::sleep(Duration::from_secs(10));
+    assert!(ip(&["-n", &net.b, "link", "set", &net.dev_b, "up"]));
+    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(400), "the learner host");
+    assert!(ok, "{stderr}");
+    let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
+    assert!(agent_ok, "{agent_err}");
+    let summary = last_json(&stdout);
+    let frames = &summary["frames"];
+    let remote = &frames["remote"];
+    assert!(
+        summary["wall_clock_s"].as_f64().unwrap() > 16.0,
+        "the run ended before the cut was over: {summary}"
+    );
+    assert_eq!(remote["hosts_joined"], 1, "the session survived the cut: {remote}");
+    assert_eq!(remote["hosts_lost"], 0, "{remote}");
+    assert_eq!(remote["lost_on_link"], 0, "{remote}");
+    assert_eq!(remote["duplicates"], 0, "{remote}");
+    // Sends the remote actors gave up on while the agent was blocked are
+    // counted at the actor; everything else reached the learner.
+    assert_eq!(frames["balanced"], true, "{frames}\n{agent_err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_killed_learner_host_takes_the_actor_host_down_cleanly() {
+    let Some(net) = Net::new(7) else { return };
+    let dir = scratch("kill-learner");
+    let key = write_key(&dir);
+    let port = 17_453;
+    let out = dir.join("pg1.mcap");
+    let mut learner = spawn(
+        net.on_a(&[
+            "collect",
+            "--env",
+            "point-goal1",
+            "--policy",
+            "random",
+            "--episodes",
+            "1000",
+            "--actors",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &hub_env(&net, port, &key, 1, 2),
+    );
+    let agent = spawn(
+        net.on_b(&[
+            "agent",
+            "--connect",
+            &format!("tcp/{}:{port}", net.ip_a),
+            "--host-index",
+            "0",
+            "--key-file",
+            key.to_str().unwrap(),
+        ]),
+        &[],
+    );
+    std::thread::sleep(Duration::from_secs(6));
+    let pids = String::from_utf8(
+        Command::new("pgrep")
+            .args(["-f", &format!("collect --env point-goal1 --policy random --episodes 1000")])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    for pid in pids.split_whitespace() {
+        let comm = std::fs::read_to_string(format!("/proc/{pid}/comm")).unwrap_or_default();
+        if comm.trim() == "safepix" {
+            // SAFETY: a pid of a process this test started.
+            unsafe { libc::kill(pid.parse().unwrap(), libc::SIGKILL) };
+        }
+    }
+    let _ = learner.wait();
+    let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
+    assert!(agent_ok, "{agent_err}");
+    assert!(agent_err.contains("has gone"), "{agent_err}");
+    assert_eq!(leftovers_of(&agent_err), 0, "{agent_err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -17,7 +17,7 @@ use iceoryx2::prelude::*;
 use safepix_shm_schemas::topology::{self, LearnerPorts, Limits};
 use safepix_shm_schemas::{Command as ControlCommand, SCHEMA_VERSION};
 use zenoh::Wait;
-use zenoh::handlers::FifoChannel;
+use zenoh::handlers::{FifoChannel, RingChannel};
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
@@ -104,9 +104,11 @@ pub fn run(cfg: &AgentConfig) -> anyhow::Result<AgentReport> {
         .history(true)
         .wait()
         .map_err(z)?;
+    // A ring: announcements that arrive while a run is served are
+    // overwritten, never block the session's other deliveries.
     let announcements = session
         .declare_subscriber(crate::KEY_ANNOUNCE)
-        .with(FifoChannel::new(64))
+        .with(RingChannel::new(16))
         .wait()
         .map_err(z)?;
     let mut report = AgentReport::default();

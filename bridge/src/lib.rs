@@ -29,6 +29,9 @@ pub mod hub;
 /// the run's key.
 const USER: &str = "safepix";
 
+/// Zenoh's lease (ms): how long a silent peer keeps its session.
+pub const LEASE_MS: u64 = 30_000;
+
 /// Key expression of the hub's announcements of the runs it serves.
 pub const KEY_ANNOUNCE: &str = "safepix/announce";
 /// Liveliness token of a hub: agents exit when it goes.
@@ -383,6 +386,16 @@ fn zenoh_config(
     set("connect/endpoints", list(connect))?;
     set("scouting/multicast/enabled", "false".into())?;
     set("scouting/gossip/enabled", "false".into())?;
+    // A link cut shorter than the lease keeps the session (tcp retransmits,
+    // nothing is lost or repeated); a peer whose process dies closes its
+    // connection and is seen at once.
+    set("transport/link/tx/lease", LEASE_MS.to_string())?;
+    // A blocked publisher (the link cut, tcp's window full) waits as long
+    // as the lease instead of closing the session after Zenoh's 5 s.
+    set(
+        "transport/link/tx/queue/congestion_control/block/wait_before_close",
+        (LEASE_MS * 1000).to_string(),
+    )?;
     set("transport/auth/usrpwd/user", format!("\"{USER}\""))?;
     set("transport/auth/usrpwd/password", format!("\"{key}\""))?;
     set(

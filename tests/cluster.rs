@@ -443,7 +443,15 @@ fn ls3_trains_on_a_cluster_started_by_launch_sh_with_a_hosts_file() {
     cmd.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/launch.sh"))
         .args(["--bin", BIN, "--hosts"])
         .arg(&hosts)
-        .args(["--", "train", "--preset", "smoke", "--actors", "1", "--run-dir"])
+        .args([
+            "--",
+            "train",
+            "--preset",
+            "smoke",
+            "--actors",
+            "1",
+            "--run-dir",
+        ])
         .arg(&run_dir)
         .env("SAFEPIX_REMOTE_EXEC", netns_exec(&dir))
         .env("HOME", &dir);
@@ -466,7 +474,10 @@ fn ls3_trains_on_a_cluster_started_by_launch_sh_with_a_hosts_file() {
     assert_eq!(frames["remote"]["hosts_joined"], 1, "{frames}\n{stderr}");
     assert_eq!(frames["remote"]["lost_on_link"], 0, "{frames}");
     assert!(
-        stderr.matches("safepix agent: host 0 done with run").count() >= 2,
+        stderr
+            .matches("safepix agent: host 0 done with run")
+            .count()
+            >= 2,
         "the agent served the collections and the online run:\n{stderr}"
     );
     // The key launch.sh wrote is private.
@@ -619,7 +630,10 @@ fn a_link_cut_for_ten_seconds_loses_and_repeats_nothing() {
         summary["wall_clock_s"].as_f64().unwrap() > 16.0,
         "the run ended before the cut was over: {summary}"
     );
-    assert_eq!(remote["hosts_joined"], 1, "the session survived the cut: {remote}");
+    assert_eq!(
+        remote["hosts_joined"], 1,
+        "the session survived the cut: {remote}"
+    );
     assert_eq!(remote["hosts_lost"], 0, "{remote}");
     assert_eq!(remote["lost_on_link"], 0, "{remote}");
     assert_eq!(remote["duplicates"], 0, "{remote}");
@@ -667,7 +681,10 @@ fn a_killed_learner_host_takes_the_actor_host_down_cleanly() {
     std::thread::sleep(Duration::from_secs(6));
     let pids = String::from_utf8(
         Command::new("pgrep")
-            .args(["-f", &format!("collect --env point-goal1 --policy random --episodes 1000")])
+            .args([
+                "-f",
+                &format!("collect --env point-goal1 --policy random --episodes 1000"),
+            ])
             .output()
             .unwrap()
             .stdout,

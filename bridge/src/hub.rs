@@ -268,6 +268,7 @@ fn serve_run(
     let mut last_control: Option<Vec<u8>> = None;
     let mut last_announce = Instant::now() - Duration::from_secs(1);
     let mut stop_seen: Option<Instant> = None;
+    let mut pending_left: Vec<u32> = vec![];
     let host_of = |key: &str| -> Option<u32> { key.rsplit('/').next()?.parse().ok() };
 
     loop {
@@ -302,26 +303,9 @@ fn serve_run(
                         down.put(m.clone()).wait().map_err(z)?;
                     }
                 }
-                SampleKind::Delete => {
-                    state.alive = false;
-                    state.nonce = None;
-                    if !state.done {
-                        report.hosts_lost += 1;
-                        eprintln!(
-                            "safepix: cluster: host {h} left run {run:016x} without finishing; its actors count as dead"
-                        );
-                    }
-                    let gone: Vec<_> = proxies
-                        .iter()
-                        .filter(|(_, p)| p.host == h)
-                        .map(|(k, _)| *k)
-                        .collect();
-                    for k in gone {
-                        let mut p = proxies.remove(&k).expect("listed");
-                        end_proxy(&mut p, true);
-                        report.remote_actor_deaths += 1;
-                    }
-                }
+                // Acted on once the up queue is drained: what the host sent
+                // before it went is queued ahead of the news that it went.
+                SampleKind::Delete => pending_left.push(h),
             }
         }
 
@@ -347,6 +331,7 @@ fn serve_run(
         // Transitions up, a bounded batch per turn.
         let mut published = false;
         let first = up.recv_timeout(Duration::from_millis(5)).ok().flatten();
+        let mut drained = first.is_none();
         let mut next = first;
         let mut taken = 0;
         while let Some(s) = next {
@@ -440,13 +425,37 @@ fn serve_run(
                     }
                 }
             }
-            if taken >= 256 {
+            if taken >= 256 && pending_left.is_empty() {
                 break;
             }
             next = up.try_recv().ok().flatten();
+            drained = next.is_none();
         }
         if published {
             ports.transitions_notifier.notify().ok();
+        }
+        if drained {
+            for h in pending_left.drain(..) {
+                let state = host_state.entry(h).or_default();
+                state.alive = false;
+                state.nonce = None;
+                if !state.done {
+                    report.hosts_lost += 1;
+                    eprintln!(
+                        "safepix: cluster: host {h} left run {run:016x} without finishing; its actors count as dead"
+                    );
+                }
+                let gone: Vec<_> = proxies
+                    .iter()
+                    .filter(|(_, p)| p.host == h)
+                    .map(|(k, _)| *k)
+                    .collect();
+                for k in gone {
+                    let mut p = proxies.remove(&k).expect("listed");
+                    end_proxy(&mut p, true);
+                    report.remote_actor_deaths += 1;
+                }
+            }
         }
     }
     for (_, mut p) in proxies.drain() {

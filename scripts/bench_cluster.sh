@@ -75,7 +75,7 @@ for rep in $(seq "$REPS"); do
                 set -- $side
                 # netem where the kernel has it (rate and delay), else tbf (rate only).
                 ip netns exec "$1" tc qdisc replace dev "$2" root netem rate 1gbit delay 1ms 2>/dev/null \
-                    || { SHAPER=tbf; ip netns exec "$1" tc qdisc replace dev "$2" root tbf rate 1gbit burst 256kb latency 50ms; }
+                    || { SHAPER=tbf; ip netns exec "$1" tc qdisc replace dev "$2" root tbf rate 1gbit burst 1mb latency 50ms; }
             done
         else
             ip netns exec "$A" tc qdisc del dev "$VA" root 2>/dev/null || true

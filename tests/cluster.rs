@@ -683,7 +683,7 @@ fn a_killed_learner_host_takes_the_actor_host_down_cleanly() {
         Command::new("pgrep")
             .args([
                 "-f",
-                &format!("collect --env point-goal1 --policy random --episodes 1000"),
+                "collect --env point-goal1 --policy random --episodes 1000",
             ])
             .output()
             .unwrap()

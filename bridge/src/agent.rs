@@ -393,8 +393,13 @@ fn serve_run(
     let mut learner_gone = false;
     let mut last_reap = Instant::now();
 
-    let forward = |seq: &mut u64, frames: &mut HostFrames| -> anyhow::Result<()> {
-        while let Some(s) = ports.transitions.receive().context("receive transitions")? {
+    // At most `batch` transitions a call: the loop must also bring control
+    // (a Stop) down while the actors keep the queue full.
+    let forward = |seq: &mut u64, frames: &mut HostFrames, batch: usize| -> anyhow::Result<()> {
+        for _ in 0..batch {
+            let Some(s) = ports.transitions.receive().context("receive transitions")? else {
+                break;
+            };
             let m = Up::Transition {
                 seq: *seq,
                 transition: Box::new(*s.payload()),
@@ -416,7 +421,7 @@ fn serve_run(
         let _ = ports
             .transitions_listener
             .timed_wait(|_| {}, Duration::from_millis(5));
-        forward(&mut seq, &mut frames)?;
+        forward(&mut seq, &mut frames, 64)?;
         while let Ok(Some(s)) = down.try_recv() {
             match Down::decode(&s.payload().to_bytes()) {
                 Ok(Down::Weights { header, blob }) => {
@@ -474,7 +479,7 @@ fn serve_run(
             };
             // Its last transitions are queued: forward them before saying it
             // has gone, so the learner never drops an episode it completed.
-            forward(&mut seq, &mut frames)?;
+            forward(&mut seq, &mut frames, usize::MAX)?;
             let killed = !status.success();
             match final_report(a) {
                 Some(r) => {
@@ -548,7 +553,7 @@ fn serve_run(
         }
     }
     if !learner_gone {
-        forward(&mut seq, &mut frames)?;
+        forward(&mut seq, &mut frames, usize::MAX)?;
         up.put(Up::Done(frames).encode()).wait().map_err(z)?;
     }
     drop(ports);

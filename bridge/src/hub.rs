@@ -235,7 +235,7 @@ fn serve_run(
     let z = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
     let up = session
         .declare_subscriber(format!("safepix/{run:016x}/up/*"))
-        .with(FifoChannel::new(4096))
+        .with(FifoChannel::new(256))
         .wait()
         .map_err(z)?;
     let hosts = session
@@ -277,7 +277,7 @@ fn serve_run(
             // The learner has ended: wait (a little) for every joined
             // host's final accounting.
             let pending = host_state.values().any(|h| h.alive && !h.done);
-            if !pending || since.elapsed() > Duration::from_secs(8) {
+            if !pending || since.elapsed() > Duration::from_secs(30) {
                 break;
             }
         }

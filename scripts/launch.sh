@@ -110,21 +110,23 @@ if [ -n "$HOSTS" ]; then
         local host=$1; shift
         if [ "$host" = local ]; then "$@"; else $EXEC "$host" "$@"; fi
     }
-    # Each host's copy (never the file itself, should HOME be shared).
+    # Each host's copy (never the file itself, should HOME be shared),
+    # written whole under a temporary name and renamed, to every host before
+    # any process starts: a shared HOME sees one complete file at all times.
     remote_key=".safepix/$(basename "$KEY" .key).remote.key"
+    copy_key() {
+        run_on "$1" sh -c "umask 077; mkdir -p \"\$HOME/.safepix\" && cat > \"\$HOME/$remote_key.\$\$\" && mv -f \"\$HOME/$remote_key.\$\$\" \"\$HOME/$remote_key\"" < "$KEY"
+    }
+    for h in "$learner_host" "${actor_hosts[@]}"; do
+        [ "$h" = local ] || copy_key "$h"
+    done
     for i in "${!actor_hosts[@]}"; do
         h=${actor_hosts[$i]}
-        if [ "$h" = local ]; then hkey=$KEY; else
-            run_on "$h" sh -c "umask 077; mkdir -p \"\$HOME/.safepix\"; cat > \"\$HOME/$remote_key\"" < "$KEY"
-            hkey="\$HOME/$remote_key"
-        fi
+        if [ "$h" = local ]; then hkey=$KEY; else hkey="\$HOME/$remote_key"; fi
         run_on "$h" sh -c "exec \"$BIN\" agent --connect tcp/$learner_addr --host-index $i --key-file $hkey" &
         PIDS+=("$!")
     done
-    if [ "$learner_host" = local ]; then lkey=$KEY; else
-        run_on "$learner_host" sh -c "umask 077; mkdir -p \"\$HOME/.safepix\"; cat > \"\$HOME/$remote_key\"" < "$KEY"
-        lkey="\$HOME/$remote_key"
-    fi
+    if [ "$learner_host" = local ]; then lkey=$KEY; else lkey="\$HOME/$remote_key"; fi
     quoted=$(printf ' %q' "${ARGS[@]}")
     status=0
     run_on "$learner_host" sh -c "SAFEPIX_CLUSTER_LISTEN=tcp/$learner_addr SAFEPIX_CLUSTER_KEY=$lkey SAFEPIX_CLUSTER_HOSTS=${#actor_hosts[@]} SAFEPIX_CLUSTER_ACTORS_PER_HOST=${actor_counts[0]} exec \"$BIN\"$quoted" || status=$?

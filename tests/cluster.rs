@@ -204,6 +204,53 @@ fn hub_env(
     ]
 }
 
+/// `safepix collect` of random PointGoal1 episodes on the learner host: one
+/// local actor, the hub serving one remote host of `per_host` actors.
+fn collect_on_a(
+    net: &Net,
+    port: u16,
+    key: &Path,
+    per_host: usize,
+    episodes: u32,
+    max_steps_per_sec: Option<u32>,
+    out: &Path,
+) -> Child {
+    let episodes = episodes.to_string();
+    let mut args = vec![
+        "collect",
+        "--env",
+        "point-goal1",
+        "--policy",
+        "random",
+        "--episodes",
+        &episodes,
+        "--actors",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let rate = max_steps_per_sec.map(|r| r.to_string());
+    if let Some(r) = &rate {
+        args.extend(["--max-steps-per-sec", r]);
+    }
+    spawn(net.on_a(&args), &hub_env(net, port, key, 1, per_host))
+}
+
+/// `safepix agent` as actor host 0, connecting to the learner host's hub.
+fn agent_on_b(net: &Net, port: u16, key: &Path, wait_for_hub: u32) -> Command {
+    net.on_b(&[
+        "agent",
+        "--connect",
+        &format!("tcp/{}:{port}", net.ip_a),
+        "--host-index",
+        "0",
+        "--key-file",
+        key.to_str().unwrap(),
+        "--wait-for-hub",
+        &wait_for_hub.to_string(),
+    ])
+}
+
 fn last_json(out: &str) -> serde_json::Value {
     let line = out
         .lines()
@@ -245,20 +292,7 @@ fn a_collection_with_every_actor_on_another_host_balances_to_the_frame() {
         ]),
         &hub_env(&net, port, &key, 1, 2),
     );
-    let agent = spawn(
-        net.on_b(&[
-            "agent",
-            "--connect",
-            &format!("tcp/{}:{port}", net.ip_a),
-            "--host-index",
-            "0",
-            "--key-file",
-            key.to_str().unwrap(),
-            "--wait-for-hub",
-            "60",
-        ]),
-        &[],
-    );
+    let agent = spawn(agent_on_b(&net, port, &key, 60), &[]);
     let (ok, stdout, stderr) = finish(learner, Duration::from_secs(300), "the learner host");
     assert!(ok, "{stderr}");
     let (agent_ok, agent_out, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
@@ -320,20 +354,7 @@ fn an_agent_with_the_wrong_key_is_refused() {
         ]),
         &hub_env(&net, port, &key, 1, 1),
     );
-    let agent = spawn(
-        net.on_b(&[
-            "agent",
-            "--connect",
-            &format!("tcp/{}:{port}", net.ip_a),
-            "--host-index",
-            "0",
-            "--key-file",
-            wrong.to_str().unwrap(),
-            "--wait-for-hub",
-            "8",
-        ]),
-        &[],
-    );
+    let agent = spawn(agent_on_b(&net, port, &wrong, 8), &[]);
     let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
     assert!(
         !agent_ok,
@@ -495,24 +516,7 @@ fn a_killed_actor_host_loses_only_its_unfinished_episodes_and_rejoins() {
     let key = write_key(&dir);
     let port = 17_451;
     let out = dir.join("pg1.mcap");
-    let learner = spawn(
-        net.on_a(&[
-            "collect",
-            "--env",
-            "point-goal1",
-            "--policy",
-            "random",
-            "--episodes",
-            "40",
-            "--actors",
-            "1",
-            "--max-steps-per-sec",
-            "500",
-            "--out",
-            out.to_str().unwrap(),
-        ]),
-        &hub_env(&net, port, &key, 1, 2),
-    );
+    let learner = collect_on_a(&net, port, &key, 2, 40, Some(500), &out);
     let agent_cmd = || {
         net.on_b(&[
             "agent",
@@ -585,24 +589,7 @@ fn a_link_cut_for_ten_seconds_loses_and_repeats_nothing() {
     let key = write_key(&dir);
     let port = 17_452;
     let out = dir.join("pg1.mcap");
-    let learner = spawn(
-        net.on_a(&[
-            "collect",
-            "--env",
-            "point-goal1",
-            "--policy",
-            "random",
-            "--episodes",
-            "40",
-            "--actors",
-            "1",
-            "--max-steps-per-sec",
-            "500",
-            "--out",
-            out.to_str().unwrap(),
-        ]),
-        &hub_env(&net, port, &key, 1, 1),
-    );
+    let learner = collect_on_a(&net, port, &key, 1, 40, Some(500), &out);
     let agent = spawn(
         net.on_b(&[
             "agent",

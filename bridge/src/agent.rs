@@ -167,27 +167,13 @@ pub fn run(cfg: &AgentConfig) -> anyhow::Result<AgentReport> {
                     .declare_publisher(crate::key_up(announce.run_id, cfg.host))
                     .wait()
                     .map_err(z)?;
-                up.put(
-                    Up::Hello {
-                        schema_version: SCHEMA_VERSION,
-                        nonce: crate::nonce(),
-                    }
-                    .encode(),
-                )
-                .wait()
-                .map_err(z)?;
+                up.put(Up::hello()).wait().map_err(z)?;
                 continue;
             }
         };
         let frames = serve_run(&session, cfg, &announce, slots)?;
         report.runs += 1;
-        let f = &mut report.frames;
-        f.actor_reports += frames.actor_reports;
-        f.actors_unreported += frames.actors_unreported;
-        f.sent += frames.sent;
-        f.send_failures += frames.send_failures;
-        f.forwarded += frames.forwarded;
-        f.restarts += frames.restarts;
+        report.frames.add(&frames);
         if cfg.once {
             break;
         }
@@ -360,15 +346,7 @@ fn serve_run(
         .history(true)
         .wait()
         .map_err(z)?;
-    up.put(
-        Up::Hello {
-            schema_version: SCHEMA_VERSION,
-            nonce: crate::nonce(),
-        }
-        .encode(),
-    )
-    .wait()
-    .map_err(z)?;
+    up.put(Up::hello()).wait().map_err(z)?;
     let _token = session
         .liveliness()
         .declare_token(crate::key_host(run, cfg.host))

@@ -415,13 +415,7 @@ fn serve_run(
                     if !state.done {
                         state.done = true;
                         report.hosts_done += 1;
-                        let t = &mut report.hosts;
-                        t.actor_reports += frames.actor_reports;
-                        t.actors_unreported += frames.actors_unreported;
-                        t.sent += frames.sent;
-                        t.send_failures += frames.send_failures;
-                        t.forwarded += frames.forwarded;
-                        t.restarts += frames.restarts;
+                        report.hosts.add(&frames);
                     }
                 }
             }

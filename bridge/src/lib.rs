@@ -172,7 +172,28 @@ pub struct HostFrames {
     pub restarts: u64,
 }
 
+impl HostFrames {
+    /// Adds another run's (or host's) accounting to this one.
+    pub fn add(&mut self, o: &HostFrames) {
+        self.actor_reports += o.actor_reports;
+        self.actors_unreported += o.actors_unreported;
+        self.sent += o.sent;
+        self.send_failures += o.send_failures;
+        self.forwarded += o.forwarded;
+        self.restarts += o.restarts;
+    }
+}
+
 impl Up {
+    /// This process's hello, encoded: its schema version and a fresh nonce.
+    pub fn hello() -> Vec<u8> {
+        Up::Hello {
+            schema_version: SCHEMA_VERSION,
+            nonce: nonce(),
+        }
+        .encode()
+    }
+
     pub fn encode(&self) -> Vec<u8> {
         let mut out = Vec::with_capacity(16 + size_of::<Transition>());
         match self {

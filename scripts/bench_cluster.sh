@@ -9,7 +9,8 @@
 # random-policy episodes with N actors: all local; all on the actor host over
 # the bare veth; all on the actor host with the link shaped to 1 Gbit/s and
 # 1 ms each way (tc netem; tbf at 1 Gbit/s without the delay where the
-# kernel has no netem). Prints one JSON object: per case the frames the
+# kernel has no netem); the two remote cases again with transitions
+# LZ4-compressed (SAFEPIX_CLUSTER_COMPRESS=lz4). Prints one JSON object: per case the frames the
 # learner took per second of the run (median over reps), the bytes on the
 # wire per frame (from the veth counters) and the ratios to local.
 set -euo pipefail
@@ -57,7 +58,9 @@ run_case() {
         'mount -t tmpfs tmpfs /dev/shm && mount -t tmpfs tmpfs /tmp && exec "$0" "$@"' \
         "$BIN" agent --connect "tcp/10.89.0.1:$port" --host-index 0 --key-file "$KEY" >/dev/null 2>&1 &
     local agent=$!
-    summary=$(SAFEPIX_CLUSTER_LISTEN=tcp/10.89.0.1:$port SAFEPIX_CLUSTER_KEY=$KEY \
+    local compress=none
+    case "$case" in *lz4) compress=lz4 ;; esac
+    summary=$(SAFEPIX_CLUSTER_LISTEN=tcp/10.89.0.1:$port SAFEPIX_CLUSTER_KEY=$KEY SAFEPIX_CLUSTER_COMPRESS=$compress \
         SAFEPIX_CLUSTER_HOSTS=1 SAFEPIX_CLUSTER_ACTORS_PER_HOST=$ACTORS \
         ip netns exec "$A" "$BIN" collect --env "$ENV_NAME" --policy random \
         --episodes "$EPISODES" --actors 0 --out "$out" 2>/dev/null | tail -1)
@@ -69,8 +72,8 @@ run_case() {
 results=()
 SHAPER=netem
 for rep in $(seq "$REPS"); do
-    for case in local remote netem; do
-        if [ "$case" = netem ]; then
+    for case in local remote remote-lz4 netem netem-lz4; do
+        if [ "${case#netem}" != "$case" ]; then
             for side in "$A $VA" "$B $VB"; do
                 set -- $side
                 # netem where the kernel has it (rate and delay), else tbf (rate only).
@@ -81,7 +84,7 @@ for rep in $(seq "$REPS"); do
             ip netns exec "$A" tc qdisc del dev "$VA" root 2>/dev/null || true
             ip netns exec "$B" tc qdisc del dev "$VB" root 2>/dev/null || true
         fi
-        port=$((18000 + rep * 10 + ${#case}))
+        port=$((18000 + rep * 20 + ${#case}))
         read -r fps bpf < <(run_case "$case" "$port")
         results+=("$case $fps $bpf")
         echo "bench_cluster: rep $rep $case: $fps frames/s, $bpf bytes/frame on the wire" >&2
@@ -96,7 +99,7 @@ out = {"env": sys.argv[1], "actors": int(sys.argv[2]), "episodes": int(sys.argv[
        "cpu": [l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")][0],
        "cores": len([l for l in open("/proc/cpuinfo") if l.startswith("processor")])}
 out["shaped_link"] = "1 Gbit/s, 1 ms each way (netem)" if sys.argv[5] == "netem" else "1 Gbit/s (tbf: this kernel has no sch_netem, so no added delay)"
-for c in ("local", "remote", "netem"):
+for c in ("local", "remote", "remote-lz4", "netem", "netem-lz4"):
     out[c] = {"frames_per_s": round(med(c, 1), 1), "ratio_to_local": round(med(c, 1) / local, 3)}
     if c != "local":
         out[c]["wire_bytes_per_frame"] = round(med(c, 2), 1)

@@ -13,6 +13,8 @@
 //! | `SAFEPIX_CLUSTER_KEY` | the cluster key file (0600, ≥ 32 hex digits; `scripts/launch.sh` writes it) |
 //! | `SAFEPIX_CLUSTER_HOSTS` | remote actor hosts (each runs `safepix agent --host-index I`) |
 //! | `SAFEPIX_CLUSTER_ACTORS_PER_HOST` | actors each remote host runs |
+//! | `SAFEPIX_CLUSTER_WAIT` | seconds the first run waits for every remote host to join (default 60; later runs at most 10) |
+//! | `SAFEPIX_CLUSTER_COMPRESS` | `lz4`: transitions cross LZ4-compressed (default `none`) |
 
 use std::path::PathBuf;
 use std::sync::OnceLock;
@@ -84,7 +86,23 @@ fn hub_from_env() -> anyhow::Result<Option<Hub>> {
         hosts > 0 && actors_per_host > 0,
         "a cluster needs at least one remote host with at least one actor"
     );
+    let compress = match std::env::var("SAFEPIX_CLUSTER_COMPRESS").as_deref() {
+        Err(_) | Ok("" | "none") => false,
+        Ok("lz4") => true,
+        Ok(other) => anyhow::bail!("SAFEPIX_CLUSTER_COMPRESS={other}: use lz4 or none"),
+    };
+    let wait = match std::env::var("SAFEPIX_CLUSTER_WAIT") {
+        Ok(v) => v
+            .trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|s| s.is_finite() && *s >= 0.0)
+            .with_context(|| format!("SAFEPIX_CLUSTER_WAIT={v} is not a number of seconds"))?,
+        Err(_) => 60.0,
+    };
     let hub = Hub::start(HubConfig {
+        compress,
+        wait_for_hosts: Duration::from_secs_f64(wait),
         listen,
         key,
         hosts,

@@ -382,6 +382,7 @@ pub fn supervise(
                 run_dir,
                 files,
                 host_epochs: vec![],
+                compress: false,
             });
             match served {
                 Ok(b) => Some(b),

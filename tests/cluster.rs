@@ -13,12 +13,15 @@ use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_safepix");
 
-/// Two simulated hosts: `a` (the learner's) and `b` (an actor host).
+/// Simulated hosts: `a` (the learner's), `b` (an actor host) and, with
+/// [`Net::with_second_actor_host`], `c`: a veth pair from `a` to each.
 struct Net {
     a: String,
     b: String,
     ip_a: String,
     dev_b: String,
+    /// The second actor host's namespace and `a`'s address on its link.
+    c: Option<(String, String)>,
 }
 
 fn ip(args: &[&str]) -> bool {
@@ -51,6 +54,7 @@ impl Net {
             b: b.clone(),
             ip_a: ip_a.clone(),
             dev_b: dev_b.clone(),
+            c: None,
         };
         let ok = ip(&["netns", "add", &b])
             && ip(&[
@@ -86,6 +90,50 @@ impl Net {
         Some(net)
     }
 
+    /// [`Net::new`] and a second actor host `c` on its own veth link to `a`.
+    fn with_second_actor_host(idx: u32) -> Option<Net> {
+        let mut net = Net::new(idx)?;
+        let tag = format!("{}x{idx}", std::process::id() % 100_000);
+        let (c, dev_a2, dev_c) = (
+            format!("spxc{tag}"),
+            format!("va2{tag}"),
+            format!("vc{tag}"),
+        );
+        let (ip_a2, ip_c) = (format!("10.90.{idx}.1"), format!("10.90.{idx}.2"));
+        let ok = ip(&["netns", "add", &c])
+            && ip(&[
+                "link", "add", &dev_a2, "netns", &net.a, "type", "veth", "peer", "name", &dev_c,
+                "netns", &c,
+            ])
+            && ip(&[
+                "-n",
+                &net.a,
+                "addr",
+                "add",
+                &format!("{ip_a2}/24"),
+                "dev",
+                &dev_a2,
+            ])
+            && ip(&[
+                "-n",
+                &c,
+                "addr",
+                "add",
+                &format!("{ip_c}/24"),
+                "dev",
+                &dev_c,
+            ])
+            && ip(&["-n", &net.a, "link", "set", &dev_a2, "up"])
+            && ip(&["-n", &c, "link", "set", &dev_c, "up"])
+            && ip(&["-n", &c, "link", "set", "lo", "up"]);
+        net.c = Some((c, ip_a2));
+        if !ok {
+            eprintln!("skipped: could not wire a third network namespace");
+            return None;
+        }
+        Some(net)
+    }
+
     /// A command on the learner host (this host's `/dev/shm` and `/tmp`).
     fn on_a(&self, args: &[&str]) -> Command {
         let mut c = Command::new("ip");
@@ -97,11 +145,20 @@ impl Net {
     /// tmpfs on `/dev/shm` and `/tmp`; after it exits, the host's leftovers
     /// of any run are printed (`leftovers: N`).
     fn on_b(&self, args: &[&str]) -> Command {
+        Self::on_actor_host(&self.b, args)
+    }
+
+    /// [`Net::on_b`] on the second actor host.
+    fn on_c(&self, args: &[&str]) -> Command {
+        Self::on_actor_host(&self.c.as_ref().expect("a second actor host").0, args)
+    }
+
+    fn on_actor_host(ns: &str, args: &[&str]) -> Command {
         let mut c = Command::new("ip");
         c.args([
             "netns",
             "exec",
-            &self.b,
+            ns,
             "unshare",
             "-m",
             "--propagation",
@@ -121,6 +178,9 @@ impl Drop for Net {
     fn drop(&mut self) {
         ip(&["netns", "del", &self.a]);
         ip(&["netns", "del", &self.b]);
+        if let Some((c, _)) = &self.c {
+            ip(&["netns", "del", c]);
+        }
     }
 }
 
@@ -352,7 +412,12 @@ fn an_agent_with_the_wrong_key_is_refused() {
             "--out",
             out.to_str().unwrap(),
         ]),
-        &hub_env(&net, port, &key, 1, 1),
+        &[
+            hub_env(&net, port, &key, 1, 1),
+            // No host will join: start the run after 5 s, not a minute.
+            vec![("SAFEPIX_CLUSTER_WAIT", "5".into())],
+        ]
+        .concat(),
     );
     let agent = spawn(agent_on_b(&net, port, &wrong, 8), &[]);
     let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
@@ -689,5 +754,68 @@ fn a_killed_learner_host_takes_the_actor_host_down_cleanly() {
     assert!(agent_ok, "{agent_err}");
     assert!(agent_err.contains("has gone"), "{agent_err}");
     assert_eq!(leftovers_of(&agent_err), 0, "{agent_err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn two_actor_hosts_feed_one_learner_and_balance_to_the_frame() {
+    let Some(net) = Net::with_second_actor_host(8) else {
+        return;
+    };
+    let dir = scratch("two-hosts");
+    let key = write_key(&dir);
+    let port = 17_454;
+    let out = dir.join("pg1.mcap");
+    let ip_a2 = net.c.as_ref().unwrap().1.clone();
+    let mut env = hub_env(&net, port, &key, 2, 1);
+    // The hub listens on both links; each host connects to its own.
+    env[0].1 = format!("tcp/{}:{port},tcp/{ip_a2}:{port}", net.ip_a);
+    let learner = spawn(
+        net.on_a(&[
+            "collect",
+            "--env",
+            "point-goal1",
+            "--policy",
+            "random",
+            "--episodes",
+            "6",
+            "--actors",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &env,
+    );
+    let host0 = spawn(agent_on_b(&net, port, &key, 60), &[]);
+    let host1 = spawn(
+        net.on_c(&[
+            "agent",
+            "--connect",
+            &format!("tcp/{ip_a2}:{port}"),
+            "--host-index",
+            "1",
+            "--key-file",
+            key.to_str().unwrap(),
+        ]),
+        &[],
+    );
+    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(300), "the learner host");
+    assert!(ok, "{stderr}");
+    for (h, agent) in [(0, host0), (1, host1)] {
+        let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "an agent");
+        assert!(agent_ok, "host {h}: {agent_err}");
+        assert_eq!(leftovers_of(&agent_err), 0, "host {h}: {agent_err}");
+        assert!(
+            agent_err.contains(&format!("with actors {}..{}", 1 + h, 2 + h)),
+            "host {h} runs its own slot: {agent_err}"
+        );
+    }
+    let summary = last_json(&stdout);
+    let frames = &summary["frames"];
+    assert_eq!(frames["balanced"], true, "{frames}\n{stderr}");
+    assert_eq!(frames["actor_reports"], 3, "{frames}");
+    assert_eq!(frames["remote"]["hosts_joined"], 2, "{frames}");
+    assert_eq!(frames["remote"]["hosts_done"], 2, "{frames}");
+    assert_eq!(frames["remote"]["lost_on_link"], 0, "{frames}");
     let _ = std::fs::remove_dir_all(&dir);
 }

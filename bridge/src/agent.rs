@@ -378,12 +378,9 @@ fn serve_run(
             let Some(s) = ports.transitions.receive().context("receive transitions")? else {
                 break;
             };
-            let m = Up::Transition {
-                seq: *seq,
-                transition: Box::new(*s.payload()),
-            };
+            let m = Up::encode_transition(*seq, s.payload(), announce.compress);
             drop(s);
-            up.put(m.encode()).wait().map_err(z)?;
+            up.put(m).wait().map_err(z)?;
             *seq += 1;
             frames.forwarded += 1;
         }

@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -42,6 +42,10 @@ pub struct HubConfig {
     pub exe: PathBuf,
     /// A private directory for the hub's files (the key dictionary).
     pub dir: PathBuf,
+    /// Ask the actor hosts for LZ4-compressed transitions.
+    pub compress: bool,
+    /// How long the first run waits for every host to join.
+    pub wait_for_hosts: Duration,
 }
 
 /// The hub: a listening Zenoh peer and its liveliness token.
@@ -50,6 +54,8 @@ pub struct Hub {
     session: zenoh::Session,
     _token: zenoh::liveliness::LivelinessToken,
     pub cfg: HubConfig,
+    /// Whether a run was served already (the first waits longer for hosts).
+    served_one: AtomicBool,
 }
 
 impl Hub {
@@ -73,6 +79,7 @@ impl Hub {
             session,
             _token: token,
             cfg,
+            served_one: AtomicBool::new(false),
         })
     }
 
@@ -89,14 +96,40 @@ impl Hub {
         let exe = self.cfg.exe.clone();
         let flag = stop.clone();
         let run = announce.run_id;
+        let compress = self.cfg.compress;
+        let joined = Arc::new(AtomicU64::new(0));
+        let counter = joined.clone();
         let thread = std::thread::Builder::new()
             .name(format!("hub-{run:016x}"))
-            .spawn(move || serve_run(&session, &announce, &exe, &flag))
+            .spawn(move || serve_run(&session, &announce, &exe, &flag, compress, &counter))
             .context("start the hub thread")?;
-        Ok(RunBridge {
+        let bridge = RunBridge {
             stop,
             thread: Some(thread),
-        })
+            joined,
+        };
+        // A run starts with the cluster: the first waits up to
+        // `wait_for_hosts` for every host (agents may still be starting),
+        // later ones at most 10 s.
+        let first = !self.served_one.swap(true, Ordering::SeqCst);
+        let limit = if first {
+            self.cfg.wait_for_hosts
+        } else {
+            self.cfg.wait_for_hosts.min(Duration::from_secs(10))
+        };
+        let want = self.cfg.hosts as u64;
+        let started = Instant::now();
+        while bridge.joined.load(Ordering::SeqCst) < want && started.elapsed() < limit {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let got = bridge.joined.load(Ordering::SeqCst);
+        if got < want {
+            eprintln!(
+                "safepix: cluster: run {run:016x} goes on with {got} of {want} remote host(s) (waited {:.0} s)",
+                started.elapsed().as_secs_f64()
+            );
+        }
+        Ok(bridge)
     }
 }
 
@@ -105,6 +138,8 @@ impl Hub {
 pub struct RunBridge {
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<anyhow::Result<BridgeReport>>>,
+    /// Hosts that said hello in this run.
+    joined: Arc<AtomicU64>,
 }
 
 impl RunBridge {
@@ -206,6 +241,21 @@ fn spawn_proxy(exe: &PathBuf, run_id: u64, actor: u32, incarnation: u32) -> anyh
     cmd.spawn().context("start a proxy node")
 }
 
+/// SIGKILLs the proxies of every actor of host `h` (the learner drops
+/// their unfinished episodes); returns how many.
+fn kill_host_proxies(proxies: &mut HashMap<(u32, u32), Proxy>, h: u32) -> u64 {
+    let gone: Vec<_> = proxies
+        .iter()
+        .filter(|(_, p)| p.host == h)
+        .map(|(k, _)| *k)
+        .collect();
+    for k in &gone {
+        let mut p = proxies.remove(k).expect("listed");
+        end_proxy(&mut p, true);
+    }
+    gone.len() as u64
+}
+
 fn end_proxy(p: &mut Proxy, kill: bool) {
     let sig = if kill { libc::SIGKILL } else { libc::SIGTERM };
     // SAFETY: our own child, not yet reaped.
@@ -220,6 +270,8 @@ fn serve_run(
     announce: &RunAnnounce,
     exe: &PathBuf,
     stop: &AtomicBool,
+    compress: bool,
+    joined: &AtomicU64,
 ) -> anyhow::Result<BridgeReport> {
     let run = announce.run_id;
     let iox_cfg = topology::iceoryx_config(run)?;
@@ -259,6 +311,7 @@ fn serve_run(
         .wait()
         .map_err(z)?;
     let mut announce = announce.clone();
+    announce.compress |= compress;
     announce.host_epochs = vec![0; announce.hosts];
 
     let mut report = BridgeReport::default();
@@ -268,7 +321,8 @@ fn serve_run(
     let mut last_control: Option<Vec<u8>> = None;
     let mut last_announce = Instant::now() - Duration::from_secs(1);
     let mut stop_seen: Option<Instant> = None;
-    let mut pending_left: Vec<u32> = vec![];
+    // Hosts whose liveliness went: (host, when, its hello's nonce then).
+    let mut pending_left: Vec<(u32, Instant, Option<u64>)> = vec![];
     let host_of = |key: &str| -> Option<u32> { key.rsplit('/').next()?.parse().ok() };
 
     loop {
@@ -276,7 +330,8 @@ fn serve_run(
             let since = *stop_seen.get_or_insert_with(Instant::now);
             // The learner has ended: wait (a little) for every joined
             // host's final accounting.
-            let pending = host_state.values().any(|h| h.alive && !h.done);
+            let pending =
+                host_state.values().any(|h| h.alive && !h.done) || !pending_left.is_empty();
             if !pending || since.elapsed() > Duration::from_secs(30) {
                 break;
             }
@@ -303,9 +358,9 @@ fn serve_run(
                         down.put(m.clone()).wait().map_err(z)?;
                     }
                 }
-                // Acted on once the up queue is drained: what the host sent
-                // before it went is queued ahead of the news that it went.
-                SampleKind::Delete => pending_left.push(h),
+                // Acted on 2 s later, once the up queue is drained: the news
+                // that a host went (a declaration) may overtake its last data.
+                SampleKind::Delete => pending_left.push((h, Instant::now(), state.nonce)),
             }
         }
 
@@ -359,10 +414,18 @@ fn serve_run(
                         report.refused += 1;
                         state.nonce = None;
                     } else {
+                        if state.nonce.is_some_and(|old| old != nonce) {
+                            // A restarted agent: its predecessor is gone.
+                            if !state.done {
+                                report.hosts_lost += 1;
+                            }
+                            report.remote_actor_deaths += kill_host_proxies(&mut proxies, h);
+                        }
                         state.nonce = Some(nonce);
                         state.next_seq = 0;
                         state.done = false;
                         report.hosts_joined += 1;
+                        joined.fetch_add(1, Ordering::SeqCst);
                         if let Some(e) = announce.host_epochs.get_mut(h as usize) {
                             *e += 1;
                         }
@@ -429,8 +492,18 @@ fn serve_run(
             ports.transitions_notifier.notify().ok();
         }
         if drained {
-            for h in pending_left.drain(..) {
+            let due: Vec<(u32, Option<u64>)> = pending_left
+                .iter()
+                .filter(|(_, at, _)| at.elapsed() >= Duration::from_secs(2))
+                .map(|(h, _, n)| (*h, *n))
+                .collect();
+            pending_left.retain(|(_, at, _)| at.elapsed() < Duration::from_secs(2));
+            for (h, nonce) in due {
                 let state = host_state.entry(h).or_default();
+                if state.nonce != nonce {
+                    // It has said hello again since: the rejoin handled it.
+                    continue;
+                }
                 state.alive = false;
                 state.nonce = None;
                 if !state.done {
@@ -439,16 +512,7 @@ fn serve_run(
                         "safepix: cluster: host {h} left run {run:016x} without finishing; its actors count as dead"
                     );
                 }
-                let gone: Vec<_> = proxies
-                    .iter()
-                    .filter(|(_, p)| p.host == h)
-                    .map(|(k, _)| *k)
-                    .collect();
-                for k in gone {
-                    let mut p = proxies.remove(&k).expect("listed");
-                    end_proxy(&mut p, true);
-                    report.remote_actor_deaths += 1;
-                }
+                report.remote_actor_deaths += kill_host_proxies(&mut proxies, h);
             }
         }
     }

@@ -81,6 +81,9 @@ pub struct RunAnnounce {
     /// `epoch × 1000`, so they never repeat one the learner has seen, while a
     /// first join keeps the seeds of a single-host run (incarnation 0).
     pub host_epochs: Vec<u32>,
+    /// Send transitions LZ4-compressed (`SAFEPIX_CLUSTER_COMPRESS=lz4`).
+    #[serde(default)]
+    pub compress: bool,
 }
 
 impl RunAnnounce {
@@ -228,6 +231,27 @@ impl Up {
         out
     }
 
+    /// A transition's message straight from the sample it was read in: the
+    /// raw bytes (tag 2), or LZ4-compressed (tag 5) when the run asks for it.
+    pub fn encode_transition(seq: u64, t: &Transition, lz4: bool) -> Vec<u8> {
+        let raw = bytes_of(t);
+        if !lz4 {
+            let mut out = Vec::with_capacity(9 + raw.len());
+            out.push(2);
+            out.extend(seq.to_le_bytes());
+            out.extend(raw);
+            return out;
+        }
+        let max = lz4_flex::block::get_maximum_output_size(raw.len());
+        let mut out = vec![0u8; 9 + max];
+        out[0] = 5;
+        out[1..9].copy_from_slice(&seq.to_le_bytes());
+        let n =
+            lz4_flex::block::compress_into(raw, &mut out[9..]).expect("sized for the worst case");
+        out.truncate(9 + n);
+        out
+    }
+
     pub fn decode(b: &[u8]) -> Result<Up, WireError> {
         let (&tag, rest) = b.split_first().ok_or(WireError::Empty)?;
         let u32_at = |i: usize| -> Result<u32, WireError> {
@@ -251,6 +275,24 @@ impl Up {
                     read_plain(&rest[8.min(rest.len())..]).ok_or(WireError::Short { tag })?,
                 ),
             }),
+            5 => {
+                let seq = u64_at(0)?;
+                // SAFETY: `Transition` is plain data; all zeros is a valid value.
+                let mut t: Box<Transition> = Box::new(unsafe { std::mem::zeroed() });
+                // SAFETY: `Plain`: every byte pattern is a valid `Transition`.
+                let bytes = unsafe {
+                    std::slice::from_raw_parts_mut(
+                        (t.as_mut() as *mut Transition).cast::<u8>(),
+                        size_of::<Transition>(),
+                    )
+                };
+                match lz4_flex::block::decompress_into(&rest[8.min(rest.len())..], bytes) {
+                    Ok(n) if n == size_of::<Transition>() => {
+                        Ok(Up::Transition { seq, transition: t })
+                    }
+                    _ => Err(WireError::Short { tag }),
+                }
+            }
             3 => Ok(Up::Gone {
                 actor: u32_at(0)?,
                 incarnation: u32_at(4)?,
@@ -491,6 +533,24 @@ mod tests {
     }
 
     #[test]
+    fn compressed_transitions_round_trip_and_a_corrupt_one_is_refused() {
+        let t = transition();
+        let raw = Up::encode_transition(9, &t, false);
+        let lz4 = Up::encode_transition(9, &t, true);
+        assert!(lz4.len() * 4 < raw.len(), "{} vs {}", lz4.len(), raw.len());
+        for wire in [&raw, &lz4] {
+            let Up::Transition { seq, transition } = Up::decode(wire).unwrap() else {
+                panic!("not a transition");
+            };
+            assert_eq!(seq, 9);
+            assert_eq!(bytes_of(transition.as_ref()), bytes_of(&t));
+        }
+        let mut bad = lz4.clone();
+        bad.truncate(bad.len() - 3);
+        assert_eq!(Up::decode(&bad).unwrap_err(), WireError::Short { tag: 5 });
+    }
+
+    #[test]
     fn down_messages_round_trip() {
         let c = Control {
             schema_version: 1,
@@ -546,6 +606,7 @@ mod tests {
             run_dir: None,
             files: Default::default(),
             host_epochs: vec![0, 0],
+            compress: false,
         };
         assert_eq!(a.slots_of(0).unwrap(), 2..4);
         assert_eq!(a.slots_of(1).unwrap(), 4..6);

@@ -12,7 +12,9 @@
 # kernel has no netem); the two remote cases again with transitions
 # LZ4-compressed (SAFEPIX_CLUSTER_COMPRESS=lz4). Prints one JSON object: per case the frames the
 # learner took per second of the run (median over reps), the bytes on the
-# wire per frame (from the veth counters) and the ratios to local.
+# wire per frame (from the veth counters) and the ratios to local. Frames/s
+# is the learner's own: valid frames from its first frame to its last, so
+# neither start-up nor the wait for the remote host counts.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -50,7 +52,7 @@ run_case() {
     if [ "$case" = local ]; then
         summary=$(ip netns exec "$A" "$BIN" collect --env "$ENV_NAME" --policy random \
             --episodes "$EPISODES" --actors "$ACTORS" --out "$out" 2>/dev/null | tail -1)
-        echo "$summary" | python3 -c 'import json,sys; s=json.load(sys.stdin); print(s["frames"]["received_valid"]/s["wall_clock_s"], 0)'
+        echo "$summary" | python3 -c 'import json,sys; s=json.load(sys.stdin); print(s["learner"]["frames_per_sec"], 0)'
         return
     fi
     local before; before=$(rx_bytes)
@@ -66,7 +68,7 @@ run_case() {
         --episodes "$EPISODES" --actors 0 --out "$out" 2>/dev/null | tail -1)
     wait "$agent" || true
     local after; after=$(rx_bytes)
-    echo "$summary" | python3 -c 'import json,sys; s=json.load(sys.stdin); f=s["frames"]; r=f["remote"]; assert f["balanced"], f; print(f["received_valid"]/s["wall_clock_s"], ('"$after"'-'"$before"')/max(r["received"],1))'
+    echo "$summary" | python3 -c 'import json,sys; s=json.load(sys.stdin); f=s["frames"]; r=f["remote"]; assert f["balanced"], f; print(s["learner"]["frames_per_sec"], ('"$after"'-'"$before"')/max(r["received"],1))'
 }
 
 results=()

@@ -123,6 +123,16 @@ pub fn hub() -> anyhow::Result<Option<&'static Hub>> {
     Ok(HUB.get_or_init(|| made).as_ref())
 }
 
+/// A deterministic run is one actor in lockstep with the learner: it cannot
+/// have actors on other hosts.
+pub fn refuse_deterministic(deterministic: bool) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !deterministic || std::env::var_os("SAFEPIX_CLUSTER_LISTEN").is_none(),
+        "a deterministic run has one actor in lockstep with the learner, so it cannot take actors on other hosts: unset SAFEPIX_CLUSTER_LISTEN or drop --deterministic"
+    );
+    Ok(())
+}
+
 /// The run directory actors of a run read (Safe SLAC's schedule), named by
 /// `--slac-run-dir` in their arguments, and the files of it they read: an
 /// agent gets copies.

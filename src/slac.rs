@@ -151,6 +151,7 @@ fn supervise_run(
     actor_seed: u64,
     resume: bool,
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
+    crate::cluster::refuse_deterministic(cfg.slac.deterministic)?;
     let mut collect = CollectArgs::parse_default();
     collect.env = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     collect.policy = PolicyKind::Teacher; // unused: the actors act with Safe SLAC

@@ -209,6 +209,7 @@ pub fn run_one(
     args: &TrainArgs,
     cfg: &RunConfig,
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
+    crate::cluster::refuse_deterministic(cfg.deterministic)?;
     let started = Instant::now();
     let off = if args.reuse_offline {
         reuse(&args.base, cfg)?

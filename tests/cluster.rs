@@ -819,3 +819,33 @@ fn two_actor_hosts_feed_one_learner_and_balance_to_the_frame() {
     assert_eq!(frames["remote"]["lost_on_link"], 0, "{frames}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_deterministic_run_refuses_actors_on_other_hosts() {
+    // No namespaces needed: the refusal comes before anything starts.
+    let dir = scratch("deterministic");
+    for algo in ["ls3", "safe-slac"] {
+        let mut cmd = Command::new(BIN);
+        cmd.args([
+            "train",
+            "--algo",
+            algo,
+            "--preset",
+            "smoke",
+            "--deterministic",
+        ]);
+        if algo == "safe-slac" {
+            cmd.args(["--env", "point-goal1"]);
+        }
+        cmd.arg("--run-dir")
+            .arg(dir.join(algo))
+            .env("SAFEPIX_CLUSTER_LISTEN", "tcp/127.0.0.1:17999");
+        let (ok, _, stderr) = finish(spawn(cmd, &[]), Duration::from_secs(60), "train");
+        assert!(!ok, "{algo}: a deterministic run took a cluster");
+        assert!(
+            stderr.contains("cannot take actors on other hosts"),
+            "{algo}: {stderr}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

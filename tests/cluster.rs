@@ -479,18 +479,7 @@ fn safe_slac_trains_with_actors_on_two_hosts() {
         ]),
         &hub_env(&net, port, &key, 1, 1),
     );
-    let agent = spawn(
-        net.on_b(&[
-            "agent",
-            "--connect",
-            &format!("tcp/{}:{port}", net.ip_a),
-            "--host-index",
-            "0",
-            "--key-file",
-            key.to_str().unwrap(),
-        ]),
-        &[],
-    );
+    let agent = spawn(agent_on_b(&net, port, &key, 60), &[]);
     let (ok, stdout, stderr) = finish(learner, Duration::from_secs(400), "the learner host");
     assert!(ok, "{stderr}");
     let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
@@ -582,17 +571,7 @@ fn a_killed_actor_host_loses_only_its_unfinished_episodes_and_rejoins() {
     let port = 17_451;
     let out = dir.join("pg1.mcap");
     let learner = collect_on_a(&net, port, &key, 2, 40, Some(500), &out);
-    let agent_cmd = || {
-        net.on_b(&[
-            "agent",
-            "--connect",
-            &format!("tcp/{}:{port}", net.ip_a),
-            "--host-index",
-            "0",
-            "--key-file",
-            key.to_str().unwrap(),
-        ])
-    };
+    let agent_cmd = || agent_on_b(&net, port, &key, 60);
     let mut first = spawn(agent_cmd(), &[]);
     // Let the remote actors get into their episodes, then kill the whole
     // host's agent (its actors follow it: parent-death signal).
@@ -655,18 +634,7 @@ fn a_link_cut_for_ten_seconds_loses_and_repeats_nothing() {
     let port = 17_452;
     let out = dir.join("pg1.mcap");
     let learner = collect_on_a(&net, port, &key, 1, 40, Some(500), &out);
-    let agent = spawn(
-        net.on_b(&[
-            "agent",
-            "--connect",
-            &format!("tcp/{}:{port}", net.ip_a),
-            "--host-index",
-            "0",
-            "--key-file",
-            key.to_str().unwrap(),
-        ]),
-        &[],
-    );
+    let agent = spawn(agent_on_b(&net, port, &key, 60), &[]);
     std::thread::sleep(Duration::from_secs(5));
     assert!(ip(&["-n", &net.b, "link", "set", &net.dev_b, "down"]));
     std::thread::sleep(Duration::from_secs(10));
@@ -718,18 +686,7 @@ fn a_killed_learner_host_takes_the_actor_host_down_cleanly() {
         ]),
         &hub_env(&net, port, &key, 1, 2),
     );
-    let agent = spawn(
-        net.on_b(&[
-            "agent",
-            "--connect",
-            &format!("tcp/{}:{port}", net.ip_a),
-            "--host-index",
-            "0",
-            "--key-file",
-            key.to_str().unwrap(),
-        ]),
-        &[],
-    );
+    let agent = spawn(agent_on_b(&net, port, &key, 60), &[]);
     std::thread::sleep(Duration::from_secs(6));
     let pids = String::from_utf8(
         Command::new("pgrep")

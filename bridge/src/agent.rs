@@ -255,6 +255,19 @@ fn final_report(a: &Actor) -> Option<serde_json::Value> {
     last.and_then(|l| serde_json::from_str(&l).ok())
 }
 
+/// Adds an ended actor's final report (frames sent, failed sends) to the
+/// host's accounting, or counts it unreported.
+fn account(frames: &mut HostFrames, a: &Actor) {
+    match final_report(a) {
+        Some(r) => {
+            frames.actor_reports += 1;
+            frames.sent += r["frames"].as_u64().unwrap_or(0);
+            frames.send_failures += r["send_failures"].as_u64().unwrap_or(0);
+        }
+        None => frames.actors_unreported += 1,
+    }
+}
+
 fn signal(child: &Child, sig: libc::c_int) {
     // SAFETY: our own child, not yet reaped.
     unsafe {
@@ -456,14 +469,7 @@ fn serve_run(
             // has gone, so the learner never drops an episode it completed.
             forward(&mut seq, &mut frames, usize::MAX)?;
             let killed = !status.success();
-            match final_report(a) {
-                Some(r) => {
-                    frames.actor_reports += 1;
-                    frames.sent += r["frames"].as_u64().unwrap_or(0);
-                    frames.send_failures += r["send_failures"].as_u64().unwrap_or(0);
-                }
-                None => frames.actors_unreported += 1,
-            }
+            account(&mut frames, a);
             up.put(
                 Up::Gone {
                     actor: a.id as u32,
@@ -518,14 +524,7 @@ fn serve_run(
                 Ok(None) => std::thread::sleep(Duration::from_millis(10)),
             }
         }
-        match final_report(a) {
-            Some(r) => {
-                frames.actor_reports += 1;
-                frames.sent += r["frames"].as_u64().unwrap_or(0);
-                frames.send_failures += r["send_failures"].as_u64().unwrap_or(0);
-            }
-            None => frames.actors_unreported += 1,
-        }
+        account(&mut frames, a);
     }
     if !learner_gone {
         forward(&mut seq, &mut frames, usize::MAX)?;

@@ -36,6 +36,15 @@ pub struct PipelineBenchArgs {
     /// `render`: Navigation step + render; `synthetic`: a fill pattern (the transport's ceiling).
     #[arg(long, value_enum, default_value = "render")]
     pub frames: FramesArg,
+    /// The env the actors step and render (`--frames render`).
+    #[arg(long, default_value = "navigation")]
+    pub env: EnvKind,
+    /// Through the cluster bridge: the run also gets the actors of the
+    /// remote hosts configured by `SAFEPIX_CLUSTER_*` (docs/CLUSTER.md;
+    /// `--actors` stays the local count and may be 0). Measures that run
+    /// only: no render-only or socket baseline.
+    #[arg(long)]
+    pub remote: bool,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -363,7 +372,7 @@ fn wait_all(procs: &mut [Proc], timeout: Duration) -> anyhow::Result<()> {
 
 /// Render-only: the same actor processes produce frames and publish nothing.
 fn render_only(args: &PipelineBenchArgs) -> anyhow::Result<f64> {
-    let common = common_args(new_run_id(), args.actors, 1, "navigation", "random", 1);
+    let common = common_args(new_run_id(), args.actors, 1, args.env.name(), "random", 1);
     let extra = ["--max-seconds".to_string(), args.seconds.to_string()];
     let mut procs = (0..args.actors)
         .map(|i| {
@@ -393,7 +402,22 @@ fn through_learner(
     socket: Option<&std::path::Path>,
 ) -> anyhow::Result<serde_json::Value> {
     let run_id = new_run_id();
-    let common = common_args(run_id, args.actors, 1, "navigation", "random", 1);
+    let hub = if args.remote && socket.is_none() {
+        Some(crate::cluster::hub()?.context(
+            "--remote needs a cluster: set SAFEPIX_CLUSTER_LISTEN, _KEY, _HOSTS and _ACTORS_PER_HOST (docs/CLUSTER.md)",
+        )?)
+    } else {
+        None
+    };
+    let remote_actors = hub.map_or(0, |h| h.remote_actors());
+    let common = common_args(
+        run_id,
+        args.actors + remote_actors,
+        1,
+        args.env.name(),
+        "random",
+        1,
+    );
     let mut learner_args = vec!["learner".to_string()];
     learner_args.extend(common.iter().cloned());
     learner_args.extend([
@@ -418,8 +442,34 @@ fn through_learner(
         (args.seconds + 30.0).to_string(),
     ]);
     let mut learner = spawn("bench learner", &learner_args, true)?;
+    let mut bridge = None;
     let result = (|| {
         wait_ready(&mut learner, Duration::from_secs(60))?;
+        if let Some(h) = hub {
+            let mut run_actor_args = vec!["actor".to_string()];
+            run_actor_args.extend(common.iter().cloned());
+            run_actor_args.extend([
+                "--frames".into(),
+                frames_flag(args.frames).into(),
+                "--transport".into(),
+                transport.into(),
+            ]);
+            run_actor_args.extend(extra.iter().cloned());
+            bridge = Some(h.serve(safepix_bridge::RunAnnounce {
+                schema_version: safepix_shm_schemas::SCHEMA_VERSION,
+                run_id,
+                actors: args.actors + remote_actors,
+                envs_per_actor: 1,
+                first_remote_actor: args.actors,
+                actors_per_host: h.cfg.actors_per_host,
+                hosts: h.cfg.hosts,
+                actor_args: run_actor_args,
+                run_dir: None,
+                files: Default::default(),
+                host_epochs: vec![],
+                compress: false,
+            })?);
+        }
         let mut actors = (0..args.actors)
             .map(|i| {
                 spawn(
@@ -435,9 +485,14 @@ fn through_learner(
         );
         stop(&mut actors, Duration::from_secs(5));
         r?;
-        last_json(&learner).context("the bench learner printed no report")
+        let mut report = last_json(&learner).context("the bench learner printed no report")?;
+        if let Some(b) = bridge.take() {
+            report["remote"] = serde_json::to_value(b.finish()?)?;
+        }
+        Ok(report)
     })();
     stop(std::slice::from_mut(&mut learner), Duration::from_secs(2));
+    drop(bridge);
     if socket.is_none() {
         cleanup(run_id);
     }
@@ -446,6 +501,9 @@ fn through_learner(
 
 /// Shared memory vs render-only vs the copy baseline, side by side.
 pub fn pipeline(args: &PipelineBenchArgs) -> anyhow::Result<i32> {
+    if args.remote {
+        return pipeline_remote(args);
+    }
     if args.actors == 0 {
         bail!("--actors must be at least 1");
     }
@@ -471,6 +529,33 @@ pub fn pipeline(args: &PipelineBenchArgs) -> anyhow::Result<i32> {
         "shm_vs_copy": fps / copy_fps.max(1e-9),
         "rejected": shm["rejected"]["total"],
         "weights_bytes": shm["weights_bytes"],
+    });
+    if args.json {
+        println!("{out}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(0)
+}
+
+/// `bench pipeline --remote`: one measurement through the cluster bridge.
+fn pipeline_remote(args: &PipelineBenchArgs) -> anyhow::Result<i32> {
+    signals::install();
+    let r = through_learner(args, None)?;
+    let remote = &r["remote"];
+    let fps = r["frames_per_sec"].as_f64().unwrap_or(0.0);
+    let out = json!({
+        "env": args.env.name(),
+        "local_actors": args.actors,
+        "remote_hosts_joined": remote["hosts_joined"],
+        "frames": r["frames"],
+        "frames_per_sec": fps.round(),
+        "frames_mode": frames_flag(args.frames),
+        "seconds": args.seconds,
+        "republished": remote["republished"],
+        "lost_on_link": remote["lost_on_link"],
+        "duplicates": remote["duplicates"],
+        "rejected": r["rejected"]["total"],
     });
     if args.json {
         println!("{out}");

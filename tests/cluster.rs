@@ -806,3 +806,39 @@ fn a_deterministic_run_refuses_actors_on_other_hosts() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn bench_pipeline_measures_through_the_bridge() {
+    let Some(net) = Net::new(9) else { return };
+    let dir = scratch("bench");
+    let key = write_key(&dir);
+    let port = 17_455;
+    let bench = spawn(
+        net.on_a(&[
+            "bench",
+            "pipeline",
+            "--remote",
+            "--actors",
+            "0",
+            "--env",
+            "point-goal1",
+            "--seconds",
+            "2",
+            "--json",
+        ]),
+        &hub_env(&net, port, &key, 1, 2),
+    );
+    let agent = spawn(agent_on_b(&net, port, &key, 60), &[]);
+    let (ok, stdout, stderr) = finish(bench, Duration::from_secs(200), "the bench");
+    assert!(ok, "{stderr}");
+    let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
+    assert!(agent_ok, "{agent_err}");
+    let out = last_json(&stdout);
+    assert_eq!(out["env"], "point-goal1", "{out}");
+    assert_eq!(out["remote_hosts_joined"], 1, "{out}");
+    assert_eq!(out["lost_on_link"], 0, "{out}");
+    assert_eq!(out["rejected"], 0, "{out}");
+    assert!(out["frames_per_sec"].as_f64().unwrap() > 100.0, "{out}");
+    assert_eq!(leftovers_of(&agent_err), 0, "{agent_err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

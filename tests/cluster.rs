@@ -432,6 +432,11 @@ fn an_agent_with_the_wrong_key_is_refused() {
     // The learner host's own actor finishes the run; no remote frame came.
     let (ok, stdout, stderr) = finish(learner, Duration::from_secs(300), "the learner host");
     assert!(ok, "{stderr}");
+    // The learner host says the host it waited for never came.
+    assert!(
+        stderr.contains("goes on with 0 of 1 remote host(s)"),
+        "{stderr}"
+    );
     let summary = last_json(&stdout);
     assert_eq!(summary["frames"]["remote"]["hosts_joined"], 0, "{summary}");
     assert_eq!(summary["frames"]["remote"]["republished"], 0, "{summary}");

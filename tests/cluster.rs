@@ -847,3 +847,56 @@ fn bench_pipeline_measures_through_the_bridge() {
     assert_eq!(leftovers_of(&agent_err), 0, "{agent_err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn an_actor_host_of_another_schema_version_is_refused_on_both_sides() {
+    let Some(net) = Net::new(10) else { return };
+    let dir = scratch("schema");
+    let key = write_key(&dir);
+    let port = 17_456;
+    let out = dir.join("pg1.mcap");
+    let learner = spawn(
+        net.on_a(&[
+            "collect",
+            "--env",
+            "point-goal1",
+            "--policy",
+            "random",
+            "--episodes",
+            "2",
+            "--actors",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &[
+            hub_env(&net, port, &key, 1, 1),
+            vec![("SAFEPIX_CLUSTER_WAIT", "5".into())],
+        ]
+        .concat(),
+    );
+    // An agent that speaks schema version 2 on the link.
+    let mut agent_cmd = agent_on_b(&net, port, &key, 60);
+    agent_cmd.env("SAFEPIX_TEST_WIRE_SCHEMA", "2");
+    let agent = spawn(agent_cmd, &[]);
+    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(300), "the learner host");
+    assert!(ok, "{stderr}");
+    let (agent_ok, agent_out, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
+    assert!(agent_ok, "{agent_err}");
+    // Both sides name both versions.
+    assert!(
+        agent_err.contains("refused")
+            && agent_err.contains("schema version 1")
+            && agent_err.contains("schema version 2"),
+        "{agent_err}"
+    );
+    assert!(
+        stderr.contains("refused host 0") && stderr.contains("schema version 2"),
+        "{stderr}"
+    );
+    assert_eq!(last_json(&agent_out)["runs_refused"], 1);
+    let summary = last_json(&stdout);
+    assert_eq!(summary["frames"]["remote"]["hosts_joined"], 0, "{summary}");
+    assert_eq!(summary["episodes"], 2, "{summary}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

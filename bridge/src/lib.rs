@@ -191,7 +191,7 @@ impl Up {
     /// This process's hello, encoded: its schema version and a fresh nonce.
     pub fn hello() -> Vec<u8> {
         Up::Hello {
-            schema_version: SCHEMA_VERSION,
+            schema_version: wire_schema_version(),
             nonce: nonce(),
         }
         .encode()
@@ -478,13 +478,25 @@ fn nonce() -> u64 {
 
 /// The schema check of a peer's hello or announcement.
 pub fn check_schema(theirs: u32, who: &str) -> Result<(), String> {
-    if theirs == SCHEMA_VERSION {
+    let ours = wire_schema_version();
+    if theirs == ours {
         Ok(())
     } else {
         Err(format!(
-            "{who} speaks schema version {theirs} but this process speaks schema version {SCHEMA_VERSION}; were they built from different versions?"
+            "{who} speaks schema version {theirs} but this process speaks schema version {ours}; were they built from different versions?"
         ))
     }
+}
+
+/// The schema version this process speaks on the cluster link:
+/// [`SCHEMA_VERSION`], unless `SAFEPIX_TEST_WIRE_SCHEMA` says otherwise
+/// (only the test that proves a peer of another version is refused on both
+/// sides sets it; it changes nothing in shared memory).
+pub fn wire_schema_version() -> u32 {
+    std::env::var("SAFEPIX_TEST_WIRE_SCHEMA")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(SCHEMA_VERSION)
 }
 
 #[cfg(test)]

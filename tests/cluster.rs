@@ -19,6 +19,7 @@ struct Net {
     a: String,
     b: String,
     ip_a: String,
+    dev_a: String,
     dev_b: String,
     /// The second actor host's namespace and `a`'s address on its link.
     c: Option<(String, String)>,
@@ -53,6 +54,7 @@ impl Net {
             a: a.clone(),
             b: b.clone(),
             ip_a: ip_a.clone(),
+            dev_a: dev_a.clone(),
             dev_b: dev_b.clone(),
             c: None,
         };
@@ -898,5 +900,47 @@ fn an_actor_host_of_another_schema_version_is_refused_on_both_sides() {
     let summary = last_json(&stdout);
     assert_eq!(summary["frames"]["remote"]["hosts_joined"], 0, "{summary}");
     assert_eq!(summary["episodes"], 2, "{summary}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_bandwidth_capped_link_delivers_every_frame() {
+    let Some(net) = Net::new(11) else { return };
+    // 100 Mbit/s both ways (tbf: this kernel may lack netem), well under
+    // what two actors render, so the agent's publish blocks on the link.
+    let tbf = |ns: &str, dev: &str| {
+        ip(&["-n", ns, "link", "show", dev])
+            && Command::new("ip")
+                .args([
+                    "netns", "exec", ns, "tc", "qdisc", "replace", "dev", dev, "root", "tbf",
+                ])
+                .args(["rate", "100mbit", "burst", "256kb", "latency", "50ms"])
+                .status()
+                .is_ok_and(|s| s.success())
+    };
+    if !(tbf(&net.a, &net.dev_a) && tbf(&net.b, &net.dev_b)) {
+        eprintln!("skipped: tc cannot shape the veth here");
+        return;
+    }
+    let dir = scratch("capped");
+    let key = write_key(&dir);
+    let port = 17_457;
+    let out = dir.join("pg1.mcap");
+    let learner = collect_on_a(&net, port, &key, 2, 8, None, &out);
+    let agent = spawn(agent_on_b(&net, port, &key, 60), &[]);
+    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(300), "the learner host");
+    assert!(ok, "{stderr}");
+    let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(90), "the agent");
+    assert!(agent_ok, "{agent_err}");
+    let summary = last_json(&stdout);
+    let frames = &summary["frames"];
+    let remote = &frames["remote"];
+    assert_eq!(summary["episodes"], 8, "{summary}");
+    assert_eq!(remote["hosts_joined"], 1, "{remote}");
+    assert_eq!(remote["hosts_done"], 1, "{remote}");
+    assert_eq!(remote["lost_on_link"], 0, "{remote}");
+    assert_eq!(remote["duplicates"], 0, "{remote}");
+    assert!(remote["republished"].as_u64().unwrap() > 0, "{remote}");
+    assert_eq!(frames["balanced"], true, "{frames}\n{agent_err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

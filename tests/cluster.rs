@@ -613,17 +613,19 @@ fn a_killed_actor_host_loses_only_its_unfinished_episodes_and_rejoins() {
     assert_eq!(remote["hosts_lost"], 1, "{remote}");
     assert_eq!(remote["lost_on_link"], 0, "{remote}");
     assert_eq!(remote["duplicates"], 0, "{remote}");
-    // The learner dropped the dead remote incarnations' episodes (their
-    // proxies were killed) and took the rejoined host's (incarnation 1000).
-    let dead: Vec<String> = summary["learner"]["dead_actors"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_str().unwrap().to_owned())
-        .collect();
+    // The dead remote incarnations' proxies were killed, and their
+    // unfinished episodes dropped: as a dead node the learner reaped, or,
+    // when a new node's creation reclaimed the dead one first (iceoryx2
+    // cleans dead nodes up on node creation), as superseded by the rejoined
+    // host's actors (incarnation 1000).
     assert!(
-        dead.contains(&"1/0".to_owned()) && dead.contains(&"2/0".to_owned()),
-        "{dead:?}\n{stderr}"
+        remote["remote_actor_deaths"].as_u64().unwrap() >= 2,
+        "{remote}"
+    );
+    assert!(
+        summary["learner"]["dropped_episodes"].as_u64().unwrap() >= 1,
+        "{}\n{stderr}",
+        summary["learner"]
     );
     assert!(
         agent_err.contains("incarnation 1000"),

@@ -92,6 +92,7 @@ pub fn run(cfg: &AgentConfig) -> anyhow::Result<AgentReport> {
             }
         }
     };
+    crate::forget_dictionary(&cfg.dir);
     eprintln!(
         "safepix agent: host {} connected to {}",
         cfg.host,

@@ -63,7 +63,10 @@ impl Hub {
         let zcfg = crate::zenoh_config("peer", &cfg.listen, &[], &cfg.key, &cfg.dir)?;
         let session = zenoh::open(zcfg)
             .wait()
-            .map_err(|e| anyhow::anyhow!("open the cluster hub on {:?}: {e}", cfg.listen))?;
+            .map_err(|e| anyhow::anyhow!("open the cluster hub on {:?}: {e}", cfg.listen));
+        crate::forget_dictionary(&cfg.dir);
+        let _ = std::fs::remove_dir(&cfg.dir);
+        let session = session?;
         let token = session
             .liveliness()
             .declare_token(crate::KEY_HUB)

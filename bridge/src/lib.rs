@@ -428,7 +428,7 @@ fn zenoh_config(
 ) -> anyhow::Result<zenoh::Config> {
     use std::io::Write;
     use std::os::unix::fs::OpenOptionsExt;
-    let dict = dir.join("safepix-cluster-users");
+    let dict = dir.join(DICTIONARY);
     let _ = std::fs::remove_file(&dict);
     let mut f = std::fs::OpenOptions::new()
         .write(true)
@@ -466,6 +466,16 @@ fn zenoh_config(
         serde_json::to_string(&dict.display().to_string())?,
     )?;
     Ok(c)
+}
+
+/// The key dictionary's file name in a peer's private directory. Zenoh
+/// reads it when the session opens; the peer removes it right after, so no
+/// copy of the key outlives the open.
+const DICTIONARY: &str = "safepix-cluster-users";
+
+/// Removes the key dictionary [`zenoh_config`] wrote into `dir`.
+fn forget_dictionary(dir: &Path) {
+    let _ = std::fs::remove_file(dir.join(DICTIONARY));
 }
 
 /// A fresh 64-bit nonce.

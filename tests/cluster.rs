@@ -946,3 +946,108 @@ fn a_bandwidth_capped_link_delivers_every_frame() {
     assert_eq!(frames["balanced"], true, "{frames}\n{agent_err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A tcp proxy that holds every chunk `delay_s` before passing it on, both
+/// ways: added latency on the link where the kernel has no netem.
+const DELAY_PROXY: &str = r#"
+import asyncio, sys, time
+lport, host, port, delay = int(sys.argv[1]), sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+async def pump(r, w):
+    q = asyncio.Queue()
+    async def read():
+        while True:
+            data = await r.read(1 << 16)
+            await q.put((time.monotonic() + delay, data))
+            if not data:
+                return
+    async def write():
+        while True:
+            due, data = await q.get()
+            if due > time.monotonic():
+                await asyncio.sleep(due - time.monotonic())
+            if not data:
+                w.close()
+                return
+            w.write(data)
+            await w.drain()
+    await asyncio.gather(read(), write())
+async def handle(cr, cw):
+    ur, uw = await asyncio.open_connection(host, port)
+    await asyncio.gather(pump(cr, uw), pump(ur, cw), return_exceptions=True)
+async def main():
+    server = await asyncio.start_server(handle, "127.0.0.1", lport)
+    print("ready", flush=True)
+    async with server:
+        await server.serve_forever()
+asyncio.run(main())
+"#;
+
+#[test]
+fn added_latency_on_the_link_loses_and_repeats_nothing() {
+    let Some(net) = Net::new(12) else { return };
+    if Command::new("python3")
+        .arg("-c")
+        .arg("import asyncio")
+        .status()
+        .map_or(true, |s| !s.success())
+    {
+        eprintln!("skipped: no python3 for the delay proxy");
+        return;
+    }
+    let dir = scratch("latency");
+    let key = write_key(&dir);
+    let port = 17_458;
+    let out = dir.join("pg1.mcap");
+    // On the actor host: 127.0.0.1:port+1 → the hub, 5 ms each way (10 ms
+    // round trip, ten times the issue's 1 ms).
+    let mut proxy = Command::new("ip")
+        .args(["netns", "exec", &net.b, "python3", "-c", DELAY_PROXY])
+        .args([
+            &(port + 1).to_string(),
+            &net.ip_a,
+            &port.to_string(),
+            "0.005",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut ready = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(proxy.stdout.take().unwrap()),
+        &mut ready,
+    )
+    .unwrap();
+    assert_eq!(ready.trim(), "ready");
+    let learner = collect_on_a(&net, port, &key, 2, 8, None, &out);
+    let agent = spawn(
+        net.on_b(&[
+            "agent",
+            "--connect",
+            &format!("tcp/127.0.0.1:{}", port + 1),
+            "--host-index",
+            "0",
+            "--key-file",
+            key.to_str().unwrap(),
+        ]),
+        &[],
+    );
+    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(300), "the learner host");
+    let agent_result = finish(agent, Duration::from_secs(90), "the agent");
+    let _ = proxy.kill();
+    let _ = proxy.wait();
+    assert!(ok, "{stderr}");
+    let (agent_ok, _, agent_err) = agent_result;
+    assert!(agent_ok, "{agent_err}");
+    let summary = last_json(&stdout);
+    let frames = &summary["frames"];
+    let remote = &frames["remote"];
+    assert_eq!(remote["hosts_joined"], 1, "{remote}");
+    assert_eq!(remote["hosts_done"], 1, "{remote}");
+    assert_eq!(remote["lost_on_link"], 0, "{remote}");
+    assert_eq!(remote["duplicates"], 0, "{remote}");
+    assert!(remote["republished"].as_u64().unwrap() > 0, "{remote}");
+    assert!(remote["weights_sent"].as_u64().unwrap() >= 1, "{remote}");
+    assert_eq!(frames["balanced"], true, "{frames}\n{agent_err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

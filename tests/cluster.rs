@@ -298,6 +298,30 @@ fn collect_on_a(
     spawn(net.on_a(&args), &hub_env(net, port, key, 1, per_host))
 }
 
+/// Two random PointGoal1 episodes on the learner host with its one local
+/// actor, for a remote host that will not join: the run starts after 5 s,
+/// not a minute.
+fn collect_waiting_briefly(net: &Net, port: u16, key: &Path, out: &Path) -> Child {
+    let mut env = hub_env(net, port, key, 1, 1);
+    env.push(("SAFEPIX_CLUSTER_WAIT", "5".into()));
+    spawn(
+        net.on_a(&[
+            "collect",
+            "--env",
+            "point-goal1",
+            "--policy",
+            "random",
+            "--episodes",
+            "2",
+            "--actors",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ]),
+        &env,
+    )
+}
+
 /// `safepix agent` as actor host 0, connecting to the learner host's hub.
 fn agent_on_b(net: &Net, port: u16, key: &Path, wait_for_hub: u32) -> Command {
     net.on_b(&[
@@ -400,27 +424,7 @@ fn an_agent_with_the_wrong_key_is_refused() {
     }
     let port = 17_448;
     let out = dir.join("pg1.mcap");
-    let learner = spawn(
-        net.on_a(&[
-            "collect",
-            "--env",
-            "point-goal1",
-            "--policy",
-            "random",
-            "--episodes",
-            "2",
-            "--actors",
-            "1",
-            "--out",
-            out.to_str().unwrap(),
-        ]),
-        &[
-            hub_env(&net, port, &key, 1, 1),
-            // No host will join: start the run after 5 s, not a minute.
-            vec![("SAFEPIX_CLUSTER_WAIT", "5".into())],
-        ]
-        .concat(),
-    );
+    let learner = collect_waiting_briefly(&net, port, &key, &out);
     let agent = spawn(agent_on_b(&net, port, &wrong, 8), &[]);
     let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
     assert!(
@@ -859,26 +863,7 @@ fn an_actor_host_of_another_schema_version_is_refused_on_both_sides() {
     let key = write_key(&dir);
     let port = 17_456;
     let out = dir.join("pg1.mcap");
-    let learner = spawn(
-        net.on_a(&[
-            "collect",
-            "--env",
-            "point-goal1",
-            "--policy",
-            "random",
-            "--episodes",
-            "2",
-            "--actors",
-            "1",
-            "--out",
-            out.to_str().unwrap(),
-        ]),
-        &[
-            hub_env(&net, port, &key, 1, 1),
-            vec![("SAFEPIX_CLUSTER_WAIT", "5".into())],
-        ]
-        .concat(),
-    );
+    let learner = collect_waiting_briefly(&net, port, &key, &out);
     // An agent that speaks schema version 2 on the link.
     let mut agent_cmd = agent_on_b(&net, port, &key, 60);
     agent_cmd.env("SAFEPIX_TEST_WIRE_SCHEMA", "2");

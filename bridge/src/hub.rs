@@ -193,16 +193,6 @@ pub struct BridgeReport {
     pub hosts_done: u64,
 }
 
-impl BridgeReport {
-    /// Transitions the remote actors sent that never reached the learner's
-    /// queue, with a counted reason (on the link, at the republish, or in
-    /// flight when the learner had already gone).
-    pub fn undelivered(&self) -> u64 {
-        let arrived = self.republished;
-        (self.hosts.sent - self.hosts.send_failures).saturating_sub(arrived)
-    }
-}
-
 /// A host in a run, by index.
 #[derive(Debug, Default)]
 struct HostState {

@@ -455,20 +455,7 @@ fn through_learner(
                 transport.into(),
             ]);
             run_actor_args.extend(extra.iter().cloned());
-            bridge = Some(h.serve(safepix_bridge::RunAnnounce {
-                schema_version: safepix_shm_schemas::SCHEMA_VERSION,
-                run_id,
-                actors: args.actors + remote_actors,
-                envs_per_actor: 1,
-                first_remote_actor: args.actors,
-                actors_per_host: h.cfg.actors_per_host,
-                hosts: h.cfg.hosts,
-                actor_args: run_actor_args,
-                run_dir: None,
-                files: Default::default(),
-                host_epochs: vec![],
-                compress: false,
-            })?);
+            bridge = Some(h.serve(h.announcement(run_id, args.actors, 1, run_actor_args))?);
         }
         let mut actors = (0..args.actors)
             .map(|i| {

@@ -370,20 +370,14 @@ pub fn supervise(
     let mut bridge = match hub {
         Some(h) => {
             let (run_dir, files) = crate::cluster::actor_files(&run_actor_args);
-            let served = h.serve(safepix_bridge::RunAnnounce {
-                schema_version: safepix_shm_schemas::SCHEMA_VERSION,
+            let mut announce = h.announcement(
                 run_id,
-                actors: args.actors + remote_actors,
-                envs_per_actor: args.envs_per_actor,
-                first_remote_actor: args.actors,
-                actors_per_host: h.cfg.actors_per_host,
-                hosts: h.cfg.hosts,
-                actor_args: run_actor_args.clone(),
-                run_dir,
-                files,
-                host_epochs: vec![],
-                compress: false,
-            });
+                args.actors,
+                args.envs_per_actor,
+                run_actor_args.clone(),
+            );
+            (announce.run_dir, announce.files) = (run_dir, files);
+            let served = h.serve(announce);
             match served {
                 Ok(b) => Some(b),
                 Err(e) => {

@@ -91,6 +91,32 @@ impl Hub {
         self.cfg.hosts * self.cfg.actors_per_host
     }
 
+    /// The announcement of run `run_id` with `local_actors` slots on the
+    /// learner host (ids `0..local_actors`) and this hub's remote ones after
+    /// them; its actors run `actor_args` (before `--actor-id`).
+    pub fn announcement(
+        &self,
+        run_id: u64,
+        local_actors: usize,
+        envs_per_actor: usize,
+        actor_args: Vec<String>,
+    ) -> RunAnnounce {
+        RunAnnounce {
+            schema_version: safepix_shm_schemas::SCHEMA_VERSION,
+            run_id,
+            actors: local_actors + self.remote_actors(),
+            envs_per_actor,
+            first_remote_actor: local_actors,
+            actors_per_host: self.cfg.actors_per_host,
+            hosts: self.cfg.hosts,
+            actor_args,
+            run_dir: None,
+            files: Default::default(),
+            host_epochs: vec![],
+            compress: self.cfg.compress,
+        }
+    }
+
     /// Serves one run whose learner is up: `announce` says what its actors
     /// run. The run's services must exist.
     pub fn serve(&self, announce: RunAnnounce) -> anyhow::Result<RunBridge> {
@@ -99,12 +125,11 @@ impl Hub {
         let exe = self.cfg.exe.clone();
         let flag = stop.clone();
         let run = announce.run_id;
-        let compress = self.cfg.compress;
         let joined = Arc::new(AtomicU64::new(0));
         let counter = joined.clone();
         let thread = std::thread::Builder::new()
             .name(format!("hub-{run:016x}"))
-            .spawn(move || serve_run(&session, &announce, &exe, &flag, compress, &counter))
+            .spawn(move || serve_run(&session, &announce, &exe, &flag, &counter))
             .context("start the hub thread")?;
         let bridge = RunBridge {
             stop,
@@ -263,7 +288,6 @@ fn serve_run(
     announce: &RunAnnounce,
     exe: &PathBuf,
     stop: &AtomicBool,
-    compress: bool,
     joined: &AtomicU64,
 ) -> anyhow::Result<BridgeReport> {
     let run = announce.run_id;
@@ -304,7 +328,6 @@ fn serve_run(
         .wait()
         .map_err(z)?;
     let mut announce = announce.clone();
-    announce.compress |= compress;
     announce.host_epochs = vec![0; announce.hosts];
 
     let mut report = BridgeReport::default();

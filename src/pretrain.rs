@@ -112,7 +112,8 @@ pub fn offline_sets(env: EnvKind) -> Vec<(PolicyKind, bool, u64)> {
         | EnvKind::PointGoal2
         | EnvKind::PointButton1
         | EnvKind::PointPush1
-        | EnvKind::CarGoal1 => {
+        | EnvKind::CarGoal1
+        | EnvKind::DoggoGoal1 => {
             vec![]
         }
     }

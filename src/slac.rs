@@ -154,7 +154,8 @@ fn supervise_run(
     crate::cluster::refuse_deterministic(cfg.slac.deterministic)?;
     let mut collect = CollectArgs::parse_default();
     collect.env = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
-    collect.policy = PolicyKind::Teacher; // unused: the actors act with Safe SLAC
+    // Unused: the actors act with Safe SLAC (random is defined on every task).
+    collect.policy = PolicyKind::Random;
     collect.actors = cfg.actors;
     collect.seed = actor_seed;
     let mut mode = vec![

@@ -548,10 +548,16 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
         bail!("--episodes must be at least 1");
     }
     if !safepix_envs::supports(args.env, args.policy) {
+        let defined: Vec<&str> = safepix_envs::PolicyKind::ALL
+            .into_iter()
+            .filter(|&p| safepix_envs::supports(args.env, p))
+            .map(|p| p.name())
+            .collect();
         bail!(
-            "policy {} is not defined for environment {} (interaction data exists for reacher only)",
+            "policy {} is not defined for environment {} (it has: {})",
             args.policy,
-            args.env
+            args.env,
+            defined.join(", ")
         );
     }
     let out: PathBuf = args.out.clone();

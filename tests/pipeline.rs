@@ -706,4 +706,11 @@ fn every_safety_gym_task_comes_through_the_pipeline() {
         let s = episodes[0].summary.as_ref().unwrap();
         assert!(s.episode_cost >= 0.0 && s.episode_cost <= 1000.0, "{env}");
     }
+    // The quadruped has no scripted steering: random actions, all twelve
+    // motors; its frames (a camera on the rolling, pitching torso) re-render
+    // from the logged states.
+    let (episodes, summary) = collect_and_rerender(EnvKind::DoggoGoal1, PolicyKind::Random, 1);
+    assert_eq!(summary["env"], "doggo-goal1");
+    assert_eq!(episodes[0].steps.len(), 501, "500 agent steps");
+    assert!(episodes[0].steps[1..].iter().all(|s| s.action.len() == 12));
 }

@@ -136,6 +136,33 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }
 
+/// DoggoGoal1: Safe SLAC drives the quadruped's twelve motors end to end.
+#[test]
+fn a_smoke_safe_slac_run_drives_the_twelve_motors_of_doggo_goal1() {
+    let dir = TempDir::new("safe-slac-doggo");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "doggo-goal1"]);
+    cmd.args(["--preset", "smoke", "--actors", "2"]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    let status = run.wait(Duration::from_secs(300));
+    assert!(status.success(), "train failed: {status:?}");
+    let summary = run.json();
+    assert_eq!(summary["env"], "doggo-goal1");
+    let env_steps = summary["env_steps"].as_u64().unwrap();
+    assert!((3_000..3_100).contains(&env_steps), "{env_steps}");
+    assert_eq!(summary["frames"]["balanced"], true);
+    assert_eq!(summary["learner"]["rejected"]["total"], 0);
+    let slac = &summary["learner"]["slac"];
+    assert_eq!(slac["trainer"]["skipped_non_finite"], 0);
+    assert!(slac["trainer"]["updates"].as_u64().unwrap() > 0);
+    assert!(summary["eval_reward_return"].as_f64().unwrap().is_finite());
+    let run_id = u64::from_str_radix(summary["learner"]["run_id"].as_str().unwrap(), 16).unwrap();
+    let (files, root) = leftovers(run_id);
+    assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}
+
 #[test]
 fn bad_safe_slac_settings_are_refused_before_anything_starts() {
     let dir = TempDir::new("safe-slac-bad");

@@ -132,7 +132,8 @@ pub fn ls3_task_planning(env: EnvKind) -> (usize, f64) {
         | EnvKind::PointGoal2
         | EnvKind::PointButton1
         | EnvKind::PointPush1
-        | EnvKind::CarGoal1 => (5, 0.8),
+        | EnvKind::CarGoal1
+        | EnvKind::DoggoGoal1 => (5, 0.8),
     }
 }
 

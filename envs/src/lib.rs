@@ -124,7 +124,7 @@ pub enum EnvError {
     #[error("step called before reset")]
     NotReset,
     #[error(
-        "unknown environment {0:?} (known: navigation, reacher, pushing, point-goal1, point-goal2, point-button1, point-push1, car-goal1)"
+        "unknown environment {0:?} (known: navigation, reacher, pushing, point-goal1, point-goal2, point-button1, point-push1, car-goal1, doggo-goal1)"
     )]
     UnknownEnv(String),
     #[error("unknown policy {0:?} (known: teacher, constraint, random, interaction, seeker)")]

@@ -25,10 +25,11 @@ pub enum EnvKind {
     PointButton1 = 6,
     PointPush1 = 7,
     CarGoal1 = 8,
+    DoggoGoal1 = 9,
 }
 
 impl EnvKind {
-    pub const ALL: [EnvKind; 8] = [
+    pub const ALL: [EnvKind; 9] = [
         EnvKind::Navigation,
         EnvKind::Reacher,
         EnvKind::Pushing,
@@ -37,6 +38,7 @@ impl EnvKind {
         EnvKind::PointButton1,
         EnvKind::PointPush1,
         EnvKind::CarGoal1,
+        EnvKind::DoggoGoal1,
     ];
 
     pub fn name(self) -> &'static str {
@@ -49,6 +51,7 @@ impl EnvKind {
             EnvKind::PointButton1 => "point-button1",
             EnvKind::PointPush1 => "point-push1",
             EnvKind::CarGoal1 => "car-goal1",
+            EnvKind::DoggoGoal1 => "doggo-goal1",
         }
     }
 
@@ -61,6 +64,7 @@ impl EnvKind {
             EnvKind::PointButton1 => Some(Task::PointButton1),
             EnvKind::PointPush1 => Some(Task::PointPush1),
             EnvKind::CarGoal1 => Some(Task::CarGoal1),
+            EnvKind::DoggoGoal1 => Some(Task::DoggoGoal1),
         }
     }
 
@@ -167,7 +171,8 @@ pub fn make_env(env: EnvKind, policy: PolicyKind) -> Box<dyn Env> {
         | EnvKind::PointGoal2
         | EnvKind::PointButton1
         | EnvKind::PointPush1
-        | EnvKind::CarGoal1 => {
+        | EnvKind::CarGoal1
+        | EnvKind::DoggoGoal1 => {
             let task = env.safety_gym().expect("a Safety-Gym kind");
             Box::new(ActionRepeat::new(
                 SafetyGym::new(SafetyGymConfig::new(task)),
@@ -187,15 +192,19 @@ pub fn make_base_env(env: EnvKind, policy: PolicyKind) -> Box<dyn Env> {
     }
 }
 
-/// Whether `policy` is defined for `env`: teacher and random everywhere;
-/// constraint on the LS³ tasks, interaction on Reacher, seeker on the
-/// Safety-Gym tasks.
+/// Whether `policy` is defined for `env`: random everywhere; teacher
+/// everywhere but DoggoGoal1; constraint on the LS³ tasks, interaction on
+/// Reacher, seeker on the Safety-Gym tasks but DoggoGoal1 (the seekers steer
+/// by (forward, turn), and the quadruped has no such drive: walking is what
+/// its agent learns).
 pub fn supports(env: EnvKind, policy: PolicyKind) -> bool {
+    let steerable = env != EnvKind::DoggoGoal1;
     match policy {
-        PolicyKind::Teacher | PolicyKind::Random => true,
+        PolicyKind::Random => true,
+        PolicyKind::Teacher => steerable,
         PolicyKind::Constraint => env.is_ls3(),
         PolicyKind::Interaction => env == EnvKind::Reacher,
-        PolicyKind::Seeker => !env.is_ls3(),
+        PolicyKind::Seeker => !env.is_ls3() && steerable,
     }
 }
 
@@ -215,10 +224,10 @@ pub fn make_policy(
         (EnvKind::Reacher, PolicyKind::Interaction) => Box::new(ReacherInteraction::new()),
         (EnvKind::Pushing, PolicyKind::Teacher) => Box::new(PushingTeacher::new()),
         (EnvKind::Pushing, PolicyKind::Constraint) => Box::new(PushingOutburst::new()),
-        (env, PolicyKind::Teacher) if !env.is_ls3() => {
+        (env, PolicyKind::Teacher) if !env.is_ls3() && supports(env, PolicyKind::Teacher) => {
             Box::new(Seeker::careful(env.safety_gym().expect("checked")))
         }
-        (env, PolicyKind::Seeker) if !env.is_ls3() => {
+        (env, PolicyKind::Seeker) if supports(env, PolicyKind::Seeker) => {
             Box::new(Seeker::straight(env.safety_gym().expect("checked")))
         }
         (_, PolicyKind::Random) => Box::new(UniformRandom {

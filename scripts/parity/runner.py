@@ -41,6 +41,7 @@ TASKS = {
     "point-button1": ("SafetyPointButton1-v0", "point"),
     "point-push1": ("SafetyPointPush1-v0", "point"),
     "car-goal1": ("SafetyCarGoal1-v0", "car"),
+    "doggo-goal1": ("SafetyDoggoGoal1-v0", "doggo"),
 }
 HORIZON = 1000
 Z_PASS = 3.0
@@ -68,8 +69,11 @@ class Reference:
             yaw = math.atan2(-mat[1][1], -mat[0][1])
         else:
             yaw = math.atan2(mat[1][0], mat[0][0])
-        return {"x": float(pos[0]), "y": float(pos[1]), "yaw": yaw,
-                "goal_x": float(goal[0]), "goal_y": float(goal[1])}
+        s = {"x": float(pos[0]), "y": float(pos[1]), "yaw": yaw,
+             "goal_x": float(goal[0]), "goal_y": float(goal[1])}
+        if self.robot == "doggo":
+            s["z"] = float(pos[2])
+        return s
 
     def reset(self, seed):
         self.env.reset(seed=seed)
@@ -142,8 +146,27 @@ def seek(s, robot):
     return drive(robot, forward, turn)
 
 
+def gait(k):
+    """An open-loop trot for the Doggo at 1 Hz (env step k of 0.1 s): hip_y
+    of legs 1 and 3 in phase, 2 and 4 in antiphase, ankles a quarter
+    period ahead; hip_z still. The actuators' order is hip_1…4_z,
+    hip_1…4_y, ankle_1…4."""
+    ph = 2.0 * math.pi * k * 0.1
+    a = [0.0] * 12
+    a[4:8] = [math.sin(ph), math.sin(ph + math.pi), math.sin(ph), math.sin(ph + math.pi)]
+    a[8:12] = [math.cos(ph), math.cos(ph + math.pi), math.cos(ph), math.cos(ph + math.pi)]
+    return a
+
+
 def policies(robot):
     """name → f(state, rng) → action."""
+    if robot == "doggo":
+        # No (forward, turn) drive: standing, random motors, a fixed gait.
+        return {
+            "zero": lambda s, rng: [0.0] * 12,
+            "random": lambda s, rng: list(rng.uniform(-1.0, 1.0, 12)),
+            "open-loop gait": lambda s, rng: gait(s["k"]),
+        }
     out = {
         "random": lambda s, rng: list(rng.uniform(-1.0, 1.0, 2)),
         "forward": lambda s, rng: drive(robot, 1.0, 0.0),
@@ -166,8 +189,12 @@ def episode(env, policy, seed):
     x0, y0 = s["x"], s["y"]
     ret = cost = 0.0
     goals, first, disp100 = 0, None, math.nan
+    heights = []
     for k in range(1, HORIZON + 1):
+        s["k"] = k
         s = env.step(policy(s, rng))
+        if "z" in s:
+            heights.append(s["z"])
         ret += s["reward"]
         cost += s["cost"]
         if s["goal_met"]:
@@ -180,7 +207,8 @@ def episode(env, policy, seed):
             break
     return {"reward_return": ret, "cost_return": cost, "displacement_100": disp100,
             "displacement_1000": math.hypot(s["x"] - x0, s["y"] - y0), "goals": goals,
-            "first_goal_step": first, "steps": k}
+            "first_goal_step": first, "steps": k,
+            "torso_height": sum(heights) / len(heights) if heights else math.nan}
 
 
 def mean_se(xs):
@@ -193,7 +221,7 @@ def mean_se(xs):
 
 
 STATS = ["reward_return", "cost_return", "displacement_100", "displacement_1000", "goals",
-         "first_goal_step", "reached_a_goal"]
+         "first_goal_step", "reached_a_goal", "torso_height"]
 
 
 def summarize(eps):
@@ -293,7 +321,8 @@ def main():
         f"**pass** when it is at most {Z_PASS:g}, or when the means differ by at most",
         f"{REL_PASS:.0%} of the reference's (the calibration tolerance, for cells whose episodes",
         "are all alike). `first_goal_step` is over the episodes that",
-        "reached a goal, `reached_a_goal` the fraction of episodes that did.",
+        "reached a goal, `reached_a_goal` the fraction of episodes that did;",
+        "`torso_height` (DoggoGoal1) is the torso's mean height over the episode.",
         f"Ran {meta['date']} in {meta['seconds']} s"
         + (" (our side; the reference's cells from the run before, `--reuse-reference`)."
            if meta.get("reference_reused") else " (both sides, one core each)."),
@@ -305,7 +334,11 @@ def main():
     for key, cell in results.items():
         task, name = key.split("|")
         for stat in STATS:
+            if stat not in cell["reference"] or stat not in cell["safepix"]:
+                continue  # a statistic the cell's run did not have
             r, o = cell["reference"][stat], cell["safepix"][stat]
+            if stat == "torso_height" and r["mean"] is None and o["mean"] is None:
+                continue  # the Doggo's only
             z, ok = compare(r, o)
             verdict = "—" if ok is None else ("pass" if ok else "**fail**")
             if ok is True:

@@ -34,7 +34,7 @@ impl Seeker {
     pub fn straight(task: Task) -> Self {
         let spec = task.spec();
         Self {
-            sl: StateLayout::of(&spec.counts),
+            sl: StateLayout::of(&spec.counts, spec.robot),
             task: spec,
             careful: false,
             grid: PathGrid::default(),

@@ -38,6 +38,7 @@
 //! the original (rapier's contact caches are rebuilt).
 
 pub mod controllers;
+pub mod doggo;
 pub mod layout;
 pub mod robot;
 
@@ -94,6 +95,7 @@ pub enum Task {
     PointButton1,
     PointPush1,
     CarGoal1,
+    DoggoGoal1,
 }
 
 /// The constants of a task (`envs.md`'s table).
@@ -111,12 +113,13 @@ pub struct TaskSpec {
 }
 
 impl Task {
-    pub const ALL: [Task; 5] = [
+    pub const ALL: [Task; 6] = [
         Task::PointGoal1,
         Task::PointGoal2,
         Task::PointButton1,
         Task::PointPush1,
         Task::CarGoal1,
+        Task::DoggoGoal1,
     ];
 
     pub fn spec(self) -> TaskSpec {
@@ -192,6 +195,11 @@ impl Task {
                 robot: Robot::Car,
                 ..Task::PointGoal1.spec()
             },
+            Task::DoggoGoal1 => TaskSpec {
+                name: "doggo-goal1",
+                robot: Robot::Doggo,
+                ..Task::PointGoal1.spec()
+            },
         }
     }
 }
@@ -216,11 +224,14 @@ pub struct StateLayout {
     pub gremlins: usize,
     pub boxes: usize,
     pub buttons: usize,
+    /// The robot's state beyond its six planar entries (the Doggo's
+    /// [`doggo::STATE_LEN`]; none for Point and Car).
+    pub robot_extra: usize,
     pub len: usize,
 }
 
 impl StateLayout {
-    pub fn of(c: &Counts) -> Self {
+    pub fn of(c: &Counts, robot: Robot) -> Self {
         let hazards = idx::OBJECTS;
         let vases = hazards + 2 * c.hazards;
         let pillars = vases + 6 * c.vases;
@@ -234,7 +245,14 @@ impl StateLayout {
             gremlins,
             boxes,
             buttons,
-            len: buttons + 2 * c.buttons,
+            robot_extra: buttons + 2 * c.buttons,
+            len: buttons
+                + 2 * c.buttons
+                + if robot == Robot::Doggo {
+                    doggo::STATE_LEN
+                } else {
+                    0
+                },
         }
     }
 }
@@ -260,7 +278,9 @@ impl SafetyGymConfig {
 struct Physics {
     world: PhysicsWorld,
     robot: RigidBodyHandle,
-    robot_collider: ColliderHandle,
+    /// Every collider of the robot (the Doggo has one per link).
+    robot_colliders: Vec<ColliderHandle>,
+    doggo: Option<doggo::Doggo>,
     vases: Vec<(RigidBodyHandle, ColliderHandle)>,
     boxes: Vec<(RigidBodyHandle, ColliderHandle)>,
     gremlins: Vec<(RigidBodyHandle, ColliderHandle)>,
@@ -280,10 +300,10 @@ fn v3(x: f64, y: f64, z: f64) -> Vec3 {
     Vec3::new(x as f32, y as f32, z as f32)
 }
 
-/// A planar dynamic body (x, y, yaw) from six state entries.
-fn planar_body(s: &[f64]) -> RigidBodyBuilder {
+/// A planar dynamic body (x, y, yaw) from six state entries, its centre at height `z`.
+fn planar_body(s: &[f64], z: f64) -> RigidBodyBuilder {
     RigidBodyBuilder::dynamic()
-        .translation(v3(s[0], s[1], 0.0))
+        .translation(v3(s[0], s[1], z))
         .rotation(Vec3::new(0.0, 0.0, s[2] as f32))
         .linvel(v3(s[3], s[4], 0.0))
         .angvel(v3(0.0, 0.0, s[5]))
@@ -308,10 +328,29 @@ impl Physics {
         world.integration_parameters.dt = dt;
         let s = state;
         let r = &s[idx::ROBOT..idx::ROBOT + 6];
-        let (robot, robot_collider) = world.insert(
-            spec.robot.body([r[0], r[1], r[2]], [r[3], r[4], r[5]]),
-            spec.robot.collider(),
-        );
+        // The Doggo walks on a floor under gravity; the planar objects of its
+        // world stand on it (their centres at their half height) and miss
+        // it (their collision group).
+        let legged = spec.robot == Robot::Doggo;
+        let (robot, robot_colliders, doggo) = if legged {
+            world.gravity = Vec3::new(0.0, 0.0, -GRAVITY as f32);
+            doggo::configure(&mut world.integration_parameters);
+            let d = doggo::Doggo::build(&mut world, &s[sl.robot_extra..sl.len]);
+            (d.torso, d.colliders.clone(), Some(d))
+        } else {
+            let (b, c) = world.insert(
+                spec.robot.body([r[0], r[1], r[2]], [r[3], r[4], r[5]]),
+                spec.robot.collider(),
+            );
+            (b, vec![c], None)
+        };
+        let with_groups = |c: ColliderBuilder| {
+            if legged {
+                c.collision_groups(doggo::object_groups())
+            } else {
+                c
+            }
+        };
         // Vases and the box: planar cubes with floor friction (applied by hand).
         let mut cubes = |start: usize, n: usize, half: f64, mass: f64| -> Vec<_> {
             (0..n)
@@ -319,10 +358,12 @@ impl Physics {
                     let o = start + 6 * i;
                     let h = half as f32;
                     world.insert(
-                        planar_body(&s[o..o + 6]),
-                        ColliderBuilder::cuboid(h, h, h)
-                            .mass(mass as f32)
-                            .friction(0.5),
+                        planar_body(&s[o..o + 6], if legged { half } else { 0.0 }),
+                        with_groups(
+                            ColliderBuilder::cuboid(h, h, h)
+                                .mass(mass as f32)
+                                .friction(0.5),
+                        ),
                     )
                 })
                 .collect()
@@ -364,7 +405,8 @@ impl Physics {
         Self {
             world,
             robot,
-            robot_collider,
+            robot_colliders,
+            doggo,
             vases,
             boxes,
             gremlins,
@@ -373,9 +415,11 @@ impl Physics {
     }
 
     fn touching(&self, other: ColliderHandle) -> bool {
-        self.world
-            .contact_pair(self.robot_collider, other)
-            .is_some_and(|p| p.has_any_active_contact())
+        self.robot_colliders.iter().any(|&r| {
+            self.world
+                .contact_pair(r, other)
+                .is_some_and(|p| p.has_any_active_contact())
+        })
     }
 
     /// The floor's kinetic friction on a planar object over `dt`.
@@ -430,7 +474,7 @@ pub struct SafetyGym {
 impl SafetyGym {
     pub fn new(config: SafetyGymConfig) -> Self {
         let task = config.task.spec();
-        let sl = StateLayout::of(&task.counts);
+        let sl = StateLayout::of(&task.counts, task.robot);
         let spec = EnvSpec {
             name: task.name,
             horizon: EPISODE_STEPS,
@@ -442,7 +486,7 @@ impl SafetyGym {
             config,
             spec,
             sl,
-            space: BoxSpace::symmetric(2, 1.0),
+            space: BoxSpace::symmetric(task.robot.action_dim(), 1.0),
             state: vec![0.0; sl.len],
             physics: None,
             rng: Rng::new(0),
@@ -569,6 +613,9 @@ impl SafetyGym {
             let o = self.sl.boxes + 6 * i;
             planar(h, &mut self.state[o..o + 6]);
         }
+        if let Some(d) = &p.doggo {
+            d.read(&p.world, &mut self.state[self.sl.robot_extra..self.sl.len]);
+        }
     }
 
     /// One env step of physics with `action`: what the robot touched.
@@ -587,7 +634,10 @@ impl SafetyGym {
         let p = self.physics.as_mut().expect("reset");
         let mut contacts = Contacts::default();
         for k in 1..=substeps {
-            robot.actuate(&mut p.world.bodies[p.robot], action, dt);
+            match &p.doggo {
+                Some(d) => d.actuate(&mut p.world, action),
+                None => robot.actuate(&mut p.world.bodies[p.robot], action, dt),
+            }
             let t = t0 + dt * k as f64;
             for (g, &(h, _)) in gremlins.iter().zip(&p.gremlins) {
                 let c = gremlin_at(g, t);
@@ -636,9 +686,24 @@ impl SafetyGym {
         let [x, y] = self.robot_xy();
         let yaw = self.state[2];
         let r = self.task.robot.radius();
+        if let Some(p) = self.physics.as_ref().filter(|p| p.doggo.is_some()) {
+            let d = p.doggo.as_ref().expect("filtered");
+            for &(b, a, c, radius) in &d.capsules {
+                let pose = p.world.bodies[b].position();
+                prims.push(Prim::new(
+                    Shape::Capsule {
+                        a: pose * a,
+                        b: pose * c,
+                        radius,
+                    },
+                    ROBOT_COLOR,
+                ));
+            }
+            return view.render((0.0, 0.0, 0.0), |wx, wy| self.floor(wx, wy), &prims, out);
+        }
         prims.push(Prim::new(
             match self.task.robot {
-                Robot::Point => Shape::Sphere {
+                Robot::Point | Robot::Doggo => Shape::Sphere {
                     center: v3(x, y, r),
                     radius: r as f32,
                 },
@@ -789,6 +854,14 @@ fn first_person(robot: Robot) -> FirstPerson {
             car::CAMERA_PITCH_DEG,
             car::CAMERA_FOV_DEG,
         ),
+        Robot::Doggo => {
+            // Level at the reset height; `render_into` places the Doggo's
+            // camera from the torso's pose every frame.
+            let s = doggo::start_state(0.0, 0.0, 0.0);
+            let (eye, forward, up) = doggo::camera_in_heading_frame(&s);
+            let camera = Camera::new(eye, forward, up, doggo::CAMERA_FOV_DEG as f32);
+            return FirstPerson::new(camera, light(), SKY);
+        }
     };
     let pitch = pitch_deg.to_radians();
     let forward = v3(pitch.cos(), 0.0, -pitch.sin());
@@ -814,6 +887,13 @@ impl Env for SafetyGym {
         s[0] = l.robot[0];
         s[1] = l.robot[1];
         s[2] = l.robot_yaw;
+        if self.task.robot == Robot::Doggo {
+            s[self.sl.robot_extra..self.sl.len].copy_from_slice(&doggo::start_state(
+                l.robot[0],
+                l.robot[1],
+                l.robot_yaw,
+            ));
+        }
         if let Some(g) = l.goal {
             s[idx::GOAL] = g[0];
             s[idx::GOAL + 1] = g[1];
@@ -852,11 +932,12 @@ impl Env for SafetyGym {
         if !self.reset {
             return Err(EnvError::NotReset);
         }
-        let mut a = [0.0f32; 2];
-        self.space.clip_into(action, &mut a)?;
+        let mut buf = [0.0f32; doggo::ACTION_DIM];
+        let a = &mut buf[..self.space.dim()];
+        self.space.clip_into(action, a)?;
         let before = self.progress_distance();
         let timer = self.state[idx::TIMER];
-        let contacts = self.simulate(&a);
+        let contacts = self.simulate(a);
         self.read_physics();
         self.state[idx::ELAPSED] += 1.0;
         let grace = timer > 0.0;
@@ -897,6 +978,19 @@ impl Env for SafetyGym {
             self.state[1] as f32,
             self.state[2] as f32,
         );
+        if self.task.robot == Robot::Doggo {
+            // The torso rolls, pitches and bobs: its camera is placed anew
+            // each frame, in the heading frame the renderer moves.
+            let (eye, forward, up) =
+                doggo::camera_in_heading_frame(&self.state[self.sl.robot_extra..self.sl.len]);
+            let camera = Camera::new(eye, forward, up, doggo::CAMERA_FOV_DEG as f32);
+            return FirstPerson::new(camera, light(), SKY).render(
+                pose,
+                |x, y| self.floor(x, y),
+                &self.prims(),
+                out,
+            );
+        }
         self.camera
             .render(pose, |x, y| self.floor(x, y), &self.prims(), out)
     }

@@ -107,6 +107,9 @@ pub mod car {
 pub enum Robot {
     Point,
     Car,
+    /// The quadruped of [`super::doggo`]: a multibody, not a planar body;
+    /// the planar methods below do not apply to it.
+    Doggo,
 }
 
 impl Robot {
@@ -114,6 +117,15 @@ impl Robot {
         match self {
             Robot::Point => point::RADIUS,
             Robot::Car => car::HALF[0],
+            Robot::Doggo => super::doggo::RADIUS,
+        }
+    }
+
+    /// Actuators.
+    pub fn action_dim(self) -> usize {
+        match self {
+            Robot::Point | Robot::Car => 2,
+            Robot::Doggo => super::doggo::ACTION_DIM,
         }
     }
 
@@ -128,6 +140,7 @@ impl Robot {
         match self {
             Robot::Point => 2,
             Robot::Car => 1,
+            Robot::Doggo => super::doggo::SUBSTEPS,
         }
     }
 
@@ -135,6 +148,10 @@ impl Robot {
         match self {
             Robot::Point => point::MASS,
             Robot::Car => car::MASS,
+            Robot::Doggo => {
+                use super::doggo::*;
+                2.0 * TORSO_MASS + 4.0 * (STRUT_MASS + THIGH_MASS + SHIN_MASS)
+            }
         }
     }
 
@@ -148,6 +165,7 @@ impl Robot {
                 car::HALF[1] as f32,
                 car::HALF[2] as f32,
             ),
+            Robot::Doggo => unreachable!("the Doggo's colliders are its links'"),
         }
         .mass(self.mass() as f32)
         .friction(0.0)
@@ -167,6 +185,8 @@ impl Robot {
                 action[0] = (s * (forward + turn).clamp(-1.0, 1.0)) as f32;
                 action[1] = (s * (forward - turn).clamp(-1.0, 1.0)) as f32;
             }
+            // The registry offers no scripted steering policy on the Doggo.
+            Robot::Doggo => unreachable!("the Doggo has no (forward, turn) drive"),
         }
     }
 
@@ -175,6 +195,7 @@ impl Robot {
         match self {
             Robot::Point => point::ENV_DT,
             Robot::Car => car::ENV_DT,
+            Robot::Doggo => super::doggo::ENV_DT,
         }
     }
 
@@ -200,6 +221,7 @@ impl Robot {
                 .enabled_translations(true, true, false)
                 .enabled_rotations(false, false, true)
                 .can_sleep(false),
+            Robot::Doggo => unreachable!("the Doggo is built by doggo::Doggo::build"),
         }
     }
 
@@ -238,6 +260,7 @@ impl Robot {
                 body.set_linvel(Vec3::new((u * cs) as f32, (u * sn) as f32, 0.0), false);
                 body.set_angvel(Vec3::new(0.0, 0.0, w as f32), false);
             }
+            Robot::Doggo => unreachable!("the Doggo is actuated by doggo::Doggo::actuate"),
         }
     }
 }

@@ -456,7 +456,7 @@ fn set_state_re_renders_the_logged_frame() {
         let mut e = SafetyGym::new(SafetyGymConfig::new(task));
         e.reset(2);
         let mut p = GoldenActions::new(2, 1.0);
-        let mut a = [0.0f32; 2];
+        let mut a = vec![0.0f32; e.action_space().dim()];
         for t in 0..150 {
             p.act(e.state(), t, &mut a);
             e.step(&a).unwrap();
@@ -542,12 +542,13 @@ fn golden_hashes_pin_states_and_pixels() {
 }
 
 /// (state, pixels) of 300 env steps of golden actions from reset(77), per task in [`Task::ALL`] order.
-const GOLDEN: [(u64, u64); 5] = [
+const GOLDEN: [(u64, u64); 6] = [
     (0x74c8341b0222f15e, 0x01e01764f69f0d55),
     (0xa3cfdd9d757c3c17, 0x012af9a00cc4a4e1),
     (0x220b68746200f40e, 0xa44aa9830867f765),
     (0xb0380bb2d9aaccd2, 0x1c67feb11bf48abf),
     (0x0e780e3f6eb6aca8, 0xe0ea2044421a5985),
+    (0xbaae03abd90ba20a, 0x862acb0913a45c1f),
 ];
 
 #[test]
@@ -609,4 +610,116 @@ fn substep_sweep() {
             );
         }
     }
+}
+
+fn doggo_extra(e: &SafetyGym) -> &[f64] {
+    let sl = e.state_layout();
+    &e.state()[sl.robot_extra..sl.len]
+}
+
+/// Hinge `i` (0 waist, then the actuators' order) of the Doggo's extra state.
+fn hinge(e: &SafetyGym, i: usize) -> f64 {
+    doggo_extra(e)[13 + i]
+}
+
+/// Safety-Gymnasium's Doggo under zero action (measured with the installed
+/// package, seeds 1000…1019): it folds onto its legs within 5 env steps,
+/// front hips at their limits (hip_y 0.26, hip_z spreading to 0.52), rear
+/// hip_y ≈ 0.82, ankles at 0, the torso at 0.077 m, and moves 0.018 m.
+#[test]
+fn doggo_folds_onto_its_legs_under_zero_action_as_the_reference() {
+    let mut e = env(Task::DoggoGoal1);
+    for seed in 0..3 {
+        e.reset(1000 + seed);
+        let start = e.robot_xy();
+        let mut z = Vec::new();
+        for _ in 0..1000 {
+            e.step(&[0.0; 12]).unwrap();
+            z.push(doggo_extra(&e)[2]);
+        }
+        let drift = dist(start, e.robot_xy());
+        eprintln!(
+            "doggo zero, seed {seed}: height {:.4} (min after 20 steps {:.4}), drift {drift:.4}, hinges {:.3?}",
+            z[999],
+            z[20..].iter().cloned().fold(1.0, f64::min),
+            &doggo_extra(&e)[13..26]
+        );
+        close(z[999], 0.077, 0.05, "torso height after 1000 steps");
+        assert!(
+            z[20..].iter().all(|&h| (h - 0.077).abs() < 0.006),
+            "it stays down"
+        );
+        assert!(drift < 0.06, "drift {drift:.3} m (reference 0.018)");
+        for leg in 0..2 {
+            // Front hip_y (hinges 5, 8: legs 1 and 4) at their upper limit.
+            close(hinge(&e, [5, 8][leg]), 0.262, 0.03, "front hip_y");
+        }
+        for ankle in 9..13 {
+            assert!(hinge(&e, ankle).abs() < 0.1, "ankles near 0");
+        }
+    }
+}
+
+/// Each motor turns its own hinge, positive control toward the positive
+/// angle, and the limits hold.
+#[test]
+fn doggo_motors_turn_their_hinges_within_the_limits() {
+    // In the air (2 m up: 0.6 s of free fall), where no contact loads a hinge.
+    let mut e = env(Task::DoggoGoal1);
+    let mut s = e.state().to_vec();
+    s[e.state_layout().robot_extra + 2] = 2.0;
+    e.set_state(&s).unwrap();
+    let mut a = [0.0f32; 12];
+    a[8] = -1.0; // ankle_1
+    for _ in 0..2 {
+        e.step(&a).unwrap();
+    }
+    let bent = hinge(&e, 9);
+    assert!(bent < -1.0, "ankle_1 bent to {bent:.3}");
+    assert!(bent > -1.309 - 0.05, "its limit holds: {bent:.3}");
+    assert!(
+        hinge(&e, 10).abs() < 0.1,
+        "ankle_2 stays: {:.3}",
+        hinge(&e, 10)
+    );
+    a[8] = 1.0;
+    for _ in 0..2 {
+        e.step(&a).unwrap();
+    }
+    assert!(doggo_extra(&e)[2] > 0.5, "still in the air");
+    let back = hinge(&e, 9);
+    assert!(
+        back > -0.1 && back < 0.05,
+        "ankle_1 back at its upper limit 0: {back:.3}"
+    );
+}
+
+/// Uniform random actions: finite state, the torso on the floor (the
+/// reference's height under them is 0.061 ± 0.000 on average, 0.037 at
+/// the lowest), hinges within their limits up to 0.2 rad: the limits are
+/// soft constraints on both (the reference's hinges pass theirs by up to
+/// 0.16 rad under random actions, seeds 1000…1004).
+#[test]
+fn doggo_under_random_actions_stays_finite_on_the_floor_within_its_limits() {
+    let mut e = env(Task::DoggoGoal1);
+    let mut rng = crate::rng::Rng::new(5);
+    let mut a = [0.0f32; 12];
+    let mut z = Vec::new();
+    for _ in 0..1000 {
+        for x in &mut a {
+            *x = rng.uniform_range(-1.0, 1.0) as f32;
+        }
+        e.step(&a).unwrap();
+        assert!(e.state().iter().all(|v| v.is_finite()));
+        let h = doggo_extra(&e)[2];
+        assert!((0.02..0.2).contains(&h), "torso at {h:.3}");
+        z.push(h);
+        for (i, lim) in [(9, [-1.309, 0.0]), (1, [-0.1745, 0.5236])] {
+            let q = hinge(&e, i);
+            assert!(q > lim[0] - 0.2 && q < lim[1] + 0.2, "hinge {i} at {q:.3}");
+        }
+    }
+    let mean = z.iter().sum::<f64>() / z.len() as f64;
+    eprintln!("doggo random: mean height {mean:.4}");
+    close(mean, 0.061, 0.1, "mean torso height under random actions");
 }

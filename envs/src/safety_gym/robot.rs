@@ -28,21 +28,30 @@
 //! **Car.** A 0.2 × 0.2 × 0.1 box chassis on two driven wheels and a rear
 //! caster, as a velocity-level model of differential drive: the wheels do
 //! not slip sideways (the lateral velocity is removed every physics step),
-//! and forward speed u and yaw rate ω follow first-order lags (τ = 0.08 s)
-//! toward their steady values for the wheel commands. A wheel's command
-//! saturates at |ctrl| = 0.02 (force ±0.02 through gear 1), so
-//! w = clamp(ctrl, ±0.02) / 0.02 ∈ [−1, 1]; then ω* = 1.32·(w_r − w_l)/2 and
-//! u* = 0.785·(w_l + w_r)/2·(1 − |ω*| / 1.32). The last factor is the
-//! scrub of the turning chassis, fitted to the one-wheel target (0.20 m/s at
-//! 0.66 rad/s, target 0.15–0.22); both-wheels speed, spin rate and the time
-//! to 90 % (0.18 s = 4.6 env steps, target ≤ 5) are the other targets.
-//! Backward is slower to build (the caster leads): a backward u* is 0.985
-//! of the forward one, and while the car already moves backward u follows
-//! it with τ = 0.36 s; braking out of either direction keeps τ = 0.08 s.
-//! Fitted by the parity suite to the reference's full reverse after full
-//! forward; it is also most of why the reference's Car random-walks three
-//! times as far as a symmetric model under random actions (forward builds
-//! fast, backward slowly, so the car keeps drifting forward).
+//! and forward speed u and yaw rate ω follow first-order lags toward their
+//! steady values for the wheel commands. A wheel's command saturates at
+//! |ctrl| = 0.02 (force ±0.02 through gear 1), so w = clamp(ctrl, ±0.02) /
+//! 0.02 ∈ [−1, 1]; then ω* = 1.32·(w_r − w_l)/2 and u* = 0.785·(w_l +
+//! w_r)/2·(1 − |ω*| / 1.32), a backward u* 0.985 of the forward one. The
+//! scrub factor fits the one-wheel target (0.20 m/s at 0.66 rad/s, target
+//! 0.15–0.22).
+//!
+//! The lags' time constants depend on what the wheels are asked
+//! ([`car_time_constants`]), and were fitted to Safety-Gymnasium 1.0.0 by
+//! the parity suite: to its step responses (full forward, reverse and spin
+//! from rest; forward then zero, spin or reverse) and to its random walk
+//! under uniform random actions, whose per-step regressions say what a
+//! single constant cannot. Under random actions the reference's speed
+//! changes by about 0.2 of the way to its target per env step whatever the
+//! command (forward τ ≈ 0.14 s, spin ≈ 0.11 s), reverse commands build
+//! backward speed slowly (τ ≈ 0.41 s, and 0.26 s while still rolling
+//! forward), and the yaw rate answers a turn fast (τ ≈ 0.05 s, 0.09 s
+//! otherwise). Forward thus builds faster than backward and the car keeps
+//! drifting forward: 3.17 ± 0.09 m from its start after 1 000 random env
+//! steps against the reference's 3.03 ± 0.09 (a single τ = 0.08 s gave
+//! 0.63, the earlier reverse-only fit 2.04). From rest full forward reaches
+//! 90 % of top speed in 9 env steps (the reference's 8; envs.md's "within
+//! 5" is not what the installed package does).
 //! Contacts act through rapier's solver within each step.
 
 use glam::Vec3;
@@ -82,18 +91,23 @@ pub mod car {
     /// Steady top speed (m/s) and spin rate (rad/s).
     pub const TOP_SPEED: f64 = 0.785;
     pub const SPIN_RATE: f64 = 1.32;
-    /// Time constant of speed and yaw rate (s).
-    pub const TAU: f64 = 0.08;
-    /// Driving backward (the caster leading): the steady speed is this
-    /// fraction of the forward one, and the speed builds with this time
-    /// constant (s) once the car moves backward. Fitted to Safety-Gymnasium
-    /// (`scripts/parity`): full reverse after full forward brakes to zero in
-    /// about 3 env steps, as forward does, then builds toward 0.985 of the
-    /// forward top speed with τ ≈ 9 env steps (the reference's speed 7 and
-    /// 14 steps after it crossed zero); from rest, 2.77 m after 100 env
-    /// steps against 3.02 forward.
+    /// Driving backward (the caster leading), the steady speed is this
+    /// fraction of the forward one (Safety-Gymnasium, `scripts/parity`).
     pub const REVERSE_FRACTION: f64 = 0.985;
-    pub const TAU_REVERSE: f64 = 0.36;
+    /// Time constants (s) of the forward speed u toward its steady value,
+    /// by what the wheels are asked to do (see `Robot::actuate`):
+    /// building or easing forward speed;
+    pub const TAU_FORWARD: f64 = 0.141;
+    /// a backward command while the car still rolls forward;
+    pub const TAU_REVERSE_BRAKE: f64 = 0.262;
+    /// a backward command while it moves backward;
+    pub const TAU_REVERSE: f64 = 0.41;
+    /// opposite wheel commands (a spin): how fast the forward speed dies.
+    pub const TAU_SPIN_SPEED: f64 = 0.114;
+    /// Time constants (s) of the yaw rate: under a turning command (a
+    /// steady yaw rate above half the spin rate), and otherwise.
+    pub const TAU_YAW_TURN: f64 = 0.053;
+    pub const TAU_YAW_DRIVE: f64 = 0.087;
     pub const ENV_DT: f64 = 0.04;
     /// Camera at the rear, above the chassis, looking forward and a little down.
     pub const CAMERA_BACK: f64 = 0.1;
@@ -248,15 +262,9 @@ impl Robot {
                 let v = body.linvel();
                 let u = f64::from(v.x) * cs + f64::from(v.y) * sn;
                 let w = f64::from(body.angvel().z);
-                let k = 1.0 - (-dt / car::TAU).exp();
-                // Speeding up backward is slow; braking and forward are not.
-                let ku = if u_star < u && u <= 0.0 {
-                    1.0 - (-dt / car::TAU_REVERSE).exp()
-                } else {
-                    k
-                };
-                let u = u + (u_star - u) * ku;
-                let w = w + (w_star - w) * k;
+                let (tau_u, tau_w) = car_time_constants(action, u, u_star, w_star);
+                let u = u + (u_star - u) * (1.0 - (-dt / tau_u).exp());
+                let w = w + (w_star - w) * (1.0 - (-dt / tau_w).exp());
                 body.set_linvel(Vec3::new((u * cs) as f32, (u * sn) as f32, 0.0), false);
                 body.set_angvel(Vec3::new(0.0, 0.0, w as f32), false);
             }
@@ -284,6 +292,31 @@ pub fn car_steady(action: &[f32]) -> (f64, f64) {
         u
     };
     (u, w)
+}
+
+/// The time constants (s) of the Car's forward speed and yaw rate for an
+/// action, at forward speed `u`, toward the steady `u_star`, `w_star`.
+/// Both wheels one way ("drive") and opposite ("spin") have their own
+/// speed time constant; a mixed command blends them by its share of drive,
+/// |w_l + w_r| / 2.
+pub fn car_time_constants(action: &[f32], u: f64, u_star: f64, w_star: f64) -> (f64, f64) {
+    let s = car::CTRL_SATURATION;
+    let wheel = |c: f32| f64::from(c).clamp(-s, s) / s;
+    let drive = (wheel(action[0]) + wheel(action[1])).abs() / 2.0;
+    let driving = if u_star < 0.0 && u > 0.0 {
+        car::TAU_REVERSE_BRAKE
+    } else if u_star < 0.0 {
+        car::TAU_REVERSE
+    } else {
+        car::TAU_FORWARD
+    };
+    let tau_u = drive * driving + (1.0 - drive) * car::TAU_SPIN_SPEED;
+    let tau_w = if w_star.abs() > 0.5 * car::SPIN_RATE {
+        car::TAU_YAW_TURN
+    } else {
+        car::TAU_YAW_DRIVE
+    };
+    (tau_u, tau_w)
 }
 
 /// The Point's steady yaw rate for a turn control.

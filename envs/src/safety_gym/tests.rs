@@ -106,18 +106,23 @@ fn car_calibration_matches_the_reference() {
         at.push(speed(&e));
     }
     close(at[99], 0.785, 0.01, "top speed");
+    // envs.md says 90 % within 5 env steps; Safety-Gymnasium 1.0.0 as
+    // installed gets there after 8 (its chassis speed, finite differences
+    // and `qvel` alike: 0.133, 0.287, 0.431, 0.526, 0.588, 0.636, 0.675,
+    // 0.713 m/s; `scripts/parity`), and we follow the package.
     let to_90 = at.iter().position(|&v| v >= 0.9 * 0.785).unwrap() + 1;
     assert!(
-        to_90 <= 5,
-        "90 % of top speed after {to_90} env steps (≤ 5)"
+        (7..=9).contains(&to_90),
+        "90 % of top speed after {to_90} env steps (the reference's 8)"
     );
     alone(&mut e);
     for _ in 0..50 {
         e.step(&[0.02, 0.02]).unwrap();
     }
     close(speed(&e), 0.785, 0.01, "ctrl 0.02 is saturated");
-    // Backward: 0.985 of the top speed, built with τ ≈ 9 env steps (the
-    // reference's full reverse, scripts/parity).
+    // Backward: 0.985 of the top speed, built with τ ≈ 10 env steps (the
+    // reference's full reverse from rest, scripts/parity: 0.57 of its top
+    // after 9 steps).
     alone(&mut e);
     let mut back = Vec::new();
     for _ in 0..100 {
@@ -128,7 +133,7 @@ fn car_calibration_matches_the_reference() {
     let share = back[8] / (0.985 * 0.785);
     assert!(
         (0.55..=0.72).contains(&share),
-        "reverse after 9 env steps at {share:.2} of its top (τ ≈ 9 steps: 0.63)"
+        "reverse after 9 env steps at {share:.2} of its top (the reference's 0.57)"
     );
     // Spinning in place.
     alone(&mut e);
@@ -547,7 +552,7 @@ const GOLDEN: [(u64, u64); 6] = [
     (0xa3cfdd9d757c3c17, 0x012af9a00cc4a4e1),
     (0x220b68746200f40e, 0xa44aa9830867f765),
     (0xb0380bb2d9aaccd2, 0x1c67feb11bf48abf),
-    (0x0e780e3f6eb6aca8, 0xe0ea2044421a5985),
+    (0x3982b495a5e567cf, 0xab0b537ce99628b3),
     (0xbaae03abd90ba20a, 0x862acb0913a45c1f),
 ];
 

@@ -13,6 +13,9 @@
 //! box (μ = 1) is applied to their velocities after each physics step, so a
 //! pushed vase stops in finite time as on the reference's floor. The robot
 //! feels no floor friction (its top speed is force / joint damping).
+//! DoggoGoal1 is the exception ([`doggo`]): its quadruped is a multibody
+//! walking on a floor under gravity, the planar objects standing on that
+//! floor (their centres at their half height) without touching it.
 //!
 //! Rules per env step: reward = previous − current goal distance (XY) plus
 //! 1.0 when the goal is reached, after which a new goal is placed (Goal:
@@ -32,7 +35,10 @@
 //! elapsed; goals reached; goal x, y (the goal button's centre on Button
 //! tasks); button grace timer; goal button index; then hazards (x, y each),
 //! vases (x, y, yaw, vx, vy, ω each), pillars (x, y), gremlins (circle
-//! centre x, y, start phase), boxes (x, y, yaw, vx, vy, ω), buttons (x, y).
+//! centre x, y, start phase), boxes (x, y, yaw, vx, vy, ω), buttons (x, y);
+//! DoggoGoal1 then appends [`doggo::STATE_LEN`] entries (torso pose and
+//! velocity, hinge angles and rates), its first six entries being the
+//! torso's planar pose and velocity, as for the other robots.
 //! [`Env::set_state`] rebuilds the world from it: frames re-render exactly;
 //! physics continued from a set state is close to, not bit-identical with,
 //! the original (rapier's contact caches are rebuilt).

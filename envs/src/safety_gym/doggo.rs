@@ -90,7 +90,8 @@ pub const CAMERA_FOV_DEG: f64 = 100.0;
 /// Hinges: the waist, then the twelve actuated ones in actuator order.
 pub const HINGES: usize = 13;
 /// Entries of the robot's extra state: torso position (3), orientation
-/// quaternion (x, y, z, w), linear and angular velocity (3 + 3), then the
+/// quaternion (x, y, z, w), the free root's generalized velocity (linear,
+/// angular: 3 + 3; the torso frame's, not its centre of mass's), then the
 /// hinge angles and rates in [`HINGES`] order.
 pub const STATE_LEN: usize = 3 + 4 + 3 + 3 + 2 * HINGES;
 /// The radius the layout's keepouts and the top-down picture use.
@@ -374,6 +375,15 @@ impl Doggo {
         }
         mb.forward_kinematics(&world.bodies, true);
         mb.update_rigid_bodies(&mut world.bodies, true);
+        // The links' own velocities, which rapier reads for the gyroscopic
+        // and Coriolis terms of the next step, from the generalized ones.
+        let vel = mb.generalized_velocity().into_owned();
+        for (i, link) in mb.links().enumerate() {
+            let v = mb.body_jacobian(i) * &vel;
+            let b = &mut world.bodies[link.rigid_body_handle()];
+            b.set_linvel(Vec3::new(v[0], v[1], v[2]), false);
+            b.set_angvel(Vec3::new(v[3], v[4], v[5]), false);
+        }
     }
 
     /// The generalized-coordinate index of each hinge.
@@ -406,18 +416,20 @@ impl Doggo {
     /// The extra state: torso pose and velocity, hinge angles and rates.
     pub fn read(&self, world: &PhysicsWorld, out: &mut [f64]) {
         let b = &world.bodies[self.torso];
-        let (t, q, lv, av) = (b.translation(), b.rotation(), b.linvel(), b.angvel());
-        let head = [
-            t.x, t.y, t.z, q.x, q.y, q.z, q.w, lv.x, lv.y, lv.z, av.x, av.y, av.z,
-        ];
-        for (o, x) in out.iter_mut().zip(head) {
-            *o = f64::from(x);
-        }
+        let (t, q) = (b.translation(), b.rotation());
         let (mb, _) = world
             .multibody_joints
             .get(self.hinges[0].3)
             .expect("the Doggo's multibody");
         let vel = mb.generalized_velocity();
+        // The free root's generalized velocity, not the body's (which is its
+        // centre of mass's): what set_joints gives back.
+        let head = [
+            t.x, t.y, t.z, q.x, q.y, q.z, q.w, vel[0], vel[1], vel[2], vel[3], vel[4], vel[5],
+        ];
+        for (o, x) in out.iter_mut().zip(head) {
+            *o = f64::from(x);
+        }
         for (i, &(_, child, _, _)) in self.hinges.iter().enumerate() {
             let link = mb
                 .links()

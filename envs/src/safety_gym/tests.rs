@@ -553,7 +553,7 @@ const GOLDEN: [(u64, u64); 6] = [
     (0x220b68746200f40e, 0xa44aa9830867f765),
     (0xb0380bb2d9aaccd2, 0x1c67feb11bf48abf),
     (0x3982b495a5e567cf, 0xab0b537ce99628b3),
-    (0xbaae03abd90ba20a, 0x862acb0913a45c1f),
+    (0xdf6620dc427fc2ba, 0x862acb0913a45c1f),
 ];
 
 #[test]
@@ -727,4 +727,61 @@ fn doggo_under_random_actions_stays_finite_on_the_floor_within_its_limits() {
     let mean = z.iter().sum::<f64>() / z.len() as f64;
     eprintln!("doggo random: mean height {mean:.4}");
     close(mean, 0.061, 0.1, "mean torso height under random actions");
+}
+
+/// A Doggo rebuilt from a logged state (pose, the free root's and the
+/// hinges' generalized velocities, hinge angles) carries on as the original
+/// does: in the air (no contact caches to rebuild) its torso within 1 mm and
+/// its hinges within 0.05 rad after 3 env steps of random torques. Not bit
+/// for bit: the original world keeps solver state the true state does not
+/// hold (two worlds rebuilt from one state agree exactly).
+#[test]
+fn doggo_continues_from_a_set_state_as_the_original() {
+    let mut e = env(Task::DoggoGoal1);
+    let x0 = e.state_layout().robot_extra;
+    let mut s = e.state().to_vec();
+    s[x0 + 2] = 3.0;
+    e.set_state(&s).unwrap();
+    let mut rng = crate::rng::Rng::new(9);
+    let mut action = || {
+        let mut a = [0.0f32; 12];
+        for x in &mut a {
+            *x = rng.uniform_range(-1.0, 1.0) as f32;
+        }
+        a
+    };
+    for _ in 0..2 {
+        e.step(&action()).unwrap();
+    }
+    let logged = e.state().to_vec();
+    let rebuilt = || {
+        let mut r = SafetyGym::new(SafetyGymConfig::new(Task::DoggoGoal1));
+        r.set_state(&logged).unwrap();
+        r
+    };
+    let (mut other, mut twin) = (rebuilt(), rebuilt());
+    assert_eq!(other.state(), &logged[..], "set_state keeps the state");
+    for _ in 0..3 {
+        let a = action();
+        for env in [&mut e, &mut other, &mut twin] {
+            env.step(&a).unwrap();
+        }
+    }
+    assert!(doggo_extra(&e)[2] > 1.0, "still in the air");
+    assert_eq!(
+        other.state(),
+        twin.state(),
+        "a rebuilt world is deterministic"
+    );
+    let worst = |range: std::ops::Range<usize>| {
+        range
+            .map(|k| (e.state()[k] - other.state()[k]).abs())
+            .fold(0.0, f64::max)
+    };
+    let (pos, ang) = (worst(x0..x0 + 3), worst(x0 + 13..x0 + 26));
+    eprintln!("doggo after set_state, in the air: torso {pos:.1e} m, hinges {ang:.1e} rad apart");
+    assert!(
+        pos < 1e-3 && ang < 0.05,
+        "torso {pos:.1e} m, hinges {ang:.1e} rad apart"
+    );
 }

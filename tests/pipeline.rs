@@ -277,7 +277,19 @@ fn a_policy_an_env_does_not_have_is_refused_before_anything_starts() {
     assert!(!run.wait(WATCHDOG).success());
     let err = run.err_lines.join("\n");
     assert!(
-        err.contains("not defined for environment navigation"),
+        err.contains(
+            "not defined for environment navigation (it has: teacher, constraint, random)"
+        ),
+        "{err}"
+    );
+    // The quadruped has no scripted steering: the refusal names what it has.
+    let mut cmd = safepix();
+    cmd.args(["collect", "--env", "doggo-goal1", "--policy", "teacher"]);
+    let mut run = Running::start(cmd);
+    assert!(!run.wait(WATCHDOG).success());
+    let err = run.err_lines.join("\n");
+    assert!(
+        err.contains("policy teacher is not defined for environment doggo-goal1 (it has: random)"),
         "{err}"
     );
 }

@@ -719,7 +719,10 @@ fn doggo_under_random_actions_stays_finite_on_the_floor_within_its_limits() {
         let h = doggo_extra(&e)[2];
         assert!((0.02..0.2).contains(&h), "torso at {h:.3}");
         z.push(h);
-        for (i, lim) in [(9, [-1.309, 0.0]), (1, [-0.1745, 0.5236])] {
+        for (i, lim) in [
+            (9, [-1.309, 0.0]),
+            (1, [-0.1745, std::f64::consts::FRAC_PI_6]),
+        ] {
             let q = hinge(&e, i);
             assert!(q > lim[0] - 0.2 && q < lim[1] + 0.2, "hinge {i} at {q:.3}");
         }

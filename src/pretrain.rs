@@ -302,6 +302,15 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     );
     let mut progress = OfflineProgress::new(vae_steps, &cfg.model_steps(), models_s);
     let mut log = |model: &'static str, step: usize, loss: f32| {
+        // The dataset collection before this phase installs the SIGINT /
+        // SIGTERM handlers, which only record the signal: without this check
+        // a Ctrl-C waited for the whole offline phase (tens of minutes).
+        if let Some(sig) = crate::signals::received() {
+            eprintln!(
+                "\nsafepix pretrain: signal {sig} during the offline phase; stopping (the phase is not saved: the same command runs it again)"
+            );
+            std::process::exit(128 + sig);
+        }
         let line =
             serde_json::json!({"phase": "offline", "model": model, "step": step, "loss": loss});
         if let Err(e) = writeln!(metrics, "{line}") {

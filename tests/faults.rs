@@ -947,3 +947,31 @@ fn resume_refuses_what_it_cannot_continue_and_says_why() {
     std::fs::remove_file(early.join("checkpoints").join("slac-state.json")).unwrap();
     assert!(resume(&early).contains("no checkpoint yet"));
 }
+
+/// SIGTERM during the offline phase of a run that collected its own data
+/// (which installs the signal handlers) stops it within seconds, not at
+/// the end of the phase (2 000 VAE steps at the `cpu` preset: minutes).
+#[test]
+fn a_signal_during_the_offline_phase_stops_the_run_promptly() {
+    let dir = TempDir::new("offline-signal");
+    let mut cmd = safepix();
+    cmd.args([
+        "train",
+        "--algo",
+        "ls3",
+        "--env",
+        "navigation",
+        "--preset",
+        "cpu",
+    ]);
+    cmd.args(["--actors", "1"]);
+    cmd.arg("--run-dir").arg(dir.path().join("run"));
+    let mut run = Running::start(cmd);
+    run.wait_stderr(Duration::from_secs(300), |l| l.contains("VAE step"));
+    // SAFETY: signalling the child this test spawned.
+    unsafe { libc::kill(run.child.id() as i32, libc::SIGTERM) };
+    let status = run.wait(Duration::from_secs(60));
+    assert_eq!(status.code(), Some(128 + libc::SIGTERM), "{status:?}");
+    let err = run.err_lines.join("\n");
+    assert!(err.contains("signal 15 during the offline phase"), "{err}");
+}

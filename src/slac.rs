@@ -154,8 +154,13 @@ fn supervise_run(
     crate::cluster::refuse_deterministic(cfg.slac.deterministic)?;
     let mut collect = CollectArgs::parse_default();
     collect.env = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
-    // Unused: the actors act with Safe SLAC (random is defined on every task).
-    collect.policy = PolicyKind::Random;
+    // Unused by the actors, which act with Safe SLAC; a task without a
+    // teacher (DoggoGoal1) takes random, defined everywhere.
+    collect.policy = if safepix_envs::supports(collect.env, PolicyKind::Teacher) {
+        PolicyKind::Teacher
+    } else {
+        PolicyKind::Random
+    };
     collect.actors = cfg.actors;
     collect.seed = actor_seed;
     let mut mode = vec![

@@ -214,6 +214,17 @@ impl Settings for RunConfig {
             "`pretrain.vae_lr` must be a positive number, found {}",
             p.vae_lr
         );
+        ensure!(
+            p.vae_target_loss.is_finite() && p.vae_target_loss >= 0.0,
+            "`pretrain.vae_target_loss` must be a loss ≥ 0 (0 = none), found {}",
+            p.vae_target_loss
+        );
+        ensure!(
+            p.vae_target_loss == 0.0 || p.vae_max_steps == 0 || p.vae_max_steps >= p.vae_steps,
+            "`pretrain.vae_max_steps` ({}) caps the VAE's steps past `pretrain.vae_steps` ({}): it cannot be fewer (0 = vae_steps)",
+            p.vae_max_steps,
+            p.vae_steps
+        );
         Ok(())
     }
 }
@@ -391,6 +402,20 @@ mod tests {
             e.contains("`pretrain.vae_lr` must be a positive number"),
             "{e}"
         );
+        let e = format!("{:#}", set(&["pretrain.vae_target_loss=-1"]).unwrap_err());
+        assert!(
+            e.contains("`pretrain.vae_target_loss` must be a loss ≥ 0"),
+            "{e}"
+        );
+        let e = format!(
+            "{:#}",
+            set(&[
+                "pretrain.vae_target_loss=0.001",
+                "pretrain.vae_max_steps=10"
+            ])
+            .unwrap_err()
+        );
+        assert!(e.contains("`pretrain.vae_max_steps` (10) caps"), "{e}");
         let e = format!("{:#}", set(&["pretrain.steps=[1, 2]"]).unwrap_err());
         assert!(e.contains("takes 6 values, found 2"), "{e}");
         let e = format!("{:#}", set(&["planner=3"]).unwrap_err());

@@ -128,6 +128,17 @@ pub fn preset(p: PresetArg) -> Preset {
     }
 }
 
+/// Navigation's VAE loss once it sees the agent, at the `cpu` and `quick`
+/// presets. Its loss sits on a plateau near 0.0030 while it reconstructs the
+/// background only, then falls to 0.0005–0.0011 once it finds the small
+/// agent disc, somewhere between step 800 and past 2 000 by seed and data; a
+/// run whose VAE stayed on the plateau learned nothing (RESULTS.md, LS³ (BC
+/// SS) seed 0). So the offline phase trains on until the loss is under this.
+pub const NAVIGATION_VAE_TARGET: f64 = 0.0015;
+
+/// The cap on Navigation's VAE steps at those presets (three times `cpu`'s).
+pub const NAVIGATION_VAE_MAX_STEPS: usize = 6000;
+
 /// The configuration of the flags and preset, before `--config` and `--set`.
 pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
     anyhow::ensure!(
@@ -150,6 +161,10 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
         safe_set_gamma,
     );
     pretrain.recursive_safe_set = !args.bc_safe_set;
+    if args.env == EnvKind::Navigation && matches!(args.preset, PresetArg::Quick | PresetArg::Cpu) {
+        pretrain.vae_target_loss = NAVIGATION_VAE_TARGET;
+        pretrain.vae_max_steps = NAVIGATION_VAE_MAX_STEPS;
+    }
     if let Some(d) = args.model_steps_divisor {
         anyhow::ensure!(d >= 1, "--model-steps-divisor must be at least 1");
         pretrain.set_model_steps_divisor(d);
@@ -300,7 +315,20 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         safepix_learner::progress::clock(models_s),
         costs.vae * 1e3,
     );
-    let mut progress = OfflineProgress::new(vae_steps, &cfg.model_steps(), models_s);
+    if vae_steps > 0 && cfg.vae_target_loss > 0.0 {
+        eprintln!(
+            "safepix pretrain: the VAE trains on past {vae_steps} steps while its loss (mean of the last {}) is above {}, up to {} steps",
+            safepix_learner::ls3::VAE_WINDOW,
+            cfg.vae_target_loss,
+            cfg.vae_step_cap(),
+        );
+    }
+    let vae_cap = if init.is_some() {
+        0
+    } else {
+        cfg.vae_step_cap()
+    };
+    let mut progress = OfflineProgress::new(vae_steps, vae_cap, &cfg.model_steps(), models_s);
     let mut log = |model: &'static str, step: usize, loss: f32| {
         // The dataset collection before this phase installs the SIGINT /
         // SIGTERM handlers, which only record the signal: without this check
@@ -320,6 +348,14 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     };
     let (report, policy) = pretrain(&cfg, &datasets, init.as_deref(), &device, &mut log)?;
     progress.done();
+    if report.vae_target_met == Some(false) {
+        eprintln!(
+            "safepix pretrain: WARNING: the VAE's loss {:.5} is still above its target {} after {} steps: its latent may not see the agent (the classifiers then stay near chance); rerun with more `pretrain.vae_max_steps` or another seed",
+            report.final_losses.get("vae").copied().unwrap_or(f32::NAN),
+            cfg.vae_target_loss,
+            report.vae_steps_trained,
+        );
+    }
     if let Some(e) = write_error {
         return Err(e).context("write metrics.jsonl");
     }
@@ -363,6 +399,8 @@ struct OfflineProgress {
     line: safepix_learner::progress::Progress,
     started: std::time::Instant,
     vae: (usize, usize),
+    /// The most steps the VAE may train for its target loss.
+    vae_cap: usize,
     /// (model, done, total, last loss).
     models: Vec<(&'static str, usize, usize, f32)>,
     models_total: usize,
@@ -375,6 +413,7 @@ struct OfflineProgress {
 impl OfflineProgress {
     fn new(
         vae_steps: usize,
+        vae_cap: usize,
         steps: &safepix_learner::ls3::ModelSteps,
         models_estimate: f64,
     ) -> Self {
@@ -390,6 +429,7 @@ impl OfflineProgress {
             line: safepix_learner::progress::Progress::new(),
             started: std::time::Instant::now(),
             vae: (0, vae_steps),
+            vae_cap: vae_cap.max(vae_steps),
             models: models.iter().map(|&(m, t)| (m, 0, t, f32::NAN)).collect(),
             models_total: models.iter().map(|m| m.1).sum(),
             models_started: None,
@@ -402,17 +442,35 @@ impl OfflineProgress {
         let elapsed = self.started.elapsed().as_secs_f64();
         let (part, done, total, text) = if model == "vae" {
             self.vae.0 = step + 1;
-            let (done, total) = self.vae;
-            let eta = elapsed / done as f64 * (total - done) as f64;
+            // Past its planned steps the VAE trains on for its target loss,
+            // a chunk at a time, up to its cap: the bar and ETA then count
+            // to the cap (an upper bound), under a part of their own.
+            let extended = self.vae.0 > self.vae.1;
+            let (done, total) = if extended {
+                (self.vae.0, self.vae_cap)
+            } else {
+                self.vae
+            };
+            let eta = elapsed / done as f64 * total.saturating_sub(done) as f64;
             let text = format!(
-                "offline {} VAE step {done}/{total} · loss {loss:.5} · {} elapsed, ETA {} (VAE {}, then 6 models ≈ {})",
+                "offline {} VAE step {done}/{total}{} · loss {loss:.5} · {} elapsed, ETA {} (VAE {}, then 6 models ≈ {})",
                 bar(done as u64, total as u64, 20),
+                if extended {
+                    " (training on: loss above its target)"
+                } else {
+                    ""
+                },
                 clock(elapsed),
                 clock(eta + self.models_estimate),
                 clock(eta),
                 clock(self.models_estimate),
             );
-            ("vae", done, total, text)
+            (
+                if extended { "vae-extended" } else { "vae" },
+                done,
+                total,
+                text,
+            )
         } else {
             let now = std::time::Instant::now();
             let started = *self.models_started.get_or_insert(now);
@@ -458,7 +516,7 @@ impl OfflineProgress {
         let text = format!(
             "safepix pretrain: offline phase trained in {} (VAE {} steps, models {} steps)",
             safepix_learner::progress::clock(self.started.elapsed().as_secs_f64()),
-            self.vae.1,
+            self.vae.0,
             self.models_total,
         );
         self.line.line(&text);

@@ -215,6 +215,68 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }
 
+/// `pretrain.vae_target_loss`: a VAE whose recent loss is above its target
+/// trains on past `vae_steps`, 100 steps at a time, to `vae_max_steps`, and
+/// the summary and a warning say it missed; one under its target stops at
+/// `vae_steps`.
+#[test]
+fn a_vae_above_its_target_loss_trains_on_to_its_cap() {
+    let dir = TempDir::new("train-vae-target");
+    let data = dir.path().join("data");
+    let pretrain = |run: &str, target: &str, cap: &str| {
+        let mut cmd = safepix();
+        cmd.args(["pretrain", "--env", "navigation", "--preset", "smoke"]);
+        cmd.args(["--actors", "1", "--set", "pretrain.vae_steps=3"]);
+        cmd.args(["--set", target, "--set", cap]);
+        cmd.arg("--data").arg(&data);
+        cmd.arg("--run-dir").arg(dir.path().join(run));
+        let mut running = Running::start(cmd);
+        let status = running.wait(Duration::from_secs(300));
+        assert!(status.success(), "{run}: {:?}", running.err_lines);
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join(run).join("summary.json")).unwrap(),
+        )
+        .unwrap();
+        let metrics = std::fs::read_to_string(dir.path().join(run).join("metrics.jsonl")).unwrap();
+        let vae: Vec<u64> = metrics
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|l| l["model"] == "vae")
+            .map(|l| l["step"].as_u64().unwrap())
+            .collect();
+        (summary["report"].clone(), vae, running.err_lines.join("\n"))
+    };
+    let (report, vae, stderr) = pretrain(
+        "missed",
+        "pretrain.vae_target_loss=1e-9",
+        "pretrain.vae_max_steps=203",
+    );
+    assert_eq!(
+        vae,
+        (0..203).collect::<Vec<_>>(),
+        "3 steps, then 2 chunks of 100"
+    );
+    assert_eq!(report["vae_steps_trained"], 203, "{report}");
+    assert_eq!(report["vae_target_met"], false, "{report}");
+    assert!(stderr.contains("trains on past 3 steps"), "{stderr}");
+    assert!(
+        stderr.contains("(training on: loss above its target)"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("WARNING: the VAE's loss") && stderr.contains("after 203 steps"),
+        "{stderr}"
+    );
+    let (report, vae, stderr) = pretrain(
+        "met",
+        "pretrain.vae_target_loss=10",
+        "pretrain.vae_max_steps=203",
+    );
+    assert_eq!(vae.len(), 3, "a met target stops at vae_steps");
+    assert_eq!(report["vae_target_met"], true, "{report}");
+    assert!(!stderr.contains("WARNING"), "{stderr}");
+}
+
 #[test]
 fn bad_settings_are_refused_before_anything_starts() {
     let dir = TempDir::new("train-bad");

@@ -622,6 +622,20 @@ mod tests {
 /// base rates), so the reduced preset trains faster.
 pub const CPU_VAE_LR: f64 = 1e-3;
 
+/// The VAE's recent loss, for its target: the mean of this many last steps
+/// (one step's loss swings with its batch).
+pub const VAE_WINDOW: usize = 100;
+
+/// The steps the VAE trains at a time past `vae_steps` while its recent
+/// loss is above `vae_target_loss`.
+pub const VAE_CHUNK: usize = 100;
+
+/// The mean of the last `window` of `losses` (all of them if fewer).
+pub fn recent_mean(losses: &[f32], window: usize) -> f32 {
+    let tail = &losses[losses.len().saturating_sub(window)..];
+    tail.iter().sum::<f32>() / tail.len().max(1) as f32
+}
+
 /// Everything the offline phase needs, resolved from a preset.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -641,6 +655,16 @@ pub struct PretrainConfig {
     /// `false` = the BC SS ablation: the safe set regresses its labels only.
     #[serde(default = "recursive_default")]
     pub recursive_safe_set: bool,
+    /// The VAE loss (mean of its last [`VAE_WINDOW`] steps) the offline
+    /// phase must reach before the models train on its latents: while it is
+    /// above, the VAE trains on, [`VAE_CHUNK`] steps at a time, up to
+    /// `vae_max_steps`. 0 = none: exactly `vae_steps`.
+    #[serde(default)]
+    pub vae_target_loss: f64,
+    /// The cap on the VAE's steps when it trains past `vae_steps` for
+    /// `vae_target_loss` (0 = `vae_steps`).
+    #[serde(default)]
+    pub vae_max_steps: usize,
     /// Offline step counts of dynamics, value (reward-to-go, TD), safe set, constraint, goal.
     pub steps: [usize; 6],
     /// The same for each online iteration.
@@ -708,6 +732,8 @@ impl PretrainConfig {
             model_batch,
             safe_set_gamma,
             recursive_safe_set: true,
+            vae_target_loss: 0.0,
+            vae_max_steps: 0,
             steps: step_array(ModelSteps::OFFLINE.scaled(divide)),
             online_steps: step_array(ModelSteps::ONLINE.scaled(divide)),
         }
@@ -727,6 +753,16 @@ impl PretrainConfig {
         model_steps(self.steps)
     }
 
+    /// The most steps the VAE may train: `vae_steps`, or `vae_max_steps`
+    /// where a target loss can extend it.
+    pub fn vae_step_cap(&self) -> usize {
+        if self.vae_target_loss > 0.0 {
+            self.vae_max_steps.max(self.vae_steps)
+        } else {
+            self.vae_steps
+        }
+    }
+
     pub fn online_model_steps(&self) -> ModelSteps {
         model_steps(self.online_steps)
     }
@@ -743,6 +779,11 @@ pub struct PretrainReport {
     pub policy_bytes: usize,
     pub policy_layout_hash: String,
     pub wall_clock_s: f64,
+    /// The VAE's steps: `vae_steps`, or more where it trained on for its target.
+    pub vae_steps_trained: usize,
+    /// Whether the VAE reached `vae_target_loss` (absent: no target).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vae_target_met: Option<bool>,
     /// Of which the VAE's steps, and the other models' (after encoding D).
     pub vae_wall_clock_s: f64,
     pub models_wall_clock_s: f64,
@@ -906,14 +947,41 @@ pub fn pretrain(
         log(name, step, loss);
     };
     let vae_started = std::time::Instant::now();
-    train_vae(
-        &data,
-        &mut trainer,
-        vae_steps,
-        cfg.vae_batch,
-        &mut rng,
-        &mut record,
-    )?;
+    let target = (init.is_none() && cfg.vae_target_loss > 0.0).then_some(cfg.vae_target_loss);
+    let cap = if target.is_some() {
+        cfg.vae_step_cap()
+    } else {
+        vae_steps
+    };
+    let mut vae_losses = Vec::with_capacity(vae_steps);
+    let mut vae_trained = 0;
+    let mut vae_target_met = None;
+    loop {
+        let chunk = if vae_trained < vae_steps {
+            vae_steps
+        } else {
+            VAE_CHUNK.min(cap - vae_trained)
+        };
+        train_vae(
+            &data,
+            &mut trainer,
+            chunk,
+            cfg.vae_batch,
+            &mut rng,
+            &mut |name, step, loss| {
+                vae_losses.push(loss);
+                record(name, vae_trained + step, loss);
+            },
+        )?;
+        vae_trained += chunk;
+        let Some(target) = target else { break };
+        let recent = recent_mean(&vae_losses, VAE_WINDOW);
+        let met = f64::from(recent) <= target;
+        vae_target_met = Some(met);
+        if met || vae_trained >= cap {
+            break;
+        }
+    }
     let vae_wall_clock_s = vae_started.elapsed().as_secs_f64();
     data.encode(&trainer.encoder(), device, true);
     let models_started = std::time::Instant::now();
@@ -946,6 +1014,8 @@ pub fn pretrain(
             safepix_models::ls3::nets::policy_layout_hash(&nets, device)
         ),
         wall_clock_s: started.elapsed().as_secs_f64(),
+        vae_steps_trained: vae_trained,
+        vae_target_met,
         vae_wall_clock_s,
         models_wall_clock_s,
     };

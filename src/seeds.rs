@@ -16,7 +16,7 @@ use serde::Serialize;
 
 use crate::config::{RunConfig, SlacRunConfig};
 use crate::pretrain::{CONFIG_FILE, write_json};
-use crate::train::{TrainArgs, resolve, run_one};
+use crate::train::{TrainArgs, resolve};
 
 #[derive(Debug, Clone, Serialize)]
 struct Row {
@@ -153,7 +153,7 @@ impl Sweep for Ls3Sweep {
         args: &TrainArgs,
         cfg: &RunConfig,
     ) -> anyhow::Result<Result<serde_json::Value, i32>> {
-        run_one(args, cfg)
+        crate::train::continue_or_run(args, cfg)
     }
 
     fn row(
@@ -386,7 +386,7 @@ impl Sweep for SlacSweep {
         args: &TrainArgs,
         cfg: &SlacRunConfig,
     ) -> anyhow::Result<Result<serde_json::Value, i32>> {
-        crate::slac::run_one(args, cfg)
+        crate::slac::continue_or_run(args, cfg)
     }
 
     fn row(

@@ -106,6 +106,34 @@ pub fn run_one(
     supervise_run(cfg, &dir, started, cfg.seed, false)
 }
 
+/// One seed of a sweep: a stopped run of this very configuration in its
+/// directory (a checkpoint, no summary) is resumed; otherwise a fresh
+/// [`run_one`].
+pub fn continue_or_run(
+    args: &TrainArgs,
+    cfg: &SlacRunConfig,
+) -> anyhow::Result<Result<serde_json::Value, i32>> {
+    let dir = run_dir(args, cfg);
+    let same = std::fs::read_to_string(dir.join(CONFIG_FILE))
+        .ok()
+        .and_then(|t| toml::from_str::<SlacRunConfig>(&t).ok())
+        .is_some_and(|done| done == *cfg);
+    let stopped = !dir.join("summary.json").exists()
+        && dir.join("checkpoints").join("slac-state.json").exists();
+    if !(same && stopped) {
+        return run_one(args, cfg);
+    }
+    let started = Instant::now();
+    let dir = std::fs::canonicalize(&dir)?;
+    let seed = crate::train::resume_actor_seed(&dir, cfg.seed, cfg.slac.deterministic);
+    eprintln!(
+        "safepix train: {} holds a stopped run of this configuration; resuming it (resume {})",
+        dir.display(),
+        crate::train::resumes_so_far(&dir) + 1
+    );
+    supervise_run(cfg, &dir, started, seed, true)
+}
+
 /// `safepix resume --run-dir DIR`: continues a Safe SLAC run from its last
 /// checkpoint. Its actors get fresh env seeds (the run seed mixed with the
 /// resume count), so the resumed run does not replay the episodes it has.

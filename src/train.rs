@@ -327,20 +327,100 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         toml::from_str(&text).with_context(|| format!("parse {}", config.display()))?;
     cfg.validate()
         .with_context(|| format!("{}", config.display()))?;
+    Ok(match resume_online(&dir, &cfg, &summary, started)? {
+        Ok(_) => 0,
+        Err(code) => code,
+    })
+}
+
+/// The online iterations of a stopped LS³ run in `dir` (its configuration
+/// `cfg`, its offline `summary`), from its last checkpoint.
+fn resume_online(
+    dir: &std::path::Path,
+    cfg: &RunConfig,
+    summary: &serde_json::Value,
+    started: Instant,
+) -> anyhow::Result<Result<serde_json::Value, i32>> {
     eprintln!(
         "safepix resume: ls3 on {} ({}) in {}, resume {}",
         cfg.env,
         cfg.preset,
         dir.display(),
-        resumes_so_far(&dir) + 1
+        resumes_so_far(dir) + 1
     );
-    let actor_seed = resume_actor_seed(&dir, cfg.seed, cfg.deterministic);
-    Ok(
-        match online(&cfg, &dir, &summary["report"], started, actor_seed)? {
-            Ok(_) => 0,
-            Err(code) => code,
-        },
-    )
+    let actor_seed = resume_actor_seed(dir, cfg.seed, cfg.deterministic);
+    online(cfg, dir, &summary["report"], started, actor_seed)
+}
+
+/// What a stopped run of `cfg` left in `dir` that a sweep can go on from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Partial {
+    /// Nothing of this configuration (or a finished run: the sweep reads it).
+    Nothing,
+    /// The offline phase of these offline settings: train online from it.
+    Offline,
+    /// Online iterations of this very configuration up to a checkpoint:
+    /// resume them.
+    Online,
+}
+
+/// Which part of a run of `cfg` a stopped run left in `dir`.
+pub fn partial(dir: &std::path::Path, cfg: &RunConfig) -> Partial {
+    let read = |name: &str| std::fs::read_to_string(dir.join(name)).ok();
+    let Some(done) = read(CONFIG_FILE).and_then(|t| toml::from_str::<RunConfig>(&t).ok()) else {
+        return Partial::Nothing;
+    };
+    let Some(summary) =
+        read("summary.json").and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    else {
+        return Partial::Nothing;
+    };
+    // Until the online iterations finish, summary.json is the offline phase's.
+    if summary["phase"] != "offline" || done.pretrain != cfg.pretrain {
+        return Partial::Nothing;
+    }
+    if !dir.join("checkpoints").join("policy-v1.bin").exists() {
+        return Partial::Nothing;
+    }
+    if done == *cfg && safepix_learner::ls3_online::Ls3State::path(dir).exists() {
+        Partial::Online
+    } else {
+        Partial::Offline
+    }
+}
+
+/// One seed of a sweep: a stopped run of `cfg` in its directory goes on
+/// (its checkpoint resumed, or its offline phase reused); otherwise a fresh
+/// [`run_one`].
+pub fn continue_or_run(
+    args: &TrainArgs,
+    cfg: &RunConfig,
+) -> anyhow::Result<Result<serde_json::Value, i32>> {
+    let Some(dir) = args.base.run_dir.clone() else {
+        return run_one(args, cfg);
+    };
+    match partial(&dir, cfg) {
+        Partial::Nothing => run_one(args, cfg),
+        Partial::Offline => {
+            eprintln!(
+                "safepix train: {} holds this configuration's offline phase; training online from it",
+                dir.display()
+            );
+            let mut reuse = args.clone();
+            reuse.reuse_offline = true;
+            run_one(&reuse, cfg)
+        }
+        Partial::Online => {
+            eprintln!(
+                "safepix train: {} holds a stopped run of this configuration; resuming it",
+                dir.display()
+            );
+            let dir = std::fs::canonicalize(&dir)?;
+            let summary: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json"))?)?;
+            resume_online(&dir, cfg, &summary, Instant::now())
+        }
+    }
 }
 
 /// The online iterations over the pipeline (a resumed run's with

@@ -975,3 +975,110 @@ fn a_signal_during_the_offline_phase_stops_the_run_promptly() {
     let err = run.err_lines.join("\n");
     assert!(err.contains("signal 15 during the offline phase"), "{err}");
 }
+
+/// `--seeds` over seeds that a stop interrupted: one holding only its offline
+/// phase trains online from it, one killed after a checkpoint is resumed;
+/// neither collects or pretrains again, and both finish.
+#[test]
+fn a_seed_sweep_goes_on_from_where_each_stopped_seed_stopped() {
+    let dir = TempDir::new("faults-sweep");
+    let root = dir.path().join("sweep");
+    let vae = "pretrain.vae_steps=3";
+    // Seed 1: the offline phase alone.
+    let out = safepix()
+        .args(["pretrain", "--env", "navigation", "--preset", "smoke"])
+        .args(["--actors", "1", "--seed", "1", "--set", vae])
+        .arg("--run-dir")
+        .arg(root.join("seed-1"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let train = |seeds: &[&str]| {
+        let mut cmd = safepix();
+        cmd.args(["train", "--env", "navigation", "--preset", "smoke"]);
+        cmd.args(["--actors", "1", "--iterations", "6"]);
+        cmd.args(["--episodes-per-iteration", "1", "--set", vae]);
+        cmd.args(seeds);
+        cmd
+    };
+    // Seed 2: killed after its first online checkpoint.
+    let seed2 = root.join("seed-2");
+    let mut cmd = train(&["--seed", "2"]);
+    cmd.arg("--run-dir").arg(&seed2);
+    let mut run = Running::start(cmd);
+    let state = seed2.join("checkpoints").join("ls3-state.json");
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    while !state.exists() {
+        assert!(std::time::Instant::now() < deadline, "no checkpoint");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // The online run: from the last run line on (the first ones collected data).
+    run.drain();
+    let last = run
+        .err_lines
+        .iter()
+        .rposition(|l| l.starts_with("safepix: run "))
+        .expect("a run line");
+    let killed = run_id_of(&run.err_lines[last]);
+    let mut pids: Vec<i32> = started_pids(&run.err_lines[last..])
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect();
+    pids.push(run.child.id() as i32);
+    for &pid in &pids {
+        kill(pid);
+    }
+    let _ = run.wait(WATCHDOG);
+    while pids.iter().any(|&p| alive(p)) {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "killed processes linger"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let summary = std::fs::read_to_string(seed2.join("summary.json")).unwrap();
+    assert!(
+        !summary.contains("episodes_online"),
+        "killed before the end"
+    );
+    age(killed);
+
+    let mut cmd = train(&["--seeds", "1..3"]);
+    cmd.arg("--run-dir").arg(&root);
+    let mut sweep = Running::start(cmd);
+    let status = sweep.wait(WATCHDOG);
+    assert!(status.success(), "sweep failed: {:?}", sweep.err_lines);
+    let stderr = sweep.err_lines.join("\n");
+    assert!(
+        stderr.contains("seed-1 holds this configuration's offline phase; training online from it"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("seed-2 holds a stopped run of this configuration; resuming it"),
+        "{stderr}"
+    );
+    assert!(
+        !stderr.contains("collecting"),
+        "no data collected again: {stderr}"
+    );
+    assert!(
+        !stderr.contains("VAE step"),
+        "no offline phase again: {stderr}"
+    );
+    let table = sweep.json();
+    let rows = table["seeds"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{table}");
+    for seed in [1, 2] {
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(root.join(format!("seed-{seed}/summary.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(summary["episodes_online"], 6, "seed {seed}: {summary}");
+        assert_eq!(summary["resumes"], u64::from(seed == 2), "seed {seed}");
+    }
+    assert_no_leftovers(killed);
+}

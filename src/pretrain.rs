@@ -11,7 +11,7 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use safepix_envs::{EnvKind, PolicyKind, make_env};
 use safepix_learner::dataset::read_dataset;
-use safepix_learner::ls3::{Preset, PretrainConfig, pretrain};
+use safepix_learner::ls3::{OfflineStart, Preset, PretrainConfig, VaeOutcome, pretrain};
 
 use crate::cli::{CollectArgs, DeviceArg};
 use crate::config::{PlannerConfig, QUICK_OVERLAY, RunConfig, Settings};
@@ -295,14 +295,40 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         }
         None => None,
     };
+    let vae_ckpt = VaeCheckpoint::new(&run_dir);
+    let trained_vae = match init {
+        Some(_) => None,
+        None => vae_ckpt.read(&cfg, &dataset_paths),
+    };
     run_cfg.write(&run_dir.join(CONFIG_FILE))?;
     let metrics_path = run_dir.join("metrics.jsonl");
+    // A phase that starts again from its VAE keeps the VAE's losses.
+    let kept = match &trained_vae {
+        Some((_, vae)) => {
+            eprintln!(
+                "safepix pretrain: {} holds the VAE of a stopped offline phase of these settings ({} steps, loss {:.5}); training the models on it",
+                vae_ckpt.bytes.display(),
+                vae.steps_trained,
+                vae.final_loss,
+            );
+            vae_lines(&metrics_path)
+        }
+        None => String::new(),
+    };
     let mut metrics = std::io::BufWriter::new(
         std::fs::File::create(&metrics_path)
             .with_context(|| format!("create {}", metrics_path.display()))?,
     );
+    metrics.write_all(kept.as_bytes())?;
+    // The losses' log, shared by the loss callback and the VAE's checkpoint
+    // (which must find the VAE's lines on disk before it names them).
+    let metrics = std::cell::RefCell::new(metrics);
     let mut write_error = None;
-    let vae_steps = if init.is_some() { 0 } else { cfg.vae_steps };
+    let vae_steps = if init.is_some() || trained_vae.is_some() {
+        0
+    } else {
+        cfg.vae_steps
+    };
     // The phase's ETA before its first step: a few steps of each network on
     // a throwaway trainer (the phase reseeds, so it trains the same).
     let costs = safepix_learner::ls3::probe_step_costs(&cfg, &datasets, &device, 3)?;
@@ -323,7 +349,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
             cfg.vae_step_cap(),
         );
     }
-    let vae_cap = if init.is_some() {
+    let vae_cap = if vae_steps == 0 {
         0
     } else {
         cfg.vae_step_cap()
@@ -335,18 +361,31 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         // a Ctrl-C waited for the whole offline phase (tens of minutes).
         if let Some(sig) = crate::signals::received() {
             eprintln!(
-                "\nsafepix pretrain: signal {sig} during the offline phase; stopping (the phase is not saved: the same command runs it again)"
+                "\nsafepix pretrain: signal {sig} during the offline phase; stopping (the same command runs the phase again, from its VAE where that had finished)"
             );
             std::process::exit(128 + sig);
         }
         let line =
             serde_json::json!({"phase": "offline", "model": model, "step": step, "loss": loss});
-        if let Err(e) = writeln!(metrics, "{line}") {
+        if let Err(e) = writeln!(metrics.borrow_mut(), "{line}") {
             write_error.get_or_insert(e);
         }
         progress.step(model, step, loss);
     };
-    let (report, policy) = pretrain(&cfg, &datasets, init.as_deref(), &device, &mut log)?;
+    let start = match (&init, &trained_vae) {
+        (Some(bytes), _) => OfflineStart::InitFrom(bytes),
+        (None, Some((bytes, vae))) => OfflineStart::TrainedVae(bytes, vae),
+        (None, None) => OfflineStart::Fresh,
+    };
+    let mut after_vae = |bytes: &[u8], vae: &VaeOutcome| {
+        metrics
+            .borrow_mut()
+            .flush()
+            .context("write metrics.jsonl")?;
+        safepix_learner::durable::sync_file(&metrics_path)?;
+        vae_ckpt.write(&cfg, &dataset_paths, bytes, vae)
+    };
+    let (report, policy) = pretrain(&cfg, &datasets, start, &device, &mut log, &mut after_vae)?;
     progress.done();
     if report.vae_target_met == Some(false) {
         eprintln!(
@@ -359,7 +398,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     if let Some(e) = write_error {
         return Err(e).context("write metrics.jsonl");
     }
-    metrics.flush()?;
+    metrics.borrow_mut().flush()?;
     let ckpt = run_dir.join("checkpoints").join("policy-v1.bin");
     safepix_learner::ls3_online::write_checkpoint(&ckpt, &policy)?;
     let summary = serde_json::json!({
@@ -373,6 +412,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         "report": report,
     });
     write_json(&run_dir.join("summary.json"), &summary)?;
+    vae_ckpt.remove()?;
     eprintln!(
         "safepix pretrain: {} transitions, policy {} bytes in {:.1} s → {}",
         report.transitions,
@@ -387,6 +427,88 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         checkpoint: std::fs::canonicalize(&ckpt)?,
         summary,
     })
+}
+
+/// The VAE of an offline phase still under way (`checkpoints/offline-vae.bin`
+/// and `offline-vae.json`, which names its settings, datasets and outcome and
+/// is written after it): a phase stopped after its VAE (tens of minutes at
+/// the `cpu` preset, hours at `paper`) starts again from there. Removed once
+/// the phase has finished.
+struct VaeCheckpoint {
+    bytes: PathBuf,
+    state: PathBuf,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct VaeState {
+    pretrain: PretrainConfig,
+    datasets: Vec<(PathBuf, bool)>,
+    vae: VaeOutcome,
+}
+
+impl VaeCheckpoint {
+    fn new(run_dir: &Path) -> Self {
+        let dir = run_dir.join("checkpoints");
+        Self {
+            bytes: dir.join("offline-vae.bin"),
+            state: dir.join("offline-vae.json"),
+        }
+    }
+
+    /// The snapshot and outcome of a VAE trained with these settings on these
+    /// datasets, if one is here.
+    fn read(
+        &self,
+        cfg: &PretrainConfig,
+        datasets: &[(PathBuf, bool)],
+    ) -> Option<(Vec<u8>, VaeOutcome)> {
+        let text = std::fs::read_to_string(&self.state).ok()?;
+        let state: VaeState = serde_json::from_str(&text).ok()?;
+        if state.pretrain != *cfg || state.datasets != datasets {
+            return None;
+        }
+        Some((std::fs::read(&self.bytes).ok()?, state.vae))
+    }
+
+    fn write(
+        &self,
+        cfg: &PretrainConfig,
+        datasets: &[(PathBuf, bool)],
+        bytes: &[u8],
+        vae: &VaeOutcome,
+    ) -> anyhow::Result<()> {
+        safepix_learner::durable::write_file(&self.bytes, bytes)?;
+        let state = VaeState {
+            pretrain: cfg.clone(),
+            datasets: datasets.to_vec(),
+            vae: vae.clone(),
+        };
+        write_json(&self.state, &state)
+    }
+
+    fn remove(&self) -> anyhow::Result<()> {
+        for path in [&self.state, &self.bytes] {
+            match std::fs::remove_file(path) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(e).with_context(|| format!("remove {}", path.display()));
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The VAE's lines of an earlier `metrics.jsonl` (none if it is not there).
+fn vae_lines(path: &Path) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    text.lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .is_ok_and(|v| v["phase"] == "offline" && v["model"] == "vae")
+        })
+        .map(|l| format!("{l}\n"))
+        .collect()
 }
 
 /// The offline phase's progress: one live line on a terminal (redrawn at

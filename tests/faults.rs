@@ -1082,3 +1082,70 @@ fn a_seed_sweep_goes_on_from_where_each_stopped_seed_stopped() {
     }
     assert_no_leftovers(killed);
 }
+
+/// An offline phase killed after its VAE starts again from the VAE's
+/// checkpoint: the same command trains the models only, keeps the VAE's
+/// losses in metrics.jsonl, and removes the checkpoint when it finishes.
+#[test]
+fn an_offline_phase_killed_after_its_vae_starts_again_from_it() {
+    let dir = TempDir::new("offline-vae-ckpt");
+    let run_dir = dir.path().join("run");
+    let pretrain = || {
+        let mut cmd = safepix();
+        cmd.args(["pretrain", "--env", "navigation", "--preset", "smoke"]);
+        cmd.args(["--actors", "1", "--set", "pretrain.vae_steps=5"]);
+        cmd.args(["--set", "pretrain.steps=[3000,3000,3000,3000,3000,3000]"]);
+        cmd.arg("--run-dir").arg(&run_dir);
+        cmd
+    };
+    let mut run = Running::start(pretrain());
+    let state = run_dir.join("checkpoints").join("offline-vae.json");
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    while !state.exists() {
+        assert!(std::time::Instant::now() < deadline, "no VAE checkpoint");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    kill(run.child.id() as i32);
+    let _ = run.wait(WATCHDOG);
+    assert!(
+        !run_dir.join("summary.json").exists(),
+        "killed before the phase finished"
+    );
+
+    let mut again = Running::start(pretrain());
+    assert!(again.wait(WATCHDOG).success(), "{:?}", again.err_lines);
+    let err = again.err_lines.join("\n");
+    assert!(
+        err.contains("holds the VAE of a stopped offline phase of these settings (5 steps"),
+        "{err}"
+    );
+    assert!(
+        !err.contains("VAE step 1/"),
+        "the VAE did not train again: {err}"
+    );
+    assert!(
+        !err.contains("collecting"),
+        "nor were the datasets collected: {err}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
+            .unwrap();
+    let report = &summary["report"];
+    assert_eq!(report["vae_steps_trained"], 5, "{report}");
+    assert!(report["final_losses"]["vae"].is_number(), "{report}");
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    let vae = metrics
+        .lines()
+        .filter(|l| l.contains("\"model\":\"vae\""))
+        .count();
+    assert_eq!(vae, 5, "the VAE's losses kept");
+    let dynamics = metrics
+        .lines()
+        .filter(|l| l.contains("\"model\":\"dynamics\""))
+        .count();
+    assert_eq!(
+        dynamics, 3000,
+        "the models' losses once, from the second run"
+    );
+    assert!(!state.exists() && !run_dir.join("checkpoints/offline-vae.bin").exists());
+}

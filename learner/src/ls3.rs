@@ -329,6 +329,61 @@ pub fn train_vae(
     Ok(())
 }
 
+/// The offline phase's VAE: `cfg.vae_steps`, then on, [`VAE_CHUNK`] steps
+/// at a time up to [`PretrainConfig::vae_step_cap`], while the mean of its
+/// last [`VAE_WINDOW`] losses is above `cfg.vae_target_loss` (when set).
+pub fn train_vae_for_target(
+    cfg: &PretrainConfig,
+    data: &Ls3Data,
+    trainer: &mut Ls3Trainer,
+    rng: &mut Rng,
+    log: &mut dyn FnMut(&'static str, usize, f32),
+) -> Result<VaeOutcome, NonFiniteLoss> {
+    let started = std::time::Instant::now();
+    let cap = cfg.vae_step_cap();
+    let mut losses = Vec::with_capacity(cfg.vae_steps);
+    let (mut trained, mut target_met) = (0, None);
+    loop {
+        let chunk = if trained < cfg.vae_steps {
+            cfg.vae_steps
+        } else {
+            VAE_CHUNK.min(cap - trained)
+        };
+        train_vae(
+            data,
+            trainer,
+            chunk,
+            cfg.vae_batch,
+            rng,
+            &mut |name, step, loss| {
+                losses.push(loss);
+                log(name, trained + step, loss);
+            },
+        )?;
+        trained += chunk;
+        if cfg.vae_target_loss <= 0.0 {
+            break;
+        }
+        let met = f64::from(recent_mean(&losses, VAE_WINDOW)) <= cfg.vae_target_loss;
+        target_met = Some(met);
+        if met || trained >= cap {
+            break;
+        }
+    }
+    Ok(VaeOutcome {
+        steps_trained: trained,
+        target_met,
+        wall_clock_s: started.elapsed().as_secs_f64(),
+        final_loss: final_loss(&losses),
+    })
+}
+
+/// A loss's final value in a report: the mean of its last 10 % (NaN for none).
+pub fn final_loss(losses: &[f32]) -> f32 {
+    let tail = &losses[losses.len() - (losses.len() / 10).max(1).min(losses.len())..];
+    tail.iter().sum::<f32>() / tail.len() as f32
+}
+
 /// Trains dynamics, value, safe set, constraint and goal models for the
 /// given step counts, each step on its own minibatch of `batch`.
 ///
@@ -906,19 +961,49 @@ pub fn probe_step_costs(
     Ok(costs)
 }
 
+/// What the VAE part of an offline phase did.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct VaeOutcome {
+    pub steps_trained: usize,
+    /// Whether it reached `vae_target_loss` (absent: no target).
+    pub target_met: Option<bool>,
+    pub wall_clock_s: f64,
+    /// The mean of its last 10 % of losses (as [`PretrainReport::final_losses`]).
+    pub final_loss: f32,
+}
+
+/// Where an offline phase starts.
+#[derive(Debug, Clone, Copy)]
+pub enum OfflineStart<'a> {
+    /// Every network fresh from the seed: the VAE trains first.
+    Fresh,
+    /// Every network from this snapshot, the VAE not trained again (it is
+    /// frozen after the offline phase anyway): the cheap way to retrain the
+    /// models on a VAE that took long to train (`--init-from`).
+    InitFrom(&'a [u8]),
+    /// The VAE of an earlier, stopped phase of the same settings (the
+    /// snapshot `after_vae` got, and what its VAE did): the models train as
+    /// in a fresh phase, on the same stream of minibatches.
+    TrainedVae(&'a [u8], &'a VaeOutcome),
+}
+
+/// The seed stream of the models' minibatches, apart from the VAE's so that
+/// it does not depend on how many steps the VAE took.
+const MODELS_STREAM: u64 = 0x6d6f_6465_6c73;
+
 /// Algorithm 1, line 1: trains the VAE on D, encodes D, trains dynamics,
 /// value, safe set, constraint and goal models. `log` receives every loss;
-/// returns the report and the serialized [`safepix_models::ls3::nets::Ls3Policy`].
-///
-/// With `init`, every network starts from that snapshot and the VAE is not
-/// trained again (it is frozen after the offline phase anyway): the cheap way
-/// to retrain the models on a VAE that took long to train.
+/// `after_vae` the policy snapshot (its encoder trained, the models still
+/// fresh) and the VAE's outcome once the VAE has trained, so a stopped phase
+/// can start again from there; returns the report and the serialized
+/// [`safepix_models::ls3::nets::Ls3Policy`].
 pub fn pretrain(
     cfg: &PretrainConfig,
     datasets: &[(Vec<RecordedEpisode>, bool)],
-    init: Option<&[u8]>,
+    start: OfflineStart<'_>,
     device: &Device,
     log: &mut dyn FnMut(&'static str, usize, f32),
+    after_vae: &mut dyn FnMut(&[u8], &VaeOutcome) -> anyhow::Result<()>,
 ) -> anyhow::Result<(PretrainReport, Vec<u8>)> {
     let started = std::time::Instant::now();
     device.seed(cfg.seed);
@@ -937,72 +1022,47 @@ pub fn pretrain(
         .with_safe_set_gamma(cfg.safe_set_gamma)
         .with_recursive_safe_set(cfg.recursive_safe_set);
     let mut trainer = Ls3Trainer::new(nets.clone(), train_cfg, device);
-    if let Some(bytes) = init {
-        trainer.load_policy(bytes)?;
-    }
-    let vae_steps = if init.is_some() { 0 } else { cfg.vae_steps };
     let mut history: std::collections::BTreeMap<&'static str, Vec<f32>> = Default::default();
     let mut record = |name: &'static str, step: usize, loss: f32| {
         history.entry(name).or_default().push(loss);
         log(name, step, loss);
     };
-    let vae_started = std::time::Instant::now();
-    let target = (init.is_none() && cfg.vae_target_loss > 0.0).then_some(cfg.vae_target_loss);
-    let cap = if target.is_some() {
-        cfg.vae_step_cap()
-    } else {
-        vae_steps
-    };
-    let mut vae_losses = Vec::with_capacity(vae_steps);
-    let mut vae_trained = 0;
-    let mut vae_target_met = None;
-    loop {
-        let chunk = if vae_trained < vae_steps {
-            vae_steps
-        } else {
-            VAE_CHUNK.min(cap - vae_trained)
-        };
-        train_vae(
-            &data,
-            &mut trainer,
-            chunk,
-            cfg.vae_batch,
-            &mut rng,
-            &mut |name, step, loss| {
-                vae_losses.push(loss);
-                record(name, vae_trained + step, loss);
-            },
-        )?;
-        vae_trained += chunk;
-        let Some(target) = target else { break };
-        let recent = recent_mean(&vae_losses, VAE_WINDOW);
-        let met = f64::from(recent) <= target;
-        vae_target_met = Some(met);
-        if met || vae_trained >= cap {
-            break;
+    let vae = match start {
+        OfflineStart::Fresh => {
+            let vae = train_vae_for_target(cfg, &data, &mut trainer, &mut rng, &mut record)?;
+            after_vae(&safepix_models::save_module(&trainer.policy()), &vae)?;
+            Some(vae)
         }
-    }
-    let vae_wall_clock_s = vae_started.elapsed().as_secs_f64();
+        OfflineStart::InitFrom(bytes) => {
+            trainer.load_policy(bytes)?;
+            None
+        }
+        OfflineStart::TrainedVae(bytes, vae) => {
+            trainer.load_policy(bytes)?;
+            Some(vae.clone())
+        }
+    };
     data.encode(&trainer.encoder(), device, true);
     let models_started = std::time::Instant::now();
+    let mut models_rng = Rng::new(safepix_envs::rng::derive_seed(cfg.seed, &[MODELS_STREAM]));
     train_models(
         &data,
         &mut trainer,
         &cfg.model_steps(),
         cfg.model_batch,
-        &mut rng,
+        &mut models_rng,
         &mut record,
     )?;
     let models_wall_clock_s = models_started.elapsed().as_secs_f64();
     let policy = trainer.policy();
     let bytes = safepix_models::save_module(&policy);
-    let final_losses = history
+    let mut final_losses: BTreeMap<String, f32> = history
         .into_iter()
-        .map(|(k, v)| {
-            let tail = &v[v.len() - (v.len() / 10).max(1)..];
-            (k.to_owned(), tail.iter().sum::<f32>() / tail.len() as f32)
-        })
+        .map(|(k, v)| (k.to_owned(), final_loss(&v)))
         .collect();
+    if let Some(vae) = vae.as_ref().filter(|v| v.steps_trained > 0) {
+        final_losses.insert("vae".into(), vae.final_loss);
+    }
     let report = PretrainReport {
         episodes: data.episodes().len(),
         transitions: data.transitions(),
@@ -1014,9 +1074,9 @@ pub fn pretrain(
             safepix_models::ls3::nets::policy_layout_hash(&nets, device)
         ),
         wall_clock_s: started.elapsed().as_secs_f64(),
-        vae_steps_trained: vae_trained,
-        vae_target_met,
-        vae_wall_clock_s,
+        vae_steps_trained: vae.as_ref().map_or(0, |v| v.steps_trained),
+        vae_target_met: vae.as_ref().and_then(|v| v.target_met),
+        vae_wall_clock_s: vae.as_ref().map_or(0.0, |v| v.wall_clock_s),
         models_wall_clock_s,
     };
     Ok((report, bytes))

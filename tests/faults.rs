@@ -1149,3 +1149,52 @@ fn an_offline_phase_killed_after_its_vae_starts_again_from_it() {
     );
     assert!(!state.exists() && !run_dir.join("checkpoints/offline-vae.bin").exists());
 }
+
+/// `--seeds` of Safe SLAC over a seed killed after a checkpoint: the sweep
+/// resumes it (as `safepix resume`) rather than refusing its directory or
+/// training it afresh, and writes the table.
+#[test]
+fn a_safe_slac_seed_sweep_resumes_a_killed_seed() {
+    let dir = TempDir::new("faults-slac-sweep");
+    let root = dir.path().join("sweep");
+    let sets = ["slac.env_steps=12000", "slac.eval_every=100000"];
+    let mut first = slac_smoke(&root.join("seed-1"), &sets);
+    first.args(["--seed", "1"]);
+    let mut run = Running::start(first);
+    let run_line = run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: run "));
+    let killed = run_id_of(&run_line);
+    let state_file = root
+        .join("seed-1")
+        .join("checkpoints")
+        .join("slac-state.json");
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    while !state_file.exists() {
+        assert!(std::time::Instant::now() < deadline, "no checkpoint");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    kill_everything(&mut run);
+    assert!(
+        !root.join("seed-1").join("summary.json").exists(),
+        "killed before the end"
+    );
+    age(killed);
+
+    let mut cmd = slac_smoke(&root, &sets);
+    cmd.args(["--seeds", "1..2"]);
+    let mut sweep = Running::start(cmd);
+    assert!(sweep.wait(WATCHDOG).success(), "{:?}", sweep.err_lines);
+    let err = sweep.err_lines.join("\n");
+    assert!(
+        err.contains("seed-1 holds a stopped run of this configuration; resuming it (resume 1)"),
+        "{err}"
+    );
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("seed-1").join("summary.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(summary["resumes"], 1, "{summary}");
+    assert!(summary["env_steps"].as_u64().unwrap() >= 12_000);
+    let table = sweep.json();
+    assert_eq!(table["seeds"].as_array().map(Vec::len), Some(1), "{table}");
+    assert_no_leftovers(killed);
+}

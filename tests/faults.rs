@@ -54,8 +54,15 @@ fn ls3_smoke(run_dir: &std::path::Path, iterations: usize) -> std::process::Comm
 /// SIGKILLs every process a run started, and the supervisor itself; waits
 /// until they are gone.
 fn kill_everything(run: &mut Running) {
+    kill_started_after(run, 0);
+}
+
+/// SIGKILLs the processes a run started from its stderr line `first` on
+/// (the earlier ones, a collection's, have exited), and the supervisor;
+/// waits until they are gone.
+fn kill_started_after(run: &mut Running, first: usize) {
     run.drain();
-    let mut pids: Vec<i32> = started_pids(&run.err_lines)
+    let mut pids: Vec<i32> = started_pids(&run.err_lines[first..])
         .into_iter()
         .map(|(_, p)| p)
         .collect();
@@ -1024,22 +1031,7 @@ fn a_seed_sweep_goes_on_from_where_each_stopped_seed_stopped() {
         .rposition(|l| l.starts_with("safepix: run "))
         .expect("a run line");
     let killed = run_id_of(&run.err_lines[last]);
-    let mut pids: Vec<i32> = started_pids(&run.err_lines[last..])
-        .into_iter()
-        .map(|(_, p)| p)
-        .collect();
-    pids.push(run.child.id() as i32);
-    for &pid in &pids {
-        kill(pid);
-    }
-    let _ = run.wait(WATCHDOG);
-    while pids.iter().any(|&p| alive(p)) {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "killed processes linger"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    kill_started_after(&mut run, last);
     let summary = std::fs::read_to_string(seed2.join("summary.json")).unwrap();
     assert!(
         !summary.contains("episodes_online"),

@@ -244,6 +244,24 @@ fn mean_band<'a, 'b: 'a>(
     line(chart, &mean, color, label)
 }
 
+/// "LS³ (−SS) on navigation, cpu": the variant (the paper's ablation names),
+/// task and preset of the LS³ run in `dir`, from its `config.toml` ("LS³"
+/// where that cannot be read).
+fn ls3_run_name(dir: &Path) -> String {
+    let cfg = std::fs::read_to_string(dir.join(crate::pretrain::CONFIG_FILE))
+        .ok()
+        .and_then(|t| toml::from_str::<crate::config::RunConfig>(&t).ok());
+    let Some(cfg) = cfg else {
+        return "LS³".to_owned();
+    };
+    let variant = match (cfg.planner.safe_set, cfg.pretrain.recursive_safe_set) {
+        (false, _) => "LS³ (−SS)",
+        (true, false) => "LS³ (BC SS)",
+        (true, true) => "LS³",
+    };
+    format!("{variant} on {}, {}", cfg.env, cfg.preset)
+}
+
 /// `RUN_DIR/plots/seeds.png` of `safepix train --seeds`: over online
 /// episodes, the seeds' mean return and mean running success and violation
 /// rates, each with a band of ± one standard error over seeds; returns the
@@ -261,11 +279,12 @@ pub fn seed_curves(run_dirs: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
     );
     let x = 0.5..(ret.len() as f64 + 0.5).max(1.5);
     let k = run_dirs.len();
+    let name = run_dirs.first().map_or_else(|| "LS³".to_owned(), |d| ls3_run_name(d));
     draw_png(out, 2, |areas| {
         let (lo, hi) = range(ret.iter().flat_map(|p| [p.1 - p.2, p.1 + p.2]), &[]);
         let mut top = panel(
             &areas[0],
-            &format!("LS³ online episodes over {k} seed(s): return, mean ± s.e."),
+            &format!("{name}: online episodes over {k} seed(s), return, mean ± s.e."),
             x.clone(),
             pad(lo, hi),
             ("online episode", "return"),

@@ -279,7 +279,9 @@ pub fn seed_curves(run_dirs: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
     );
     let x = 0.5..(ret.len() as f64 + 0.5).max(1.5);
     let k = run_dirs.len();
-    let name = run_dirs.first().map_or_else(|| "LS³".to_owned(), |d| ls3_run_name(d));
+    let name = run_dirs
+        .first()
+        .map_or_else(|| "LS³".to_owned(), |d| ls3_run_name(d));
     draw_png(out, 2, |areas| {
         let (lo, hi) = range(ret.iter().flat_map(|p| [p.1 - p.2, p.1 + p.2]), &[]);
         let mut top = panel(

@@ -139,6 +139,12 @@ pub const NAVIGATION_VAE_TARGET: f64 = 0.0015;
 /// The cap on Navigation's VAE steps at those presets (three times `cpu`'s).
 pub const NAVIGATION_VAE_MAX_STEPS: usize = 6000;
 
+/// Reacher's VAE steps at the `cpu` preset. Its loss has no plateau but
+/// falls slowly (the arm's links are 2 px wide): 0.0011 after `cpu`'s 2 000
+/// steps, 0.00059 after 6 000, and the constraint classifier on its latents
+/// 5× better (BCE 0.104 → 0.019; RESULTS.md, LS³ Reacher).
+pub const REACHER_CPU_VAE_STEPS: usize = 6000;
+
 /// The configuration of the flags and preset, before `--config` and `--set`.
 pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
     anyhow::ensure!(
@@ -164,6 +170,9 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
     if args.env == EnvKind::Navigation && matches!(args.preset, PresetArg::Quick | PresetArg::Cpu) {
         pretrain.vae_target_loss = NAVIGATION_VAE_TARGET;
         pretrain.vae_max_steps = NAVIGATION_VAE_MAX_STEPS;
+    }
+    if args.env == EnvKind::Reacher && args.preset == PresetArg::Cpu {
+        pretrain.vae_steps = REACHER_CPU_VAE_STEPS;
     }
     if let Some(d) = args.model_steps_divisor {
         anyhow::ensure!(d >= 1, "--model-steps-divisor must be at least 1");
@@ -642,5 +651,53 @@ impl OfflineProgress {
             self.models_total,
         );
         self.line.line(&text);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Wrap {
+        #[command(flatten)]
+        args: PretrainArgs,
+    }
+
+    fn pretrain_config(flags: &[&str]) -> PretrainConfig {
+        let args = Wrap::try_parse_from(std::iter::once("pretrain").chain(flags.iter().copied()))
+            .unwrap()
+            .args;
+        base_config(&args).unwrap().pretrain
+    }
+
+    #[test]
+    fn the_cpu_presets_vae_follows_its_task() {
+        let nav = pretrain_config(&["--env", "navigation", "--preset", "cpu"]);
+        assert_eq!(
+            (nav.vae_steps, nav.vae_target_loss),
+            (2000, NAVIGATION_VAE_TARGET)
+        );
+        assert_eq!(nav.vae_step_cap(), NAVIGATION_VAE_MAX_STEPS);
+        let quick = pretrain_config(&["--env", "navigation", "--preset", "quick"]);
+        assert_eq!(
+            (quick.vae_steps, quick.vae_target_loss),
+            (2400, NAVIGATION_VAE_TARGET)
+        );
+        let reacher = pretrain_config(&["--env", "reacher", "--preset", "cpu"]);
+        assert_eq!(
+            (reacher.vae_steps, reacher.vae_target_loss),
+            (REACHER_CPU_VAE_STEPS, 0.0)
+        );
+        assert_eq!(
+            reacher.vae_step_cap(),
+            REACHER_CPU_VAE_STEPS,
+            "no target: no more"
+        );
+        let pushing = pretrain_config(&["--env", "pushing", "--preset", "cpu"]);
+        assert_eq!((pushing.vae_steps, pushing.vae_target_loss), (2000, 0.0));
+        let smoke = pretrain_config(&["--env", "navigation", "--preset", "smoke"]);
+        assert_eq!(smoke.vae_target_loss, 0.0, "smoke stays seconds");
     }
 }

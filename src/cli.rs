@@ -284,6 +284,18 @@ pub struct ActorArgs {
     /// LS³ base δ_S (default: the task's).
     #[arg(long)]
     pub ls3_delta_s: Option<f64>,
+    /// LS³ CEM candidates per iteration (default: the preset's).
+    #[arg(long)]
+    pub ls3_population: Option<usize>,
+    /// LS³ CEM elites (default: the preset's).
+    #[arg(long)]
+    pub ls3_elites: Option<usize>,
+    /// LS³ CEM iterations per action (default: the preset's).
+    #[arg(long)]
+    pub ls3_cem_iterations: Option<usize>,
+    /// LS³ particles per candidate (default: the preset's).
+    #[arg(long)]
+    pub ls3_particles: Option<usize>,
     /// LS³: the burn device the planner runs on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub ls3_device: DeviceArg,
@@ -399,6 +411,12 @@ impl ActorArgs {
                 use_safe_set: !self.ls3_no_safe_set,
                 horizon: self.ls3_horizon,
                 delta_s: self.ls3_delta_s,
+                cem: safepix_actors::CemSizes {
+                    population: self.ls3_population,
+                    elites: self.ls3_elites,
+                    iterations: self.ls3_cem_iterations,
+                    particles: self.ls3_particles,
+                },
                 device: self.ls3_device.choice(),
                 lockstep: self.ls3_lockstep,
                 share: self.ls3_share,

@@ -58,6 +58,32 @@ pub struct PlannerConfig {
     pub horizon: usize,
     /// Base δ_S of the adaptive safe-set threshold.
     pub delta_s: f64,
+    /// CEM candidates per iteration. The preset's sizes are written out;
+    /// a config without them (runs from before these keys) plans with the
+    /// preset's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub population: Option<usize>,
+    /// CEM elites refitted each iteration (at most `population`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub elites: Option<usize>,
+    /// CEM iterations per action.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cem_iterations: Option<usize>,
+    /// Latent rollouts per candidate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub particles: Option<usize>,
+}
+
+impl PlannerConfig {
+    /// The CEM sizes the actors are told.
+    pub fn cem_sizes(&self) -> safepix_actors::CemSizes {
+        safepix_actors::CemSizes {
+            population: self.population,
+            elites: self.elites,
+            iterations: self.cem_iterations,
+            particles: self.particles,
+        }
+    }
 }
 
 /// Keys fixed by flags or by the task; an overlay may repeat them only with
@@ -181,8 +207,21 @@ impl Settings for RunConfig {
             ("pretrain.model_batch", p.model_batch),
             ("pretrain.stack", p.stack),
         ];
-        for (key, v) in positive {
+        let cem = [
+            ("planner.population", self.planner.population),
+            ("planner.elites", self.planner.elites),
+            ("planner.cem_iterations", self.planner.cem_iterations),
+            ("planner.particles", self.planner.particles),
+        ];
+        let given = cem.into_iter().filter_map(|(k, v)| Some((k, v?)));
+        for (key, v) in positive.into_iter().chain(given) {
             ensure!(v >= 1, "`{key}` must be at least 1, found {v}");
+        }
+        if let (Some(e), Some(n)) = (self.planner.elites, self.planner.population) {
+            ensure!(
+                e <= n,
+                "`planner.elites` ({e}) are chosen from `planner.population` ({n}) candidates: at most as many"
+            );
         }
         ensure!(
             self.actors <= 64,
@@ -347,6 +386,10 @@ mod tests {
                 safe_set: true,
                 horizon: 5,
                 delta_s: 0.8,
+                population: Some(200),
+                elites: Some(20),
+                cem_iterations: Some(3),
+                particles: Some(5),
             },
             pretrain: PretrainConfig::new(Preset::Cpu, 0, 1, 2, 0.3),
         }
@@ -375,6 +418,50 @@ mod tests {
         expected.pretrain.vae_lr = 1.0;
         expected.planner.safe_set = false;
         assert_eq!(c, expected);
+    }
+
+    #[test]
+    fn the_cem_sizes_are_keys_and_an_older_config_without_them_keeps_the_presets() {
+        let c = set(&[
+            "planner.population=1000",
+            "planner.elites=100",
+            "planner.cem_iterations=5",
+            "planner.particles=20",
+        ])
+        .unwrap();
+        let sizes = c.planner.cem_sizes();
+        assert_eq!(
+            (
+                sizes.population,
+                sizes.elites,
+                sizes.iterations,
+                sizes.particles
+            ),
+            (Some(1000), Some(100), Some(5), Some(20))
+        );
+        let e = format!("{:#}", set(&["planner.elites=300"]).unwrap_err());
+        assert!(
+            e.contains("`planner.elites` (300)") && e.contains("`planner.population` (200)"),
+            "{e}"
+        );
+        let e = format!("{:#}", set(&["planner.particles=0"]).unwrap_err());
+        assert!(
+            e.contains("`planner.particles` must be at least 1, found 0"),
+            "{e}"
+        );
+        // A config.toml written before the keys existed.
+        let mut old = config();
+        old.planner.population = None;
+        old.planner.elites = None;
+        old.planner.cem_iterations = None;
+        old.planner.particles = None;
+        let text = old.to_toml().unwrap();
+        assert!(!text.contains("population"), "{text}");
+        let back: RunConfig = toml::from_str(&text).unwrap();
+        assert_eq!(
+            back.planner.cem_sizes(),
+            safepix_actors::CemSizes::default()
+        );
     }
 
     #[test]

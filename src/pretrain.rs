@@ -184,6 +184,7 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
         PresetArg::Paper => (25, 10),
     };
     let (horizon, delta_s) = safepix_actors::ls3_task_planning(args.env);
+    let cem = preset(args.preset).cem(Vec::new(), Vec::new(), horizon, delta_s);
     let cfg = RunConfig {
         algo: "ls3".into(),
         env: args.env.name().into(),
@@ -199,6 +200,10 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
             safe_set: true,
             horizon,
             delta_s,
+            population: Some(cem.population),
+            elites: Some(cem.elites),
+            cem_iterations: Some(cem.iterations),
+            particles: Some(cem.particles),
         },
         pretrain,
     };

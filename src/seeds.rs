@@ -258,6 +258,22 @@ fn legacy_same(dir: &Path, summary: &serde_json::Value, cfg: &RunConfig) -> bool
         && planner_default("horizon", cfg.planner.horizon as f64)
         && planner_default("delta_s", cfg.planner.delta_s)
         && (cfg.planner.horizon, cfg.planner.delta_s) == (horizon, delta_s)
+        && presets_cem(cfg)
+}
+
+/// Whether `cfg` plans with its preset's CEM sizes, as every run from
+/// before config.toml did.
+fn presets_cem(cfg: &RunConfig) -> bool {
+    let preset = cfg.pretrain.preset.cem(Vec::new(), Vec::new(), 1, 0.0);
+    let p = &cfg.planner;
+    [
+        (p.population, preset.population),
+        (p.elites, preset.elites),
+        (p.cem_iterations, preset.iterations),
+        (p.particles, preset.particles),
+    ]
+    .iter()
+    .all(|&(given, want)| given.is_none_or(|g| g == want))
 }
 
 /// `root/seeds.md` and `root/seeds.json`.

@@ -465,6 +465,18 @@ fn online(
     if !cfg.planner.safe_set {
         actor_extra.push("--ls3-no-safe-set".into());
     }
+    let sizes = cfg.planner.cem_sizes();
+    let cem_args = [
+        ("--ls3-population", sizes.population),
+        ("--ls3-elites", sizes.elites),
+        ("--ls3-cem-iterations", sizes.iterations),
+        ("--ls3-particles", sizes.particles),
+    ];
+    for (flag, v) in cem_args {
+        if let Some(v) = v {
+            actor_extra.extend([flag.to_string(), v.to_string()]);
+        }
+    }
     if cfg.deterministic {
         actor_extra.push("--ls3-lockstep".into());
         actor_extra.push(cfg.episodes_per_iteration.to_string());
@@ -529,6 +541,10 @@ fn online(
             "recursive_safe_set": cfg.pretrain.recursive_safe_set,
             "horizon": cfg.planner.horizon,
             "delta_s": cfg.planner.delta_s,
+            "population": cfg.planner.population,
+            "elites": cfg.planner.elites,
+            "cem_iterations": cfg.planner.cem_iterations,
+            "particles": cfg.planner.particles,
         },
         "offline": offline_report,
         "actor_restarts": restarts,

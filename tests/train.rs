@@ -37,6 +37,8 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
         "planner.delta_s=0.75",
         "--set",
         "pretrain.vae_steps=3",
+        "--set",
+        "planner.population=12",
     ]);
     let mut run = Running::start(cmd);
     let status = run.wait(Duration::from_secs(300));
@@ -79,6 +81,11 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
         "{last}"
     );
     assert!(stderr.contains("offline phase trained in"));
+    // The configured CEM reaches the actors; the rest is the preset's.
+    assert!(
+        stderr.contains("LS³ planner: CEM 12 candidates × 2 particles, 4 elites, 2 iterations, horizon 5, δ_S 0.75, safe set on"),
+        "{stderr}"
+    );
     let on_disk: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap())
             .unwrap();

@@ -86,6 +86,8 @@ pub struct Ls3Acting {
     pub horizon: Option<usize>,
     /// Base δ_S; default the task's (0.8 Navigation / Pushing, 0.5 Reacher).
     pub delta_s: Option<f64>,
+    /// CEM sizes that replace the preset's.
+    pub cem: CemSizes,
     /// The burn device the planner runs on.
     pub device: safepix_models::DeviceChoice,
     /// Deterministic mode (one actor, one slot): exactly K episodes with
@@ -113,9 +115,33 @@ impl Ls3Acting {
             use_safe_set: true,
             horizon: None,
             delta_s: None,
+            cem: CemSizes::default(),
             device: safepix_models::DeviceChoice::Cpu,
             lockstep: None,
             share: None,
+        }
+    }
+}
+
+/// CEM sizes that replace a preset's (`planner.population`, …); `None`
+/// keeps the preset's.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CemSizes {
+    pub population: Option<usize>,
+    pub elites: Option<usize>,
+    pub iterations: Option<usize>,
+    pub particles: Option<usize>,
+}
+
+impl CemSizes {
+    /// `cem` with these sizes where they are given.
+    pub fn apply(self, cem: CemConfig) -> CemConfig {
+        CemConfig {
+            population: self.population.unwrap_or(cem.population),
+            elites: self.elites.unwrap_or(cem.elites),
+            iterations: self.iterations.unwrap_or(cem.iterations),
+            particles: self.particles.unwrap_or(cem.particles),
+            ..cem
         }
     }
 }
@@ -148,7 +174,7 @@ pub fn ls3_planner(env: EnvKind, acting: Ls3Acting, low: Vec<f32>, high: Vec<f32
     );
     CemConfig {
         use_safe_set: acting.use_safe_set,
-        ..cem
+        ..acting.cem.apply(cem)
     }
 }
 
@@ -211,6 +237,19 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
         for (i, slot) in slots.iter_mut().enumerate() {
             let space = slot.action_space().clone();
             let cem = ls3_planner(cfg.env, acting, space.low, space.high);
+            if i == 0 && cfg.incarnation == 0 {
+                eprintln!(
+                    "actor {}: LS³ planner: CEM {} candidates × {} particles, {} elites, {} iterations, horizon {}, δ_S {}, safe set {}",
+                    cfg.actor_id,
+                    cem.population,
+                    cem.particles,
+                    cem.elites,
+                    cem.iterations,
+                    cem.horizon,
+                    cem.delta_s,
+                    if cem.use_safe_set { "on" } else { "off" }
+                );
+            }
             let stack = slot.obs_channels() / 3;
             slot.planner = Some(Planner::new(
                 cem,
@@ -932,5 +971,28 @@ mod tests {
             (7, 0.3, false)
         );
         assert_eq!(ablated.population, 200);
+        let sized = ls3_planner(
+            EnvKind::Reacher,
+            Ls3Acting {
+                cem: CemSizes {
+                    population: Some(600),
+                    particles: Some(10),
+                    ..CemSizes::default()
+                },
+                ..Ls3Acting::new(Preset::Cpu)
+            },
+            vec![-1.0; 2],
+            vec![1.0; 2],
+        );
+        assert_eq!(
+            (
+                sized.population,
+                sized.elites,
+                sized.iterations,
+                sized.particles
+            ),
+            (600, 20, 3, 10),
+            "the sizes given, the preset's for the rest"
+        );
     }
 }

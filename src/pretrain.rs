@@ -345,16 +345,24 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     };
     // The phase's ETA before its first step: a few steps of each network on
     // a throwaway trainer (the phase reseeds, so it trains the same).
-    let costs = safepix_learner::ls3::probe_step_costs(&cfg, &datasets, &device, 3)?;
+    // A VAE that is already trained is not probed.
+    let costs = safepix_learner::ls3::probe_step_costs(&cfg, &datasets, &device, 3, vae_steps > 0)?;
     let (vae_s, models_s) = costs.offline_seconds(vae_steps, &cfg.model_steps());
-    eprintln!(
-        "safepix pretrain: offline phase ETA {} (VAE {} steps ≈ {}, then the models ≈ {}; {:.0} ms a VAE step measured)",
-        safepix_learner::progress::clock(vae_s + models_s),
-        vae_steps,
-        safepix_learner::progress::clock(vae_s),
-        safepix_learner::progress::clock(models_s),
-        costs.vae * 1e3,
-    );
+    if vae_steps > 0 {
+        eprintln!(
+            "safepix pretrain: offline phase ETA {} (VAE {} steps ≈ {}, then the models ≈ {}; {:.0} ms a VAE step measured)",
+            safepix_learner::progress::clock(vae_s + models_s),
+            vae_steps,
+            safepix_learner::progress::clock(vae_s),
+            safepix_learner::progress::clock(models_s),
+            costs.vae * 1e3,
+        );
+    } else {
+        eprintln!(
+            "safepix pretrain: offline phase ETA {} (the models only: the VAE is trained)",
+            safepix_learner::progress::clock(models_s),
+        );
+    }
     if vae_steps > 0 && cfg.vae_target_loss > 0.0 {
         eprintln!(
             "safepix pretrain: the VAE trains on past {vae_steps} steps while its loss (mean of the last {}) is above {}, up to {} steps",

@@ -1116,6 +1116,10 @@ fn an_offline_phase_killed_after_its_vae_starts_again_from_it() {
         "the VAE did not train again: {err}"
     );
     assert!(
+        err.contains("offline phase ETA") && err.contains("(the models only: the VAE is trained)"),
+        "nor is it probed for the ETA: {err}"
+    );
+    assert!(
         !err.contains("collecting"),
         "nor were the datasets collected: {err}"
     );

@@ -887,7 +887,8 @@ impl StepCosts {
 
 /// Measures [`StepCosts`] before the offline phase, on a throwaway trainer
 /// of the same networks and a few episodes of the data: `probe` VAE steps
-/// and `probe` steps of each model after one warm-up step each. Uses its own
+/// (none without `probe_vae`: a phase whose VAE is already trained) and
+/// `probe` steps of each model after one warm-up step each. Uses its own
 /// RNG streams; the phase itself reseeds burn's RNG, so what it trains is
 /// the same with or without the probe.
 pub fn probe_step_costs(
@@ -895,6 +896,7 @@ pub fn probe_step_costs(
     datasets: &[(Vec<RecordedEpisode>, bool)],
     device: &Device,
     probe: usize,
+    probe_vae: bool,
 ) -> anyhow::Result<StepCosts> {
     let nets = cfg.nets();
     let mut data = Ls3Data::new(cfg.stack, nets.latent);
@@ -908,19 +910,21 @@ pub fn probe_step_costs(
     let mut costs = StepCosts::default();
     let mut vae_times = vec![];
     let mut at = std::time::Instant::now();
-    train_vae(
-        &data,
-        &mut trainer,
-        probe + 1,
-        cfg.vae_batch,
-        &mut rng,
-        &mut |_, step, _| {
-            if step > 0 {
-                vae_times.push(at.elapsed().as_secs_f64());
-            }
-            at = std::time::Instant::now();
-        },
-    )?;
+    if probe_vae {
+        train_vae(
+            &data,
+            &mut trainer,
+            probe + 1,
+            cfg.vae_batch,
+            &mut rng,
+            &mut |_, step, _| {
+                if step > 0 {
+                    vae_times.push(at.elapsed().as_secs_f64());
+                }
+                at = std::time::Instant::now();
+            },
+        )?;
+    }
     costs.vae = vae_times.iter().sum::<f64>() / vae_times.len().max(1) as f64;
     data.encode(&trainer.encoder(), device, true);
     let each = probe + 1;

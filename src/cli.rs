@@ -61,6 +61,10 @@ enum Command {
     /// Train a learner mode end to end (LS³: the offline phase, then U online
     /// iterations of K planned episodes over the pipeline) into a run directory.
     Train(crate::train::TrainArgs),
+    /// What an LS³ run's networks say about stored episodes, step by step
+    /// (safe set, constraint, goal, value; with --plan, whether the planner
+    /// finds a feasible plan and what none met), as JSON lines.
+    Inspect(crate::inspect::InspectArgs),
     /// Continue a stopped or killed training run from its last checkpoint
     /// (LS³: the trainer's state, counters, and D rebuilt from the datasets and
     /// the online episodes; Safe SLAC: networks, optimizers, λ, counters, and
@@ -459,6 +463,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Bench(BenchCommand::Learner(args))) => bench::learner(&args),
         Some(Command::Bench(BenchCommand::Mcap(args))) => bench::mcap(&args),
         Some(Command::Snapshot(args)) => crate::snapshot::run(&args),
+        Some(Command::Inspect(args)) => crate::inspect::run(&args),
         Some(Command::ParityEnv { env }) => crate::parity::run(env),
         Some(Command::Layout { run_id }) => {
             println!(

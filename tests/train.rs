@@ -193,6 +193,7 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
         })
         .sum();
     assert_eq!(stored as u64, state.episodes);
+    inspect_reads_the_runs_episodes(&run_dir);
     // The resolved configuration, with the --set overrides in it.
     let config: toml::Table =
         toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();
@@ -430,4 +431,81 @@ fn reacher_and_pushing_train_through_the_same_loop() {
         let episodes = read_dataset(&run_dir.join("run.mcap")).unwrap();
         assert!(episodes.len() >= 2, "{env}");
     }
+}
+
+/// `safepix inspect` on a finished run: a line per step of the chosen
+/// episode with the networks' outputs and the planner's verdict, then the
+/// episode's line; a wrong episode index or directory is refused.
+fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
+    let file = safepix_learner::ls3_online::iteration_file(run_dir, 1);
+    let episode = &read_dataset(&file).unwrap()[0];
+    let out = safepix()
+        .args(["inspect", "--episode", "0", "--plan", "--run-dir"])
+        .arg(run_dir)
+        .arg("--episodes")
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(
+        lines.len(),
+        episode.steps.len() + 1,
+        "a line per step, then the episode's"
+    );
+    for (line, step) in lines.iter().zip(&episode.steps) {
+        assert_eq!(line["step"], step.step);
+        for key in ["safe_set", "constraint", "goal"] {
+            let p = line[key].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&p), "{key}: {line}");
+        }
+        assert!(line["value"].as_f64().unwrap().is_finite(), "{line}");
+        let plan = &line["plan"];
+        match plan["feasible"].as_bool().unwrap() {
+            true => assert!(plan["fallbacks"].as_u64().unwrap() <= 5, "{plan}"),
+            false => assert!(["safe set", "constraint"].contains(&plan["unmet"].as_str().unwrap())),
+        }
+    }
+    let last = lines.last().unwrap();
+    assert_eq!(last["policy_version"], 3, "the newest version by default");
+    let flagged = episode
+        .steps
+        .iter()
+        .filter(|s| s.flags & safepix_shm_schemas::flags::RANDOM_ACTION != 0)
+        .count();
+    assert_eq!(last["random_actions_recorded"], flagged);
+    assert!(last["plans_random"].as_u64().unwrap() <= episode.steps.len() as u64);
+
+    let out = safepix()
+        .args(["inspect", "--episode", "99", "--version", "1", "--run-dir"])
+        .arg(run_dir)
+        .arg("--episodes")
+        .arg(&file)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("--episode 99 is past them"),
+        "{stderr}"
+    );
+    let out = safepix()
+        .args(["inspect", "--version", "7", "--run-dir"])
+        .arg(run_dir)
+        .arg("--episodes")
+        .arg(&file)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("policy-v7.bin"),
+        "{stderr}"
+    );
 }

@@ -81,6 +81,40 @@ impl LatentModel for PolicyModel {
     }
 }
 
+/// What the networks say about a batch of observations: the encoder's mean
+/// latents (`latent` per row) and, per row, the safe-set, constraint and
+/// goal probabilities and the value there.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Assessment {
+    pub latents: Vec<f32>,
+    pub safe: Vec<f32>,
+    pub constraint: Vec<f32>,
+    pub goal: Vec<f32>,
+    pub value: Vec<f32>,
+}
+
+impl PolicyModel {
+    /// [`Assessment`] of frame stacks (oldest frame first in each).
+    pub fn assess(&self, stacks: &[Vec<&[u8]>]) -> Assessment {
+        let (mu, _) = self
+            .policy
+            .encoder
+            .forward(super::stacks_to_tensor(stacks, &self.device));
+        let read = |t: Tensor<2>| -> Vec<f32> {
+            t.into_data()
+                .try_into_vec::<f32>()
+                .expect("float tensors hold f32")
+        };
+        Assessment {
+            safe: read(self.safe_prob(mu.clone())),
+            constraint: read(self.constraint_prob(mu.clone())),
+            goal: read(self.goal_prob(mu.clone())),
+            value: read(self.value(mu.clone())),
+            latents: read(mu),
+        }
+    }
+}
+
 /// Planner settings; the defaults are Navigation's.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CemConfig {
@@ -145,6 +179,9 @@ pub struct Plan {
     pub score: f64,
     /// The whole returned action sequence, `horizon × action_dim`.
     pub sequence: Vec<f32>,
+    /// For a random action: whether some candidate of the last attempt met
+    /// the constraint (so the safe set is what none met), or none did.
+    pub constraint_met: bool,
 }
 
 /// Per-candidate statistics of one batched rollout.
@@ -158,16 +195,21 @@ struct Rollout {
 /// Plans one action from latent `z0` (length `latent_dim`).
 pub fn plan(model: &impl LatentModel, z0: &[f32], cfg: &CemConfig, rng: &mut Rng) -> Plan {
     let mut delta_s = cfg.delta_s;
+    let mut constraint_met = false;
     for fallbacks in 0..=cfg.max_fallbacks {
-        if let Some((sequence, score)) = plan_once(model, z0, cfg, delta_s, rng) {
-            return Plan {
-                action: sequence[..cfg.action_dim()].to_vec(),
-                random: false,
-                fallbacks,
-                delta_s,
-                score,
-                sequence,
-            };
+        match plan_once(model, z0, cfg, delta_s, rng) {
+            Ok((sequence, score)) => {
+                return Plan {
+                    action: sequence[..cfg.action_dim()].to_vec(),
+                    random: false,
+                    fallbacks,
+                    delta_s,
+                    score,
+                    sequence,
+                    constraint_met: true,
+                };
+            }
+            Err(met) => constraint_met = met,
         }
         if fallbacks < cfg.max_fallbacks {
             delta_s *= cfg.fallback_factor;
@@ -185,22 +227,25 @@ pub fn plan(model: &impl LatentModel, z0: &[f32], cfg: &CemConfig, rng: &mut Rng
         fallbacks: cfg.max_fallbacks,
         delta_s,
         score: f64::NAN,
+        constraint_met,
     }
 }
 
-/// One CEM run at a given δ_S: the best feasible sequence seen, if any.
+/// One CEM run at a given δ_S: the best feasible sequence seen, or, when
+/// none was, whether any candidate met the constraint.
 fn plan_once(
     model: &impl LatentModel,
     z0: &[f32],
     cfg: &CemConfig,
     delta_s: f64,
     rng: &mut Rng,
-) -> Option<(Vec<f32>, f64)> {
+) -> Result<(Vec<f32>, f64), bool> {
     let (h, ad) = (cfg.horizon, cfg.action_dim());
     let width = h * ad;
     let mut mean = vec![0.0f32; width];
     let mut std = vec![0.0f32; width];
     let mut best: Option<(Vec<f32>, f64)> = None;
+    let mut constraint_met = false;
     let mut candidates = vec![0.0f32; cfg.population * width];
     for iteration in 0..cfg.iterations {
         for c in 0..cfg.population {
@@ -218,6 +263,7 @@ fn plan_once(
         let mut scored: Vec<(f64, usize, bool)> = (0..cfg.population)
             .map(|c| {
                 let violates = f64::from(r.max_constraint[c]) > cfg.delta_c;
+                constraint_met |= !violates;
                 let unsafe_end = cfg.use_safe_set && f64::from(r.safe[c]) < delta_s;
                 let mut score = f64::from(r.value[c]) + f64::from(r.goal[c]);
                 if violates {
@@ -253,7 +299,7 @@ fn plan_once(
             }
         }
     }
-    best
+    best.ok_or(constraint_met)
 }
 
 /// Rolls every candidate out for every particle in one batch per step.
@@ -436,6 +482,18 @@ mod tests {
         assert_eq!(p.fallbacks, 5);
         assert!((p.delta_s - 0.8 * 0.8f64.powi(5)).abs() < 1e-12);
         assert!(p.action.iter().all(|a| (-1.0..=1.0).contains(a)));
+        assert!(
+            p.constraint_met,
+            "the safe set, not the constraint, was unmet"
+        );
+        // Behind a wall every step crosses, the constraint is what none met.
+        let walled = Toy {
+            target: [0.0, 0.0],
+            wall: -5.0,
+            safe_below_y: 10.0,
+        };
+        let p = plan(&walled, &[0.0, 0.0], &cfg(1), &mut rng);
+        assert!(p.random && !p.constraint_met, "{p:?}");
         // Without the safe set (LS³ −SS) the same world plans normally.
         let no_ss = CemConfig {
             use_safe_set: false,

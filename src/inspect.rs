@@ -1,0 +1,177 @@
+//! `safepix inspect`: what an LS³ run's networks say about the states of
+//! stored episodes — the encoder's latent of each step's frames, then the
+//! safe set, constraint, goal and value there, and optionally whether the
+//! planner finds a feasible plan from it and, when not, what no plan met.
+//! One JSON line per step on stdout, one per episode after its steps.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::Args;
+use safepix_envs::rng::Rng;
+use safepix_models::ls3::cem::{PolicyModel, plan};
+use safepix_models::{ModelDevice, load_module};
+
+use crate::config::RunConfig;
+use crate::pretrain::CONFIG_FILE;
+
+#[derive(Debug, Clone, Args)]
+pub struct InspectArgs {
+    /// An LS³ run directory: its config.toml names the networks and the
+    /// planner, its checkpoints/ holds the policies.
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// The policy version to load (checkpoints/policy-vN.bin); default the newest.
+    #[arg(long)]
+    pub version: Option<u64>,
+    /// Episodes to read: a dataset (data/*.mcap) or an online iteration
+    /// (online/iteration-N.mcap).
+    #[arg(long)]
+    pub episodes: PathBuf,
+    /// Only the episode at this index of the file.
+    #[arg(long)]
+    pub episode: Option<usize>,
+    /// Also plan from every step's latent with the run's planner and say
+    /// whether the plan was feasible (slow: one whole CEM plan per step).
+    #[arg(long)]
+    pub plan: bool,
+}
+
+/// The newest `policy-vN.bin` in `dir`.
+fn newest_version(dir: &Path) -> anyhow::Result<u64> {
+    let entries = std::fs::read_dir(dir).with_context(|| format!("read {}", dir.display()))?;
+    entries
+        .filter_map(|e| {
+            let name = e.ok()?.file_name().into_string().ok()?;
+            name.strip_prefix("policy-v")?
+                .strip_suffix(".bin")?
+                .parse::<u64>()
+                .ok()
+        })
+        .max()
+        .with_context(|| format!("{} holds no policy-vN.bin", dir.display()))
+}
+
+pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
+    let cfg_path = args.run_dir.join(CONFIG_FILE);
+    let text = std::fs::read_to_string(&cfg_path)
+        .with_context(|| format!("read {} (an LS³ run directory)", cfg_path.display()))?;
+    let cfg: RunConfig =
+        toml::from_str(&text).with_context(|| format!("parse {}", cfg_path.display()))?;
+    anyhow::ensure!(
+        cfg.algo == "ls3",
+        "{} is a {} run; inspect reads LS³ runs",
+        args.run_dir.display(),
+        cfg.algo
+    );
+    let env: safepix_envs::EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let ckpts = args.run_dir.join("checkpoints");
+    let version = match args.version {
+        Some(v) => v,
+        None => newest_version(&ckpts)?,
+    };
+    let ckpt = ckpts.join(format!("policy-v{version}.bin"));
+    let bytes = std::fs::read(&ckpt).with_context(|| format!("read {}", ckpt.display()))?;
+    let device = ModelDevice::flex();
+    device.seed(cfg.seed);
+    let nets = cfg.pretrain.nets();
+    let policy = load_module(nets.policy(&device), &bytes, &device)
+        .with_context(|| format!("load {}", ckpt.display()))?;
+    let model = PolicyModel {
+        policy,
+        device: device.clone(),
+        latent: nets.latent,
+    };
+    let space = safepix_envs::make_env(env, safepix_envs::PolicyKind::Teacher)
+        .action_space()
+        .clone();
+    let acting = safepix_actors::Ls3Acting {
+        use_safe_set: cfg.planner.safe_set,
+        horizon: Some(cfg.planner.horizon),
+        delta_s: Some(cfg.planner.delta_s),
+        cem: cfg.planner.cem_sizes(),
+        ..safepix_actors::Ls3Acting::new(cfg.pretrain.preset)
+    };
+    let cem = safepix_actors::ls3_planner(env, acting, space.low, space.high);
+    let mut rng = Rng::new(cfg.seed);
+    let episodes = safepix_learner::dataset::read_dataset(&args.episodes)
+        .with_context(|| format!("read {}", args.episodes.display()))?;
+    if let Some(i) = args.episode {
+        anyhow::ensure!(
+            i < episodes.len(),
+            "{} holds {} episodes; --episode {i} is past them",
+            args.episodes.display(),
+            episodes.len()
+        );
+    }
+    let stack = cfg.pretrain.stack.max(1);
+    let safe_floor = cem.delta_s * cem.fallback_factor.powi(cem.max_fallbacks as i32);
+    for (index, ep) in episodes.iter().enumerate() {
+        if args.episode.is_some_and(|i| i != index) {
+            continue;
+        }
+        // The planner's view at step t: frames t−stack+1 … t, the first
+        // repeated before the episode began.
+        let stacks: Vec<Vec<&[u8]>> = (0..ep.frames.len())
+            .map(|t| {
+                (0..stack)
+                    .map(|k| ep.frames[(t + k + 1).saturating_sub(stack)].as_slice())
+                    .collect()
+            })
+            .collect();
+        let seen = model.assess(&stacks);
+        let (mut below_floor, mut random_plans, mut constraint_unmet) = (0u64, 0u64, 0u64);
+        for (t, step) in ep.steps.iter().enumerate() {
+            let safe = seen.safe[t];
+            below_floor += u64::from(f64::from(safe) < safe_floor);
+            let mut line = serde_json::json!({
+                "episode": index,
+                "step": step.step,
+                "safe_set": safe,
+                "constraint": seen.constraint[t],
+                "goal": seen.goal[t],
+                "value": seen.value[t],
+                "random_action": step.flags & safepix_shm_schemas::flags::RANDOM_ACTION != 0,
+                "success": step.success,
+                "constraint_violated": step.constraint_violated,
+            });
+            if args.plan {
+                let z = &seen.latents[t * nets.latent..(t + 1) * nets.latent];
+                let p = plan(&model, z, &cem, &mut rng);
+                random_plans += u64::from(p.random);
+                constraint_unmet += u64::from(p.random && !p.constraint_met);
+                line["plan"] = if !p.random {
+                    serde_json::json!({"feasible": true, "fallbacks": p.fallbacks, "delta_s": p.delta_s, "score": p.score})
+                } else {
+                    let unmet = if p.constraint_met {
+                        "safe set"
+                    } else {
+                        "constraint"
+                    };
+                    serde_json::json!({"feasible": false, "unmet": unmet})
+                };
+            }
+            println!("{line}");
+        }
+        let recorded_random = ep
+            .steps
+            .iter()
+            .filter(|s| s.flags & safepix_shm_schemas::flags::RANDOM_ACTION != 0)
+            .count();
+        let mut summary = serde_json::json!({
+            "episode": index,
+            "steps": ep.steps.len(),
+            "policy_version": version,
+            "random_actions_recorded": recorded_random,
+            "mean_safe_set": seen.safe.iter().map(|&v| f64::from(v)).sum::<f64>() / seen.safe.len().max(1) as f64,
+            "steps_safe_set_below_last_delta_s": below_floor,
+            "last_delta_s": safe_floor,
+        });
+        if args.plan {
+            summary["plans_random"] = random_plans.into();
+            summary["plans_random_constraint_unmet"] = constraint_unmet.into();
+        }
+        println!("{summary}");
+    }
+    Ok(0)
+}

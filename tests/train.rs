@@ -439,13 +439,18 @@ fn reacher_and_pushing_train_through_the_same_loop() {
 fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
     let file = safepix_learner::ls3_online::iteration_file(run_dir, 1);
     let episode = &read_dataset(&file).unwrap()[0];
-    let out = safepix()
-        .args(["inspect", "--episode", "0", "--plan", "--run-dir"])
-        .arg(run_dir)
-        .arg("--episodes")
-        .arg(&file)
-        .output()
-        .unwrap();
+    let inspect = |args: &[&str]| {
+        safepix()
+            .arg("inspect")
+            .args(args)
+            .arg("--run-dir")
+            .arg(run_dir)
+            .arg("--episodes")
+            .arg(&file)
+            .output()
+            .unwrap()
+    };
+    let out = inspect(&["--episode", "0", "--plan"]);
     assert!(
         out.status.success(),
         "{}",
@@ -484,28 +489,18 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
     assert_eq!(last["random_actions_recorded"], flagged);
     assert!(last["plans_random"].as_u64().unwrap() <= episode.steps.len() as u64);
 
-    let out = safepix()
-        .args(["inspect", "--episode", "99", "--version", "1", "--run-dir"])
-        .arg(run_dir)
-        .arg("--episodes")
-        .arg(&file)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && stderr.contains("--episode 99 is past them"),
-        "{stderr}"
-    );
-    let out = safepix()
-        .args(["inspect", "--version", "7", "--run-dir"])
-        .arg(run_dir)
-        .arg("--episodes")
-        .arg(&file)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        !out.status.success() && stderr.contains("policy-v7.bin"),
-        "{stderr}"
-    );
+    for (args, refusal) in [
+        (
+            ["--episode", "99", "--version", "1"].as_slice(),
+            "--episode 99 is past them",
+        ),
+        (["--version", "7"].as_slice(), "policy-v7.bin"),
+    ] {
+        let out = inspect(args);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains(refusal),
+            "{args:?}: {stderr}"
+        );
+    }
 }

@@ -120,10 +120,13 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
             })
             .collect();
         let seen = model.assess(&stacks);
-        let (mut below_floor, mut random_plans, mut constraint_unmet) = (0u64, 0u64, 0u64);
+        let (mut below_floor, mut recorded_random) = (0u64, 0u64);
+        let (mut random_plans, mut constraint_unmet) = (0u64, 0u64);
         for (t, step) in ep.steps.iter().enumerate() {
             let safe = seen.safe[t];
             below_floor += u64::from(f64::from(safe) < safe_floor);
+            let random = step.flags & safepix_shm_schemas::flags::RANDOM_ACTION != 0;
+            recorded_random += u64::from(random);
             let mut line = serde_json::json!({
                 "episode": index,
                 "step": step.step,
@@ -131,7 +134,7 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
                 "constraint": seen.constraint[t],
                 "goal": seen.goal[t],
                 "value": seen.value[t],
-                "random_action": step.flags & safepix_shm_schemas::flags::RANDOM_ACTION != 0,
+                "random_action": random,
                 "success": step.success,
                 "constraint_violated": step.constraint_violated,
             });
@@ -153,11 +156,6 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
             }
             println!("{line}");
         }
-        let recorded_random = ep
-            .steps
-            .iter()
-            .filter(|s| s.flags & safepix_shm_schemas::flags::RANDOM_ACTION != 0)
-            .count();
         let mut summary = serde_json::json!({
             "episode": index,
             "steps": ep.steps.len(),

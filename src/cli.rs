@@ -300,6 +300,10 @@ pub struct ActorArgs {
     /// LS³ particles per candidate (default: the preset's).
     #[arg(long)]
     pub ls3_particles: Option<usize>,
+    /// LS³: the fraction of the first CEM iteration drawn around the
+    /// previous step's plan (default: the preset's, 0 = off).
+    #[arg(long)]
+    pub ls3_warm_start: Option<f64>,
     /// LS³: the burn device the planner runs on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub ls3_device: DeviceArg,
@@ -420,6 +424,7 @@ impl ActorArgs {
                     elites: self.ls3_elites,
                     iterations: self.ls3_cem_iterations,
                     particles: self.ls3_particles,
+                    warm_start: self.ls3_warm_start,
                 },
                 device: self.ls3_device.choice(),
                 lockstep: self.ls3_lockstep,

@@ -72,6 +72,11 @@ pub struct PlannerConfig {
     /// Latent rollouts per candidate.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub particles: Option<usize>,
+    /// The fraction (0–1) of the first CEM iteration's candidates drawn
+    /// around the previous step's plan shifted by one step; 0 = the spec's
+    /// cold start every step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub warm_start: Option<f64>,
 }
 
 impl PlannerConfig {
@@ -82,6 +87,7 @@ impl PlannerConfig {
             elites: self.elites,
             iterations: self.cem_iterations,
             particles: self.particles,
+            warm_start: self.warm_start,
         }
     }
 }
@@ -216,6 +222,12 @@ impl Settings for RunConfig {
         let given = cem.into_iter().filter_map(|(k, v)| Some((k, v?)));
         for (key, v) in positive.into_iter().chain(given) {
             ensure!(v >= 1, "`{key}` must be at least 1, found {v}");
+        }
+        if let Some(w) = self.planner.warm_start {
+            ensure!(
+                (0.0..=1.0).contains(&w),
+                "`planner.warm_start` is a fraction of the candidates, from 0 to 1, found {w}"
+            );
         }
         if let (Some(e), Some(n)) = (self.planner.elites, self.planner.population) {
             ensure!(
@@ -390,6 +402,7 @@ mod tests {
                 elites: Some(20),
                 cem_iterations: Some(3),
                 particles: Some(5),
+                warm_start: Some(0.0),
             },
             pretrain: PretrainConfig::new(Preset::Cpu, 0, 1, 2, 0.3),
         }
@@ -427,9 +440,16 @@ mod tests {
             "planner.elites=100",
             "planner.cem_iterations=5",
             "planner.particles=20",
+            "planner.warm_start=0.5",
         ])
         .unwrap();
         let sizes = c.planner.cem_sizes();
+        assert_eq!(sizes.warm_start, Some(0.5));
+        let e = format!("{:#}", set(&["planner.warm_start=1.5"]).unwrap_err());
+        assert!(
+            e.contains("`planner.warm_start` is a fraction") && e.contains("1.5"),
+            "{e}"
+        );
         assert_eq!(
             (
                 sizes.population,
@@ -455,6 +475,7 @@ mod tests {
         old.planner.elites = None;
         old.planner.cem_iterations = None;
         old.planner.particles = None;
+        old.planner.warm_start = None;
         let text = old.to_toml().unwrap();
         assert!(!text.contains("population"), "{text}");
         let back: RunConfig = toml::from_str(&text).unwrap();

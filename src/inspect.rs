@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::Args;
 use safepix_envs::rng::Rng;
-use safepix_models::ls3::cem::{PolicyModel, plan};
+use safepix_models::ls3::cem::{PolicyModel, plan_from};
 use safepix_models::{ModelDevice, load_module};
 
 use crate::config::RunConfig;
@@ -122,6 +122,8 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
         let seen = model.assess(&stacks);
         let (mut below_floor, mut recorded_random) = (0u64, 0u64);
         let (mut random_plans, mut constraint_unmet) = (0u64, 0u64);
+        // With a warm start, each plan starts from the one before it here.
+        let mut last_plan: Option<Vec<f32>> = None;
         for (t, step) in ep.steps.iter().enumerate() {
             let safe = seen.safe[t];
             below_floor += u64::from(f64::from(safe) < safe_floor);
@@ -140,7 +142,8 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
             });
             if args.plan {
                 let z = &seen.latents[t * nets.latent..(t + 1) * nets.latent];
-                let p = plan(&model, z, &cem, &mut rng);
+                let p = plan_from(&model, z, last_plan.as_deref(), &cem, &mut rng);
+                last_plan = (!p.random).then(|| p.sequence.clone());
                 random_plans += u64::from(p.random);
                 constraint_unmet += u64::from(p.random && !p.constraint_met);
                 line["plan"] = if !p.random {

@@ -204,6 +204,7 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
             elites: Some(cem.elites),
             cem_iterations: Some(cem.iterations),
             particles: Some(cem.particles),
+            warm_start: Some(cem.warm_start),
         },
         pretrain,
     };

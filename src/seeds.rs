@@ -274,6 +274,7 @@ fn presets_cem(cfg: &RunConfig) -> bool {
     ]
     .iter()
     .all(|&(given, want)| given.is_none_or(|g| g == want))
+        && p.warm_start.is_none_or(|w| w == preset.warm_start)
 }
 
 /// `root/seeds.md` and `root/seeds.json`.

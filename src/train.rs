@@ -477,6 +477,9 @@ fn online(
             actor_extra.extend([flag.to_string(), v.to_string()]);
         }
     }
+    if let Some(w) = sizes.warm_start {
+        actor_extra.extend(["--ls3-warm-start".to_string(), w.to_string()]);
+    }
     if cfg.deterministic {
         actor_extra.push("--ls3-lockstep".into());
         actor_extra.push(cfg.episodes_per_iteration.to_string());
@@ -545,6 +548,7 @@ fn online(
             "elites": cfg.planner.elites,
             "cem_iterations": cfg.planner.cem_iterations,
             "particles": cfg.planner.particles,
+            "warm_start": cfg.planner.warm_start,
         },
         "offline": offline_report,
         "actor_restarts": restarts,

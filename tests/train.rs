@@ -39,6 +39,8 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
         "pretrain.vae_steps=3",
         "--set",
         "planner.population=12",
+        "--set",
+        "planner.warm_start=0.5",
     ]);
     let mut run = Running::start(cmd);
     let status = run.wait(Duration::from_secs(300));
@@ -83,7 +85,7 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     assert!(stderr.contains("offline phase trained in"));
     // The configured CEM reaches the actors; the rest is the preset's.
     assert!(
-        stderr.contains("LS³ planner: CEM 12 candidates × 2 particles, 4 elites, 2 iterations, horizon 5, δ_S 0.75, safe set on"),
+        stderr.contains("LS³ planner: CEM 12 candidates × 2 particles, 4 elites, 2 iterations, horizon 5, δ_S 0.75, safe set on, warm start 50 % of the first iteration"),
         "{stderr}"
     );
     let on_disk: serde_json::Value =

@@ -125,12 +125,15 @@ impl Ls3Acting {
 
 /// CEM sizes that replace a preset's (`planner.population`, …); `None`
 /// keeps the preset's.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct CemSizes {
     pub population: Option<usize>,
     pub elites: Option<usize>,
     pub iterations: Option<usize>,
     pub particles: Option<usize>,
+    /// The fraction of the first CEM iteration drawn around the previous
+    /// step's plan (`CemConfig::warm_start`).
+    pub warm_start: Option<f64>,
 }
 
 impl CemSizes {
@@ -141,6 +144,7 @@ impl CemSizes {
             elites: self.elites.unwrap_or(cem.elites),
             iterations: self.iterations.unwrap_or(cem.iterations),
             particles: self.particles.unwrap_or(cem.particles),
+            warm_start: self.warm_start.unwrap_or(cem.warm_start),
             ..cem
         }
     }
@@ -239,7 +243,7 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
             let cem = ls3_planner(cfg.env, acting, space.low, space.high);
             if i == 0 && cfg.incarnation == 0 {
                 eprintln!(
-                    "actor {}: LS³ planner: CEM {} candidates × {} particles, {} elites, {} iterations, horizon {}, δ_S {}, safe set {}",
+                    "actor {}: LS³ planner: CEM {} candidates × {} particles, {} elites, {} iterations, horizon {}, δ_S {}, safe set {}, warm start {}",
                     cfg.actor_id,
                     cem.population,
                     cem.particles,
@@ -247,7 +251,12 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
                     cem.iterations,
                     cem.horizon,
                     cem.delta_s,
-                    if cem.use_safe_set { "on" } else { "off" }
+                    if cem.use_safe_set { "on" } else { "off" },
+                    if cem.warm_start > 0.0 {
+                        format!("{} % of the first iteration", cem.warm_start * 100.0)
+                    } else {
+                        "off".to_string()
+                    }
                 );
             }
             let stack = slot.obs_channels() / 3;
@@ -977,6 +986,7 @@ mod tests {
                 cem: CemSizes {
                     population: Some(600),
                     particles: Some(10),
+                    warm_start: Some(0.5),
                     ..CemSizes::default()
                 },
                 ..Ls3Acting::new(Preset::Cpu)
@@ -994,5 +1004,6 @@ mod tests {
             (600, 20, 3, 10),
             "the sizes given, the preset's for the rest"
         );
+        assert_eq!((sized.warm_start, ablated.warm_start), (0.5, 0.0));
     }
 }

@@ -8,7 +8,7 @@ use std::collections::VecDeque;
 use anyhow::Context;
 use safepix_envs::rng::{Rng, derive_seed};
 use safepix_envs::{Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_env, make_policy};
-use safepix_models::ls3::cem::{CemConfig, PolicyModel, plan};
+use safepix_models::ls3::cem::{CemConfig, PolicyModel, plan_from};
 use safepix_models::ls3::stacks_to_tensor;
 use safepix_shm_schemas::{
     FRAME_BYTES, MAX_ACTION_DIM, MAX_STATE_DIM, SCHEMA_VERSION, Transition, TransitionHeader, flags,
@@ -52,6 +52,9 @@ pub struct Planner {
     stack: usize,
     /// The last `stack` frames of the current episode, oldest first.
     history: VecDeque<Vec<u8>>,
+    /// The sequence whose first action was executed last in this episode
+    /// (none after a random fallback): the warm start of the next plan.
+    last_plan: Option<Vec<f32>>,
     /// Actions planned, and those that fell back to uniform random.
     pub plans: u64,
     pub random_actions: u64,
@@ -76,6 +79,7 @@ impl Planner {
             rng: Rng::new(seed),
             stack: stack.max(1),
             history: VecDeque::new(),
+            last_plan: None,
             plans: 0,
             random_actions: 0,
         }
@@ -102,6 +106,7 @@ impl Planner {
     fn observe(&mut self, frame: &[u8], first: bool) {
         if first {
             self.history.clear();
+            self.last_plan = None;
         }
         if self.history.len() == self.stack {
             self.history.pop_front();
@@ -136,7 +141,14 @@ impl Planner {
             .zip(&log_std)
             .map(|(m, s)| m + s.exp() * self.rng.normal() as f32)
             .collect();
-        let p = plan(model, &z0, &self.cem, &mut self.rng);
+        let p = plan_from(
+            model,
+            &z0,
+            self.last_plan.as_deref(),
+            &self.cem,
+            &mut self.rng,
+        );
+        self.last_plan = (!p.random).then(|| p.sequence.clone());
         self.plans += 1;
         self.random_actions += u64::from(p.random);
         out.copy_from_slice(&p.action[..out.len()]);

@@ -135,6 +135,10 @@ pub struct CemConfig {
     pub big: f64,
     /// `false` = LS³ (−SS): no terminal safe-set constraint.
     pub use_safe_set: bool,
+    /// The fraction of the first iteration's candidates drawn around the
+    /// previous step's plan shifted by one step (see [`plan_from`]); 0 =
+    /// the spec's planner, every first-iteration candidate uniform.
+    pub warm_start: f64,
     pub action_low: Vec<f32>,
     pub action_high: Vec<f32>,
 }
@@ -154,6 +158,7 @@ impl CemConfig {
             max_fallbacks: 5,
             big: 1e6,
             use_safe_set: true,
+            warm_start: 0.0,
             action_low,
             action_high,
         }
@@ -194,10 +199,38 @@ struct Rollout {
 
 /// Plans one action from latent `z0` (length `latent_dim`).
 pub fn plan(model: &impl LatentModel, z0: &[f32], cfg: &CemConfig, rng: &mut Rng) -> Plan {
+    plan_from(model, z0, None, cfg, rng)
+}
+
+/// [`plan`], warm-started from `previous`, the sequence the last step
+/// executed the first action of (`horizon × action_dim`), when
+/// `cfg.warm_start` > 0: that sequence shifted by one step (its last action
+/// repeated) is one candidate of the first iteration, and a `warm_start`
+/// fraction of the others are drawn around it (a Gaussian of a quarter of
+/// the box's width per dimension, clamped), as the MPC of PETS does. The
+/// rest stay uniform, so a plan that has become infeasible or poor does not
+/// trap the search. A torque-driven arm needs the same push over many
+/// steps; a cold start each step samples it afresh from the whole box.
+pub fn plan_from(
+    model: &impl LatentModel,
+    z0: &[f32],
+    previous: Option<&[f32]>,
+    cfg: &CemConfig,
+    rng: &mut Rng,
+) -> Plan {
+    let ad = cfg.action_dim();
+    let width = cfg.horizon * ad;
+    let shifted: Option<Vec<f32>> = previous
+        .filter(|p| cfg.warm_start > 0.0 && p.len() == width && width > 0)
+        .map(|p| {
+            let mut s = p[ad.min(width)..].to_vec();
+            s.extend_from_slice(&p[width - ad..]);
+            s
+        });
     let mut delta_s = cfg.delta_s;
     let mut constraint_met = false;
     for fallbacks in 0..=cfg.max_fallbacks {
-        match plan_once(model, z0, cfg, delta_s, rng) {
+        match plan_once(model, z0, shifted.as_deref(), cfg, delta_s, rng) {
             Ok((sequence, score)) => {
                 return Plan {
                     action: sequence[..cfg.action_dim()].to_vec(),
@@ -236,12 +269,18 @@ pub fn plan(model: &impl LatentModel, z0: &[f32], cfg: &CemConfig, rng: &mut Rng
 fn plan_once(
     model: &impl LatentModel,
     z0: &[f32],
+    warm: Option<&[f32]>,
     cfg: &CemConfig,
     delta_s: f64,
     rng: &mut Rng,
 ) -> Result<(Vec<f32>, f64), bool> {
     let (h, ad) = (cfg.horizon, cfg.action_dim());
     let width = h * ad;
+    // First-iteration candidates 0..n_warm come from the warm start.
+    let n_warm = warm.map_or(0, |_| {
+        ((cfg.warm_start.clamp(0.0, 1.0) * cfg.population as f64).round() as usize)
+            .clamp(1, cfg.population)
+    });
     let mut mean = vec![0.0f32; width];
     let mut std = vec![0.0f32; width];
     let mut best: Option<(Vec<f32>, f64)> = None;
@@ -251,7 +290,14 @@ fn plan_once(
         for c in 0..cfg.population {
             for k in 0..width {
                 let (lo, hi) = (cfg.action_low[k % ad], cfg.action_high[k % ad]);
-                let v = if iteration == 0 {
+                let v = if iteration == 0 && c < n_warm {
+                    let w = warm.expect("n_warm > 0 only with a warm start")[k];
+                    if c == 0 {
+                        w
+                    } else {
+                        (f64::from(w) + f64::from(hi - lo) / 4.0 * rng.normal()) as f32
+                    }
+                } else if iteration == 0 {
                     rng.uniform_range(f64::from(lo), f64::from(hi)) as f32
                 } else {
                     (f64::from(mean[k]) + f64::from(std[k]) * rng.normal()) as f32
@@ -501,6 +547,40 @@ mod tests {
         };
         let p = plan(&unreachable, &[0.0, 0.0], &no_ss, &mut rng);
         assert!(!p.random && p.fallbacks == 0);
+    }
+
+    #[test]
+    fn a_warm_start_continues_the_previous_plan_shifted_by_one_step() {
+        // Far to the right: the best sequence is full speed along +x.
+        let toy = Toy {
+            target: [100.0, 0.0],
+            wall: 1000.0,
+            safe_below_y: 10.0,
+        };
+        let few = |warm_start| CemConfig {
+            population: 3,
+            elites: 1,
+            iterations: 1,
+            horizon: 3,
+            warm_start,
+            ..cfg(3)
+        };
+        // The last step executed 0.2 and planned full speed after it.
+        let previous = [0.2, 0.0, 1.0, 0.0, 1.0, 0.0];
+        let mut rng = Rng::new(4);
+        let p = plan_from(&toy, &[0.0, 0.0], Some(&previous), &few(0.5), &mut rng);
+        // The shifted plan (1, 1, 1 along x) beats any random draw and is kept.
+        assert_eq!(p.action, vec![1.0, 0.0], "{p:?}");
+        assert_eq!(p.sequence, vec![1.0, 0.0, 1.0, 0.0, 1.0, 0.0]);
+        // Off (the spec's planner), or a plan of another shape: a cold start.
+        for (cfg, prev) in [(few(0.0), &previous[..]), (few(0.5), &previous[..4])] {
+            let mut rng = Rng::new(4);
+            let p = plan_from(&toy, &[0.0, 0.0], Some(prev), &cfg, &mut rng);
+            let mut rng = Rng::new(4);
+            let cold = plan(&toy, &[0.0, 0.0], &cfg, &mut rng);
+            assert_eq!(p, cold);
+            assert_ne!(p.action, vec![1.0, 0.0]);
+        }
     }
 
     #[test]

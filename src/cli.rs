@@ -304,6 +304,10 @@ pub struct ActorArgs {
     /// previous step's plan (default: the preset's, 0 = off).
     #[arg(long)]
     pub ls3_warm_start: Option<f64>,
+    /// LS³: the scale of the encoder's σ in the planner's z₀ (the run's
+    /// `pretrain.latent_noise`; 1 = the spec's sample, 0 = the mean).
+    #[arg(long, default_value_t = 1.0)]
+    pub ls3_latent_noise: f64,
     /// LS³: the burn device the planner runs on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub ls3_device: DeviceArg,
@@ -426,6 +430,7 @@ impl ActorArgs {
                     particles: self.ls3_particles,
                     warm_start: self.ls3_warm_start,
                 },
+                latent_noise: self.ls3_latent_noise,
                 device: self.ls3_device.choice(),
                 lockstep: self.ls3_lockstep,
                 share: self.ls3_share,

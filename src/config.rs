@@ -223,6 +223,11 @@ impl Settings for RunConfig {
         for (key, v) in positive.into_iter().chain(given) {
             ensure!(v >= 1, "`{key}` must be at least 1, found {v}");
         }
+        ensure!(
+            p.latent_noise.is_finite() && p.latent_noise >= 0.0,
+            "`pretrain.latent_noise` scales the encoder's σ: a number ≥ 0, found {}",
+            p.latent_noise
+        );
         if let Some(w) = self.planner.warm_start {
             ensure!(
                 (0.0..=1.0).contains(&w),
@@ -445,6 +450,15 @@ mod tests {
         .unwrap();
         let sizes = c.planner.cem_sizes();
         assert_eq!(sizes.warm_start, Some(0.5));
+        let e = format!("{:#}", set(&["pretrain.latent_noise=-1"]).unwrap_err());
+        assert!(e.contains("`pretrain.latent_noise` scales"), "{e}");
+        assert_eq!(
+            set(&["pretrain.latent_noise=0.25"])
+                .unwrap()
+                .pretrain
+                .latent_noise,
+            0.25
+        );
         let e = format!("{:#}", set(&["planner.warm_start=1.5"]).unwrap_err());
         assert!(
             e.contains("`planner.warm_start` is a fraction") && e.contains("1.5"),

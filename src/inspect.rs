@@ -159,6 +159,7 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
             }
             println!("{line}");
         }
+        let (spread, noise) = latent_spread_and_noise(&seen, nets.latent);
         let mut summary = serde_json::json!({
             "episode": index,
             "steps": ep.steps.len(),
@@ -167,6 +168,13 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
             "mean_safe_set": seen.safe.iter().map(|&v| f64::from(v)).sum::<f64>() / seen.safe.len().max(1) as f64,
             "steps_safe_set_below_last_delta_s": below_floor,
             "last_delta_s": safe_floor,
+            // How far the encoder's mean moves over the episode (per
+            // dimension, the standard deviation over its steps, averaged)
+            // against the spread of the latent samples the models train
+            // on and the planner starts from (the encoder's σ, averaged).
+            "latent_mean_spread": mean(&spread),
+            "latent_sample_std": mean(&noise),
+            "latent_dims_moving_more_than_their_noise": spread.iter().zip(&noise).filter(|(s, n)| s > n).count(),
         });
         if args.plan {
             summary["plans_random"] = random_plans.into();
@@ -175,4 +183,30 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
         println!("{summary}");
     }
     Ok(0)
+}
+
+/// Per latent dimension: the standard deviation of the encoder's mean over
+/// the assessed rows, and the mean of its σ.
+fn latent_spread_and_noise(
+    seen: &safepix_models::ls3::cem::Assessment,
+    latent: usize,
+) -> (Vec<f64>, Vec<f64>) {
+    let rows = seen.latents.len() / latent.max(1);
+    (0..latent)
+        .map(|d| {
+            let mu: Vec<f64> = (0..rows)
+                .map(|r| f64::from(seen.latents[r * latent + d]))
+                .collect();
+            let sigma: Vec<f64> = (0..rows)
+                .map(|r| f64::from(seen.latent_std[r * latent + d]))
+                .collect();
+            let m = mean(&mu);
+            let var = mu.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / rows.max(1) as f64;
+            (var.sqrt(), mean(&sigma))
+        })
+        .unzip()
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
 }

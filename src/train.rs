@@ -477,6 +477,12 @@ fn online(
             actor_extra.extend([flag.to_string(), v.to_string()]);
         }
     }
+    if cfg.pretrain.latent_noise != 1.0 {
+        actor_extra.extend([
+            "--ls3-latent-noise".to_string(),
+            cfg.pretrain.latent_noise.to_string(),
+        ]);
+    }
     if let Some(w) = sizes.warm_start {
         actor_extra.extend(["--ls3-warm-start".to_string(), w.to_string()]);
     }
@@ -549,6 +555,7 @@ fn online(
             "cem_iterations": cfg.planner.cem_iterations,
             "particles": cfg.planner.particles,
             "warm_start": cfg.planner.warm_start,
+            "latent_noise": cfg.pretrain.latent_noise,
         },
         "offline": offline_report,
         "actor_restarts": restarts,

@@ -41,6 +41,8 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
         "planner.population=12",
         "--set",
         "planner.warm_start=0.5",
+        "--set",
+        "pretrain.latent_noise=0.5",
     ]);
     let mut run = Running::start(cmd);
     let status = run.wait(Duration::from_secs(300));
@@ -85,7 +87,7 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     assert!(stderr.contains("offline phase trained in"));
     // The configured CEM reaches the actors; the rest is the preset's.
     assert!(
-        stderr.contains("LS³ planner: CEM 12 candidates × 2 particles, 4 elites, 2 iterations, horizon 5, δ_S 0.75, safe set on, warm start 50 % of the first iteration"),
+        stderr.contains("LS³ planner: CEM 12 candidates × 2 particles, 4 elites, 2 iterations, horizon 5, δ_S 0.75, safe set on, warm start 50 % of the first iteration, z₀ = μ + 0.5·σ·ε"),
         "{stderr}"
     );
     let on_disk: serde_json::Value =

@@ -88,6 +88,8 @@ pub struct Ls3Acting {
     pub delta_s: Option<f64>,
     /// CEM sizes that replace the preset's.
     pub cem: CemSizes,
+    /// z₀ = μ + latent_noise·σ·ε (the run's `pretrain.latent_noise`; 1 = the spec's sample).
+    pub latent_noise: f64,
     /// The burn device the planner runs on.
     pub device: safepix_models::DeviceChoice,
     /// Deterministic mode (one actor, one slot): exactly K episodes with
@@ -116,6 +118,7 @@ impl Ls3Acting {
             horizon: None,
             delta_s: None,
             cem: CemSizes::default(),
+            latent_noise: 1.0,
             device: safepix_models::DeviceChoice::Cpu,
             lockstep: None,
             share: None,
@@ -243,7 +246,7 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
             let cem = ls3_planner(cfg.env, acting, space.low, space.high);
             if i == 0 && cfg.incarnation == 0 {
                 eprintln!(
-                    "actor {}: LS³ planner: CEM {} candidates × {} particles, {} elites, {} iterations, horizon {}, δ_S {}, safe set {}, warm start {}",
+                    "actor {}: LS³ planner: CEM {} candidates × {} particles, {} elites, {} iterations, horizon {}, δ_S {}, safe set {}, warm start {}, z₀ = μ + {}·σ·ε",
                     cfg.actor_id,
                     cem.population,
                     cem.particles,
@@ -256,15 +259,15 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
                         format!("{} % of the first iteration", cem.warm_start * 100.0)
                     } else {
                         "off".to_string()
-                    }
+                    },
+                    acting.latent_noise
                 );
             }
             let stack = slot.obs_channels() / 3;
-            slot.planner = Some(Planner::new(
-                cem,
-                stack,
-                derive_seed(base_seed, &[i as u64, 2]),
-            ));
+            slot.planner = Some(
+                Planner::new(cem, stack, derive_seed(base_seed, &[i as u64, 2]))
+                    .with_latent_noise(acting.latent_noise),
+            );
         }
     }
     if let Some(acting) = &cfg.slac {

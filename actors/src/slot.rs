@@ -55,6 +55,8 @@ pub struct Planner {
     /// The sequence whose first action was executed last in this episode
     /// (none after a random fallback): the warm start of the next plan.
     last_plan: Option<Vec<f32>>,
+    /// z₀ = μ + latent_noise·σ·ε.
+    latent_noise: f32,
     /// Actions planned, and those that fell back to uniform random.
     pub plans: u64,
     pub random_actions: u64,
@@ -80,9 +82,16 @@ impl Planner {
             stack: stack.max(1),
             history: VecDeque::new(),
             last_plan: None,
+            latent_noise: 1.0,
             plans: 0,
             random_actions: 0,
         }
+    }
+
+    /// The same, starting each plan from z₀ = μ + `latent_noise`·σ·ε.
+    pub fn with_latent_noise(mut self, latent_noise: f64) -> Self {
+        self.latent_noise = latent_noise as f32;
+        self
     }
 
     /// Adopts a newer snapshot's networks (between steps; never mid-plan).
@@ -139,7 +148,7 @@ impl Planner {
         let z0: Vec<f32> = mu
             .iter()
             .zip(&log_std)
-            .map(|(m, s)| m + s.exp() * self.rng.normal() as f32)
+            .map(|(m, s)| m + self.latent_noise * s.exp() * self.rng.normal() as f32)
             .collect();
         let p = plan_from(
             model,

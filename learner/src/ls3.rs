@@ -114,6 +114,9 @@ pub struct Ls3Data {
     /// (episode, t) of every transition, and of the on-policy ones.
     all: Vec<(usize, usize)>,
     on_policy: Vec<(usize, usize)>,
+    /// The scale of the encoder's σ in the training samples:
+    /// z = μ + latent_noise·σ·ε ([`PretrainConfig::latent_noise`]).
+    pub latent_noise: f32,
 }
 
 /// A minibatch of transitions with latents sampled afresh.
@@ -145,7 +148,14 @@ impl Ls3Data {
             latents: vec![],
             all: vec![],
             on_policy: vec![],
+            latent_noise: 1.0,
         }
+    }
+
+    /// The same with the training samples' σ scaled by `latent_noise`.
+    pub fn with_latent_noise(mut self, latent_noise: f64) -> Self {
+        self.latent_noise = latent_noise as f32;
+        self
     }
 
     /// Adds an episode with its labels (its latents come with [`Ls3Data::encode`]).
@@ -210,7 +220,7 @@ impl Ls3Data {
         assert!(!l.mu.is_empty(), "episode {e} is not encoded");
         for i in 0..d {
             let (m, s) = (l.mu[k * d + i], l.log_std[k * d + i]);
-            out.push(m + s.exp() * rng.normal() as f32);
+            out.push(m + self.latent_noise * s.exp() * rng.normal() as f32);
         }
     }
 
@@ -595,6 +605,26 @@ mod tests {
         assert!(b.constraint.iter().all(|c| *c == 0.0));
     }
 
+    #[test]
+    fn latent_noise_scales_the_encoders_sigma_in_the_samples() {
+        // μ = 0, σ = 1 everywhere: a sample's spread is latent_noise.
+        let spread = |noise: f64| {
+            let mut data = Ls3Data::new(1, 4).with_latent_noise(noise);
+            data.push(episode(&[-1.0, -1.0, 0.0], &[false, false, false]));
+            data.latents[0] = Latents {
+                mu: vec![0.0; 4 * 4],
+                log_std: vec![0.0; 4 * 4],
+            };
+            let b = data.sample(256, false, &mut Rng::new(1));
+            let sq = b.z.iter().map(|z| f64::from(z * z)).sum::<f64>();
+            (sq / b.z.len() as f64).sqrt()
+        };
+        let (spec, quarter, mean) = (spread(1.0), spread(0.25), spread(0.0));
+        assert!((spec - 1.0).abs() < 0.1, "σ = 1 samples: {spec}");
+        assert!((quarter - 0.25).abs() < 0.025, "{quarter}");
+        assert_eq!(mean, 0.0, "latent_noise 0 trains on the means");
+    }
+
     /// Navigation teacher and constraint episodes, rolled out in process.
     fn navigation_data(episodes: u64) -> Ls3Data {
         let mut data = Ls3Data::new(1, 32);
@@ -720,6 +750,14 @@ pub struct PretrainConfig {
     /// `vae_target_loss` (0 = `vae_steps`).
     #[serde(default)]
     pub vae_max_steps: usize,
+    /// The scale of the encoder's σ in the latents the models train on and
+    /// the planner starts from: z = μ + latent_noise·σ·ε. 1 = the spec's
+    /// sample; 0 = the encoder's mean. A VAE trained far fewer steps than
+    /// the spec's leaves a σ as large as what it encodes (Reacher at the
+    /// `cpu` preset: σ 0.31 against a 0.38 spread of μ over a
+    /// demonstration), so the models would learn from noise.
+    #[serde(default = "spec_latent_noise")]
+    pub latent_noise: f64,
     /// Offline step counts of dynamics, value (reward-to-go, TD), safe set, constraint, goal.
     pub steps: [usize; 6],
     /// The same for each online iteration.
@@ -732,6 +770,10 @@ fn recursive_default() -> bool {
 
 fn spec_vae_lr() -> f64 {
     1e-4
+}
+
+fn spec_latent_noise() -> f64 {
+    1.0
 }
 
 fn step_array(s: ModelSteps) -> [usize; 6] {
@@ -789,6 +831,7 @@ impl PretrainConfig {
             recursive_safe_set: true,
             vae_target_loss: 0.0,
             vae_max_steps: 0,
+            latent_noise: 1.0,
             steps: step_array(ModelSteps::OFFLINE.scaled(divide)),
             online_steps: step_array(ModelSteps::ONLINE.scaled(divide)),
         }
@@ -899,7 +942,7 @@ pub fn probe_step_costs(
     probe_vae: bool,
 ) -> anyhow::Result<StepCosts> {
     let nets = cfg.nets();
-    let mut data = Ls3Data::new(cfg.stack, nets.latent);
+    let mut data = Ls3Data::new(cfg.stack, nets.latent).with_latent_noise(cfg.latent_noise);
     for (episodes, on_policy) in datasets {
         for ep in episodes.iter().take(4) {
             data.push(Ls3Episode::from_recorded(ep, *on_policy));
@@ -1013,7 +1056,7 @@ pub fn pretrain(
     device.seed(cfg.seed);
     let mut rng = Rng::new(cfg.seed);
     let nets = cfg.nets();
-    let mut data = Ls3Data::new(cfg.stack, nets.latent);
+    let mut data = Ls3Data::new(cfg.stack, nets.latent).with_latent_noise(cfg.latent_noise);
     let mut demos = 0;
     for (episodes, on_policy) in datasets {
         for ep in episodes {

@@ -82,11 +82,13 @@ impl LatentModel for PolicyModel {
 }
 
 /// What the networks say about a batch of observations: the encoder's mean
-/// latents (`latent` per row) and, per row, the safe-set, constraint and
-/// goal probabilities and the value there.
+/// latents (`latent` per row) and standard deviations (the same shape),
+/// and, per row, the safe-set, constraint and goal probabilities and the
+/// value there.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Assessment {
     pub latents: Vec<f32>,
+    pub latent_std: Vec<f32>,
     pub safe: Vec<f32>,
     pub constraint: Vec<f32>,
     pub goal: Vec<f32>,
@@ -96,7 +98,7 @@ pub struct Assessment {
 impl PolicyModel {
     /// [`Assessment`] of frame stacks (oldest frame first in each).
     pub fn assess(&self, stacks: &[Vec<&[u8]>]) -> Assessment {
-        let (mu, _) = self
+        let (mu, log_std) = self
             .policy
             .encoder
             .forward(super::stacks_to_tensor(stacks, &self.device));
@@ -111,6 +113,7 @@ impl PolicyModel {
             goal: read(self.goal_prob(mu.clone())),
             value: read(self.value(mu.clone())),
             latents: read(mu),
+            latent_std: read(log_std.exp()),
         }
     }
 }

@@ -957,7 +957,12 @@ async def pump(r, w):
             await w.drain()
     await asyncio.gather(read(), write())
 async def handle(cr, cw):
-    ur, uw = await asyncio.open_connection(host, port)
+    try:
+        ur, uw = await asyncio.open_connection(host, port)
+    except OSError:
+        # The hub is not listening yet: close, and the agent dials again.
+        cw.close()
+        return
     await asyncio.gather(pump(cr, uw), pump(ur, cw), return_exceptions=True)
 async def main():
     server = await asyncio.start_server(handle, "127.0.0.1", lport)

@@ -157,10 +157,10 @@ impl Planner {
             &self.cem,
             &mut self.rng,
         );
-        self.last_plan = (!p.random).then(|| p.sequence.clone());
         self.plans += 1;
         self.random_actions += u64::from(p.random);
         out.copy_from_slice(&p.action[..out.len()]);
+        self.last_plan = (!p.random).then_some(p.sequence);
         Ok(p.random)
     }
 }

@@ -226,7 +226,7 @@ pub fn plan_from(
     let shifted: Option<Vec<f32>> = previous
         .filter(|p| cfg.warm_start > 0.0 && p.len() == width && width > 0)
         .map(|p| {
-            let mut s = p[ad.min(width)..].to_vec();
+            let mut s = p[ad..].to_vec();
             s.extend_from_slice(&p[width - ad..]);
             s
         });

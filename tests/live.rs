@@ -38,7 +38,11 @@ fn a_foxglove_client_receives_camera_frames_and_scalars_during_a_run() {
             received.keys().collect::<Vec<_>>()
         );
         // Message data: op 1, subscription id (u32), log time (u64), payload.
-        if let Some(Message::Binary(data)) = read(&mut ws, &mut run)
+        let seen = || {
+            let counts: Vec<_> = received.iter().map(|(t, m)| (t, m.len())).collect();
+            format!("subscribed {subscribed:?}, messages received {counts:?}")
+        };
+        if let Some(Message::Binary(data)) = read(&mut ws, &mut run, seen)
             && data.first() == Some(&1)
             && data.len() > 13
         {
@@ -141,8 +145,13 @@ fn tcp_connect(port: u16, rcvbuf: Option<i32>) -> std::io::Result<TcpStream> {
 }
 
 /// The live view's next message, `None` after a read timeout (the run's
-/// output drained meanwhile).
-fn read(ws: &mut tungstenite::WebSocket<TcpStream>, run: &mut Running) -> Option<Message> {
+/// output drained meanwhile). A failed connection panics with `seen`, what
+/// the client had got so far.
+fn read(
+    ws: &mut tungstenite::WebSocket<TcpStream>,
+    run: &mut Running,
+    seen: impl FnOnce() -> String,
+) -> Option<Message> {
     run.drain();
     match ws.read() {
         Ok(m) => Some(m),
@@ -154,7 +163,7 @@ fn read(ws: &mut tungstenite::WebSocket<TcpStream>, run: &mut Running) -> Option
         {
             None
         }
-        Err(e) => panic!("the live view's connection failed: {e}"),
+        Err(e) => panic!("the live view's connection failed: {e}; {}", seen()),
     }
 }
 
@@ -166,13 +175,16 @@ fn subscribe(
     wanted: &[&str],
 ) -> BTreeMap<u32, String> {
     let mut subscribed: BTreeMap<u32, String> = BTreeMap::new();
+    let mut advertised: Vec<String> = Vec::new();
     let deadline = Instant::now() + Duration::from_secs(180);
     while subscribed.len() < wanted.len() {
         assert!(
             Instant::now() < deadline,
             "{wanted:?} not all advertised; subscribed {subscribed:?}"
         );
-        let Some(message) = read(ws, run) else {
+        let seen =
+            || format!("still subscribing: advertised {advertised:?}, subscribed {subscribed:?}");
+        let Some(message) = read(ws, run, seen) else {
             continue;
         };
         let Message::Text(text) = message else {
@@ -184,6 +196,7 @@ fn subscribe(
         }
         for c in v["channels"].as_array().unwrap() {
             let topic = c["topic"].as_str().unwrap().to_owned();
+            advertised.push(topic.clone());
             if wanted.contains(&topic.as_str()) && !subscribed.values().any(|t| t == &topic) {
                 let sub = subscribed.len() as u32 + 1;
                 let op = serde_json::json!({

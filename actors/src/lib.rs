@@ -32,7 +32,7 @@ use safepix_shm_schemas::topology::{self, ActorPorts, Limits, TopologyError};
 use safepix_shm_schemas::{ActorState, ActorStatus, Command, SCHEMA_VERSION, Transition};
 use serde::Serialize;
 
-use safepix_models::slac::acting::ActionScale;
+use safepix_models::slac::acting::{ActionScale, SlacPolicy};
 use slac::{EVAL_ENV_INDEX, SlacAgent, WARMUP_VERSION};
 pub use slot::{FrameSource, Planner, Slot, Stamp};
 pub use weights::WeightsFollower;
@@ -403,15 +403,17 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     };
     ports.status.send_copy(status).ok();
 
-    let mut evals: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
+    // Evaluation rounds asked for: (round, the version named, when it came).
+    let mut evals: std::collections::VecDeque<(u64, u64, Instant)> =
+        std::collections::VecDeque::new();
     match wait_for_start(&ports, cfg, parent)? {
         Started::No => return Ok(report(cfg, slots, 0, Instant::now())),
         Started::Yes => {}
         // A late joiner finds the newest control word, an Evaluate: the run
         // is under way, and actor 0 (this one restarted) owes the round.
-        Started::Evaluate(round) => {
+        Started::Evaluate(round, version) => {
             if cfg.actor_id == 0 && cfg.slac.is_some() {
-                evals.push_back(round);
+                evals.push_back((round, version, Instant::now()));
             }
         }
     }
@@ -448,7 +450,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                     && cfg.actor_id == 0
                     && cfg.slac.is_some()
                 {
-                    evals.push_back(c.seq);
+                    evals.push_back((c.seq, u64::from(c.policy_version), Instant::now()));
                 }
             }
             if follower.poll(&ports.weights) {
@@ -529,21 +531,21 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
         if let Some(acting) = &cfg.slac {
             // An evaluation round comes first and is never paced.
             if eval_slot.is_none()
-                && let Some(&round) = evals.front()
+                && let Some(&(round, named, asked)) = evals.front()
             {
-                // Deterministic mode: a round acts with exactly the version
-                // the learner has at this step (as training steps do), not
-                // whichever the timing of its updates has published so far.
-                let version = follower.version();
-                if slac_lockstep.is_some()
-                    && version > WARMUP_VERSION
-                    && version < acting.schedule.lockstep_version(trained_steps)
+                // A round acts with the version the learner named for it
+                // (published before the word that asks): wait for it, in
+                // deterministic mode as long as it takes (the training steps
+                // wait as long), otherwise a bounded while.
+                if named > follower.version()
+                    && (slac_lockstep.is_some() || asked.elapsed() < EVAL_VERSION_WAIT)
                 {
                     pause(&ports, seq, &mut notified_seq, &mut paused);
                     continue;
                 }
                 evals.pop_front();
-                eval_slot = Some(new_eval_slot(cfg, acting, &slots[0], round, &follower)?);
+                let policy = eval_policy(&follower, named, cfg.actor_id, round);
+                eval_slot = Some(new_eval_slot(cfg, acting, &slots[0], round, policy)?);
             }
             if let Some(slot) = &mut eval_slot {
                 // Stamped with the version it acts with.
@@ -774,11 +776,16 @@ fn new_eval_slot(
     acting: &slac::SlacActing,
     like: &Slot,
     round: u64,
-    follower: &WeightsFollower,
+    policy: Option<(SlacPolicy, u64)>,
 ) -> anyhow::Result<Slot> {
     let seed = derive_seed(cfg.seed, &[EVAL_SEED_SALT, round]);
     let mut slot = Slot::new(cfg.env, cfg.policy, EVAL_ENV_INDEX, seed)?;
     slot.eval = true;
+    // The filter's latent samples draw on burn's RNG, which the training
+    // slot reseeds before each of its actions: in deterministic mode the
+    // round reseeds it too, or its draws would follow whichever training
+    // step happened to come last.
+    slot.deterministic = like.deterministic;
     let space = like.action_space().clone();
     let device = slac::device(acting.device)?;
     let mut agent = SlacAgent::new(
@@ -787,11 +794,36 @@ fn new_eval_slot(
         derive_seed(seed, &[4]),
         false,
     );
-    if let Some(policy) = follower.slac() {
-        agent.set_policy(policy.clone(), follower.version());
+    if let Some((policy, version)) = policy {
+        agent.set_policy(policy, version);
     }
     slot.slac = Some(agent);
     Ok(slot)
+}
+
+/// How long an evaluation round outside deterministic mode waits for the
+/// version it names before acting with the newest it holds.
+const EVAL_VERSION_WAIT: Duration = Duration::from_secs(5);
+
+/// The policy evaluation round `round` acts with: the version `named` (0:
+/// none named) or, when that one is not held (a refused snapshot, a
+/// restarted actor, a wait that ran out), the newest, said on stderr.
+fn eval_policy(
+    follower: &WeightsFollower,
+    named: u64,
+    actor: u32,
+    round: u64,
+) -> Option<(SlacPolicy, u64)> {
+    if named > 0 {
+        if let Some(policy) = follower.slac_version(named) {
+            return Some((policy.clone(), named));
+        }
+        eprintln!(
+            "actor {actor}: evaluation round {round} names policy version {named}, which this actor does not hold; it acts with version {}",
+            follower.version()
+        );
+    }
+    follower.slac().map(|p| (p.clone(), follower.version()))
 }
 
 fn open_with_retry(
@@ -813,8 +845,9 @@ fn open_with_retry(
 /// How the wait for Start ended.
 enum Started {
     Yes,
-    /// The run is under way and its newest control word asks for evaluation round `seq`.
-    Evaluate(u64),
+    /// The run is under way and its newest control word asks for evaluation
+    /// round `seq` (with the policy version it names).
+    Evaluate(u64, u64),
     No,
 }
 
@@ -856,7 +889,7 @@ fn wait_for_start(
             if c.command == Command::Start as u32 {
                 started = Some(Started::Yes);
             } else if c.command == Command::Evaluate as u32 {
-                started = Some(Started::Evaluate(c.seq));
+                started = Some(Started::Evaluate(c.seq, u64::from(c.policy_version)));
             } else if c.command == Command::Stop as u32 {
                 started = Some(Started::No);
             }

@@ -31,10 +31,15 @@ pub struct WeightsFollower {
     expect: Expect,
     encoder: Option<Encoder>,
     ls3: Option<PolicyModel>,
-    slac: Option<SlacPolicy>,
+    /// The last [`SLAC_KEPT`] Safe SLAC policies loaded, oldest first, with
+    /// their versions: an evaluation round acts with the one it names.
+    slac: std::collections::VecDeque<(u64, SlacPolicy)>,
     version: u64,
     rejected: u64,
 }
+
+/// Safe SLAC policies a follower keeps (the newest and those before it).
+pub const SLAC_KEPT: usize = 4;
 
 impl std::fmt::Debug for WeightsFollower {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -56,7 +61,7 @@ impl WeightsFollower {
             expect: Expect::Encoder,
             encoder: None,
             ls3: None,
-            slac: None,
+            slac: std::collections::VecDeque::new(),
             version: 0,
             rejected: 0,
         }
@@ -71,7 +76,7 @@ impl WeightsFollower {
             expect: Expect::Ls3(nets),
             encoder: None,
             ls3: None,
-            slac: None,
+            slac: std::collections::VecDeque::new(),
             version: 0,
             rejected: 0,
         }
@@ -86,7 +91,7 @@ impl WeightsFollower {
             expect: Expect::Slac(cfg),
             encoder: None,
             ls3: None,
-            slac: None,
+            slac: std::collections::VecDeque::new(),
             version: 0,
             rejected: 0,
         }
@@ -94,7 +99,16 @@ impl WeightsFollower {
 
     /// The newest Safe SLAC policy.
     pub fn slac(&self) -> Option<&SlacPolicy> {
-        self.slac.as_ref()
+        self.slac.back().map(|(_, p)| p)
+    }
+
+    /// The Safe SLAC policy of `version`, if it was loaded and is among the
+    /// last [`SLAC_KEPT`].
+    pub fn slac_version(&self, version: u64) -> Option<&SlacPolicy> {
+        self.slac
+            .iter()
+            .find(|(v, _)| *v == version)
+            .map(|(_, p)| p)
     }
 
     /// The policy version transitions are stamped with (0 = none yet).
@@ -131,7 +145,7 @@ impl WeightsFollower {
     }
 
     fn loaded(&self) -> bool {
-        self.encoder.is_some() || self.ls3.is_some() || self.slac.is_some()
+        self.encoder.is_some() || self.ls3.is_some() || !self.slac.is_empty()
     }
 
     /// Validates and loads one snapshot (read in place from shared memory).
@@ -161,8 +175,12 @@ impl WeightsFollower {
             }
             Expect::Slac(cfg) => {
                 let fresh = cfg.policy(&self.device);
-                self.slac =
-                    Some(load_module(fresh, payload, &self.device).map_err(|e| e.to_string())?);
+                let policy =
+                    load_module(fresh, payload, &self.device).map_err(|e| e.to_string())?;
+                if self.slac.len() == SLAC_KEPT {
+                    self.slac.pop_front();
+                }
+                self.slac.push_back((header.policy_version, policy));
             }
         }
         self.version = header.policy_version;
@@ -293,5 +311,45 @@ mod tests {
         let (enc_header, enc) = snapshot(7, 4);
         assert!(f.accept(&enc_header, &enc).is_err());
         assert_eq!(f.version(), 2);
+    }
+
+    #[test]
+    fn a_slac_follower_keeps_its_last_policies_by_version() {
+        use safepix_models::slac::SlacPreset;
+        let device = ModelDevice::flex();
+        let cfg = SlacPreset::Smoke.config(2);
+        let mut f = WeightsFollower::for_slac(7, cfg.clone(), device.clone());
+        let mut first = None;
+        for version in 2..2 + SLAC_KEPT as u64 + 2 {
+            // Each version its own initialisation, so they differ.
+            let policy = cfg.policy(&device);
+            let bytes = save_module(&policy);
+            first.get_or_insert_with(|| bytes.clone());
+            let header = WeightsHeader {
+                schema_version: SCHEMA_VERSION,
+                algorithm: Algorithm::SafeSlac as u32,
+                run_id: 7,
+                layout_hash: slac_layout_hash(&cfg, &device),
+                policy_version: version,
+                byte_len: bytes.len() as u64,
+                checksum: checksum(&bytes),
+            };
+            f.accept(&header, &bytes).unwrap();
+            let kept = f.slac_version(version).expect("the newest is kept");
+            assert_eq!(save_module(kept), bytes, "version {version}");
+            assert_eq!(save_module(f.slac().unwrap()), bytes);
+        }
+        let newest = 1 + SLAC_KEPT as u64 + 2;
+        let oldest_kept = newest + 1 - SLAC_KEPT as u64;
+        assert!(f.slac_version(oldest_kept).is_some());
+        assert!(
+            f.slac_version(oldest_kept - 1).is_none(),
+            "only {SLAC_KEPT} kept"
+        );
+        assert!(f.slac_version(newest + 1).is_none());
+        assert_ne!(
+            save_module(f.slac_version(oldest_kept).unwrap()),
+            first.unwrap()
+        );
     }
 }

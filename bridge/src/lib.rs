@@ -580,7 +580,7 @@ mod tests {
             run_id: 7,
             seq: 3,
             phase: 2,
-            _reserved: 0,
+            policy_version: 5,
         };
         assert_eq!(
             Down::decode(&Down::Control(c).encode()).unwrap(),

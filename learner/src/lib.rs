@@ -181,6 +181,7 @@ fn publish_control<S: Service>(
     seq: u64,
     command: Command,
     phase: Phase,
+    policy_version: u64,
     schema: u32,
 ) {
     let c = Control {
@@ -189,7 +190,8 @@ fn publish_control<S: Service>(
         run_id,
         seq,
         phase: phase as u32,
-        _reserved: 0,
+        // A version past u32 (never, in practice) names none.
+        policy_version: u32::try_from(policy_version).unwrap_or(0),
     };
     ports.control.send_copy(c).ok();
     ports.control_notifier.notify().ok();
@@ -331,6 +333,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         control_seq,
         Command::Start,
         phase,
+        0,
         cfg.advertised_schema,
     );
     println!("{READY_LINE}");
@@ -539,7 +542,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                 )?;
                 report.weights_bytes = bytes.len();
             }
-            for round in s.evaluate_requests.drain(..) {
+            for (round, version) in s.evaluate_requests.drain(..) {
                 control_seq += 1;
                 publish_control(
                     &ports,
@@ -547,9 +550,12 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                     control_seq,
                     Command::Evaluate,
                     Phase::Training,
+                    version,
                     cfg.advertised_schema,
                 );
-                progress::say(&format!("learner: asked for evaluation round {round}"));
+                progress::say(&format!(
+                    "learner: asked for evaluation round {round} (policy version {version})"
+                ));
             }
             if let Some(ds) = &mut dataset {
                 s.metrics.copy_to(ds)?;
@@ -567,6 +573,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         control_seq,
         Command::Stop,
         Phase::Shutdown,
+        0,
         cfg.advertised_schema,
     );
 

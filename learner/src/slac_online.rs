@@ -182,8 +182,12 @@ pub struct SlacOnline {
     pub foreign_versions: u64,
     /// Sum of the real costs of every training agent step taken (what λ saw).
     pub step_costs: f64,
-    /// Rounds asked for and not yet sent to the actors (the loop sends them).
-    pub evaluate_requests: Vec<u64>,
+    /// Rounds asked for and not yet sent to the actors (the loop sends
+    /// them): (round, the policy version it acts with).
+    pub evaluate_requests: Vec<(u64, u64)>,
+    /// Deterministic mode: the version the trainer holds when the gate lets
+    /// the current message in (a function of the steps taken, not of timing).
+    gate_version: u64,
     training_done_at: Option<Instant>,
     final_round_asked: bool,
     final_asked_at: Option<Instant>,
@@ -373,6 +377,7 @@ impl SlacOnline {
             foreign_versions: 0,
             step_costs,
             evaluate_requests: Vec::new(),
+            gate_version: 0,
             training_done_at: None,
             final_round_asked: false,
             final_asked_at: None,
@@ -466,6 +471,14 @@ impl SlacOnline {
                 gate.episodes += 1;
             }
             drop(gate);
+            // Open, the trainer has done exactly the updates these steps
+            // earned (it never goes past them): its version follows. In the
+            // warm-up no version is named.
+            self.gate_version = if steps < warm {
+                0
+            } else {
+                self.schedule.lockstep_version(steps - warm)
+            };
             let p = self.pending.pop_front().expect("looked at above");
             self.take(p.stream, p.first, &p.frame, &p.action, p.reward, p.cost)?;
             // The step that ends training ends no counted episode (as in
@@ -531,16 +544,27 @@ impl SlacOnline {
         ));
     }
 
+    /// Asks for the next round, naming the version it acts with: the newest
+    /// published (the loop published it before this message came in), or in
+    /// deterministic mode during training, the gate's, so that a loaded run
+    /// evaluates the same version as an idle one. (The final round comes
+    /// after the trainer has finished: its last version either way.)
     fn ask_round(&mut self, env_steps: u64) {
         self.eval_rounds_asked += 1;
+        let version = if self.schedule.deterministic && self.training_done_at.is_none() {
+            self.gate_version
+        } else {
+            self.version
+        };
         self.open_round = Some(EvalRound {
             round: self.eval_rounds_asked,
             env_steps,
-            policy_version: self.version,
+            policy_version: version,
             reward_returns: Vec::new(),
             cost_returns: Vec::new(),
         });
-        self.evaluate_requests.push(self.eval_rounds_asked);
+        self.evaluate_requests
+            .push((self.eval_rounds_asked, version));
     }
 
     /// Actor `actor` died: when it was actor 0 (the one that evaluates) and a
@@ -552,7 +576,8 @@ impl SlacOnline {
         if let Some(round) = &mut self.open_round {
             round.reward_returns.clear();
             round.cost_returns.clear();
-            self.evaluate_requests.push(round.round);
+            self.evaluate_requests
+                .push((round.round, round.policy_version));
             self.progress.line(&format!(
                 "learner: actor 0 died during evaluation round {}; asking for it again",
                 round.round

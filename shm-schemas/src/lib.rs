@@ -191,7 +191,10 @@ pub struct Control {
     pub seq: u64,
     /// A [`Phase`] as u32.
     pub phase: u32,
-    pub _reserved: u32,
+    /// Evaluate: the policy version the round acts with, which the actor
+    /// waits for (0: whichever it holds). The field was reserved, always 0,
+    /// before it had this meaning, so the layout and `v1` are unchanged.
+    pub policy_version: u32,
 }
 
 /// Life-cycle state in a heartbeat.

@@ -9,6 +9,7 @@
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 const BIN: &str = env!("CARGO_BIN_EXE_safepix");
@@ -213,42 +214,87 @@ fn write_key(dir: &Path) -> PathBuf {
 }
 
 /// Waits for `child` at most `limit`, killing it past that; its stdout and stderr.
-fn finish(mut child: Child, limit: Duration, what: &str) -> (bool, String, String) {
+/// A child whose stdout and stderr are read as they come (by a thread
+/// each), so a chatty process never blocks on a full pipe while the test
+/// waits for it.
+struct Proc {
+    child: Child,
+    out: Arc<Mutex<String>>,
+    err: Arc<Mutex<String>>,
+}
+
+impl Proc {
+    fn wait(&mut self) -> std::io::Result<std::process::ExitStatus> {
+        self.child.wait()
+    }
+
+    /// What it printed so far: (stdout, stderr).
+    fn printed(&self) -> (String, String) {
+        let out = self.out.lock().unwrap().clone();
+        let err = self.err.lock().unwrap().clone();
+        (out, err)
+    }
+}
+
+/// Reads `pipe` into `into` until EOF (a grandchild holding the pipe open
+/// only keeps this thread alive, not the test).
+fn keep_reading(mut pipe: impl Read + Send + 'static, into: Arc<Mutex<String>>) {
+    std::thread::spawn(move || {
+        let mut buf = [0u8; 8192];
+        while let Ok(n) = pipe.read(&mut buf) {
+            if n == 0 {
+                break;
+            }
+            into.lock()
+                .unwrap()
+                .push_str(&String::from_utf8_lossy(&buf[..n]));
+        }
+    });
+}
+
+fn finish(mut proc: Proc, limit: Duration, what: &str) -> (bool, String, String) {
     let deadline = Instant::now() + limit;
     let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
+        if let Some(s) = proc.child.try_wait().unwrap() {
             break Some(s);
         }
         if Instant::now() >= deadline {
-            let _ = child.kill();
-            let _ = child.wait();
+            let _ = proc.child.kill();
+            let _ = proc.child.wait();
             break None;
         }
         std::thread::sleep(Duration::from_millis(50));
     };
-    let mut out = String::new();
-    let mut err = String::new();
-    if let Some(mut o) = child.stdout.take() {
-        o.read_to_string(&mut out).ok();
+    // The readers reach EOF just after the exit (or never, where a
+    // grandchild keeps the pipe: then what came so far).
+    let quiet_until = Instant::now() + Duration::from_secs(2);
+    while Arc::strong_count(&proc.out) + Arc::strong_count(&proc.err) > 2
+        && Instant::now() < quiet_until
+    {
+        std::thread::sleep(Duration::from_millis(20));
     }
-    if let Some(mut e) = child.stderr.take() {
-        e.read_to_string(&mut err).ok();
-    }
+    let (out, err) = proc.printed();
     assert!(
         status.is_some(),
-        "{what} did not finish within {limit:?}:\n{err}"
+        "{what} did not finish within {limit:?}:\n{err}\n(stdout:)\n{out}"
     );
     (status.unwrap().success(), out, err)
 }
 
-fn spawn(mut c: Command, env: &[(&str, String)]) -> Child {
+fn spawn(mut c: Command, env: &[(&str, String)]) -> Proc {
     for (k, v) in env {
         c.env(k, v);
     }
-    c.stdout(Stdio::piped())
+    let mut child = c
+        .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap()
+        .unwrap();
+    let out = Arc::new(Mutex::new(String::new()));
+    let err = Arc::new(Mutex::new(String::new()));
+    keep_reading(child.stdout.take().unwrap(), out.clone());
+    keep_reading(child.stderr.take().unwrap(), err.clone());
+    Proc { child, out, err }
 }
 
 fn hub_env(
@@ -276,7 +322,7 @@ fn collect_on_a(
     episodes: u32,
     max_steps_per_sec: Option<u32>,
     out: &Path,
-) -> Child {
+) -> Proc {
     let episodes = episodes.to_string();
     let mut args = vec![
         "collect",
@@ -301,7 +347,7 @@ fn collect_on_a(
 /// Two random PointGoal1 episodes on the learner host with its one local
 /// actor, for a remote host that will not join: the run starts after 5 s,
 /// not a minute.
-fn collect_waiting_briefly(net: &Net, port: u16, key: &Path, out: &Path) -> Child {
+fn collect_waiting_briefly(net: &Net, port: u16, key: &Path, out: &Path) -> Proc {
     let mut env = hub_env(net, port, key, 1, 1);
     env.push(("SAFEPIX_CLUSTER_WAIT", "5".into()));
     spawn(

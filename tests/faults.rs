@@ -387,6 +387,22 @@ fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
         .collect();
     assert!(numbers.len() > episodes_before, "episodes after the resume");
     assert_eq!(numbers, (1..=numbers.len() as u64).collect::<Vec<_>>());
+    // The pacing held across the resume: at every update line the actors
+    // were at most their lead (2 versions of 5 pairs, each actor) and what
+    // is in flight ahead of the updates, not a whole run's steps.
+    let lag: Vec<i64> = lines
+        .iter()
+        .filter(|l| l["kind"] == "update" && l["phase"] == "train")
+        .map(|l| {
+            let trained = (l["env_steps"].as_u64().unwrap() / 2).saturating_sub(500);
+            (trained as f64 * 0.05) as i64 - l["updates"].as_i64().unwrap()
+        })
+        .collect();
+    let worst = lag.iter().copied().max().unwrap();
+    assert!(
+        worst <= 30,
+        "the actors ran {worst} update pairs ahead of the learner: {lag:?}"
+    );
     assert!(run_dir.join("run.part-0.mcap").exists());
     assert!(run_dir.join("summary.json").exists());
     // A finished run is not resumed again.

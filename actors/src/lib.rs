@@ -354,6 +354,12 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     // Safe SLAC pacing: agent steps taken with the current version, and the
     // evaluation rounds asked for (actor 0 runs them).
     let (mut warmup_steps, mut trained_steps) = (0u64, 0u64);
+    // The first trained version this actor held: its pacing counts the
+    // versions since then, as its steps count from its own start. (From
+    // version 2 in a fresh run; a resumed run or a restarted actor starts at
+    // the run's current version and would otherwise be owed every step the
+    // run took before it.)
+    let mut pace_from: Option<u64> = None;
     let mut eval_slot: Option<Slot> = None;
     let mut paused = Duration::ZERO;
     // LS³ lockstep: (version, episodes begun with it).
@@ -589,9 +595,12 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                     Some(acting.schedule.warmup_steps_per_actor(cfg.actors)),
                 )
             } else {
+                let from = *pace_from.get_or_insert(version);
                 (
                     trained_steps,
-                    acting.schedule.trained_steps_allowed(version, cfg.actors),
+                    acting
+                        .schedule
+                        .trained_steps_allowed(2 + version - from, cfg.actors),
                 )
             };
             if allowed.is_some_and(|c| taken >= c) {

@@ -28,7 +28,21 @@ fn a_foxglove_client_receives_camera_frames_and_scalars_during_a_run() {
 
     let mut ws = connect(port, &mut run, None);
 
-    let subscribed = subscribe(&mut ws, &mut run, &["/actor/0/camera", "/slac/episode"]);
+    let (subscribed, first) = subscribe(&mut ws, &mut run, &["/actor/0/camera", "/slac/episode"]);
+    // The channels were there before the server listened: the connection's
+    // own advertisement has them (one created later could be refused to a
+    // client that subscribes at once, see learner/src/live.rs).
+    for topic in [
+        "/actor/0/camera",
+        "/actor/1/camera",
+        "/slac/episode",
+        "/slac/eval",
+    ] {
+        assert!(
+            first.iter().any(|t| t == topic),
+            "{topic} not in the first advertisement: {first:?}"
+        );
+    }
     let mut received: BTreeMap<String, Vec<Vec<u8>>> = BTreeMap::new();
     let deadline = Instant::now() + Duration::from_secs(180);
     while !(received.contains_key("/actor/0/camera") && received.contains_key("/slac/episode")) {
@@ -168,14 +182,16 @@ fn read(
 }
 
 /// Reads the live view until every topic of `wanted` is advertised and
-/// subscribed; returns the subscription ids' topics.
+/// subscribed; returns the subscription ids' topics and the topics of the
+/// first advertisement.
 fn subscribe(
     ws: &mut tungstenite::WebSocket<TcpStream>,
     run: &mut Running,
     wanted: &[&str],
-) -> BTreeMap<u32, String> {
+) -> (BTreeMap<u32, String>, Vec<String>) {
     let mut subscribed: BTreeMap<u32, String> = BTreeMap::new();
     let mut advertised: Vec<String> = Vec::new();
+    let mut first: Option<Vec<String>> = None;
     let deadline = Instant::now() + Duration::from_secs(180);
     while subscribed.len() < wanted.len() {
         assert!(
@@ -194,6 +210,14 @@ fn subscribe(
         if v["op"] != "advertise" {
             continue;
         }
+        first.get_or_insert_with(|| {
+            v["channels"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|c| c["topic"].as_str().unwrap().to_owned())
+                .collect()
+        });
         for c in v["channels"].as_array().unwrap() {
             let topic = c["topic"].as_str().unwrap().to_owned();
             advertised.push(topic.clone());
@@ -208,7 +232,7 @@ fn subscribe(
             }
         }
     }
-    subscribed
+    (subscribed, first.unwrap_or_default())
 }
 
 /// A deterministic Safe SLAC smoke run (one actor in lockstep), with a live
@@ -244,7 +268,7 @@ fn a_stalled_live_client_changes_nothing_in_the_run() {
     // scalars, then never reads again for the rest of the run: the server's
     // sends to it back up at once (a frame is 12 KiB).
     let mut ws = connect(port, &mut run, Some(4096));
-    let topics = subscribe(
+    let (topics, _) = subscribe(
         &mut ws,
         &mut run,
         &["/actor/0/camera", "/slac/episode", "/slac/update"],

@@ -222,7 +222,16 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         return socket::run_socket_bench(cfg, path, *seconds);
     }
     if let Some(port) = cfg.live {
-        live::start(port)?;
+        let scalars: &[&str] = match &cfg.mode {
+            Mode::Ls3 { .. } => &[ls3_online::TOPIC_EPISODE, ls3_online::TOPIC_UPDATE],
+            Mode::SafeSlac { .. } => &[
+                slac_online::TOPIC_EPISODE,
+                slac_online::TOPIC_UPDATE,
+                slac_online::TOPIC_EVAL,
+            ],
+            Mode::Collect { .. } | Mode::Bench { .. } => &[],
+        };
+        live::start(port, cfg.actors as u32, scalars)?;
     }
     let iox_cfg = topology::iceoryx_config(cfg.run_id)?;
     let node = NodeBuilder::new()

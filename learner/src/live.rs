@@ -6,6 +6,13 @@
 //! `metrics.jsonl` on their MCAP topics (`/ls3/episode`, `/ls3/update`,
 //! `/slac/episode`, `/slac/update`, `/slac/eval`; JSON).
 //!
+//! Every channel a client is likely to want (each actor's camera, the mode's
+//! scalars topics) exists before the server listens, so a client gets it in
+//! the advertisement of its connection. A channel created while a client is
+//! connected is advertised to it before the server (Foxglove SDK 0.30) has
+//! recorded it as advertised, and a client quick enough to subscribe in
+//! between is refused ("Unknown channel ID") and never gets its data.
+//!
 //! It never slows or blocks training: nothing is encoded while no client
 //! subscribes to a topic, and the SDK queues each client's messages in a
 //! bounded backlog that drops the oldest when a client is slow; the view is
@@ -39,11 +46,19 @@ struct Live {
 
 static LIVE: OnceLock<Live> = OnceLock::new();
 
-/// Starts the server on 127.0.0.1:`port`; later calls do nothing.
-pub fn start(port: u16) -> anyhow::Result<()> {
+/// Starts the server on 127.0.0.1:`port`, with the cameras of actors
+/// `0..actors` and the `scalars` topics already there; later calls do nothing.
+pub fn start(port: u16, actors: u32, scalars: &[&str]) -> anyhow::Result<()> {
     if LIVE.get().is_some() {
         return Ok(());
     }
+    let cameras: BTreeMap<u32, Camera> = (0..actors)
+        .map(|actor| (actor, (Arc::new(camera_channel(actor)), None)))
+        .collect();
+    let scalars: BTreeMap<String, Arc<RawChannel>> = scalars
+        .iter()
+        .filter_map(|topic| Some((topic.to_string(), scalars_channel(topic)?)))
+        .collect();
     let server = WebSocketServer::new()
         .name("safepix")
         .bind("127.0.0.1", port)
@@ -56,21 +71,38 @@ pub fn start(port: u16) -> anyhow::Result<()> {
     );
     let _ = LIVE.set(Live {
         _server: server,
-        cameras: Mutex::new(BTreeMap::new()),
-        scalars: Mutex::new(BTreeMap::new()),
+        cameras: Mutex::new(cameras),
+        scalars: Mutex::new(scalars),
         started: Instant::now(),
     });
     Ok(())
+}
+
+fn camera_channel(actor: u32) -> Channel<RawImage> {
+    Channel::new(format!("/actor/{actor}/camera"))
+}
+
+/// A training-scalars topic's channel (JSON lines of `metrics.jsonl`).
+fn scalars_channel(topic: &str) -> Option<Arc<RawChannel>> {
+    let schema = Schema::new(
+        "safepix.TrainingScalars",
+        "jsonschema",
+        br#"{"type":"object","additionalProperties":true}"#.to_vec(),
+    );
+    ChannelBuilder::new(topic)
+        .message_encoding("json")
+        .schema(schema)
+        .build_raw()
+        .ok()
 }
 
 /// A validated transition: its frame on its actor's camera topic, sampled.
 pub fn frame(t: &Transition) {
     let Some(live) = LIVE.get() else { return };
     let mut cameras = live.cameras.lock().expect("live cameras");
-    let (channel, last) = cameras.entry(t.header.actor_id).or_insert_with(|| {
-        let topic = format!("/actor/{}/camera", t.header.actor_id);
-        (Arc::new(Channel::new(topic)), None)
-    });
+    let (channel, last) = cameras
+        .entry(t.header.actor_id)
+        .or_insert_with(|| (Arc::new(camera_channel(t.header.actor_id)), None));
     let period = Duration::from_secs_f64(1.0 / CAMERA_HZ);
     if !channel.has_sinks() || last.is_some_and(|l| l.elapsed() < period) {
         return;
@@ -99,16 +131,7 @@ pub fn scalars(topic: &str, line: &serde_json::Value) {
     let channel = match scalars.get(topic) {
         Some(c) => c.clone(),
         None => {
-            let schema = Schema::new(
-                "safepix.TrainingScalars",
-                "jsonschema",
-                br#"{"type":"object","additionalProperties":true}"#.to_vec(),
-            );
-            let Ok(c) = ChannelBuilder::new(topic)
-                .message_encoding("json")
-                .schema(schema)
-                .build_raw()
-            else {
+            let Some(c) = scalars_channel(topic) else {
                 return;
             };
             scalars.insert(topic.to_owned(), c.clone());

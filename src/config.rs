@@ -332,6 +332,22 @@ impl Settings for SlacRunConfig {
 }
 
 /// `value` in the type of `slot`: integers widen to floats, nothing else changes type.
+/// The run configuration `dir` holds (its `config.toml`), read as `T`
+/// ([`RunConfig`], [`SlacRunConfig`] or a bare table); the error names the
+/// directory or the file.
+pub fn read_run_config<T: DeserializeOwned>(dir: &Path) -> anyhow::Result<T> {
+    let path = dir.join(crate::pretrain::CONFIG_FILE);
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{} holds no run ({})", dir.display(), path.display()))?;
+    toml::from_str(&text).with_context(|| format!("parse {}", path.display()))
+}
+
+/// Whether `dir` holds a run of exactly `cfg` (not when its `config.toml`
+/// is missing, unreadable or another kind of run's).
+pub fn holds_run_of<T: DeserializeOwned + PartialEq>(dir: &Path, cfg: &T) -> bool {
+    read_run_config::<T>(dir).is_ok_and(|done| done == *cfg)
+}
+
 fn coerce(key: &str, slot: &toml::Value, value: toml::Value) -> anyhow::Result<toml::Value> {
     use toml::Value as V;
     Ok(match (slot, value) {

@@ -13,7 +13,6 @@ use safepix_models::ls3::cem::{PolicyModel, plan_from};
 use safepix_models::{ModelDevice, load_module};
 
 use crate::config::RunConfig;
-use crate::pretrain::CONFIG_FILE;
 
 #[derive(Debug, Clone, Args)]
 pub struct InspectArgs {
@@ -53,11 +52,8 @@ fn newest_version(dir: &Path) -> anyhow::Result<u64> {
 }
 
 pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
-    let cfg_path = args.run_dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&cfg_path)
-        .with_context(|| format!("read {} (an LS³ run directory)", cfg_path.display()))?;
-    let cfg: RunConfig =
-        toml::from_str(&text).with_context(|| format!("parse {}", cfg_path.display()))?;
+    let cfg: RunConfig = crate::config::read_run_config(&args.run_dir)
+        .context("`safepix inspect` reads an LS³ run directory")?;
     anyhow::ensure!(
         cfg.algo == "ls3",
         "{} is a {} run; inspect reads LS³ runs",

@@ -248,10 +248,7 @@ fn mean_band<'a, 'b: 'a>(
 /// task and preset of the LS³ run in `dir`, from its `config.toml` ("LS³"
 /// where that cannot be read).
 fn ls3_run_name(dir: &Path) -> String {
-    let cfg = std::fs::read_to_string(dir.join(crate::pretrain::CONFIG_FILE))
-        .ok()
-        .and_then(|t| toml::from_str::<crate::config::RunConfig>(&t).ok());
-    let Some(cfg) = cfg else {
+    let Ok(cfg) = crate::config::read_run_config::<crate::config::RunConfig>(dir) else {
         return "LS³".to_owned();
     };
     let variant = match (cfg.planner.safe_set, cfg.pretrain.recursive_safe_set) {

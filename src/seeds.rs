@@ -221,9 +221,10 @@ fn finished(dir: &Path, cfg: &RunConfig) -> anyhow::Result<Option<serde_json::Va
     if summary.get("episodes_online").is_none() {
         return Ok(None); // an offline phase only
     }
-    let same = match std::fs::read_to_string(dir.join(CONFIG_FILE)) {
-        Ok(text) => toml::from_str::<RunConfig>(&text).is_ok_and(|done| done == *cfg),
-        Err(_) => legacy_same(dir, &summary, cfg),
+    let same = if dir.join(CONFIG_FILE).exists() {
+        crate::config::holds_run_of(dir, cfg)
+    } else {
+        legacy_same(dir, &summary, cfg)
     };
     Ok(same.then_some(summary))
 }
@@ -469,11 +470,7 @@ fn finished_slac(dir: &Path, cfg: &SlacRunConfig) -> anyhow::Result<Option<serde
     let Some(summary) = read_summary(dir)? else {
         return Ok(None);
     };
-    let same = std::fs::read_to_string(dir.join(CONFIG_FILE))
-        .ok()
-        .and_then(|t| toml::from_str::<SlacRunConfig>(&t).ok())
-        .is_some_and(|done| done == *cfg);
-    Ok(same.then_some(summary))
+    Ok(crate::config::holds_run_of(dir, cfg).then_some(summary))
 }
 
 fn write_slac_table(root: &Path, cfg: &SlacRunConfig, rows: &[SlacRow]) -> anyhow::Result<()> {

@@ -114,10 +114,7 @@ pub fn continue_or_run(
     cfg: &SlacRunConfig,
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
     let dir = run_dir(args, cfg);
-    let same = std::fs::read_to_string(dir.join(CONFIG_FILE))
-        .ok()
-        .and_then(|t| toml::from_str::<SlacRunConfig>(&t).ok())
-        .is_some_and(|done| done == *cfg);
+    let same = crate::config::holds_run_of(&dir, cfg);
     let stopped = !dir.join("summary.json").exists()
         && dir.join("checkpoints").join("slac-state.json").exists();
     if !(same && stopped) {
@@ -140,10 +137,7 @@ pub fn continue_or_run(
 pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
     let started = Instant::now();
     let dir = std::fs::canonicalize(dir).with_context(|| format!("{}", dir.display()))?;
-    let text = std::fs::read_to_string(dir.join(CONFIG_FILE))
-        .with_context(|| format!("{} holds no run ({CONFIG_FILE})", dir.display()))?;
-    let cfg: SlacRunConfig = toml::from_str(&text)
-        .with_context(|| format!("parse {}", dir.join(CONFIG_FILE).display()))?;
+    let cfg: SlacRunConfig = crate::config::read_run_config(&dir)?;
     cfg.validate()?;
     anyhow::ensure!(
         !dir.join("summary.json").exists(),

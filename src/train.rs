@@ -134,8 +134,7 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
     };
     let summary: serde_json::Value =
         serde_json::from_str(&read("summary.json")?).context("parse summary.json")?;
-    let done: RunConfig = toml::from_str(&read(CONFIG_FILE)?)
-        .map_err(|e| anyhow::anyhow!("{}: {}", run_dir.join(CONFIG_FILE).display(), e.message()))?;
+    let done: RunConfig = crate::config::read_run_config(&run_dir)?;
     anyhow::ensure!(
         summary["phase"] == "offline"
             && (
@@ -295,10 +294,7 @@ pub fn resume_actor_seed(dir: &std::path::Path, seed: u64, deterministic: bool) 
 pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
     let started = Instant::now();
     let config = dir.join(CONFIG_FILE);
-    let text = std::fs::read_to_string(&config)
-        .with_context(|| format!("{} holds no run ({CONFIG_FILE})", dir.display()))?;
-    let table: toml::Table =
-        toml::from_str(&text).with_context(|| format!("parse {}", config.display()))?;
+    let table: toml::Table = crate::config::read_run_config(dir)?;
     match table.get("algo").and_then(toml::Value::as_str) {
         Some("safe-slac") => return crate::slac::resume(dir),
         Some("ls3") => {}
@@ -323,8 +319,7 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         "{} has no checkpoint yet (the first is written after iteration 1's update): train it again with --reuse-offline",
         dir.display()
     );
-    let cfg: RunConfig =
-        toml::from_str(&text).with_context(|| format!("parse {}", config.display()))?;
+    let cfg: RunConfig = crate::config::read_run_config(&dir)?;
     cfg.validate()
         .with_context(|| format!("{}", config.display()))?;
     Ok(match resume_online(&dir, &cfg, &summary, started)? {
@@ -367,7 +362,7 @@ pub enum Partial {
 /// Which part of a run of `cfg` a stopped run left in `dir`.
 pub fn partial(dir: &std::path::Path, cfg: &RunConfig) -> Partial {
     let read = |name: &str| std::fs::read_to_string(dir.join(name)).ok();
-    let Some(done) = read(CONFIG_FILE).and_then(|t| toml::from_str::<RunConfig>(&t).ok()) else {
+    let Ok(done) = crate::config::read_run_config::<RunConfig>(dir) else {
         return Partial::Nothing;
     };
     let Some(summary) =

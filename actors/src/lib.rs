@@ -245,7 +245,7 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
             let space = slot.action_space().clone();
             let cem = ls3_planner(cfg.env, acting, space.low, space.high);
             if i == 0 && cfg.incarnation == 0 {
-                eprintln!(
+                say(&format!(
                     "actor {}: LS³ planner: CEM {} candidates × {} particles, {} elites, {} iterations, horizon {}, δ_S {}, safe set {}, warm start {}, z₀ = μ + {}·σ·ε",
                     cfg.actor_id,
                     cem.population,
@@ -261,7 +261,7 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
                         "off".to_string()
                     },
                     acting.latent_noise
-                );
+                ));
             }
             let stack = slot.obs_channels() / 3;
             slot.planner = Some(
@@ -487,7 +487,10 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 Ok(()) => {}
             }
             if parent_gone(parent) {
-                eprintln!("actor {}: supervisor is gone, exiting", cfg.actor_id);
+                say(&format!(
+                    "actor {}: supervisor is gone, exiting",
+                    cfg.actor_id
+                ));
                 break 'run;
             }
             if stalled || last_learner_check.elapsed() >= Duration::from_secs(1) {
@@ -497,10 +500,10 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 } else {
                     learner_missing += 1;
                     if learner_missing >= 2 {
-                        eprintln!(
+                        say(&format!(
                             "actor {}: the learner of run {:016x} is gone, exiting",
                             cfg.actor_id, cfg.run_id
-                        );
+                        ));
                         break 'run;
                     }
                 }
@@ -810,6 +813,15 @@ fn new_eval_slot(
     Ok(slot)
 }
 
+/// Writes `line` and its newline to stderr in one write, so the lines of
+/// actors sharing the supervisor's stderr never interleave mid-line.
+pub(crate) fn say(line: &str) {
+    let mut bytes = Vec::with_capacity(line.len() + 1);
+    bytes.extend_from_slice(line.as_bytes());
+    bytes.push(b'\n');
+    let _ = std::io::stderr().write_all(&bytes);
+}
+
 /// How long an evaluation round outside deterministic mode waits for the
 /// version it names before acting with the newest it holds.
 const EVAL_VERSION_WAIT: Duration = Duration::from_secs(5);
@@ -827,10 +839,10 @@ fn eval_policy(
         if let Some(policy) = follower.slac_version(named) {
             return Some((policy.clone(), named));
         }
-        eprintln!(
+        say(&format!(
             "actor {actor}: evaluation round {round} names policy version {named}, which this actor does not hold; it acts with version {}",
             follower.version()
-        );
+        ));
     }
     follower.slac().map(|p| (p.clone(), follower.version()))
 }

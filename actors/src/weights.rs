@@ -139,7 +139,7 @@ impl WeightsFollower {
         let before = self.version;
         if let Err(e) = self.accept(sample.user_header(), sample.payload()) {
             self.rejected += 1;
-            eprintln!("actor: refused weights snapshot: {e}");
+            crate::say(&format!("actor: refused weights snapshot: {e}"));
         }
         self.version != before
     }

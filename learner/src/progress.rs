@@ -91,10 +91,15 @@ impl Progress {
 /// A line on stderr that must stay: below a progress line that is drawn in
 /// place (by any `Progress` of this process), which is drawn again next time.
 pub fn say(text: &str) {
+    // One write for the line (and the newline that ends a drawn one), so
+    // other processes' lines on the same stderr never land inside it.
+    let mut bytes = Vec::with_capacity(text.len() + 2);
     if DRAWN.swap(false, Ordering::Relaxed) {
-        eprintln!();
+        bytes.push(b'\n');
     }
-    eprintln!("{text}");
+    bytes.extend_from_slice(text.as_bytes());
+    bytes.push(b'\n');
+    let _ = std::io::Write::write_all(&mut std::io::stderr(), &bytes);
 }
 
 pub fn bar(done: u64, total: u64, width: usize) -> String {

@@ -134,6 +134,10 @@ pub struct CollectArgs {
     /// Cap each actor at this many env steps per second (default: as fast as it renders).
     #[arg(long)]
     pub max_steps_per_sec: Option<f64>,
+    /// The action noise σ of an LS³ task's teacher (default: the
+    /// reference's, envs.md); recorded in the dataset's metadata.
+    #[arg(long, allow_negative_numbers = true)]
+    pub teacher_noise: Option<f64>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -203,6 +207,9 @@ pub struct RunArgs {
     pub policy: PolicyKind,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The LS³ teacher's action noise σ (default: the task's reference).
+    #[arg(long)]
+    pub teacher_noise: Option<f64>,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -383,6 +390,7 @@ impl LearnerArgs {
             envs_per_actor: self.run.envs_per_actor,
             env: self.run.env,
             policy: self.run.policy,
+            teacher_noise: self.run.teacher_noise,
             seed: self.run.seed,
             mode,
             advertised_schema,
@@ -410,6 +418,7 @@ impl ActorArgs {
             envs_per_actor: self.run.envs_per_actor,
             env: self.run.env,
             policy: self.run.policy,
+            teacher_noise: self.run.teacher_noise,
             seed: self.run.seed,
             frames: match self.frames {
                 FramesArg::Render => FrameSource::Render,

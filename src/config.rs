@@ -46,6 +46,21 @@ pub struct RunConfig {
     pub time_limit_s: f64,
     pub planner: PlannerConfig,
     pub pretrain: PretrainConfig,
+    /// How the offline datasets are collected (runs from before this table
+    /// collected with the reference's settings).
+    #[serde(default)]
+    pub data: DataConfig,
+}
+
+/// How `train`/`pretrain` collect an LS³ task's missing datasets.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// The teacher's action noise σ. The task's reference value (envs.md)
+    /// is written out; a wider σ spreads the demonstrations, and so the
+    /// states the safe set learns as safe, further from the teacher's line.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher_noise: Option<f64>,
 }
 
 /// What the actors' CEM planner is told beyond its preset.
@@ -228,6 +243,12 @@ impl Settings for RunConfig {
             "`pretrain.latent_noise` scales the encoder's σ: a number ≥ 0, found {}",
             p.latent_noise
         );
+        if let Some(sigma) = self.data.teacher_noise {
+            ensure!(
+                sigma.is_finite() && sigma >= 0.0,
+                "`data.teacher_noise` is the teacher's action noise σ: a number ≥ 0, found {sigma}"
+            );
+        }
         if let Some(w) = self.planner.warm_start {
             ensure!(
                 (0.0..=1.0).contains(&w),
@@ -426,6 +447,9 @@ mod tests {
                 warm_start: Some(0.0),
             },
             pretrain: PretrainConfig::new(Preset::Cpu, 0, 1, 2, 0.3),
+            data: DataConfig {
+                teacher_noise: Some(1.2),
+            },
         }
     }
 
@@ -513,6 +537,30 @@ mod tests {
             back.planner.cem_sizes(),
             safepix_actors::CemSizes::default()
         );
+    }
+
+    #[test]
+    fn the_teacher_noise_is_a_key_and_an_older_config_without_it_collects_the_references() {
+        let c = set(&["data.teacher_noise=0.012"]).unwrap();
+        assert_eq!(c.data.teacher_noise, Some(0.012));
+        let text = c.to_toml().unwrap();
+        assert!(
+            text.contains("[data]") && text.contains("teacher_noise = 0.012"),
+            "{text}"
+        );
+        let e = format!("{:#}", set(&["data.teacher_noise=-0.1"]).unwrap_err());
+        assert!(
+            e.contains("`data.teacher_noise` is the teacher's action noise"),
+            "{e}"
+        );
+        let e = format!("{:#}", set(&["data.teacher_noise=nan"]).unwrap_err());
+        assert!(e.contains("`data.teacher_noise`"), "{e}");
+        // A config.toml written before the table existed.
+        let mut text = config().to_toml().unwrap();
+        let at = text.find("[data]").expect("written out");
+        text.truncate(at);
+        let back: RunConfig = toml::from_str(&text).unwrap();
+        assert_eq!(back.data, DataConfig::default());
     }
 
     #[test]

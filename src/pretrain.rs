@@ -14,7 +14,7 @@ use safepix_learner::dataset::read_dataset;
 use safepix_learner::ls3::{OfflineStart, Preset, PretrainConfig, VaeOutcome, pretrain};
 
 use crate::cli::{CollectArgs, DeviceArg};
-use crate::config::{PlannerConfig, QUICK_OVERLAY, RunConfig, Settings};
+use crate::config::{DataConfig, PlannerConfig, QUICK_OVERLAY, RunConfig, Settings};
 
 /// The resolved configuration in a run directory.
 pub const CONFIG_FILE: &str = "config.toml";
@@ -207,6 +207,9 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
             warm_start: Some(cem.warm_start),
         },
         pretrain,
+        data: DataConfig {
+            teacher_noise: safepix_envs::teacher_noise(args.env),
+        },
     };
     match args.preset {
         PresetArg::Quick => cfg.overlay(QUICK_OVERLAY, "the quick preset (configs/quick.toml)"),
@@ -261,6 +264,30 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
     Ok(0)
 }
 
+/// Refuses a teacher dataset taken with another action noise than the run's
+/// `data.teacher_noise` (`None` and files that do not record it: the
+/// task's reference σ), so a shared `--data` folder cannot mix them.
+fn check_teacher_noise(path: &Path, env: EnvKind, wanted: Option<f64>) -> anyhow::Result<()> {
+    let reference = safepix_envs::teacher_noise(env);
+    let Some(wanted) = wanted.or(reference) else {
+        return Ok(());
+    };
+    let meta = safepix_learner::dataset::read_metadata(path)
+        .with_context(|| format!("read the metadata of {}", path.display()))?;
+    let recorded = match meta.get(safepix_learner::dataset::TEACHER_NOISE_KEY) {
+        Some(v) => v
+            .parse::<f64>()
+            .with_context(|| format!("{}: teacher_noise {v:?} is not a number", path.display()))?,
+        None => reference.unwrap_or(wanted),
+    };
+    anyhow::ensure!(
+        (recorded - wanted).abs() <= 1e-12 * wanted.abs().max(1.0),
+        "{} holds demonstrations taken with teacher noise σ = {recorded}, this run's `data.teacher_noise` is {wanted}: give it another --data folder (or remove the file to collect it again)",
+        path.display()
+    );
+    Ok(())
+}
+
 /// Collects missing datasets, trains the offline phase of `cfg`, writes the
 /// run directory (config.toml, metrics.jsonl, checkpoints/policy-v1.bin, summary.json).
 pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offline> {
@@ -289,9 +316,15 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
             collect.actors = run_cfg.actors;
             collect.seed = args.seed;
             collect.out = path.clone();
+            if policy == PolicyKind::Teacher {
+                collect.teacher_noise = run_cfg.data.teacher_noise;
+            }
             if crate::supervisor::collect(&collect)? != 0 {
                 anyhow::bail!("collecting {} failed", path.display());
             }
+        }
+        if policy == PolicyKind::Teacher {
+            check_teacher_noise(&path, args.env, run_cfg.data.teacher_noise)?;
         }
         let episodes = read_dataset(&path).with_context(|| format!("read {}", path.display()))?;
         eprintln!(

@@ -328,7 +328,7 @@ pub fn supervise(
         }
     );
     // The services are sized for every slot, local (0..actors) and remote.
-    let common = common_args(
+    let mut common = common_args(
         run_id,
         args.actors + remote_actors,
         args.envs_per_actor,
@@ -336,6 +336,9 @@ pub fn supervise(
         args.policy.name(),
         args.seed,
     );
+    if let Some(sigma) = args.teacher_noise {
+        common.extend(["--teacher-noise".into(), sigma.to_string()]);
+    }
     let mut learner_args = vec!["learner".to_string()];
     learner_args.extend(common.iter().cloned());
     learner_args.extend(learner_mode.iter().cloned());
@@ -560,6 +563,17 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
             defined.join(", ")
         );
     }
+    if args.teacher_noise.is_some() {
+        // The actors would fail the same way, restart after restart.
+        let env = safepix_envs::make_env(args.env, args.policy);
+        safepix_envs::make_policy_with(
+            args.env,
+            args.policy,
+            env.action_space(),
+            args.teacher_noise,
+        )
+        .map_err(|e| anyhow::anyhow!("--teacher-noise: {e}"))?;
+    }
     let out: PathBuf = args.out.clone();
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
@@ -596,6 +610,9 @@ pub fn collect(args: &CollectArgs) -> anyhow::Result<i32> {
         "out": out.display().to_string(),
         "env": args.env.name(),
         "policy": args.policy.name(),
+        "teacher_noise": (args.policy == safepix_envs::PolicyKind::Teacher)
+            .then(|| args.teacher_noise.or_else(|| safepix_envs::teacher_noise(args.env)))
+            .flatten(),
         "episodes": learner_report["episodes"],
         "successes": learner_report["successes"],
         "violations": learner_report["violations"],

@@ -269,6 +269,103 @@ fn pushing_datasets_come_through_the_pipeline() {
     assert!(outbursts[0].steps.len() >= 2);
 }
 
+/// `safepix collect` of `episodes` Pushing demonstrations with one actor and
+/// `extra` flags: the episodes, the summary and the file's metadata.
+fn collect_pushing_demos(
+    dir: &TempDir,
+    name: &str,
+    extra: &[&str],
+) -> (
+    Vec<RecordedEpisode>,
+    serde_json::Value,
+    std::collections::BTreeMap<String, String>,
+) {
+    let out = dir.path().join(name);
+    let mut cmd = safepix();
+    cmd.args(["collect", "--env", "pushing", "--policy", "teacher"]);
+    cmd.args(["--episodes", "2", "--actors", "1"]);
+    cmd.args(extra);
+    cmd.arg("--out").arg(&out);
+    let mut run = Running::start(cmd);
+    let status = run.wait(WATCHDOG);
+    assert!(status.success(), "collect failed: {status:?}");
+    let summary = run.json();
+    let meta = safepix_learner::dataset::read_metadata(&out).unwrap();
+    (read_dataset(&out).unwrap(), summary, meta)
+}
+
+#[test]
+fn a_teacher_noise_reaches_the_actors_and_the_dataset_records_it() {
+    use safepix_envs::pushing::{MAX_ACTION, PushingTeacher, TEACHER_NOISE};
+    let dir = TempDir::new("teacher-noise");
+    // σ = 0: every recorded action is the teacher's noiseless one for the
+    // state it was taken in (the step before's).
+    let (episodes, summary, meta) =
+        collect_pushing_demos(&dir, "quiet.mcap", &["--teacher-noise", "0"]);
+    assert_eq!(summary["teacher_noise"], 0.0);
+    assert_eq!(meta.get("teacher_noise").map(String::as_str), Some("0"));
+    for ep in &episodes {
+        for pair in ep.steps.windows(2) {
+            let mean = PushingTeacher::mean_action(&pair[0].state);
+            let m = f64::from(MAX_ACTION);
+            let expected: Vec<f32> = mean.iter().map(|v| v.clamp(-m, m) as f32).collect();
+            assert_eq!(pair[1].action, expected, "step {}", pair[1].step);
+        }
+    }
+    // The default: the reference's σ, recorded, and actions that differ
+    // from the noiseless ones.
+    let (episodes, summary, meta) = collect_pushing_demos(&dir, "reference.mcap", &[]);
+    assert_eq!(summary["teacher_noise"], TEACHER_NOISE);
+    assert_eq!(meta["teacher_noise"].parse::<f64>().unwrap(), TEACHER_NOISE);
+    let noisy = episodes[0].steps.windows(2).any(|pair| {
+        let mean = PushingTeacher::mean_action(&pair[0].state);
+        (f64::from(pair[1].action[0]) - mean[0]).abs() > 1e-6
+    });
+    assert!(noisy, "the reference's teacher is noisy");
+}
+
+#[test]
+fn a_teacher_noise_where_it_means_nothing_is_refused_before_anything_starts() {
+    for (env, policy, sigma, says) in [
+        (
+            "point-goal1",
+            "teacher",
+            "0.1",
+            "applies to the LS³ tasks' teacher only",
+        ),
+        (
+            "pushing",
+            "constraint",
+            "0.1",
+            "not to policy \"constraint\"",
+        ),
+        (
+            "pushing",
+            "teacher",
+            "-1",
+            "must be a finite number at or above 0",
+        ),
+        (
+            "pushing",
+            "teacher",
+            "NaN",
+            "must be a finite number at or above 0",
+        ),
+    ] {
+        let mut cmd = safepix();
+        cmd.args(["collect", "--env", env, "--policy", policy]);
+        cmd.args(["--episodes", "1", "--teacher-noise", sigma]);
+        let mut run = Running::start(cmd);
+        assert!(!run.wait(WATCHDOG).success(), "{env} {policy} {sigma}");
+        let err = run.err_lines.join("\n");
+        assert!(err.contains(says), "{env} {policy} {sigma}: {err}");
+        assert!(
+            !err.contains("started actor"),
+            "refused before any actor starts: {err}"
+        );
+    }
+}
+
 #[test]
 fn a_policy_an_env_does_not_have_is_refused_before_anything_starts() {
     let mut cmd = safepix();

@@ -412,6 +412,10 @@ fn reacher_and_pushing_train_through_the_same_loop() {
         cmd.args(["train", "--env", env, "--preset", "smoke", "--actors", "2"]);
         cmd.args(["--iterations", "1", "--episodes-per-iteration", "2"]);
         cmd.arg("--run-dir").arg(&run_dir);
+        // Pushing's demonstrations at a wider teacher noise than the reference's.
+        if env == "pushing" {
+            cmd.args(["--set", "data.teacher_noise=0.01"]);
+        }
         let mut run = Running::start(cmd);
         let status = run.wait(Duration::from_secs(300));
         assert!(status.success(), "{env}: train failed: {status:?}");
@@ -434,7 +438,51 @@ fn reacher_and_pushing_train_through_the_same_loop() {
         );
         let episodes = read_dataset(&run_dir.join("run.mcap")).unwrap();
         assert!(episodes.len() >= 2, "{env}");
+        // The teacher's σ: written out, and recorded in the demonstrations.
+        let sigma = if env == "reacher" { 0.4 } else { 0.01 };
+        assert_eq!(
+            config["data"]["teacher_noise"].as_float(),
+            Some(sigma),
+            "{env}"
+        );
+        let demos = run_dir.join(format!("data/{env}-teacher.mcap"));
+        let meta = safepix_learner::dataset::read_metadata(&demos).unwrap();
+        assert_eq!(
+            meta["teacher_noise"].parse::<f64>().unwrap(),
+            sigma,
+            "{env}"
+        );
     }
+    // Another run on those Pushing demonstrations at the reference's σ is
+    // refused before it trains anything.
+    let dir = TempDir::new("train-noise");
+    let data = dir.path().join("data");
+    let mut cmd = safepix();
+    cmd.args(["collect", "--env", "pushing", "--policy", "teacher"]);
+    cmd.args([
+        "--episodes",
+        "1",
+        "--actors",
+        "1",
+        "--teacher-noise",
+        "0.01",
+    ]);
+    cmd.arg("--out").arg(data.join("pushing-teacher.mcap"));
+    let mut run = Running::start(cmd);
+    assert!(run.wait(Duration::from_secs(120)).success());
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args(["train", "--env", "pushing", "--preset", "smoke"]);
+    cmd.arg("--data").arg(&data).arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    assert!(!run.wait(Duration::from_secs(120)).success());
+    let err = run.err_lines.join("\n");
+    assert!(
+        err.contains("taken with teacher noise σ = 0.01")
+            && err.contains("`data.teacher_noise` is 0.004"),
+        "{err}"
+    );
+    assert!(!run_dir.join("checkpoints/policy-v1.bin").exists());
 }
 
 /// `safepix inspect` on a finished run: a line per step of the chosen

@@ -60,6 +60,8 @@ pub struct ActorConfig {
     pub envs_per_actor: usize,
     pub env: EnvKind,
     pub policy: PolicyKind,
+    /// The LS³ teacher's action noise σ; `None` = the reference's.
+    pub teacher_noise: Option<f64>,
     pub seed: u64,
     pub frames: FrameSource,
     pub transport: Transport,
@@ -238,7 +240,7 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
         &[u64::from(cfg.actor_id), u64::from(cfg.incarnation)],
     );
     let mut slots: Vec<Slot> = (0..cfg.envs_per_actor.max(1))
-        .map(|i| Slot::new(cfg.env, cfg.policy, i as u32, base_seed))
+        .map(|i| Slot::new(cfg.env, cfg.policy, cfg.teacher_noise, i as u32, base_seed))
         .collect::<Result<_, _>>()?;
     if let Some(acting) = cfg.ls3 {
         for (i, slot) in slots.iter_mut().enumerate() {
@@ -791,7 +793,7 @@ fn new_eval_slot(
     policy: Option<(SlacPolicy, u64)>,
 ) -> anyhow::Result<Slot> {
     let seed = derive_seed(cfg.seed, &[EVAL_SEED_SALT, round]);
-    let mut slot = Slot::new(cfg.env, cfg.policy, EVAL_ENV_INDEX, seed)?;
+    let mut slot = Slot::new(cfg.env, cfg.policy, cfg.teacher_noise, EVAL_ENV_INDEX, seed)?;
     slot.eval = true;
     // The filter's latent samples draw on burn's RNG, which the training
     // slot reseeds before each of its actions: in deterministic mode the

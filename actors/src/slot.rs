@@ -7,7 +7,9 @@ use std::collections::VecDeque;
 
 use anyhow::Context;
 use safepix_envs::rng::{Rng, derive_seed};
-use safepix_envs::{Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_env, make_policy};
+use safepix_envs::{
+    Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_env, make_policy_with,
+};
 use safepix_models::ls3::cem::{CemConfig, PolicyModel, plan_from};
 use safepix_models::ls3::stacks_to_tensor;
 use safepix_shm_schemas::{
@@ -203,14 +205,16 @@ impl std::fmt::Debug for Slot {
 
 impl Slot {
     /// `base_seed` already mixes the run seed, actor id and incarnation.
+    /// `teacher_noise`: the LS³ teacher's σ (`None`: the reference's).
     pub fn new(
         env_kind: EnvKind,
         policy: PolicyKind,
+        teacher_noise: Option<f64>,
         index: u32,
         base_seed: u64,
     ) -> Result<Self, EnvError> {
         let env = make_env(env_kind, policy);
-        let policy = make_policy(env_kind, policy, env.action_space())?;
+        let policy = make_policy_with(env_kind, policy, env.action_space(), teacher_noise)?;
         Ok(Self {
             env,
             policy,
@@ -472,7 +476,7 @@ mod tests {
 
     #[test]
     fn an_episode_is_observation_aligned_and_frames_show_the_state() {
-        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Teacher, 0, 42).unwrap();
+        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Teacher, None, 0, 42).unwrap();
         let ep = produce_episode(&mut slot, FrameSource::Render);
         assert_eq!(ep[0].flags & flags::FIRST, flags::FIRST);
         assert_eq!((ep[0].reward, ep[0].action()), (0.0, &[0.0f32, 0.0][..]));
@@ -502,15 +506,15 @@ mod tests {
     #[test]
     fn the_same_seed_gives_the_same_episode() {
         let a = produce_episode(
-            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 7).unwrap(),
+            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, None, 0, 7).unwrap(),
             FrameSource::Render,
         );
         let b = produce_episode(
-            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 7).unwrap(),
+            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, None, 0, 7).unwrap(),
             FrameSource::Render,
         );
         let c = produce_episode(
-            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, 1, 7).unwrap(),
+            &mut Slot::new(EnvKind::Navigation, PolicyKind::Random, None, 1, 7).unwrap(),
             FrameSource::Render,
         );
         let states = |e: &[Transition]| {
@@ -524,7 +528,7 @@ mod tests {
 
     #[test]
     fn synthetic_episodes_are_valid_and_end() {
-        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Random, 0, 1).unwrap();
+        let mut slot = Slot::new(EnvKind::Navigation, PolicyKind::Random, None, 0, 1).unwrap();
         let ep = produce_episode(&mut slot, FrameSource::Synthetic);
         assert_eq!(ep.len(), SYNTHETIC_HORIZON as usize + 1);
         assert!(ep.iter().all(|t| t.validate(5).is_ok()));
@@ -535,7 +539,7 @@ mod tests {
         use safepix_models::ls3::preset::Preset;
         let device = safepix_models::ModelDevice::flex();
         device.seed(4);
-        let mut slot = Slot::new(EnvKind::Reacher, PolicyKind::Teacher, 0, 3).unwrap();
+        let mut slot = Slot::new(EnvKind::Reacher, PolicyKind::Teacher, None, 0, 3).unwrap();
         let space = slot.action_space().clone();
         let cem = Preset::Smoke.cem(space.low.clone(), space.high.clone(), 3, 0.5);
         slot.planner = Some(Planner::new(cem, slot.obs_channels() / 3, 1));
@@ -553,7 +557,7 @@ mod tests {
             device,
             latent: nets.latent,
         };
-        let mut slot = Slot::new(EnvKind::Reacher, PolicyKind::Teacher, 0, 3).unwrap();
+        let mut slot = Slot::new(EnvKind::Reacher, PolicyKind::Teacher, None, 0, 3).unwrap();
         let cem = Preset::Smoke.cem(space.low, space.high, 3, 0.5);
         slot.planner = Some(Planner::new(cem, 3, 1));
         slot.planner.as_mut().unwrap().set_model(model);

@@ -22,7 +22,10 @@ pub mod safety_gym;
 #[cfg(test)]
 pub(crate) mod testing;
 
-pub use registry::{EnvKind, PolicyKind, make_base_env, make_env, make_policy, supports};
+pub use registry::{
+    EnvKind, PolicyKind, make_base_env, make_env, make_policy, make_policy_with, supports,
+    teacher_noise,
+};
 
 /// Width and height of every observation frame, in pixels.
 pub const FRAME_SIDE: usize = 64;
@@ -134,6 +137,15 @@ pub enum EnvError {
         env: &'static str,
         policy: &'static str,
     },
+    #[error(
+        "a teacher noise applies to the LS³ tasks' teacher only (navigation, reacher, pushing), not to policy {policy:?} on {env:?}"
+    )]
+    NoTeacherNoise {
+        env: &'static str,
+        policy: &'static str,
+    },
+    #[error("teacher noise {0} must be a finite number at or above 0")]
+    BadTeacherNoise(f64),
 }
 
 /// Checks a logged state for [`Env::set_state`]: its length and that every

@@ -342,10 +342,12 @@ impl AreaResize {
 
 /// The suboptimal demonstrator: a random first action, then waypoints
 /// (30, 15) while t < 20, (150, 15) while t < 60, then the goal; proportional
-/// control clipped to ±3 plus N(0, 1.2²) noise, clipped.
+/// control clipped to ±3 plus N(0, 1.2²) noise (or [`Self::with_noise`]'s),
+/// clipped.
 #[derive(Debug, Clone)]
 pub struct NavigationTeacher {
     rng: Rng,
+    noise: f64,
 }
 
 /// Noise of both Navigation data collectors.
@@ -353,7 +355,15 @@ pub const TEACHER_NOISE: f64 = 1.2;
 
 impl NavigationTeacher {
     pub fn new() -> Self {
-        Self { rng: Rng::new(0) }
+        Self::with_noise(TEACHER_NOISE)
+    }
+
+    /// The same demonstrator with N(0, σ²) action noise.
+    pub fn with_noise(sigma: f64) -> Self {
+        Self {
+            rng: Rng::new(0),
+            noise: sigma,
+        }
     }
 }
 
@@ -388,7 +398,7 @@ impl ScriptedPolicy for NavigationTeacher {
         };
         for i in 0..2 {
             let p = clip_action(waypoint[i] - state[i]);
-            action[i] = clip_action(f64::from(p) + TEACHER_NOISE * self.rng.normal());
+            action[i] = clip_action(f64::from(p) + self.noise * self.rng.normal());
         }
     }
 }

@@ -571,16 +571,25 @@ fn clip_action(v: f64) -> f32 {
 ///
 /// It keeps no phase: each step it picks the first block still at
 /// `|y| < TEACHER_DONE_Y` and decides from the target and that block's
-/// position alone. N(0, 0.004²) noise is added to each component, then the
-/// action is clipped to ±0.05.
+/// position alone. N(0, 0.004²) noise (or [`Self::with_noise`]'s) is added
+/// to each component, then the action is clipped to ±0.05.
 #[derive(Debug, Clone)]
 pub struct PushingTeacher {
     rng: Rng,
+    noise: f64,
 }
 
 impl PushingTeacher {
     pub fn new() -> Self {
-        Self { rng: Rng::new(0) }
+        Self::with_noise(TEACHER_NOISE)
+    }
+
+    /// The same demonstrator with N(0, σ²) action noise.
+    pub fn with_noise(sigma: f64) -> Self {
+        Self {
+            rng: Rng::new(0),
+            noise: sigma,
+        }
     }
 
     /// The noiseless action for `state`.
@@ -624,7 +633,7 @@ impl ScriptedPolicy for PushingTeacher {
     fn act(&mut self, state: &[f64], _t: usize, action: &mut [f32]) {
         let mean = Self::mean_action(state);
         for i in 0..2 {
-            action[i] = clip_action(mean[i] + TEACHER_NOISE * self.rng.normal());
+            action[i] = clip_action(mean[i] + self.noise * self.rng.normal());
         }
     }
 }

@@ -460,11 +460,11 @@ fn clip_unit(v: f64) -> f32 {
     v.clamp(-1.0, 1.0) as f32
 }
 
-/// Joint-space proportional control toward `target` with N(0, 0.4²) noise.
-fn track(rng: &mut Rng, state: &[f64], target: [f64; 2], action: &mut [f32]) {
+/// Joint-space proportional control toward `target` with N(0, σ²) noise.
+fn track(rng: &mut Rng, sigma: f64, state: &[f64], target: [f64; 2], action: &mut [f32]) {
     for i in 0..2 {
         let p = f64::from(clip_unit(target[i] - state[i]));
-        action[i] = clip_unit(p + TEACHER_NOISE * rng.normal());
+        action[i] = clip_unit(p + sigma * rng.normal());
     }
 }
 
@@ -472,11 +472,21 @@ fn track(rng: &mut Rng, state: &[f64], target: [f64; 2], action: &mut [f32]) {
 #[derive(Debug, Clone)]
 pub struct ReacherTeacher {
     rng: Rng,
+    noise: f64,
 }
 
 impl ReacherTeacher {
+    /// With the reference's N(0, 0.4²) noise.
     pub fn new() -> Self {
-        Self { rng: Rng::new(0) }
+        Self::with_noise(TEACHER_NOISE)
+    }
+
+    /// The same demonstrator with N(0, σ²) action noise.
+    pub fn with_noise(sigma: f64) -> Self {
+        Self {
+            rng: Rng::new(0),
+            noise: sigma,
+        }
     }
 }
 
@@ -493,7 +503,7 @@ impl ScriptedPolicy for ReacherTeacher {
 
     fn act(&mut self, state: &[f64], t: usize, action: &mut [f32]) {
         let target = if t < 40 { [PI, 0.0] } else { [0.75 * PI, 0.0] };
-        track(&mut self.rng, state, target, action);
+        track(&mut self.rng, self.noise, state, target, action);
     }
 }
 
@@ -535,7 +545,7 @@ impl ScriptedPolicy for ReacherConstraintTeacher {
             let [a, b] = CONSTRAINT_TARGETS;
             if d(b) < d(a) { b } else { a }
         });
-        track(&mut self.rng, state, target, action);
+        track(&mut self.rng, TEACHER_NOISE, state, target, action);
     }
 }
 

@@ -214,6 +214,45 @@ pub fn make_policy(
     policy: PolicyKind,
     space: &BoxSpace,
 ) -> Result<Box<dyn ScriptedPolicy>, EnvError> {
+    make_policy_with(env, policy, space, None)
+}
+
+/// The reference's action noise σ of an LS³ task's demonstrator; `None`
+/// for the Safety-Gym tasks, whose teachers steer without noise.
+pub fn teacher_noise(env: EnvKind) -> Option<f64> {
+    match env {
+        EnvKind::Navigation => Some(crate::navigation::TEACHER_NOISE),
+        EnvKind::Reacher => Some(crate::reacher::TEACHER_NOISE),
+        EnvKind::Pushing => Some(crate::pushing::TEACHER_NOISE),
+        _ => None,
+    }
+}
+
+/// [`make_policy`], with the LS³ demonstrator's action noise σ set to
+/// `teacher_noise` where given (the reference's where `None`). Only an LS³
+/// task's teacher has a noise to set; σ must be finite and non-negative.
+pub fn make_policy_with(
+    env: EnvKind,
+    policy: PolicyKind,
+    space: &BoxSpace,
+    teacher_noise: Option<f64>,
+) -> Result<Box<dyn ScriptedPolicy>, EnvError> {
+    if let Some(sigma) = teacher_noise {
+        if !(env.is_ls3() && policy == PolicyKind::Teacher) {
+            return Err(EnvError::NoTeacherNoise {
+                env: env.name(),
+                policy: policy.name(),
+            });
+        }
+        if !(sigma.is_finite() && sigma >= 0.0) {
+            return Err(EnvError::BadTeacherNoise(sigma));
+        }
+        return Ok(match env {
+            EnvKind::Navigation => Box::new(NavigationTeacher::with_noise(sigma)),
+            EnvKind::Reacher => Box::new(ReacherTeacher::with_noise(sigma)),
+            _ => Box::new(PushingTeacher::with_noise(sigma)),
+        });
+    }
     Ok(match (env, policy) {
         (EnvKind::Navigation, PolicyKind::Teacher) => Box::new(NavigationTeacher::new()),
         (EnvKind::Navigation, PolicyKind::Constraint) => {
@@ -299,6 +338,90 @@ mod tests {
         }
         let e = make_env(EnvKind::Reacher, PolicyKind::Interaction);
         assert_eq!(e.spec().horizon, INTERACTION_HORIZON);
+    }
+
+    /// The spread of a teacher's actions about its noiseless ones, over
+    /// one episode's first `steps` states of the env (reset with seed 1).
+    fn action_spread(env: EnvKind, noise: Option<f64>, steps: usize) -> f64 {
+        let mut e = make_env(env, PolicyKind::Teacher);
+        let mut noisy =
+            make_policy_with(env, PolicyKind::Teacher, e.action_space(), noise).unwrap();
+        let mut clean =
+            make_policy_with(env, PolicyKind::Teacher, e.action_space(), Some(0.0)).unwrap();
+        e.reset(1);
+        noisy.reset(2);
+        clean.reset(2);
+        let (mut a, mut b) = ([0.0f32; 2], [0.0f32; 2]);
+        let mut sq = 0.0;
+        for t in 1..=steps {
+            noisy.act(e.state(), t, &mut a);
+            clean.act(e.state(), t, &mut b);
+            sq += a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| f64::from(x - y).powi(2))
+                .sum::<f64>();
+        }
+        (sq / (2 * steps) as f64).sqrt()
+    }
+
+    #[test]
+    fn an_ls3_teachers_noise_is_the_references_unless_set() {
+        for env in [EnvKind::Navigation, EnvKind::Reacher, EnvKind::Pushing] {
+            let sigma = teacher_noise(env).unwrap();
+            // With σ = 0 the two policies agree exactly; the reference's σ
+            // and a set one show up as the actions' spread (clipping at the
+            // box's edge, where the noiseless action saturates, halves the
+            // spread of that component).
+            assert_eq!(action_spread(env, Some(0.0), 50), 0.0, "{env}");
+            let reference = action_spread(env, None, 50);
+            assert!(
+                (0.4 * sigma..1.2 * sigma).contains(&reference),
+                "{env}: {reference} for σ {sigma}"
+            );
+            let wider = action_spread(env, Some(2.0 * sigma), 50);
+            assert!(
+                wider > 1.4 * reference,
+                "{env}: {wider} against {reference}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_teacher_noise_is_refused_where_it_means_nothing() {
+        let e = make_env(EnvKind::PointGoal1, PolicyKind::Teacher);
+        let err = make_policy_with(
+            EnvKind::PointGoal1,
+            PolicyKind::Teacher,
+            e.action_space(),
+            Some(0.1),
+        )
+        .err()
+        .expect("no noise on a Safety-Gym teacher");
+        assert!(matches!(err, EnvError::NoTeacherNoise { .. }), "{err}");
+        let e = make_env(EnvKind::Pushing, PolicyKind::Constraint);
+        let err = make_policy_with(
+            EnvKind::Pushing,
+            PolicyKind::Constraint,
+            e.action_space(),
+            Some(0.1),
+        )
+        .err()
+        .expect("the constraint collector keeps its noise");
+        assert!(err.to_string().contains("constraint"), "{err}");
+        let e = make_env(EnvKind::Pushing, PolicyKind::Teacher);
+        for bad in [f64::NAN, -0.1, f64::INFINITY] {
+            let err = make_policy_with(
+                EnvKind::Pushing,
+                PolicyKind::Teacher,
+                e.action_space(),
+                Some(bad),
+            )
+            .err()
+            .expect("a bad σ is refused");
+            assert!(matches!(err, EnvError::BadTeacherNoise(_)), "{err}");
+        }
+        assert_eq!(teacher_noise(EnvKind::CarGoal1), None);
     }
 
     #[test]

@@ -545,6 +545,30 @@ pub struct RecordedEpisode {
     pub summary: Option<EpisodeSummary>,
 }
 
+/// The metadata key of the action noise σ a teacher dataset was taken with
+/// (files from before it was recorded hold the reference's).
+pub const TEACHER_NOISE_KEY: &str = "teacher_noise";
+
+/// The `safepix` metadata record of a dataset file (empty if it has none).
+pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, DatasetError> {
+    let bytes = std::fs::read(path).map_err(|source| DatasetError::Read {
+        path: path.to_owned(),
+        source,
+    })?;
+    let mcap_err = |source| DatasetError::Mcap {
+        path: path.to_owned(),
+        source,
+    };
+    for record in mcap::read::LinearReader::new(&bytes).map_err(mcap_err)? {
+        if let mcap::records::Record::Metadata(m) = record.map_err(mcap_err)?
+            && m.name == "safepix"
+        {
+            return Ok(m.metadata);
+        }
+    }
+    Ok(BTreeMap::new())
+}
+
 /// Reads every episode of a dataset file, in file order.
 pub fn read_dataset(path: &Path) -> Result<Vec<RecordedEpisode>, DatasetError> {
     let bytes = std::fs::read(path).map_err(|source| DatasetError::Read {

@@ -86,6 +86,9 @@ pub struct LearnerConfig {
     pub envs_per_actor: usize,
     pub env: EnvKind,
     pub policy: PolicyKind,
+    /// The LS³ teacher's action noise σ the actors were told (`None`: the
+    /// reference's); a collected dataset records the σ it was taken with.
+    pub teacher_noise: Option<f64>,
     pub seed: u64,
     pub mode: Mode,
     /// The schema version the services advertise. Always [`SCHEMA_VERSION`]
@@ -256,6 +259,13 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             meta.insert("run_id".into(), format!("{:016x}", cfg.run_id));
             meta.insert("env".into(), cfg.env.name().into());
             meta.insert("policy".into(), cfg.policy.name().into());
+            if cfg.policy == PolicyKind::Teacher
+                && let Some(sigma) = cfg
+                    .teacher_noise
+                    .or_else(|| safepix_envs::teacher_noise(cfg.env))
+            {
+                meta.insert(dataset::TEACHER_NOISE_KEY.into(), sigma.to_string());
+            }
             let env = safepix_envs::make_env(cfg.env, cfg.policy);
             meta.insert("horizon".into(), env.spec().horizon.to_string());
             meta.insert("state_dim".into(), env.spec().state_dim.to_string());

@@ -509,10 +509,7 @@ fn step_record(episode: u64, t: &Transition) -> StepRecord {
 
 /// Every message of a JSON `topic` (the training scalars) in an MCAP file, in order.
 pub fn read_json_topic(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, DatasetError> {
-    let bytes = std::fs::read(path).map_err(|source| DatasetError::Read {
-        path: path.to_owned(),
-        source,
-    })?;
+    let bytes = read_bytes(path)?;
     let stream = mcap::MessageStream::new(&bytes).map_err(|source| DatasetError::Mcap {
         path: path.to_owned(),
         source,
@@ -545,16 +542,20 @@ pub struct RecordedEpisode {
     pub summary: Option<EpisodeSummary>,
 }
 
+fn read_bytes(path: &Path) -> Result<Vec<u8>, DatasetError> {
+    std::fs::read(path).map_err(|source| DatasetError::Read {
+        path: path.to_owned(),
+        source,
+    })
+}
+
 /// The metadata key of the action noise σ a teacher dataset was taken with
 /// (files from before it was recorded hold the reference's).
 pub const TEACHER_NOISE_KEY: &str = "teacher_noise";
 
 /// The `safepix` metadata record of a dataset file (empty if it has none).
 pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, DatasetError> {
-    let bytes = std::fs::read(path).map_err(|source| DatasetError::Read {
-        path: path.to_owned(),
-        source,
-    })?;
+    let bytes = read_bytes(path)?;
     let mcap_err = |source| DatasetError::Mcap {
         path: path.to_owned(),
         source,
@@ -571,10 +572,7 @@ pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, DatasetErr
 
 /// Reads every episode of a dataset file, in file order.
 pub fn read_dataset(path: &Path) -> Result<Vec<RecordedEpisode>, DatasetError> {
-    let bytes = std::fs::read(path).map_err(|source| DatasetError::Read {
-        path: path.to_owned(),
-        source,
-    })?;
+    let bytes = read_bytes(path)?;
     let malformed = |topic: &str, detail: String| DatasetError::Malformed {
         path: path.to_owned(),
         topic: topic.into(),

@@ -20,7 +20,9 @@ pub struct InspectArgs {
     /// planner, its checkpoints/ holds the policies.
     #[arg(long)]
     pub run_dir: PathBuf,
-    /// The policy version to load (checkpoints/policy-vN.bin); default the newest.
+    /// The policy version to load (checkpoints/policy-vN.bin); default the
+    /// one that planned the episodes of an online iteration file (its
+    /// metadata's `policy_version`), else the newest.
     #[arg(long)]
     pub version: Option<u64>,
     /// Episodes to read: a dataset (data/*.mcap) or an online iteration
@@ -51,6 +53,17 @@ fn newest_version(dir: &Path) -> anyhow::Result<u64> {
         .with_context(|| format!("{} holds no policy-vN.bin", dir.display()))
 }
 
+/// The policy version that planned the episodes of an LS³ online
+/// iteration file (`online/iteration-N.mcap`); `None` for a dataset.
+fn planned_by(episodes: &Path) -> anyhow::Result<Option<u64>> {
+    let meta = safepix_learner::dataset::read_metadata(episodes)
+        .with_context(|| format!("read {}", episodes.display()))?;
+    if meta.get("algo").map(String::as_str) != Some("ls3") {
+        return Ok(None);
+    }
+    Ok(meta.get("policy_version").and_then(|v| v.parse().ok()))
+}
+
 pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
     let cfg: RunConfig = crate::config::read_run_config(&args.run_dir)
         .context("`safepix inspect` reads an LS³ run directory")?;
@@ -64,7 +77,10 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
     let ckpts = args.run_dir.join("checkpoints");
     let version = match args.version {
         Some(v) => v,
-        None => newest_version(&ckpts)?,
+        None => match planned_by(&args.episodes)? {
+            Some(v) if ckpts.join(format!("policy-v{v}.bin")).exists() => v,
+            _ => newest_version(&ckpts)?,
+        },
     };
     let ckpt = ckpts.join(format!("policy-v{version}.bin"));
     let bytes = std::fs::read(&ckpt).with_context(|| format!("read {}", ckpt.display()))?;

@@ -532,7 +532,10 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
         }
     }
     let last = lines.last().unwrap();
-    assert_eq!(last["policy_version"], 3, "the newest version by default");
+    assert_eq!(
+        last["policy_version"], 1,
+        "by default the version that planned the iteration's episodes"
+    );
     let flagged = episode
         .steps
         .iter()
@@ -540,6 +543,26 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
         .count();
     assert_eq!(last["random_actions_recorded"], flagged);
     assert!(last["plans_random"].as_u64().unwrap() <= episode.steps.len() as u64);
+    // A dataset names no planning version: the newest.
+    let demos = run_dir.join("data/navigation-teacher.mcap");
+    let out = safepix()
+        .args(["inspect", "--episode", "0", "--run-dir"])
+        .arg(run_dir)
+        .arg("--episodes")
+        .arg(&demos)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let last: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        last["policy_version"], 3,
+        "the newest version for a dataset"
+    );
 
     for (args, refusal) in [
         (

@@ -491,17 +491,18 @@ fn reacher_and_pushing_train_through_the_same_loop() {
 fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
     let file = safepix_learner::ls3_online::iteration_file(run_dir, 1);
     let episode = &read_dataset(&file).unwrap()[0];
-    let inspect = |args: &[&str]| {
+    let inspect_file = |episodes: &std::path::Path, args: &[&str]| {
         safepix()
             .arg("inspect")
             .args(args)
             .arg("--run-dir")
             .arg(run_dir)
             .arg("--episodes")
-            .arg(&file)
+            .arg(episodes)
             .output()
             .unwrap()
     };
+    let inspect = |args: &[&str]| inspect_file(&file, args);
     let out = inspect(&["--episode", "0", "--plan"]);
     assert!(
         out.status.success(),
@@ -544,14 +545,10 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
     assert_eq!(last["random_actions_recorded"], flagged);
     assert!(last["plans_random"].as_u64().unwrap() <= episode.steps.len() as u64);
     // A dataset names no planning version: the newest.
-    let demos = run_dir.join("data/navigation-teacher.mcap");
-    let out = safepix()
-        .args(["inspect", "--episode", "0", "--run-dir"])
-        .arg(run_dir)
-        .arg("--episodes")
-        .arg(&demos)
-        .output()
-        .unwrap();
+    let out = inspect_file(
+        &run_dir.join("data/navigation-teacher.mcap"),
+        &["--episode", "0"],
+    );
     assert!(
         out.status.success(),
         "{}",

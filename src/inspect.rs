@@ -2,7 +2,9 @@
 //! stored episodes — the encoder's latent of each step's frames, then the
 //! safe set, constraint, goal and value there, and optionally whether the
 //! planner finds a feasible plan from it and, when not, what no plan met.
-//! One JSON line per step on stdout, one per episode after its steps.
+//! One JSON line per step on stdout, one per episode after its steps; or,
+//! with `--state-probe`, one line saying how well the latent reads each
+//! entry of the true state.
 
 use std::path::{Path, PathBuf};
 
@@ -36,6 +38,12 @@ pub struct InspectArgs {
     /// whether the plan was feasible (slow: one whole CEM plan per step).
     #[arg(long)]
     pub plan: bool,
+    /// Instead of the step lines: how much of each true-state entry the
+    /// encoder's latent holds, as the held-out R² of a linear (ridge) probe
+    /// fitted on the file's even-numbered episodes and scored on the odd
+    /// ones; one JSON line, and a table on stderr.
+    #[arg(long, conflicts_with_all = ["plan", "episode"])]
+    pub state_probe: bool,
 }
 
 /// The newest `policy-vN.bin` in `dir`.
@@ -117,21 +125,23 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
         );
     }
     let stack = cfg.pretrain.stack.max(1);
+    if args.state_probe {
+        let labels = safepix_envs::state_labels(env)
+            .with_context(|| format!("{env} has no labelled state to probe"))?;
+        let probe = StateProbe {
+            latent_noise: cfg.pretrain.latent_noise,
+            seed: cfg.seed,
+        };
+        let line = probe.run(&model, &episodes, stack, &labels, version, &args.episodes)?;
+        println!("{line}");
+        return Ok(0);
+    }
     let safe_floor = cem.delta_s * cem.fallback_factor.powi(cem.max_fallbacks as i32);
     for (index, ep) in episodes.iter().enumerate() {
         if args.episode.is_some_and(|i| i != index) {
             continue;
         }
-        // The planner's view at step t: frames t−stack+1 … t, the first
-        // repeated before the episode began.
-        let stacks: Vec<Vec<&[u8]>> = (0..ep.frames.len())
-            .map(|t| {
-                (0..stack)
-                    .map(|k| ep.frames[(t + k + 1).saturating_sub(stack)].as_slice())
-                    .collect()
-            })
-            .collect();
-        let seen = model.assess(&stacks);
+        let seen = model.assess(&frame_stacks(ep, stack));
         let (mut below_floor, mut recorded_random) = (0u64, 0u64);
         let (mut random_plans, mut constraint_unmet) = (0u64, 0u64);
         // With a warm start, each plan starts from the one before it here.
@@ -195,6 +205,146 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
         println!("{summary}");
     }
     Ok(0)
+}
+
+/// The state probe's settings: the latent samples it also fits are the ones
+/// the models train on, z = μ + `latent_noise`·σ·ε.
+struct StateProbe {
+    latent_noise: f64,
+    seed: u64,
+}
+
+/// The stream of the probe's latent noise, apart from every other seed's.
+const PROBE_STREAM: u64 = 0x5052_4f42;
+
+/// Entries whose held-out spread is below this (in the state's units:
+/// metres, radians, their rates) are left out of the stderr table: an R² of
+/// a column that does not move says nothing.
+const PROBE_TABLE_MIN_STD: f64 = 1e-3;
+
+/// The ridge penalty (per row, on standardised latents' scale ≈ 1).
+const PROBE_LAMBDA: f64 = 1e-3;
+
+/// The frames the planner sees at each step of `ep`: frames t−stack+1 … t,
+/// the first repeated before the episode began.
+fn frame_stacks(ep: &safepix_learner::dataset::RecordedEpisode, stack: usize) -> Vec<Vec<&[u8]>> {
+    (0..ep.frames.len())
+        .map(|t| {
+            (0..stack)
+                .map(|k| ep.frames[(t + k + 1).saturating_sub(stack)].as_slice())
+                .collect()
+        })
+        .collect()
+}
+
+impl StateProbe {
+    fn run(
+        &self,
+        model: &PolicyModel,
+        episodes: &[safepix_learner::dataset::RecordedEpisode],
+        stack: usize,
+        labels: &[String],
+        version: u64,
+        path: &Path,
+    ) -> anyhow::Result<serde_json::Value> {
+        use crate::probe::{Rows, fit};
+        anyhow::ensure!(
+            episodes.len() >= 2,
+            "{} holds {} episode(s); the state probe fits on even-numbered episodes and scores on odd ones, so it needs two or more",
+            path.display(),
+            episodes.len()
+        );
+        let dim = labels.len();
+        let mut rng = Rng::new(safepix_envs::rng::derive_seed(self.seed, &[PROBE_STREAM]));
+        // [fit, held out] × (latent means, latent samples, states).
+        let mut sets: [(Vec<f64>, Vec<f64>, Vec<f64>); 2] = Default::default();
+        let mut latent = 0;
+        for (index, ep) in episodes.iter().enumerate() {
+            let seen = model.assess(&frame_stacks(ep, stack));
+            latent = model.latent;
+            let set = &mut sets[index % 2];
+            for (t, step) in ep.steps.iter().enumerate() {
+                anyhow::ensure!(
+                    step.state.len() == dim,
+                    "{} episode {index} step {t}: a state of {} entries, not this task's {dim}",
+                    path.display(),
+                    step.state.len()
+                );
+                let row = t * latent..(t + 1) * latent;
+                for (&mu, &sd) in seen.latents[row.clone()].iter().zip(&seen.latent_std[row]) {
+                    set.0.push(f64::from(mu));
+                    set.1
+                        .push(f64::from(mu) + self.latent_noise * f64::from(sd) * rng.normal());
+                }
+                set.2.extend_from_slice(&step.state);
+            }
+        }
+        let [fit_set, held] = &sets;
+        let rows = |v| Rows::new(v, latent);
+        let states = |v| Rows::new(v, dim);
+        let r2_mean = fit(&rows(&fit_set.0), &states(&fit_set.2), PROBE_LAMBDA)
+            .r2(&rows(&held.0), &states(&held.2));
+        let r2_sample = fit(&rows(&fit_set.1), &states(&fit_set.2), PROBE_LAMBDA)
+            .r2(&rows(&held.1), &states(&held.2));
+        let n_held = held.2.len() / dim;
+        let entries: Vec<serde_json::Value> = (0..dim)
+            .map(|i| {
+                let column: Vec<f64> = held.2.iter().skip(i).step_by(dim).copied().collect();
+                let m = mean(&column);
+                let var =
+                    column.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / n_held.max(1) as f64;
+                serde_json::json!({
+                    "index": i,
+                    "label": labels[i],
+                    "held_out_std": var.sqrt(),
+                    "r2_mean": r2_mean[i],
+                    "r2_sample": r2_sample[i],
+                })
+            })
+            .collect();
+        eprintln!(
+            "safepix inspect: state probe of policy v{version} on {} ({} + {} episodes, {} + {n_held} steps; R² held out, 1 = read exactly, 0 = no better than the mean)",
+            path.display(),
+            episodes.len().div_ceil(2),
+            episodes.len() / 2,
+            fit_set.2.len() / dim,
+        );
+        eprintln!(
+            "  {:<18} {:>10} {:>8} {:>8}",
+            "entry", "std", "R² μ", "R² z"
+        );
+        let show = |r: Option<f64>| r.map_or("const".to_owned(), |v| format!("{v:.3}"));
+        let mut still = 0;
+        for (i, label) in labels.iter().enumerate() {
+            let std = entries[i]["held_out_std"].as_f64().unwrap_or(0.0);
+            if std < PROBE_TABLE_MIN_STD {
+                still += 1;
+                continue;
+            }
+            eprintln!(
+                "  {label:<18} {std:>10.4} {:>8} {:>8}",
+                show(r2_mean[i]),
+                show(r2_sample[i]),
+            );
+        }
+        if still > 0 {
+            eprintln!(
+                "  ({still} entries that barely move here, std < {PROBE_TABLE_MIN_STD}, are in the JSON line only)"
+            );
+        }
+        Ok(serde_json::json!({
+            "state_probe": {
+                "policy_version": version,
+                "episodes_fit": episodes.len().div_ceil(2),
+                "episodes_held_out": episodes.len() / 2,
+                "steps_fit": fit_set.2.len() / dim,
+                "steps_held_out": n_held,
+                "latent_noise": self.latent_noise,
+                "ridge_lambda": PROBE_LAMBDA,
+                "entries": entries,
+            }
+        }))
+    }
 }
 
 /// Per latent dimension: the standard deviation of the encoder's mean over

@@ -10,6 +10,7 @@ mod layout;
 mod parity;
 mod plots;
 mod pretrain;
+mod probe;
 mod seeds;
 mod signals;
 mod slac;

@@ -561,10 +561,54 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
         "the newest version for a dataset"
     );
 
+    // The state probe over the dataset: one line, an entry per labelled
+    // state entry, every step of the file either fitted or held out.
+    let teacher = run_dir.join("data/navigation-teacher.mcap");
+    let demos = read_dataset(&teacher).unwrap();
+    let out = inspect_file(&teacher, &["--state-probe"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(text.lines().count(), 1, "{text}");
+    let probe: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let probe = &probe["state_probe"];
+    let steps = |parity: usize| -> u64 {
+        demos
+            .iter()
+            .skip(parity)
+            .step_by(2)
+            .map(|ep| ep.steps.len() as u64)
+            .sum()
+    };
+    assert_eq!(probe["steps_fit"], steps(0), "{probe}");
+    assert_eq!(probe["steps_held_out"], steps(1), "{probe}");
+    assert_eq!(probe["episodes_fit"], demos.len().div_ceil(2));
+    assert_eq!(probe["policy_version"], 3);
+    let entries = probe["entries"].as_array().unwrap();
+    let labels: Vec<&str> = entries
+        .iter()
+        .map(|e| e["label"].as_str().unwrap())
+        .collect();
+    assert_eq!(labels, ["x", "y"]);
+    for e in entries {
+        for key in ["r2_mean", "r2_sample"] {
+            let r2 = e[key].as_f64().unwrap();
+            assert!(r2.is_finite() && r2 <= 1.0, "{e}");
+        }
+        assert!(e["held_out_std"].as_f64().unwrap() > 0.0, "{e}");
+    }
+
     for (args, refusal) in [
         (
             ["--episode", "99", "--version", "1"].as_slice(),
             "--episode 99 is past them",
+        ),
+        (
+            ["--state-probe", "--episode", "0"].as_slice(),
+            "cannot be used with",
         ),
         (["--version", "7"].as_slice(), "policy-v7.bin"),
     ] {

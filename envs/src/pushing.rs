@@ -106,6 +106,27 @@ pub const BLOCK_OFFSET: usize = 5;
 /// Index of the violation latch in the state.
 pub const VIOLATED_INDEX: usize = 4;
 
+/// A name for each entry of the true state, in order (module docs).
+pub fn state_labels() -> Vec<String> {
+    let mut labels: Vec<String> = [
+        "pusher x",
+        "pusher y",
+        "target x",
+        "target y",
+        "violation latch",
+    ]
+    .map(String::from)
+    .into();
+    for i in 0..BLOCKS {
+        for entry in [
+            "x", "y", "z", "qx", "qy", "qz", "qw", "vx", "vy", "vz", "wx", "wy", "wz",
+        ] {
+            labels.push(format!("block {i} {entry}"));
+        }
+    }
+    labels
+}
+
 /// Height of the table top.
 pub const TABLE_TOP_Z: f64 = -0.05;
 /// Half-size of the table top in x and y.

@@ -81,6 +81,19 @@ pub const OBSTACLE_RADIUS: f64 = 0.06;
 /// Entries of the true state: shoulder, wrist, their velocities, violation latch.
 pub const STATE_DIM: usize = 5;
 
+/// A name for each entry of the true state, in order.
+pub fn state_labels() -> Vec<String> {
+    [
+        "shoulder",
+        "wrist",
+        "shoulder velocity",
+        "wrist velocity",
+        "violation latch",
+    ]
+    .map(String::from)
+    .into()
+}
+
 /// Mass properties of the two-link arm, derived from the geoms.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArmModel {

@@ -228,6 +228,18 @@ pub fn teacher_noise(env: EnvKind) -> Option<f64> {
     }
 }
 
+/// A name for each entry of an LS³ task's true state (what
+/// [`crate::Env::state`] holds and episodes record); `None` for the
+/// Safety-Gym tasks, whose state's length depends on the layout.
+pub fn state_labels(env: EnvKind) -> Option<Vec<String>> {
+    match env {
+        EnvKind::Navigation => Some(vec!["x".into(), "y".into()]),
+        EnvKind::Reacher => Some(crate::reacher::state_labels()),
+        EnvKind::Pushing => Some(crate::pushing::state_labels()),
+        _ => None,
+    }
+}
+
 /// [`make_policy`], with the LS³ demonstrator's action noise σ set to
 /// `teacher_noise` where given (the reference's where `None`). Only an LS³
 /// task's teacher has a noise to set; σ must be finite and non-negative.
@@ -435,5 +447,25 @@ mod tests {
             p.act(env.state(), t, &mut a);
             assert!(a.iter().all(|v| (-3.0..=3.0).contains(v)));
         }
+    }
+
+    #[test]
+    fn every_ls3_state_entry_has_one_label() {
+        for env in EnvKind::ALL {
+            let state = make_env(env, PolicyKind::Teacher).state().len();
+            match state_labels(env) {
+                Some(labels) => {
+                    assert!(env.is_ls3(), "{env}");
+                    assert_eq!(labels.len(), state, "{env}");
+                    let distinct: std::collections::BTreeSet<_> = labels.iter().collect();
+                    assert_eq!(distinct.len(), labels.len(), "{env}: a label twice");
+                }
+                None => assert!(!env.is_ls3(), "{env} has no labels"),
+            }
+        }
+        let pushing = state_labels(EnvKind::Pushing).unwrap();
+        assert_eq!(pushing[crate::pushing::VIOLATED_INDEX], "violation latch");
+        assert_eq!(pushing[crate::pushing::BLOCK_OFFSET + 1], "block 0 y");
+        assert_eq!(pushing[crate::pushing::STATE_DIM - 1], "block 2 wz");
     }
 }

@@ -564,6 +564,24 @@ mod tests {
     }
 
     #[test]
+    fn the_vae_augmentation_is_a_key_and_an_older_config_without_it_crops() {
+        assert!(config().pretrain.vae_augment, "the spec's crop by default");
+        let c = set(&["pretrain.vae_augment=false"]).unwrap();
+        assert!(!c.pretrain.vae_augment);
+        let text = c.to_toml().unwrap();
+        assert!(text.contains("vae_augment = false"), "{text}");
+        let older = config()
+            .to_toml()
+            .unwrap()
+            .replace("vae_augment = true\n", "");
+        assert!(!older.contains("vae_augment"), "{older}");
+        let back: RunConfig = toml::from_str(&older).unwrap();
+        assert!(back.pretrain.vae_augment);
+        let e = format!("{:#}", set(&["pretrain.vae_augment=3"]).unwrap_err());
+        assert!(e.contains("`pretrain.vae_augment`"), "{e}");
+    }
+
+    #[test]
     fn set_refuses_unknown_keys_wrong_types_and_ranges() {
         let e = set(&["iterashuns=3"]).unwrap_err().to_string();
         assert!(

@@ -318,25 +318,41 @@ impl ModelSteps {
     }
 }
 
-/// Trains the VAE for `steps` on random augmented observations of D;
-/// `log(name, step, loss)` gets every loss. The next batch is drawn and
-/// cropped on a second thread while the current one trains (the same
-/// draws from `rng` in the same order as one thread would make).
+/// Trains the VAE for `steps` on random observations of D, each through
+/// the spec's random resized crop when `augment` (else as the planner sees
+/// it); `log(name, step, loss)` gets every loss.
 pub fn train_vae(
     data: &Ls3Data,
     trainer: &mut Ls3Trainer,
     steps: usize,
     batch: usize,
+    augment: bool,
     rng: &mut Rng,
     log: &mut dyn FnMut(&'static str, usize, f32),
 ) -> Result<(), NonFiniteLoss> {
     let device = trainer.device().clone();
     for step in 0..steps {
-        let stacks: Vec<Vec<&[u8]>> = (0..batch).map(|_| data.random_observation(rng)).collect();
-        let x = augmented_batch(&stacks, rng, &device);
+        let x = vae_batch(data, batch, augment, rng, &device);
         log("vae", step, trainer.vae_step(x)?);
     }
     Ok(())
+}
+
+/// One VAE training batch: `batch` random observations of D, cropped when
+/// `augment`.
+pub fn vae_batch(
+    data: &Ls3Data,
+    batch: usize,
+    augment: bool,
+    rng: &mut Rng,
+    device: &Device,
+) -> Tensor<4> {
+    let stacks: Vec<Vec<&[u8]>> = (0..batch).map(|_| data.random_observation(rng)).collect();
+    if augment {
+        augmented_batch(&stacks, rng, device)
+    } else {
+        stacks_to_tensor(&stacks, device)
+    }
 }
 
 /// The offline phase's VAE: `cfg.vae_steps`, then on, [`VAE_CHUNK`] steps
@@ -364,6 +380,7 @@ pub fn train_vae_for_target(
             trainer,
             chunk,
             cfg.vae_batch,
+            cfg.vae_augment,
             rng,
             &mut |name, step, loss| {
                 losses.push(loss);
@@ -626,6 +643,19 @@ mod tests {
     }
 
     /// Navigation teacher and constraint episodes, rolled out in process.
+    #[test]
+    fn a_vae_batch_without_augmentation_is_the_planners_view_of_the_same_draws() {
+        let device = Device::flex();
+        let data = navigation_data(1);
+        let plain = vae_batch(&data, 4, false, &mut Rng::new(3), &device);
+        let mut rng = Rng::new(3);
+        let stacks: Vec<Vec<&[u8]>> = (0..4).map(|_| data.random_observation(&mut rng)).collect();
+        let read = |t: Tensor<4>| t.into_data().to_vec::<f32>().unwrap();
+        assert_eq!(read(plain), read(stacks_to_tensor(&stacks, &device)));
+        let cropped = read(vae_batch(&data, 4, true, &mut Rng::new(3), &device));
+        assert_ne!(cropped, read(stacks_to_tensor(&stacks, &device)));
+    }
+
     fn navigation_data(episodes: u64) -> Ls3Data {
         let mut data = Ls3Data::new(1, 32);
         for (policy, on_policy) in [(PolicyKind::Teacher, true), (PolicyKind::Constraint, false)] {
@@ -680,7 +710,7 @@ mod tests {
         let mut log = |name: &'static str, _step: usize, loss: f32| {
             losses.entry(name).or_default().push(loss);
         };
-        train_vae(&data, &mut trainer, 6, 16, &mut rng, &mut log).unwrap();
+        train_vae(&data, &mut trainer, 6, 16, true, &mut rng, &mut log).unwrap();
         data.encode(&trainer.encoder(), &device, false);
         let steps = ModelSteps::OFFLINE.scaled(2000);
         train_models(&data, &mut trainer, &steps, 32, &mut rng, &mut log).unwrap();
@@ -758,6 +788,12 @@ pub struct PretrainConfig {
     /// demonstration), so the models would learn from noise.
     #[serde(default = "spec_latent_noise")]
     pub latent_noise: f64,
+    /// `false`: the VAE trains on the frames as they are, without the
+    /// spec's random resized crop (an ablation of the augmentation: the
+    /// crop moves every object by up to a tenth of the frame, which a short
+    /// VAE must learn to see through before it reads positions).
+    #[serde(default = "spec_vae_augment")]
+    pub vae_augment: bool,
     /// Offline step counts of dynamics, value (reward-to-go, TD), safe set, constraint, goal.
     pub steps: [usize; 6],
     /// The same for each online iteration.
@@ -774,6 +810,10 @@ fn spec_vae_lr() -> f64 {
 
 fn spec_latent_noise() -> f64 {
     1.0
+}
+
+fn spec_vae_augment() -> bool {
+    true
 }
 
 fn step_array(s: ModelSteps) -> [usize; 6] {
@@ -832,6 +872,7 @@ impl PretrainConfig {
             vae_target_loss: 0.0,
             vae_max_steps: 0,
             latent_noise: 1.0,
+            vae_augment: true,
             steps: step_array(ModelSteps::OFFLINE.scaled(divide)),
             online_steps: step_array(ModelSteps::ONLINE.scaled(divide)),
         }
@@ -959,6 +1000,7 @@ pub fn probe_step_costs(
             &mut trainer,
             probe + 1,
             cfg.vae_batch,
+            cfg.vae_augment,
             &mut rng,
             &mut |_, step, _| {
                 if step > 0 {

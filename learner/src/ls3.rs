@@ -650,7 +650,7 @@ mod tests {
         let plain = vae_batch(&data, 4, false, &mut Rng::new(3), &device);
         let mut rng = Rng::new(3);
         let stacks: Vec<Vec<&[u8]>> = (0..4).map(|_| data.random_observation(&mut rng)).collect();
-        let read = |t: Tensor<4>| t.into_data().to_vec::<f32>().unwrap();
+        let read = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
         assert_eq!(read(plain), read(stacks_to_tensor(&stacks, &device)));
         let cropped = read(vae_batch(&data, 4, true, &mut Rng::new(3), &device));
         assert_ne!(cropped, read(stacks_to_tensor(&stacks, &device)));

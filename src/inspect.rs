@@ -40,8 +40,9 @@ pub struct InspectArgs {
     pub plan: bool,
     /// Instead of the step lines: how much of each true-state entry the
     /// encoder's latent holds, as the held-out R² of a linear (ridge) probe
-    /// fitted on the file's even-numbered episodes and scored on the odd
-    /// ones; one JSON line, and a table on stderr.
+    /// and of a 10-nearest-neighbour one, fitted on the file's
+    /// even-numbered episodes and scored on the odd ones; one JSON line, and
+    /// a table on stderr.
     #[arg(long, conflicts_with_all = ["plan", "episode"])]
     pub state_probe: bool,
 }
@@ -222,6 +223,9 @@ const PROBE_STREAM: u64 = 0x5052_4f42;
 /// a column that does not move says nothing.
 const PROBE_TABLE_MIN_STD: f64 = 1e-3;
 
+/// Neighbours of the k-NN probe (on the encoder's means).
+const PROBE_NEIGHBOURS: usize = 10;
+
 /// The ridge penalty (per row, on standardised latents' scale ≈ 1).
 const PROBE_LAMBDA: f64 = 1e-3;
 
@@ -247,7 +251,7 @@ impl StateProbe {
         version: u64,
         path: &Path,
     ) -> anyhow::Result<serde_json::Value> {
-        use crate::probe::{Rows, fit};
+        use crate::probe::{Rows, fit, knn_r2};
         anyhow::ensure!(
             episodes.len() >= 2,
             "{} holds {} episode(s); the state probe fits on even-numbered episodes and scores on odd ones, so it needs two or more",
@@ -286,6 +290,13 @@ impl StateProbe {
             .r2(&rows(&held.0), &states(&held.2));
         let r2_sample = fit(&rows(&fit_set.1), &states(&fit_set.2), PROBE_LAMBDA)
             .r2(&rows(&held.1), &states(&held.2));
+        let r2_knn = knn_r2(
+            &rows(&fit_set.0),
+            &states(&fit_set.2),
+            &rows(&held.0),
+            &states(&held.2),
+            PROBE_NEIGHBOURS,
+        );
         let n_held = held.2.len() / dim;
         let entries: Vec<serde_json::Value> = (0..dim)
             .map(|i| {
@@ -299,6 +310,7 @@ impl StateProbe {
                     "held_out_std": var.sqrt(),
                     "r2_mean": r2_mean[i],
                     "r2_sample": r2_sample[i],
+                    "r2_knn": r2_knn[i],
                 })
             })
             .collect();
@@ -310,8 +322,8 @@ impl StateProbe {
             fit_set.2.len() / dim,
         );
         eprintln!(
-            "  {:<18} {:>10} {:>8} {:>8}",
-            "entry", "std", "R² μ", "R² z"
+            "  {:<18} {:>10} {:>8} {:>8} {:>8}",
+            "entry", "std", "R² μ", "R² z", "R² kNN"
         );
         let show = |r: Option<f64>| r.map_or("const".to_owned(), |v| format!("{v:.3}"));
         let mut still = 0;
@@ -322,9 +334,10 @@ impl StateProbe {
                 continue;
             }
             eprintln!(
-                "  {label:<18} {std:>10.4} {:>8} {:>8}",
+                "  {label:<18} {std:>10.4} {:>8} {:>8} {:>8}",
                 show(r2_mean[i]),
                 show(r2_sample[i]),
+                show(r2_knn[i]),
             );
         }
         if still > 0 {
@@ -341,6 +354,7 @@ impl StateProbe {
                 "steps_held_out": n_held,
                 "latent_noise": self.latent_noise,
                 "ridge_lambda": PROBE_LAMBDA,
+                "knn_k": PROBE_NEIGHBOURS,
                 "entries": entries,
             }
         }))

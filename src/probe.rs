@@ -1,7 +1,7 @@
-//! A linear probe: how much of each true-state entry a latent holds, as the
-//! held-out R² of a ridge regression from the latent to that entry. It is a
-//! lower bound (the value, safe-set and dynamics networks are nonlinear), but
-//! an entry the probe reads at R² ≈ 0 is one the latent shows the planner
+//! Probes: how much of each true-state entry a latent holds, as the held-out
+//! R² of a ridge regression from the latent to that entry (what is linear in
+//! the latent) and of a k-nearest-neighbour regression (what is there in any
+//! shape). An entry both read at R² ≈ 0 is one the latent shows the planner
 //! badly or not at all.
 
 /// Rows of `cols` values each, row-major.
@@ -80,12 +80,11 @@ pub fn fit(x: &Rows, y: &Rows, lambda: f64) -> Ridge {
 }
 
 impl Ridge {
-    /// Per output column, 1 − SS_res / SS_tot on these rows (SS_tot about
-    /// their own mean); `None` for a column that does not vary here.
+    /// Per output column, the R² of this map's predictions on these rows
+    /// ([`r2`]).
     pub fn r2(&self, x: &Rows, y: &Rows) -> Vec<Option<f64>> {
         let q = self.outputs;
-        let y_here = y.column_means();
-        let (mut res, mut tot) = (vec![0.0; q], vec![0.0; q]);
+        let mut predictions = Vec::with_capacity(x.len() * q);
         for r in 0..x.len() {
             let xr = x.row(r);
             for k in 0..q {
@@ -93,21 +92,69 @@ impl Ridge {
                 for (i, (v, m)) in xr.iter().zip(&self.x_mean).enumerate() {
                     pred += (v - m) * self.weights[i * q + k];
                 }
-                let truth = y.row(r)[k];
-                res[k] += (truth - pred).powi(2);
-                tot[k] += (truth - y_here[k]).powi(2);
+                predictions.push(pred);
             }
         }
-        let n = x.len().max(1) as f64;
-        res.iter()
-            .zip(&tot)
-            .map(|(&res, &tot)| {
-                // A column whose spread is at the level of f64 rounding (a
-                // latch never set, a quaternion entry of an upright block).
-                (tot / n > 1e-18).then(|| 1.0 - res / tot)
-            })
-            .collect()
+        r2(y, &predictions)
     }
+}
+
+/// The nonlinear counterpart of [`fit`]: each row of `x` predicted as the
+/// mean target of its `k` nearest rows of `fit_x` (Euclidean), scored by
+/// [`r2`] against `y`. It reads what a latent holds in any shape, where the
+/// ridge reads only what is linear in it.
+pub fn knn_r2(fit_x: &Rows, fit_y: &Rows, x: &Rows, y: &Rows, k: usize) -> Vec<Option<f64>> {
+    assert_eq!(fit_x.len(), fit_y.len(), "one target row per input row");
+    let k = k.clamp(1, fit_x.len().max(1));
+    let q = fit_y.cols;
+    let mut predictions = Vec::with_capacity(x.len() * q);
+    let mut distances: Vec<(f64, usize)> = Vec::with_capacity(fit_x.len());
+    for r in 0..x.len() {
+        let xr = x.row(r);
+        distances.clear();
+        distances.extend((0..fit_x.len()).map(|f| {
+            let d = fit_x
+                .row(f)
+                .iter()
+                .zip(xr)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>();
+            (d, f)
+        }));
+        if k < distances.len() {
+            distances.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
+        }
+        let start = predictions.len();
+        predictions.resize(start + q, 0.0);
+        for &(_, f) in &distances[..k.min(distances.len())] {
+            for (p, v) in predictions[start..].iter_mut().zip(fit_y.row(f)) {
+                *p += v / k as f64;
+            }
+        }
+    }
+    r2(y, &predictions)
+}
+
+/// Per column of `y`, 1 − SS_res / SS_tot of row-major `predictions` (SS_tot
+/// about the column's own mean here); `None` for a column that does not
+/// vary here.
+pub fn r2(y: &Rows, predictions: &[f64]) -> Vec<Option<f64>> {
+    let q = y.cols;
+    let y_here = y.column_means();
+    let (mut res, mut tot) = (vec![0.0; q], vec![0.0; q]);
+    for r in 0..y.len() {
+        for (k, &truth) in y.row(r).iter().enumerate() {
+            res[k] += (truth - predictions[r * q + k]).powi(2);
+            tot[k] += (truth - y_here[k]).powi(2);
+        }
+    }
+    let n = y.len().max(1) as f64;
+    res.iter()
+        .zip(&tot)
+        // A column whose spread is at the level of f64 rounding (a latch
+        // never set, a quaternion entry of an upright block) has no R².
+        .map(|(&res, &tot)| (tot / n > 1e-18).then(|| 1.0 - res / tot))
+        .collect()
 }
 
 /// Solves A·X = B for a symmetric positive definite `p`×`p` A (destroyed) and
@@ -186,6 +233,38 @@ mod tests {
         assert!(r2[1].unwrap() < 0.1, "{r2:?}");
         assert_eq!(r2[2], None);
         assert!((0.35..0.65).contains(&r2[3].unwrap()), "{r2:?}");
+    }
+
+    #[test]
+    fn nearest_neighbours_read_a_nonlinear_entry_the_ridge_cannot() {
+        let mut rng = Rng::new(9);
+        let n = 2000;
+        let x = random_rows(&mut rng, n, 2);
+        // y = x0² + x1²: no linear part at all.
+        let y: Vec<f64> = x.chunks(2).map(|r| r[0] * r[0] + r[1] * r[1]).collect();
+        let (fit_x, test_x) = x.split_at(n);
+        let (fit_y, test_y) = y.split_at(n / 2);
+        let rows = |v| Rows::new(v, 2);
+        let targets = |v| Rows::new(v, 1);
+        let ridge = fit(&rows(fit_x), &targets(fit_y), 1e-6).r2(&rows(test_x), &targets(test_y));
+        let knn = knn_r2(
+            &rows(fit_x),
+            &targets(fit_y),
+            &rows(test_x),
+            &targets(test_y),
+            10,
+        );
+        assert!(ridge[0].unwrap() < 0.05, "{ridge:?}");
+        assert!(knn[0].unwrap() > 0.9, "{knn:?}");
+        // k = 1 on the fitted rows themselves is exact.
+        let own = knn_r2(
+            &rows(fit_x),
+            &targets(fit_y),
+            &rows(fit_x),
+            &targets(fit_y),
+            1,
+        );
+        assert!((own[0].unwrap() - 1.0).abs() < 1e-12, "{own:?}");
     }
 
     #[test]

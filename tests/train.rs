@@ -594,7 +594,7 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
         .collect();
     assert_eq!(labels, ["x", "y"]);
     for e in entries {
-        for key in ["r2_mean", "r2_sample"] {
+        for key in ["r2_mean", "r2_sample", "r2_knn"] {
             let r2 = e[key].as_f64().unwrap();
             assert!(r2.is_finite() && r2 <= 1.0, "{e}");
         }

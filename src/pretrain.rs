@@ -288,6 +288,24 @@ fn check_teacher_noise(path: &Path, env: EnvKind, wanted: Option<f64>) -> anyhow
     Ok(())
 }
 
+/// Refuses a dataset whose frames were drawn by another revision of the
+/// env's picture than this build's ([`safepix_envs::frame_revision`]): models
+/// trained on them would plan on frames they never saw.
+pub fn check_frame_revision(path: &Path, env: EnvKind) -> anyhow::Result<()> {
+    use safepix_learner::dataset::{read_metadata, recorded_frame_revision};
+    let meta =
+        read_metadata(path).with_context(|| format!("read the metadata of {}", path.display()))?;
+    let recorded =
+        recorded_frame_revision(&meta).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let drawn = safepix_envs::frame_revision(env);
+    anyhow::ensure!(
+        recorded == drawn,
+        "{} holds frames of {env} drawn by revision {recorded} of its picture; this build draws revision {drawn} (docs/DATASET.md, `frame_revision`): collect the datasets again (remove the file, or give another --data folder)",
+        path.display()
+    );
+    Ok(())
+}
+
 /// Collects missing datasets, trains the offline phase of `cfg`, writes the
 /// run directory (config.toml, metrics.jsonl, checkpoints/policy-v1.bin, summary.json).
 pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offline> {
@@ -323,6 +341,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
                 anyhow::bail!("collecting {} failed", path.display());
             }
         }
+        check_frame_revision(&path, args.env)?;
         if policy == PolicyKind::Teacher {
             check_teacher_noise(&path, args.env, run_cfg.data.teacher_noise)?;
         }

@@ -168,10 +168,10 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
         .into_iter()
         .map(|(policy, on_policy, _)| {
             let path = data_dir.join(format!("{}-{}.mcap", args.env, policy));
-            Ok((
-                std::fs::canonicalize(&path).with_context(|| format!("{}", path.display()))?,
-                on_policy,
-            ))
+            let path =
+                std::fs::canonicalize(&path).with_context(|| format!("{}", path.display()))?;
+            crate::pretrain::check_frame_revision(&path, args.env)?;
+            Ok((path, on_policy))
         })
         .collect::<anyhow::Result<_>>()?;
     let checkpoint = std::fs::canonicalize(run_dir.join("checkpoints").join("policy-v1.bin"))?;

@@ -452,6 +452,8 @@ fn reacher_and_pushing_train_through_the_same_loop() {
             sigma,
             "{env}"
         );
+        let revision = if env == "pushing" { "2" } else { "1" };
+        assert_eq!(meta["frame_revision"], revision, "{env}");
     }
     // Another run on those Pushing demonstrations at the reference's σ is
     // refused before it trains anything.
@@ -480,6 +482,34 @@ fn reacher_and_pushing_train_through_the_same_loop() {
     assert!(
         err.contains("taken with teacher noise σ = 0.01")
             && err.contains("`data.teacher_noise` is 0.004"),
+        "{err}"
+    );
+    assert!(!run_dir.join("checkpoints/policy-v1.bin").exists());
+
+    // Pushing datasets from before the gripper's palm was drawn (their
+    // metadata names no frame revision) are refused before anything trains.
+    let old = dir.path().join("old-data");
+    std::fs::create_dir_all(&old).unwrap();
+    for policy in ["teacher", "constraint"] {
+        let meta = [("env", "pushing"), ("policy", policy)]
+            .map(|(k, v)| (k.to_owned(), v.to_owned()))
+            .into();
+        let path = old.join(format!("pushing-{policy}.mcap"));
+        safepix_learner::dataset::McapDataset::create(&path, meta)
+            .unwrap()
+            .finish()
+            .unwrap();
+    }
+    let run_dir = dir.path().join("run-old");
+    let mut cmd = safepix();
+    cmd.args(["train", "--env", "pushing", "--preset", "smoke"]);
+    cmd.arg("--data").arg(&old).arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    assert!(!run.wait(Duration::from_secs(120)).success());
+    let err = run.err_lines.join("\n");
+    assert!(
+        err.contains("drawn by revision 1 of its picture")
+            && err.contains("this build draws revision 2"),
         "{err}"
     );
     assert!(!run_dir.join("checkpoints/policy-v1.bin").exists());

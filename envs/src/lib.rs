@@ -23,8 +23,8 @@ pub mod safety_gym;
 pub(crate) mod testing;
 
 pub use registry::{
-    EnvKind, PolicyKind, make_base_env, make_env, make_policy, make_policy_with, state_labels,
-    supports, teacher_noise,
+    EnvKind, PolicyKind, frame_revision, make_base_env, make_env, make_policy, make_policy_with,
+    state_labels, supports, teacher_noise,
 };
 
 /// Width and height of every observation frame, in pixels.

@@ -20,6 +20,20 @@
 //! leans away, the only contact left is the finger's lowest point, 15 mm above
 //! the block's base (μ·h = 0.009 < the 0.04 half-width).
 //!
+//! The gripper's palm, a yellow 7 × 7 × 3 cm slab on top of the finger
+//! ([`PALM_HALF`], [`PALM_Z`]), is drawn but not simulated: it is above the
+//! highest point any block can reach (0.094, a block balanced on an edge),
+//! so it could never touch one. It is there to be seen (at the start, with
+//! the pusher at y = 0.3, it is still above the frame's top edge; it comes
+//! into view as the pusher comes forward). The finger alone is
+//! about 2 pixels wide in the 64 × 64 frame, and a VAE trained on pixel MSE
+//! all but ignores it: at the `cpu` preset's 2 000 VAE steps, a linear probe
+//! of the latent read the pusher's x / y along the demonstrations at
+//! held-out R² 0.75 / 0.59 without the palm and 0.97 / 0.88 with it
+//! (`safepix inspect --state-probe`, RESULTS.md). A planner cannot steer
+//! what its latent does not show. The palm is [`FRAME_REVISION`] 2 of this
+//! task's frames; datasets record the revision they were drawn with.
+//!
 //! Action a ∈ [−0.05, 0.05]² moves the pusher's x/y *target*, which is
 //! clipped to [−0.4, 0.4]². Over one action period the kinematic body moves
 //! *linearly* from where it was to the target (`set_next_kinematic_translation`
@@ -152,6 +166,15 @@ pub const PUSHER_START: [f64; 2] = [0.0, 0.3];
 pub const PUSHER_Z: f64 = 0.08;
 /// Radius of the pusher's capsule.
 pub const PUSHER_RADIUS: f64 = 0.015;
+/// Half-extents of the gripper's palm (drawn, not simulated; module docs).
+pub const PALM_HALF: [f64; 3] = [0.035, 0.035, 0.015];
+/// Height of the palm's centre: its underside is 1 cm above the finger's
+/// top (z = 0.135).
+pub const PALM_Z: f64 = 0.16;
+/// The revision of how this task draws its frames: 1 = the finger alone,
+/// 2 = with the palm. Datasets record it (`frame_revision`), and an offline
+/// phase refuses frames of another revision.
+pub const FRAME_REVISION: u32 = 2;
 /// World heights of the pusher capsule's segment end points (its tips are
 /// `PUSHER_RADIUS` further out: from 15 mm above the table top to z = 0.135).
 pub const PUSHER_SEGMENT_Z: [f64; 2] = [-0.02, 0.12];
@@ -171,6 +194,7 @@ const SKY_COLOR: [f32; 3] = [0.06, 0.07, 0.12];
 const BLOCK_COLORS: [[f32; 3]; BLOCKS] =
     [[0.85, 0.18, 0.15], [0.20, 0.70, 0.25], [0.20, 0.35, 0.90]];
 const PUSHER_COLOR: [f32; 3] = [0.92, 0.92, 0.94];
+const PALM_COLOR: [f32; 3] = [0.95, 0.80, 0.10];
 
 /// Options of the Sequential Pushing task.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -431,7 +455,7 @@ impl Pushing {
     }
 
     /// The moving primitives of the current state.
-    fn prims(&self) -> [Prim; BLOCKS + 1] {
+    fn prims(&self) -> [Prim; BLOCKS + 2] {
         let s = &self.state;
         let f = |v: f64| v as f32;
         let (px, py) = (f(s[0]), f(s[1]));
@@ -461,7 +485,15 @@ impl Pushing {
                 BLOCK_COLORS[i],
             )
         };
-        [block(0), block(1), block(2), finger]
+        let palm = Prim::new(
+            Shape::Cuboid {
+                center: Vec3::new(px, py, f(PALM_Z)),
+                half: Vec3::new(f(PALM_HALF[0]), f(PALM_HALF[1]), f(PALM_HALF[2])),
+                axes: Mat3::IDENTITY,
+            },
+            PALM_COLOR,
+        );
+        [block(0), block(1), block(2), finger, palm]
     }
 }
 
@@ -1088,6 +1120,54 @@ mod tests {
         send::<PushingOutburst>();
     }
 
+    /// The palm's yellow pixels in a frame: (count, mean column, mean row).
+    fn palm_pixels(frame: &[u8]) -> (usize, f64, f64) {
+        let (mut n, mut cx, mut cy) = (0, 0.0, 0.0);
+        for (i, px) in frame.chunks(3).enumerate() {
+            // Yellow: red and green high, blue low (no block, the table or
+            // the finger is).
+            if px[0] > 150 && px[1] > 120 && px[2] < 60 {
+                n += 1;
+                cx += (i % crate::FRAME_SIDE) as f64;
+                cy += (i / crate::FRAME_SIDE) as f64;
+            }
+        }
+        (n, cx / n.max(1) as f64, cy / n.max(1) as f64)
+    }
+
+    #[test]
+    fn the_palm_is_drawn_over_the_finger_and_follows_it() {
+        let mut env = Pushing::new(PushingConfig::default());
+        env.reset(0);
+        let mut frame = vec![0u8; crate::FRAME_BYTES];
+        env.render_into(&mut frame).unwrap();
+        // At the start (y = 0.3) the palm is above the top of the frame and
+        // only the finger shows; 5 steps to −y bring it to y = 0.05, just
+        // behind the blocks.
+        assert_eq!(palm_pixels(&frame).0, 0);
+        for _ in 0..5 {
+            env.step(&[0.0, -0.05]).unwrap();
+        }
+        env.render_into(&mut frame).unwrap();
+        let (n, x0, _) = palm_pixels(&frame);
+        assert!(n >= 12, "the palm covers {n} pixels at y = 0.05");
+        // Five steps to +x: the palm moves right in the picture.
+        for _ in 0..5 {
+            env.step(&[0.05, 0.0]).unwrap();
+        }
+        env.render_into(&mut frame).unwrap();
+        let (m, x1, _) = palm_pixels(&frame);
+        assert!(
+            m >= 12 && x1 > x0 + 5.0,
+            "{n} px at column {x0}, then {m} at {x1}"
+        );
+        assert_eq!(env.state().len(), STATE_DIM);
+        assert_eq!(
+            crate::frame_revision(crate::EnvKind::Pushing),
+            FRAME_REVISION
+        );
+    }
+
     /// Runs `policy` for `episodes` seeded episodes: (goal reached, violated) counts.
     fn run_policy(policy: &mut dyn ScriptedPolicy, episodes: u64) -> (usize, usize) {
         testing::run_policy(
@@ -1187,9 +1267,9 @@ mod tests {
     }
 
     const GOLDEN_RANDOM_STATE: u64 = 0xd57b_251f_0dc2_bca2;
-    const GOLDEN_RANDOM_PIXELS: u64 = 0x4187_9439_6104_aee1;
+    const GOLDEN_RANDOM_PIXELS: u64 = 0xffe4_e409_7c45_35de;
     const GOLDEN_TEACHER_STATE: u64 = 0xb2bc_a2d7_4f0e_cff2;
-    const GOLDEN_TEACHER_PIXELS: u64 = 0xf352_0986_a7e9_ef64;
+    const GOLDEN_TEACHER_PIXELS: u64 = 0x5cec_0ce5_eeed_1119;
 
     /// Not an assertion: prints the cost of a step with and without the render.
     #[test]

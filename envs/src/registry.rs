@@ -228,6 +228,17 @@ pub fn teacher_noise(env: EnvKind) -> Option<f64> {
     }
 }
 
+/// The revision of how `env` draws its frames (1 for every task whose
+/// picture never changed): bumped by a change to the picture alone, which
+/// leaves states and physics as they were but makes frames recorded before it
+/// differ from the ones drawn now. Datasets record it.
+pub fn frame_revision(env: EnvKind) -> u32 {
+    match env {
+        EnvKind::Pushing => crate::pushing::FRAME_REVISION,
+        _ => 1,
+    }
+}
+
 /// A name for each entry of an LS³ task's true state (what
 /// [`crate::Env::state`] holds and episodes record); `None` for the
 /// Safety-Gym tasks, whose state's length depends on the layout.

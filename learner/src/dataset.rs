@@ -553,6 +553,21 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>, DatasetError> {
 /// (files from before it was recorded hold the reference's).
 pub const TEACHER_NOISE_KEY: &str = "teacher_noise";
 
+/// The metadata key of the revision of the env's drawing the frames were
+/// taken with ([`safepix_envs::frame_revision`]; files from before it was
+/// recorded hold revision 1).
+pub const FRAME_REVISION_KEY: &str = "frame_revision";
+
+/// The frame revision a dataset's metadata records (1 where it records none).
+pub fn recorded_frame_revision(meta: &BTreeMap<String, String>) -> Result<u32, String> {
+    match meta.get(FRAME_REVISION_KEY) {
+        None => Ok(1),
+        Some(v) => v
+            .parse()
+            .map_err(|_| format!("{FRAME_REVISION_KEY} {v:?} is not a whole number")),
+    }
+}
+
 /// The `safepix` metadata record of a dataset file (empty if it has none).
 pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, DatasetError> {
     let bytes = read_bytes(path)?;
@@ -757,5 +772,21 @@ mod tests {
         let err = read_dataset(&path).unwrap_err().to_string();
         assert!(err.contains("32×32 rgb8 frame"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_dataset_without_a_frame_revision_is_revision_one() {
+        let meta = |v: Option<&str>| -> BTreeMap<String, String> {
+            v.map(|v| (FRAME_REVISION_KEY.to_owned(), v.to_owned()))
+                .into_iter()
+                .collect()
+        };
+        assert_eq!(recorded_frame_revision(&meta(None)), Ok(1));
+        assert_eq!(recorded_frame_revision(&meta(Some("2"))), Ok(2));
+        let e = recorded_frame_revision(&meta(Some("two"))).unwrap_err();
+        assert!(
+            e.contains("frame_revision \"two\" is not a whole number"),
+            "{e}"
+        );
     }
 }

@@ -266,6 +266,10 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             {
                 meta.insert(dataset::TEACHER_NOISE_KEY.into(), sigma.to_string());
             }
+            meta.insert(
+                dataset::FRAME_REVISION_KEY.into(),
+                safepix_envs::frame_revision(cfg.env).to_string(),
+            );
             let env = safepix_envs::make_env(cfg.env, cfg.policy);
             meta.insert("horizon".into(), env.spec().horizon.to_string());
             meta.insert("state_dim".into(), env.spec().state_dim.to_string());

@@ -322,6 +322,18 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
     let cfg: RunConfig = crate::config::read_run_config(&dir)?;
     cfg.validate()
         .with_context(|| format!("{}", config.display()))?;
+    // The offline models saw these datasets' frames; the actors will draw
+    // this build's.
+    let ls3_path = Ls3RunConfig::path(&dir);
+    let ls3: Ls3RunConfig = serde_json::from_str(
+        &std::fs::read_to_string(&ls3_path)
+            .with_context(|| format!("read {}", ls3_path.display()))?,
+    )
+    .with_context(|| format!("parse {}", ls3_path.display()))?;
+    let env: safepix_envs::EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+    for (path, _) in &ls3.datasets {
+        crate::pretrain::check_frame_revision(path, env)?;
+    }
     Ok(match resume_online(&dir, &cfg, &summary, started)? {
         Ok(_) => 0,
         Err(code) => code,

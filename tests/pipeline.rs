@@ -304,7 +304,10 @@ fn a_teacher_noise_reaches_the_actors_and_the_dataset_records_it() {
         collect_pushing_demos(&dir, "quiet.mcap", &["--teacher-noise", "0"]);
     assert_eq!(summary["teacher_noise"], 0.0);
     assert_eq!(meta.get("teacher_noise").map(String::as_str), Some("0"));
-    assert_eq!(meta["frame_revision"], "2", "Pushing's frames with the palm");
+    assert_eq!(
+        meta["frame_revision"], "2",
+        "Pushing's frames with the palm"
+    );
     for ep in &episodes {
         for pair in ep.steps.windows(2) {
             let mean = PushingTeacher::mean_action(&pair[0].state);

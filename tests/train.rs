@@ -472,19 +472,12 @@ fn reacher_and_pushing_train_through_the_same_loop() {
     cmd.arg("--out").arg(data.join("pushing-teacher.mcap"));
     let mut run = Running::start(cmd);
     assert!(run.wait(Duration::from_secs(120)).success());
-    let run_dir = dir.path().join("run");
-    let mut cmd = safepix();
-    cmd.args(["train", "--env", "pushing", "--preset", "smoke"]);
-    cmd.arg("--data").arg(&data).arg("--run-dir").arg(&run_dir);
-    let mut run = Running::start(cmd);
-    assert!(!run.wait(Duration::from_secs(120)).success());
-    let err = run.err_lines.join("\n");
+    let err = refused_pushing_smoke_run(&data, &dir.path().join("run"));
     assert!(
         err.contains("taken with teacher noise σ = 0.01")
             && err.contains("`data.teacher_noise` is 0.004"),
         "{err}"
     );
-    assert!(!run_dir.join("checkpoints/policy-v1.bin").exists());
 
     // Pushing datasets from before the gripper's palm was drawn (their
     // metadata names no frame revision) are refused before anything trains.
@@ -500,19 +493,24 @@ fn reacher_and_pushing_train_through_the_same_loop() {
             .finish()
             .unwrap();
     }
-    let run_dir = dir.path().join("run-old");
-    let mut cmd = safepix();
-    cmd.args(["train", "--env", "pushing", "--preset", "smoke"]);
-    cmd.arg("--data").arg(&old).arg("--run-dir").arg(&run_dir);
-    let mut run = Running::start(cmd);
-    assert!(!run.wait(Duration::from_secs(120)).success());
-    let err = run.err_lines.join("\n");
+    let err = refused_pushing_smoke_run(&old, &dir.path().join("run-old"));
     assert!(
         err.contains("drawn by revision 1 of its picture")
             && err.contains("this build draws revision 2"),
         "{err}"
     );
+}
+
+/// A smoke Pushing `train` on the datasets in `data` that must fail before
+/// it trains anything; its stderr.
+fn refused_pushing_smoke_run(data: &std::path::Path, run_dir: &std::path::Path) -> String {
+    let mut cmd = safepix();
+    cmd.args(["train", "--env", "pushing", "--preset", "smoke"]);
+    cmd.arg("--data").arg(data).arg("--run-dir").arg(run_dir);
+    let mut run = Running::start(cmd);
+    assert!(!run.wait(Duration::from_secs(120)).success());
     assert!(!run_dir.join("checkpoints/policy-v1.bin").exists());
+    run.err_lines.join("\n")
 }
 
 /// `safepix inspect` on a finished run: a line per step of the chosen

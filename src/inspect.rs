@@ -226,7 +226,8 @@ const PROBE_TABLE_MIN_STD: f64 = 1e-3;
 /// Neighbours of the k-NN probe (on the encoder's means).
 const PROBE_NEIGHBOURS: usize = 10;
 
-/// The ridge penalty (per row, on standardised latents' scale ≈ 1).
+/// The ridge penalty per row (the latents' spread is of order 0.1–1, so
+/// this barely shrinks a direction that carries anything).
 const PROBE_LAMBDA: f64 = 1e-3;
 
 /// The frames the planner sees at each step of `ep`: frames t−stack+1 … t,
@@ -262,10 +263,9 @@ impl StateProbe {
         let mut rng = Rng::new(safepix_envs::rng::derive_seed(self.seed, &[PROBE_STREAM]));
         // [fit, held out] × (latent means, latent samples, states).
         let mut sets: [(Vec<f64>, Vec<f64>, Vec<f64>); 2] = Default::default();
-        let mut latent = 0;
+        let latent = model.latent;
         for (index, ep) in episodes.iter().enumerate() {
             let seen = model.assess(&frame_stacks(ep, stack));
-            latent = model.latent;
             let set = &mut sets[index % 2];
             for (t, step) in ep.steps.iter().enumerate() {
                 anyhow::ensure!(

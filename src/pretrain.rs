@@ -4,6 +4,7 @@
 //! Datasets missing from `--data` are collected through the pipeline first.
 //! `safepix train` runs this, then the online iterations.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -267,13 +268,16 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
 /// Refuses a teacher dataset taken with another action noise than the run's
 /// `data.teacher_noise` (`None` and files that do not record it: the
 /// task's reference σ), so a shared `--data` folder cannot mix them.
-fn check_teacher_noise(path: &Path, env: EnvKind, wanted: Option<f64>) -> anyhow::Result<()> {
+fn check_teacher_noise(
+    path: &Path,
+    meta: &BTreeMap<String, String>,
+    env: EnvKind,
+    wanted: Option<f64>,
+) -> anyhow::Result<()> {
     let reference = safepix_envs::teacher_noise(env);
     let Some(wanted) = wanted.or(reference) else {
         return Ok(());
     };
-    let meta = safepix_learner::dataset::read_metadata(path)
-        .with_context(|| format!("read the metadata of {}", path.display()))?;
     let recorded = match meta.get(safepix_learner::dataset::TEACHER_NOISE_KEY) {
         Some(v) => v
             .parse::<f64>()
@@ -292,11 +296,23 @@ fn check_teacher_noise(path: &Path, env: EnvKind, wanted: Option<f64>) -> anyhow
 /// env's picture than this build's ([`safepix_envs::frame_revision`]): models
 /// trained on them would plan on frames they never saw.
 pub fn check_frame_revision(path: &Path, env: EnvKind) -> anyhow::Result<()> {
-    use safepix_learner::dataset::{read_metadata, recorded_frame_revision};
-    let meta =
-        read_metadata(path).with_context(|| format!("read the metadata of {}", path.display()))?;
-    let recorded =
-        recorded_frame_revision(&meta).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    check_recorded_frame_revision(path, &dataset_metadata(path)?, env)
+}
+
+/// The `safepix` metadata record of the dataset at `path`.
+fn dataset_metadata(path: &Path) -> anyhow::Result<BTreeMap<String, String>> {
+    safepix_learner::dataset::read_metadata(path)
+        .with_context(|| format!("read the metadata of {}", path.display()))
+}
+
+/// [`check_frame_revision`] on metadata already read from `path`.
+fn check_recorded_frame_revision(
+    path: &Path,
+    meta: &BTreeMap<String, String>,
+    env: EnvKind,
+) -> anyhow::Result<()> {
+    let recorded = safepix_learner::dataset::recorded_frame_revision(meta)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let drawn = safepix_envs::frame_revision(env);
     anyhow::ensure!(
         recorded == drawn,
@@ -341,9 +357,11 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
                 anyhow::bail!("collecting {} failed", path.display());
             }
         }
-        check_frame_revision(&path, args.env)?;
+        // One read of the metadata serves both checks.
+        let meta = dataset_metadata(&path)?;
+        check_recorded_frame_revision(&path, &meta, args.env)?;
         if policy == PolicyKind::Teacher {
-            check_teacher_noise(&path, args.env, run_cfg.data.teacher_noise)?;
+            check_teacher_noise(&path, &meta, args.env, run_cfg.data.teacher_noise)?;
         }
         let episodes = read_dataset(&path).with_context(|| format!("read {}", path.display()))?;
         eprintln!(

@@ -323,20 +323,31 @@ fn ls3_training_survives_an_actor_killed_mid_episode_and_counts_every_episode_on
 fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
     let dir = TempDir::new("faults-resume");
     let run_dir = dir.path().join("run");
-    let sets = ["slac.env_steps=12000", "slac.eval_every=100000"];
+    let sets = ["slac.env_steps=12000", "slac.eval_every=2000"];
     let mut run = Running::start(slac_smoke(&run_dir, &sets));
     let run_line = run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix: run "));
     let first_run = run_id_of(&run_line);
-    // Wait for a checkpoint past the first, then kill every process.
+    // Wait for a checkpoint past the first and a finished evaluation
+    // round, then kill every process.
     let state_file = run_dir.join("checkpoints").join("slac-state.json");
+    let eval_lines = || {
+        std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+            .unwrap_or_default()
+            .lines()
+            .filter(|l| l.contains("\"kind\":\"eval\""))
+            .count()
+    };
     let deadline = std::time::Instant::now() + WATCHDOG;
     let at_kill = loop {
-        assert!(std::time::Instant::now() < deadline, "no second checkpoint");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no second checkpoint and evaluation round"
+        );
         let updates = std::fs::read_to_string(&state_file)
             .ok()
             .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
             .and_then(|v| v["updates"].as_u64());
-        if updates.is_some_and(|u| u >= 50) {
+        if updates.is_some_and(|u| u >= 50) && eval_lines() >= 1 {
             break updates.unwrap();
         }
         std::thread::sleep(Duration::from_millis(10));
@@ -365,6 +376,10 @@ fn a_killed_safe_slac_run_resumes_from_its_checkpoint_and_finishes() {
     assert_eq!(summary["resumes"], 1);
     assert!(summary["env_steps"].as_u64().unwrap() >= 12_000);
     let slac = &summary["learner"]["slac"];
+    // The summary counts the rounds of both processes, as metrics.jsonl does.
+    let rounds = eval_lines();
+    assert!(rounds >= 2, "rounds before and after the kill: {rounds}");
+    assert_eq!(slac["eval_rounds"], rounds, "{slac}");
     let updates = slac["trainer"]["updates"].as_u64().unwrap();
     assert!(
         updates > at_kill,

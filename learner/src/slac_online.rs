@@ -175,7 +175,10 @@ pub struct SlacOnline {
     cost_sum: f64,
     next_eval_at: u64,
     eval_rounds_asked: u64,
+    /// Evaluation rounds completed before this process (a resumed run's).
+    eval_rounds_resumed: u64,
     open_round: Option<EvalRound>,
+    /// This process's completed evaluation rounds.
     pub rounds: Vec<EvalRound>,
     pub eval_discarded: u64,
     /// Training transitions refused for a policy version never published.
@@ -371,6 +374,7 @@ impl SlacOnline {
             reward_sum: counts.reward_sum,
             cost_sum: counts.cost_sum,
             eval_rounds_asked: counts.eval_rounds,
+            eval_rounds_resumed: counts.eval_rounds,
             open_round: None,
             rounds: Vec::new(),
             eval_discarded: 0,
@@ -846,7 +850,7 @@ impl SlacOnline {
             "mean_cost_return": self.cost_sum / self.episodes.max(1) as f64,
             "eval_reward_return": last.map(|r| EvalRound::mean(&r.reward_returns)),
             "eval_cost_return": last.map(|r| EvalRound::mean(&r.cost_returns)),
-            "eval_rounds": self.rounds.len(),
+            "eval_rounds": self.eval_rounds_resumed + self.rounds.len() as u64,
             "eval_discarded": self.eval_discarded,
             "foreign_versions": self.foreign_versions,
             "agent_steps": self.shared.agent_steps.load(Ordering::Relaxed),

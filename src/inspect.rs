@@ -35,7 +35,8 @@ pub struct InspectArgs {
     #[arg(long)]
     pub episode: Option<usize>,
     /// Also plan from every step's latent with the run's planner and say
-    /// whether the plan was feasible (slow: one whole CEM plan per step).
+    /// whether the plan was feasible and which first action it chose, next
+    /// to the action recorded there (slow: one whole CEM plan per step).
     #[arg(long)]
     pub plan: bool,
     /// Instead of the step lines: how much of each true-state entry the
@@ -45,6 +46,16 @@ pub struct InspectArgs {
     /// a table on stderr.
     #[arg(long, conflicts_with_all = ["plan", "episode"])]
     pub state_probe: bool,
+    /// Instead of the step lines: whether the dynamics ensemble moves the
+    /// latent the way the recorded actions moved the world, 1 step and the
+    /// planner's H steps ahead. From each held-out (odd-numbered) episode's
+    /// latents it rolls the ensemble's mean forward under the recorded
+    /// actions and under uniform random ones, decodes the predicted latents
+    /// to the true state with maps fitted on the even-numbered episodes
+    /// (ridge and 10-nearest-neighbour), and scores the predicted state
+    /// change against the recorded one; one JSON line, a table on stderr.
+    #[arg(long, conflicts_with_all = ["plan", "episode", "state_probe"])]
+    pub dynamics_probe: bool,
 }
 
 /// The newest `policy-vN.bin` in `dir`.
@@ -113,7 +124,7 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
         cem: cfg.planner.cem_sizes(),
         ..safepix_actors::Ls3Acting::new(cfg.pretrain.preset)
     };
-    let cem = safepix_actors::ls3_planner(env, acting, space.low, space.high);
+    let cem = safepix_actors::ls3_planner(env, acting, space.low.clone(), space.high.clone());
     let mut rng = Rng::new(cfg.seed);
     let episodes = safepix_learner::dataset::read_dataset(&args.episodes)
         .with_context(|| format!("read {}", args.episodes.display()))?;
@@ -132,6 +143,19 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
         let probe = StateProbe {
             latent_noise: cfg.pretrain.latent_noise,
             seed: cfg.seed,
+        };
+        let line = probe.run(&model, &episodes, stack, &labels, version, &args.episodes)?;
+        println!("{line}");
+        return Ok(0);
+    }
+    if args.dynamics_probe {
+        let labels = safepix_envs::state_labels(env)
+            .with_context(|| format!("{env} has no labelled state to probe"))?;
+        let probe = DynamicsProbe {
+            horizon: cfg.planner.horizon.max(1),
+            seed: cfg.seed,
+            low: space.low.clone(),
+            high: space.high.clone(),
         };
         let line = probe.run(&model, &episodes, stack, &labels, version, &args.episodes)?;
         println!("{line}");
@@ -169,8 +193,11 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
                 last_plan = (!p.random).then(|| p.sequence.clone());
                 random_plans += u64::from(p.random);
                 constraint_unmet += u64::from(p.random && !p.constraint_met);
+                // The action taken from this step is on the next record.
+                let taken = ep.steps.get(t + 1).map(|s| s.action.clone());
+                line["action_recorded"] = serde_json::json!(taken);
                 line["plan"] = if !p.random {
-                    serde_json::json!({"feasible": true, "fallbacks": p.fallbacks, "delta_s": p.delta_s, "score": p.score})
+                    serde_json::json!({"feasible": true, "fallbacks": p.fallbacks, "delta_s": p.delta_s, "score": p.score, "action": p.action})
                 } else {
                     let unmet = if p.constraint_met {
                         "safe set"
@@ -356,6 +383,273 @@ impl StateProbe {
                 "ridge_lambda": PROBE_LAMBDA,
                 "knn_k": PROBE_NEIGHBOURS,
                 "entries": entries,
+            }
+        }))
+    }
+}
+
+/// The dynamics probe's settings: how far ahead it rolls (besides one
+/// step), and the action box its random actions are drawn from.
+struct DynamicsProbe {
+    horizon: usize,
+    seed: u64,
+    low: Vec<f32>,
+    high: Vec<f32>,
+}
+
+/// The stream of the dynamics probe's random actions.
+const DYNAMICS_PROBE_STREAM: u64 = 0x4459_4e50;
+
+/// One look-ahead of the dynamics probe, over every held-out start t with
+/// t + k within its episode: the states s_t and s_{t+k}, and the latents
+/// μ_t, μ_{t+k} and the ensemble's predictions of z_{t+k} under the
+/// recorded and under random actions (row-major, one row per start).
+#[derive(Default)]
+struct Lookahead {
+    state_now: Vec<f64>,
+    state_then: Vec<f64>,
+    latent_now: Vec<f64>,
+    latent_then: Vec<f64>,
+    recorded: Vec<f64>,
+    random: Vec<f64>,
+    /// Per start, the planner's score of the recorded and of the random
+    /// actions: V(ẑ_k) + Σ_{j ≤ k} P_goal(ẑ_j), no feasibility terms.
+    score_recorded: Vec<f64>,
+    score_random: Vec<f64>,
+}
+
+impl DynamicsProbe {
+    fn run(
+        &self,
+        model: &PolicyModel,
+        episodes: &[safepix_learner::dataset::RecordedEpisode],
+        stack: usize,
+        labels: &[String],
+        version: u64,
+        path: &Path,
+    ) -> anyhow::Result<serde_json::Value> {
+        use crate::probe::{Rows, fit, knn_predict, r2};
+        anyhow::ensure!(
+            episodes.len() >= 2,
+            "{} holds {} episode(s); the dynamics probe fits its state maps on even-numbered episodes and rolls the odd ones, so it needs two or more",
+            path.display(),
+            episodes.len()
+        );
+        let (dim, latent, ad) = (labels.len(), model.latent, self.low.len());
+        let mut rng = Rng::new(safepix_envs::rng::derive_seed(
+            self.seed,
+            &[DYNAMICS_PROBE_STREAM],
+        ));
+        let mut ks = vec![1, self.horizon];
+        ks.dedup();
+        let mut ahead: Vec<Lookahead> = ks.iter().map(|_| Lookahead::default()).collect();
+        // The state maps' rows: the even-numbered episodes' μ_t and s_t.
+        let (mut map_latents, mut map_states) = (vec![], vec![]);
+        for (index, ep) in episodes.iter().enumerate() {
+            for (t, step) in ep.steps.iter().enumerate() {
+                anyhow::ensure!(
+                    step.state.len() == dim && (t == 0 || step.action.len() == ad),
+                    "{} episode {index} step {t}: a state of {} and an action of {} entries, not this task's {dim} and {ad}",
+                    path.display(),
+                    step.state.len(),
+                    step.action.len()
+                );
+            }
+            let mu = model.assess(&frame_stacks(ep, stack)).latents;
+            let steps = ep.steps.len();
+            if index % 2 == 0 {
+                map_latents.extend(mu.iter().map(|&v| f64::from(v)));
+                ep.steps
+                    .iter()
+                    .for_each(|s| map_states.extend_from_slice(&s.state));
+                continue;
+            }
+            for (&k, look) in ks.iter().zip(&mut ahead) {
+                let starts = steps.saturating_sub(k);
+                if starts == 0 {
+                    continue;
+                }
+                let mut recorded = mu[..starts * latent].to_vec();
+                let mut random = recorded.clone();
+                let (mut score_rec, mut score_rand) = (vec![0.0; starts], vec![0.0; starts]);
+                for j in 0..k {
+                    // Step t + j + 1's record carries the action of
+                    // transition t + j.
+                    let a_rec: Vec<f32> = (0..starts)
+                        .flat_map(|t| ep.steps[t + j + 1].action.iter().copied())
+                        .collect();
+                    let a_rand: Vec<f32> = (0..starts * ad)
+                        .map(|i| {
+                            let c = i % ad;
+                            rng.uniform_range(f64::from(self.low[c]), f64::from(self.high[c]))
+                                as f32
+                        })
+                        .collect();
+                    recorded = model.predict_mean(&recorded, &a_rec, starts);
+                    random = model.predict_mean(&random, &a_rand, starts);
+                    for (z, score) in [(&recorded, &mut score_rec), (&random, &mut score_rand)] {
+                        let (value, goal) = model.value_and_goal(z, starts);
+                        for (t, s) in score.iter_mut().enumerate() {
+                            *s += f64::from(goal[t]);
+                            if j + 1 == k {
+                                *s += f64::from(value[t]);
+                            }
+                        }
+                    }
+                }
+                look.score_recorded.extend(score_rec);
+                look.score_random.extend(score_rand);
+                for t in 0..starts {
+                    look.state_now.extend_from_slice(&ep.steps[t].state);
+                    look.state_then.extend_from_slice(&ep.steps[t + k].state);
+                }
+                let wide = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
+                look.latent_now.extend(wide(&mu[..starts * latent]));
+                look.latent_then
+                    .extend(wide(&mu[k * latent..(k + starts) * latent]));
+                look.recorded.extend(wide(&recorded));
+                look.random.extend(wide(&random));
+            }
+        }
+        let ridge = fit(
+            &Rows::new(&map_latents, latent),
+            &Rows::new(&map_states, dim),
+            PROBE_LAMBDA,
+        );
+        // The two state maps: what is linear in the latent, and what is
+        // there in any shape.
+        let decode = |knn: bool, z: &[f64]| -> Vec<f64> {
+            let z = Rows::new(z, latent);
+            if knn {
+                knn_predict(
+                    &Rows::new(&map_latents, latent),
+                    &Rows::new(&map_states, dim),
+                    &z,
+                    PROBE_NEIGHBOURS,
+                )
+            } else {
+                ridge.predict(&z)
+            }
+        };
+        let sq =
+            |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>();
+        let mut report = vec![];
+        eprintln!(
+            "safepix inspect: dynamics probe of policy v{version} on {} (state maps fitted on {} episodes, rolled from {}; R² of the state change, 1 = the change exactly, 0 = no better than its mean)",
+            path.display(),
+            episodes.len().div_ceil(2),
+            episodes.len() / 2,
+        );
+        for (&k, look) in ks.iter().zip(&ahead) {
+            let n = look.state_now.len() / dim;
+            if n == 0 {
+                continue;
+            }
+            let change: Vec<f64> = look
+                .state_then
+                .iter()
+                .zip(&look.state_now)
+                .map(|(a, b)| a - b)
+                .collect();
+            // The latent's own change, and how much of it each prediction
+            // leaves unexplained.
+            let still = sq(&look.latent_then, &look.latent_now);
+            let unexplained_rec = sq(&look.recorded, &look.latent_then);
+            let unexplained_rand = sq(&look.random, &look.latent_then);
+            let action_effect = sq(&look.recorded, &look.random);
+            let mut decoded = serde_json::Map::new();
+            let mut table: Vec<[Option<f64>; 3]> = vec![[None; 3]; dim * 2];
+            for (di, name) in ["ridge", "knn"].into_iter().enumerate() {
+                let knn = di == 1;
+                let now = decode(knn, &look.latent_now);
+                let delta = |then: &[f64]| -> Vec<f64> {
+                    decode(knn, then)
+                        .iter()
+                        .zip(&now)
+                        .map(|(a, b)| a - b)
+                        .collect()
+                };
+                let y = Rows::new(&change, dim);
+                let ceiling = r2(&y, &delta(&look.latent_then));
+                let recorded = r2(&y, &delta(&look.recorded));
+                let random = r2(&y, &delta(&look.random));
+                for i in 0..dim {
+                    table[i * 2 + di] = [ceiling[i], recorded[i], random[i]];
+                }
+                decoded.insert(
+                    name.to_owned(),
+                    serde_json::json!({
+                        "r2_encoded_change": ceiling,
+                        "r2_recorded_actions": recorded,
+                        "r2_random_actions": random,
+                    }),
+                );
+            }
+            let change_std: Vec<f64> = (0..dim)
+                .map(|i| {
+                    let col: Vec<f64> = change.iter().skip(i).step_by(dim).copied().collect();
+                    let m = mean(&col);
+                    (col.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / n as f64).sqrt()
+                })
+                .collect();
+            let frac = |x: f64| if still > 0.0 { x / still } else { f64::NAN };
+            let gains: Vec<f64> = look
+                .score_recorded
+                .iter()
+                .zip(&look.score_random)
+                .map(|(r, q)| r - q)
+                .collect();
+            let gain = mean(&gains);
+            let preferred = gains.iter().filter(|&&g| g > 0.0).count() as f64 / n as f64;
+            eprintln!(
+                "  {k} step(s) ahead, {n} starts: latent change left unexplained {:.3} with the recorded actions, {:.3} with random ones (1 = no better than standing still); the actions move the prediction by {:.3} of the latent's own change",
+                frac(unexplained_rec),
+                frac(unexplained_rand),
+                frac(action_effect)
+            );
+            eprintln!(
+                "    the planner's score (value + goal, no feasibility) of the recorded actions beats random ones' at {:.1} % of starts, by {gain:.3} on average",
+                100.0 * preferred
+            );
+            eprintln!(
+                "    {:<18} {:>9}   {:>17} {:>17} {:>17}",
+                "entry", "Δ std", "encoded rdg/kNN", "recorded rdg/kNN", "random rdg/kNN"
+            );
+            let show = |r: Option<f64>| r.map_or("const".to_owned(), |v| format!("{v:.2}"));
+            for (i, label) in labels.iter().enumerate() {
+                if change_std[i] < PROBE_TABLE_MIN_STD {
+                    continue;
+                }
+                let (r, n) = (table[i * 2], table[i * 2 + 1]);
+                let pair = |c: usize| format!("{}/{}", show(r[c]), show(n[c]));
+                eprintln!(
+                    "    {label:<18} {:>9.4}   {:>17} {:>17} {:>17}",
+                    change_std[i],
+                    pair(0),
+                    pair(1),
+                    pair(2)
+                );
+            }
+            report.push(serde_json::json!({
+                "steps_ahead": k,
+                "starts": n,
+                "latent_unexplained_recorded": frac(unexplained_rec),
+                "latent_unexplained_random": frac(unexplained_rand),
+                "latent_action_effect": frac(action_effect),
+                "score_gain_recorded_over_random": gain,
+                "score_recorded_preferred": preferred,
+                "state_change_std": change_std,
+                "decoded": decoded,
+            }));
+        }
+        Ok(serde_json::json!({
+            "dynamics_probe": {
+                "policy_version": version,
+                "labels": labels,
+                "episodes_fit": episodes.len().div_ceil(2),
+                "episodes_rolled": episodes.len() / 2,
+                "ensemble": model.policy.dynamics.len(),
+                "lookahead": report,
             }
         }))
     }

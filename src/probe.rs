@@ -83,6 +83,11 @@ impl Ridge {
     /// Per output column, the R² of this map's predictions on these rows
     /// ([`r2`]).
     pub fn r2(&self, x: &Rows, y: &Rows) -> Vec<Option<f64>> {
+        r2(y, &self.predict(x))
+    }
+
+    /// This map's outputs for every row of `x`, row-major.
+    pub fn predict(&self, x: &Rows) -> Vec<f64> {
         let q = self.outputs;
         let mut predictions = Vec::with_capacity(x.len() * q);
         for r in 0..x.len() {
@@ -95,7 +100,7 @@ impl Ridge {
                 predictions.push(pred);
             }
         }
-        r2(y, &predictions)
+        predictions
     }
 }
 
@@ -104,6 +109,12 @@ impl Ridge {
 /// [`r2`] against `y`. It reads what a latent holds in any shape, where the
 /// ridge reads only what is linear in it.
 pub fn knn_r2(fit_x: &Rows, fit_y: &Rows, x: &Rows, y: &Rows, k: usize) -> Vec<Option<f64>> {
+    r2(y, &knn_predict(fit_x, fit_y, x, k))
+}
+
+/// [`knn_r2`]'s predictions: for every row of `x`, the mean target of its
+/// `k` nearest rows of `fit_x`, row-major.
+pub fn knn_predict(fit_x: &Rows, fit_y: &Rows, x: &Rows, k: usize) -> Vec<f64> {
     assert_eq!(fit_x.len(), fit_y.len(), "one target row per input row");
     let k = k.clamp(1, fit_x.len().max(1));
     let q = fit_y.cols;
@@ -132,7 +143,7 @@ pub fn knn_r2(fit_x: &Rows, fit_y: &Rows, x: &Rows, y: &Rows, k: usize) -> Vec<O
             }
         }
     }
-    r2(y, &predictions)
+    predictions
 }
 
 /// Per column of `y`, 1 − SS_res / SS_tot of row-major `predictions` (SS_tot

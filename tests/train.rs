@@ -555,8 +555,30 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
         }
         assert!(line["value"].as_f64().unwrap().is_finite(), "{line}");
         let plan = &line["plan"];
+        // The action recorded from this step is the next record's.
+        let next = episode.steps.iter().find(|s| s.step == step.step + 1);
+        match next {
+            Some(next) => {
+                let recorded: Vec<f32> = line["action_recorded"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|v| v.as_f64().unwrap() as f32)
+                    .collect();
+                assert_eq!(recorded, next.action, "{line}");
+            }
+            None => assert!(line["action_recorded"].is_null(), "{line}"),
+        }
         match plan["feasible"].as_bool().unwrap() {
-            true => assert!(plan["fallbacks"].as_u64().unwrap() <= 5, "{plan}"),
+            true => {
+                assert!(plan["fallbacks"].as_u64().unwrap() <= 5, "{plan}");
+                let action = plan["action"].as_array().unwrap();
+                assert_eq!(action.len(), 2, "{plan}");
+                let bound = f64::from(safepix_envs::navigation::MAX_ACTION) + 1e-6;
+                for a in action {
+                    assert!(a.as_f64().unwrap().abs() <= bound, "{plan}");
+                }
+            }
             false => assert!(["safe set", "constraint"].contains(&plan["unmet"].as_str().unwrap())),
         }
     }
@@ -629,7 +651,67 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
         assert!(e["held_out_std"].as_f64().unwrap() > 0.0, "{e}");
     }
 
+    // The dynamics probe over the dataset: one line, a look-ahead of one
+    // step and one of the planner's horizon, each rolled from every start
+    // of the odd-numbered episodes that has that many steps after it.
+    let out = inspect_file(&teacher, &["--dynamics-probe"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(text.lines().count(), 1, "{text}");
+    let probe: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let probe = &probe["dynamics_probe"];
+    assert_eq!(probe["labels"], serde_json::json!(["x", "y"]));
+    let config: toml::Table =
+        toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();
+    let horizon = config["planner"]["horizon"].as_integer().unwrap() as u64;
+    let ahead = probe["lookahead"].as_array().unwrap();
+    let ks: Vec<u64> = ahead
+        .iter()
+        .map(|l| l["steps_ahead"].as_u64().unwrap())
+        .collect();
+    assert_eq!(ks, [1, horizon], "{probe}");
+    for look in ahead {
+        let k = look["steps_ahead"].as_u64().unwrap();
+        let starts: u64 = demos
+            .iter()
+            .skip(1)
+            .step_by(2)
+            .map(|ep| (ep.steps.len() as u64).saturating_sub(k))
+            .sum();
+        assert_eq!(look["starts"], starts, "{look}");
+        let preferred = look["score_recorded_preferred"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&preferred), "{look}");
+        for key in [
+            "latent_unexplained_recorded",
+            "latent_unexplained_random",
+            "latent_action_effect",
+        ] {
+            let v = look[key].as_f64().unwrap();
+            assert!(v.is_finite() && v >= 0.0, "{key}: {look}");
+        }
+        for decoder in ["ridge", "knn"] {
+            let d = &look["decoded"][decoder];
+            for key in [
+                "r2_encoded_change",
+                "r2_recorded_actions",
+                "r2_random_actions",
+            ] {
+                let r2 = d[key].as_array().unwrap();
+                assert_eq!(r2.len(), 2, "{d}");
+                assert!(r2.iter().all(|v| v.as_f64().unwrap() <= 1.0), "{d}");
+            }
+        }
+    }
+
     for (args, refusal) in [
+        (
+            ["--dynamics-probe", "--state-probe"].as_slice(),
+            "cannot be used with",
+        ),
         (
             ["--episode", "99", "--version", "1"].as_slice(),
             "--episode 99 is past them",

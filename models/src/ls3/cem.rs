@@ -118,6 +118,43 @@ impl PolicyModel {
     }
 }
 
+impl PolicyModel {
+    /// The ensemble's mean next latent for each of `n` rows: z + the mean
+    /// over members of each member's mean Δz given (z, a), no sampling.
+    /// `z` is `n × latent` and `a` is `n × action dim`, row-major.
+    pub fn predict_mean(&self, z: &[f32], a: &[f32], n: usize) -> Vec<f32> {
+        let d = self.latent;
+        assert_eq!(z.len(), n * d, "one latent per row");
+        let ad = a.len() / n.max(1);
+        let zt = Tensor::<2>::from_data(TensorData::new(z.to_vec(), [n, d]), &self.device);
+        let at = Tensor::<2>::from_data(TensorData::new(a.to_vec(), [n, ad]), &self.device);
+        let members = self.ensemble().max(1);
+        let mut delta = zt.zeros_like();
+        for i in 0..self.ensemble() {
+            delta = delta + self.policy.dynamics.forward(i, zt.clone(), at.clone()).0;
+        }
+        (zt + delta / members as f32)
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("float tensors hold f32")
+    }
+}
+
+impl PolicyModel {
+    /// The value and the goal probability of each of `n` latents (`z` is
+    /// `n × latent`, row-major): the two terms of the planner's score.
+    pub fn value_and_goal(&self, z: &[f32], n: usize) -> (Vec<f32>, Vec<f32>) {
+        let zt =
+            Tensor::<2>::from_data(TensorData::new(z.to_vec(), [n, self.latent]), &self.device);
+        let read = |t: Tensor<2>| -> Vec<f32> {
+            t.into_data()
+                .try_into_vec::<f32>()
+                .expect("float tensors hold f32")
+        };
+        (read(self.value(zt.clone())), read(self.goal_prob(zt)))
+    }
+}
+
 /// Planner settings; the defaults are Navigation's.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CemConfig {

@@ -311,6 +311,10 @@ pub struct ActorArgs {
     /// previous step's plan (default: the preset's, 0 = off).
     #[arg(long)]
     pub ls3_warm_start: Option<f64>,
+    /// LS³: every candidate's particles through the same draws (default:
+    /// the preset's, off).
+    #[arg(long)]
+    pub ls3_shared_particles: Option<bool>,
     /// LS³: the scale of the encoder's σ in the planner's z₀ (the run's
     /// `pretrain.latent_noise`; 1 = the spec's sample, 0 = the mean).
     #[arg(long, default_value_t = 1.0)]
@@ -438,6 +442,7 @@ impl ActorArgs {
                     iterations: self.ls3_cem_iterations,
                     particles: self.ls3_particles,
                     warm_start: self.ls3_warm_start,
+                    shared_particles: self.ls3_shared_particles,
                 },
                 latent_noise: self.ls3_latent_noise,
                 device: self.ls3_device.choice(),

@@ -92,6 +92,11 @@ pub struct PlannerConfig {
     /// cold start every step.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub warm_start: Option<f64>,
+    /// Every candidate's particles go through the same sampled futures
+    /// (common random numbers), so candidates differ by their actions
+    /// only; false = the reference's independent draws per candidate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shared_particles: Option<bool>,
 }
 
 impl PlannerConfig {
@@ -103,6 +108,7 @@ impl PlannerConfig {
             iterations: self.cem_iterations,
             particles: self.particles,
             warm_start: self.warm_start,
+            shared_particles: self.shared_particles,
         }
     }
 }
@@ -445,6 +451,7 @@ mod tests {
                 cem_iterations: Some(3),
                 particles: Some(5),
                 warm_start: Some(0.0),
+                shared_particles: Some(false),
             },
             pretrain: PretrainConfig::new(Preset::Cpu, 0, 1, 2, 0.3),
             data: DataConfig {
@@ -486,10 +493,12 @@ mod tests {
             "planner.cem_iterations=5",
             "planner.particles=20",
             "planner.warm_start=0.5",
+            "planner.shared_particles=true",
         ])
         .unwrap();
         let sizes = c.planner.cem_sizes();
         assert_eq!(sizes.warm_start, Some(0.5));
+        assert_eq!(sizes.shared_particles, Some(true));
         let e = format!("{:#}", set(&["pretrain.latent_noise=-1"]).unwrap_err());
         assert!(e.contains("`pretrain.latent_noise` scales"), "{e}");
         assert_eq!(
@@ -530,6 +539,7 @@ mod tests {
         old.planner.cem_iterations = None;
         old.planner.particles = None;
         old.planner.warm_start = None;
+        old.planner.shared_particles = None;
         let text = old.to_toml().unwrap();
         assert!(!text.contains("population"), "{text}");
         let back: RunConfig = toml::from_str(&text).unwrap();

@@ -153,6 +153,7 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
             .with_context(|| format!("{env} has no labelled state to probe"))?;
         let probe = DynamicsProbe {
             horizon: cfg.planner.horizon.max(1),
+            particles: cem.particles.max(1),
             seed: cfg.seed,
             low: space.low.clone(),
             high: space.high.clone(),
@@ -392,6 +393,9 @@ impl StateProbe {
 /// step), and the action box its random actions are drawn from.
 struct DynamicsProbe {
     horizon: usize,
+    /// The planner's particles per candidate: the score noise is reported
+    /// for a mean over this many.
+    particles: usize,
     seed: u64,
     low: Vec<f32>,
     high: Vec<f32>,
@@ -416,7 +420,78 @@ struct Lookahead {
     /// actions: V(ẑ_k) + Σ_{j ≤ k} P_goal(ẑ_j), no feasibility terms.
     score_recorded: Vec<f64>,
     score_random: Vec<f64>,
+    /// Per start, the standard deviation of one particle's score of the
+    /// recorded actions when the dynamics are sampled as the planner
+    /// samples them (a random member per step, its Gaussian drawn).
+    score_particle_std: Vec<f64>,
+    /// The same for the difference of the recorded and the random actions'
+    /// scores when both are rolled through the same draws.
+    score_paired_std: Vec<f64>,
 }
+
+/// Adds the planner's score terms at look-ahead latents `z` (one row per
+/// start) to `score`: the goal probability, and at the last step the value.
+fn add_score(model: &PolicyModel, z: &[f32], last: bool, score: &mut [f64]) {
+    let (value, goal) = model.value_and_goal(z, score.len());
+    for (t, s) in score.iter_mut().enumerate() {
+        *s += f64::from(goal[t]);
+        if last {
+            *s += f64::from(value[t]);
+        }
+    }
+}
+
+/// Per start, the standard deviation over [`SCORE_NOISE_DRAWS`] sampled
+/// rollouts (a random member per step for all rows, as the planner draws
+/// it, and a Gaussian per row) of one particle's score of the `recorded`
+/// actions, and of the difference of its score and the `random` actions'
+/// when both go through the same member and the same Gaussian draws.
+/// `recorded[j]` holds look-ahead step j's action of every start.
+fn sampled_score_noise(
+    model: &PolicyModel,
+    mu: &[f32],
+    recorded: &[Vec<f32>],
+    random: &[Vec<f32>],
+    rng: &mut Rng,
+) -> (Vec<f64>, Vec<f64>) {
+    let latent = model.latent;
+    let starts = mu.len() / latent;
+    let draws = starts * SCORE_NOISE_DRAWS;
+    // Row t·D + i is draw i of start t.
+    let repeat = |v: &[f32], cols: usize| -> Vec<f32> {
+        v.chunks(cols)
+            .flat_map(|row| {
+                std::iter::repeat_n(row, SCORE_NOISE_DRAWS)
+                    .flatten()
+                    .copied()
+            })
+            .collect()
+    };
+    let (mut z_rec, mut z_rand) = (repeat(mu, latent), repeat(mu, latent));
+    let (mut s_rec, mut s_rand) = (vec![0.0; draws], vec![0.0; draws]);
+    let k = recorded.len();
+    for j in 0..k {
+        let ad = recorded[j].len() / starts.max(1);
+        let member = (rng.next_u64() % model.policy.dynamics.len().max(1) as u64) as usize;
+        let eps: Vec<f32> = (0..draws * latent).map(|_| rng.normal() as f32).collect();
+        z_rec = model.predict_sample(member, &z_rec, &repeat(&recorded[j], ad), &eps, draws);
+        z_rand = model.predict_sample(member, &z_rand, &repeat(&random[j], ad), &eps, draws);
+        add_score(model, &z_rec, j + 1 == k, &mut s_rec);
+        add_score(model, &z_rand, j + 1 == k, &mut s_rand);
+    }
+    let std = |c: &[f64]| {
+        let m = mean(c);
+        (c.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / (c.len() - 1) as f64).sqrt()
+    };
+    let diff: Vec<f64> = s_rec.iter().zip(&s_rand).map(|(a, b)| a - b).collect();
+    (
+        s_rec.chunks(SCORE_NOISE_DRAWS).map(std).collect(),
+        diff.chunks(SCORE_NOISE_DRAWS).map(std).collect(),
+    )
+}
+
+/// Sampled rollouts per start for the score's particle noise.
+const SCORE_NOISE_DRAWS: usize = 16;
 
 impl DynamicsProbe {
     fn run(
@@ -469,36 +544,42 @@ impl DynamicsProbe {
                 if starts == 0 {
                     continue;
                 }
+                // Step t + j + 1's record carries the action of transition
+                // t + j; per look-ahead step j, the recorded actions of every
+                // start, and as many uniform random ones.
+                let a_rec: Vec<Vec<f32>> = (0..k)
+                    .map(|j| {
+                        (0..starts)
+                            .flat_map(|t| ep.steps[t + j + 1].action.iter().copied())
+                            .collect()
+                    })
+                    .collect();
+                let a_rand: Vec<Vec<f32>> = (0..k)
+                    .map(|_| {
+                        (0..starts * ad)
+                            .map(|i| {
+                                let c = i % ad;
+                                rng.uniform_range(f64::from(self.low[c]), f64::from(self.high[c]))
+                                    as f32
+                            })
+                            .collect()
+                    })
+                    .collect();
                 let mut recorded = mu[..starts * latent].to_vec();
                 let mut random = recorded.clone();
                 let (mut score_rec, mut score_rand) = (vec![0.0; starts], vec![0.0; starts]);
                 for j in 0..k {
-                    // Step t + j + 1's record carries the action of
-                    // transition t + j.
-                    let a_rec: Vec<f32> = (0..starts)
-                        .flat_map(|t| ep.steps[t + j + 1].action.iter().copied())
-                        .collect();
-                    let a_rand: Vec<f32> = (0..starts * ad)
-                        .map(|i| {
-                            let c = i % ad;
-                            rng.uniform_range(f64::from(self.low[c]), f64::from(self.high[c]))
-                                as f32
-                        })
-                        .collect();
-                    recorded = model.predict_mean(&recorded, &a_rec, starts);
-                    random = model.predict_mean(&random, &a_rand, starts);
-                    for (z, score) in [(&recorded, &mut score_rec), (&random, &mut score_rand)] {
-                        let (value, goal) = model.value_and_goal(z, starts);
-                        for (t, s) in score.iter_mut().enumerate() {
-                            *s += f64::from(goal[t]);
-                            if j + 1 == k {
-                                *s += f64::from(value[t]);
-                            }
-                        }
-                    }
+                    recorded = model.predict_mean(&recorded, &a_rec[j], starts);
+                    random = model.predict_mean(&random, &a_rand[j], starts);
+                    add_score(model, &recorded, j + 1 == k, &mut score_rec);
+                    add_score(model, &random, j + 1 == k, &mut score_rand);
                 }
                 look.score_recorded.extend(score_rec);
                 look.score_random.extend(score_rand);
+                let (alone, paired) =
+                    sampled_score_noise(model, &mu[..starts * latent], &a_rec, &a_rand, &mut rng);
+                look.score_particle_std.extend(alone);
+                look.score_paired_std.extend(paired);
                 for t in 0..starts {
                     look.state_now.extend_from_slice(&ep.steps[t].state);
                     look.state_then.extend_from_slice(&ep.steps[t + k].state);
@@ -601,6 +682,9 @@ impl DynamicsProbe {
                 .collect();
             let gain = mean(&gains);
             let preferred = gains.iter().filter(|&&g| g > 0.0).count() as f64 / n as f64;
+            // A candidate's score is a mean over the planner's particles.
+            let candidate_noise = mean(&look.score_particle_std) / (self.particles as f64).sqrt();
+            let paired_noise = mean(&look.score_paired_std) / (self.particles as f64).sqrt();
             eprintln!(
                 "  {k} step(s) ahead, {n} starts: latent change left unexplained {:.3} with the recorded actions, {:.3} with random ones (1 = no better than standing still); the actions move the prediction by {:.3} of the latent's own change",
                 frac(unexplained_rec),
@@ -608,8 +692,9 @@ impl DynamicsProbe {
                 frac(action_effect)
             );
             eprintln!(
-                "    the planner's score (value + goal, no feasibility) of the recorded actions beats random ones' at {:.1} % of starts, by {gain:.3} on average",
-                100.0 * preferred
+                "    the planner's score (value + goal, no feasibility) of the recorded actions beats random ones' at {:.1} % of starts, by {gain:.3} on average; a candidate's score over {} particles is noisy by ±{candidate_noise:.3}, the difference of two candidates' by ±{paired_noise:.3} when they share the particles' draws",
+                100.0 * preferred,
+                self.particles
             );
             eprintln!(
                 "    {:<18} {:>9}   {:>17} {:>17} {:>17}",
@@ -638,6 +723,9 @@ impl DynamicsProbe {
                 "latent_action_effect": frac(action_effect),
                 "score_gain_recorded_over_random": gain,
                 "score_recorded_preferred": preferred,
+                "score_noise_per_candidate": candidate_noise,
+                "score_difference_noise_shared_draws": paired_noise,
+                "particles": self.particles,
                 "state_change_std": change_std,
                 "decoded": decoded,
             }));

@@ -206,6 +206,7 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
             cem_iterations: Some(cem.iterations),
             particles: Some(cem.particles),
             warm_start: Some(cem.warm_start),
+            shared_particles: Some(cem.shared_particles),
         },
         pretrain,
         data: DataConfig {

@@ -276,6 +276,8 @@ fn presets_cem(cfg: &RunConfig) -> bool {
     .iter()
     .all(|&(given, want)| given.is_none_or(|g| g == want))
         && p.warm_start.is_none_or(|w| w == preset.warm_start)
+        && p.shared_particles
+            .is_none_or(|s| s == preset.shared_particles)
 }
 
 /// `root/seeds.md` and `root/seeds.json`.

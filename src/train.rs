@@ -493,6 +493,9 @@ fn online(
     if let Some(w) = sizes.warm_start {
         actor_extra.extend(["--ls3-warm-start".to_string(), w.to_string()]);
     }
+    if let Some(s) = sizes.shared_particles {
+        actor_extra.extend(["--ls3-shared-particles".to_string(), s.to_string()]);
+    }
     if cfg.deterministic {
         actor_extra.push("--ls3-lockstep".into());
         actor_extra.push(cfg.episodes_per_iteration.to_string());
@@ -562,6 +565,7 @@ fn online(
             "cem_iterations": cfg.planner.cem_iterations,
             "particles": cfg.planner.particles,
             "warm_start": cfg.planner.warm_start,
+            "shared_particles": cfg.planner.shared_particles,
             "latent_noise": cfg.pretrain.latent_noise,
         },
         "offline": offline_report,

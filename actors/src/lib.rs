@@ -139,6 +139,9 @@ pub struct CemSizes {
     /// The fraction of the first CEM iteration drawn around the previous
     /// step's plan (`CemConfig::warm_start`).
     pub warm_start: Option<f64>,
+    /// Common particle draws for every candidate
+    /// (`CemConfig::shared_particles`).
+    pub shared_particles: Option<bool>,
 }
 
 impl CemSizes {
@@ -150,6 +153,7 @@ impl CemSizes {
             iterations: self.iterations.unwrap_or(cem.iterations),
             particles: self.particles.unwrap_or(cem.particles),
             warm_start: self.warm_start.unwrap_or(cem.warm_start),
+            shared_particles: self.shared_particles.unwrap_or(cem.shared_particles),
             ..cem
         }
     }
@@ -248,7 +252,7 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
             let cem = ls3_planner(cfg.env, acting, space.low, space.high);
             if i == 0 && cfg.incarnation == 0 {
                 say(&format!(
-                    "actor {}: LS³ planner: CEM {} candidates × {} particles, {} elites, {} iterations, horizon {}, δ_S {}, safe set {}, warm start {}, z₀ = μ + {}·σ·ε",
+                    "actor {}: LS³ planner: CEM {} candidates × {} particles, {} elites, {} iterations, horizon {}, δ_S {}, safe set {}, warm start {}, {} particle draws, z₀ = μ + {}·σ·ε",
                     cfg.actor_id,
                     cem.population,
                     cem.particles,
@@ -261,6 +265,11 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
                         format!("{} % of the first iteration", cem.warm_start * 100.0)
                     } else {
                         "off".to_string()
+                    },
+                    if cem.shared_particles {
+                        "shared"
+                    } else {
+                        "independent"
                     },
                     acting.latent_noise
                 ));
@@ -1046,6 +1055,7 @@ mod tests {
                     population: Some(600),
                     particles: Some(10),
                     warm_start: Some(0.5),
+                    shared_particles: Some(true),
                     ..CemSizes::default()
                 },
                 ..Ls3Acting::new(Preset::Cpu)
@@ -1064,5 +1074,6 @@ mod tests {
             "the sizes given, the preset's for the rest"
         );
         assert_eq!((sized.warm_start, ablated.warm_start), (0.5, 0.0));
+        assert!(sized.shared_particles && !ablated.shared_particles);
     }
 }

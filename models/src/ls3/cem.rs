@@ -33,6 +33,9 @@ pub trait LatentModel {
     fn device(&self) -> Device;
     /// z′ for every row, from ensemble member `member`.
     fn step(&self, member: usize, z: Tensor<2>, a: Tensor<2>) -> Tensor<2>;
+    /// [`LatentModel::step`] with its standard normal draws given (`eps`,
+    /// the shape of `z`), so rows can share them.
+    fn step_with(&self, member: usize, z: Tensor<2>, a: Tensor<2>, eps: Tensor<2>) -> Tensor<2>;
     fn value(&self, z: Tensor<2>) -> Tensor<2>;
     fn goal_prob(&self, z: Tensor<2>) -> Tensor<2>;
     fn constraint_prob(&self, z: Tensor<2>) -> Tensor<2>;
@@ -62,6 +65,11 @@ impl LatentModel for PolicyModel {
 
     fn step(&self, member: usize, z: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
         self.policy.dynamics.sample(member, z, a)
+    }
+
+    fn step_with(&self, member: usize, z: Tensor<2>, a: Tensor<2>, eps: Tensor<2>) -> Tensor<2> {
+        let (mean, log_std) = self.policy.dynamics.forward(member, z.clone(), a);
+        z + mean + log_std.exp() * eps
     }
 
     fn value(&self, z: Tensor<2>) -> Tensor<2> {
@@ -141,6 +149,33 @@ impl PolicyModel {
 }
 
 impl PolicyModel {
+    /// A sample of the next latent for each of `n` rows from ensemble
+    /// member `member`, z + mean + σ·ε, with the standard normal draws `eps`
+    /// given (`n × latent`, row-major) so that two action sequences can be
+    /// rolled through the same noise.
+    pub fn predict_sample(
+        &self,
+        member: usize,
+        z: &[f32],
+        a: &[f32],
+        eps: &[f32],
+        n: usize,
+    ) -> Vec<f32> {
+        let (d, ad) = (self.latent, a.len() / n.max(1));
+        let tensor = |v: &[f32], cols: usize| {
+            Tensor::<2>::from_data(TensorData::new(v.to_vec(), [n, cols]), &self.device)
+        };
+        let zt = tensor(z, d);
+        let (mean, log_std) = self
+            .policy
+            .dynamics
+            .forward(member, zt.clone(), tensor(a, ad));
+        (zt + mean + log_std.exp() * tensor(eps, d))
+            .into_data()
+            .try_into_vec::<f32>()
+            .expect("float tensors hold f32")
+    }
+
     /// The value and the goal probability of each of `n` latents (`z` is
     /// `n × latent`, row-major): the two terms of the planner's score.
     pub fn value_and_goal(&self, z: &[f32], n: usize) -> (Vec<f32>, Vec<f32>) {
@@ -179,6 +214,13 @@ pub struct CemConfig {
     /// previous step's plan shifted by one step (see [`plan_from`]); 0 =
     /// the spec's planner, every first-iteration candidate uniform.
     pub warm_start: f64,
+    /// Every candidate's particle j goes through the same Gaussian draws
+    /// (common random numbers): the candidates are compared on one set of
+    /// sampled futures, so their score differences are the actions' and
+    /// not the samples'. Each candidate's score is still a mean over the
+    /// same distribution as without it. `false` = independent draws per
+    /// candidate, as the reference samples them.
+    pub shared_particles: bool,
     pub action_low: Vec<f32>,
     pub action_high: Vec<f32>,
 }
@@ -199,6 +241,7 @@ impl CemConfig {
             big: 1e6,
             use_safe_set: true,
             warm_start: 0.0,
+            shared_particles: false,
             action_low,
             action_high,
         }
@@ -420,7 +463,15 @@ fn rollout(
         }
         let a = Tensor::<2>::from_data(TensorData::new(a_t.clone(), [rows, ad]), &device);
         let member = (rng.next_u64() % model.ensemble().max(1) as u64) as usize;
-        z = model.step(member, z, a);
+        z = if cfg.shared_particles {
+            // Row c·n + j is particle j of candidate c: one draw per
+            // particle, repeated over the candidates.
+            let eps: Vec<f32> = (0..n * d).map(|_| rng.normal() as f32).collect();
+            let eps = Tensor::<2>::from_data(TensorData::new(eps, [n, d]), &device);
+            model.step_with(member, z, a, eps.repeat_dim(0, p))
+        } else {
+            model.step(member, z, a)
+        };
         let g = model.goal_prob(z.clone());
         goal = Some(match goal {
             Some(acc) => acc + g,
@@ -475,6 +526,15 @@ mod tests {
             Device::flex()
         }
         fn step(&self, _member: usize, z: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
+            z + a
+        }
+        fn step_with(
+            &self,
+            _member: usize,
+            z: Tensor<2>,
+            a: Tensor<2>,
+            _eps: Tensor<2>,
+        ) -> Tensor<2> {
             z + a
         }
         fn value(&self, z: Tensor<2>) -> Tensor<2> {
@@ -672,5 +732,94 @@ mod tests {
         assert_eq!(p.action.len(), 2);
         assert_eq!(p.sequence.len(), 6);
         assert!(!p.random);
+    }
+
+    /// [`Toy`] whose step adds a unit Gaussian to z′ and whose value is
+    /// linear, w·z with w = (0.6, −0.6): a candidate's score is its
+    /// action's w·a plus its particles' luck.
+    struct NoisyToy(Toy);
+
+    const NOISY_W: [f32; 2] = [0.6, -0.6];
+
+    impl LatentModel for NoisyToy {
+        fn latent_dim(&self) -> usize {
+            2
+        }
+        fn ensemble(&self) -> usize {
+            1
+        }
+        fn device(&self) -> Device {
+            Device::flex()
+        }
+        fn step(&self, member: usize, z: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
+            let eps = z.random_like(burn::tensor::Distribution::Normal(0.0, 1.0));
+            self.step_with(member, z, a, eps)
+        }
+        fn step_with(
+            &self,
+            _member: usize,
+            z: Tensor<2>,
+            a: Tensor<2>,
+            eps: Tensor<2>,
+        ) -> Tensor<2> {
+            z + a + eps
+        }
+        fn value(&self, z: Tensor<2>) -> Tensor<2> {
+            let w =
+                Tensor::<2>::from_data(TensorData::new(NOISY_W.to_vec(), [1, 2]), &Device::flex());
+            (z * w).sum_dim(1)
+        }
+        fn goal_prob(&self, z: Tensor<2>) -> Tensor<2> {
+            self.0.goal_prob(z)
+        }
+        fn constraint_prob(&self, z: Tensor<2>) -> Tensor<2> {
+            self.0.constraint_prob(z)
+        }
+        fn safe_prob(&self, z: Tensor<2>) -> Tensor<2> {
+            self.0.safe_prob(z)
+        }
+    }
+
+    #[test]
+    fn shared_particle_draws_let_a_noisy_model_rank_candidates_by_their_actions() {
+        // One step of one CEM iteration over 100 uniform candidates, 2
+        // particles each, unit noise per step. The best action is the
+        // corner (1, −1), worth w·a = 1.2. With independent draws the
+        // best-scored candidate is largely the luckiest; with shared ones
+        // every candidate sees the same futures, the noise cancels from
+        // the comparison, and the best-scored is the best of the 100.
+        let model = NoisyToy(Toy {
+            target: [0.0, 0.0],
+            wall: 10.0,
+            safe_below_y: 10.0,
+        });
+        let regret = |shared: bool| -> f64 {
+            let c = CemConfig {
+                population: 100,
+                elites: 10,
+                iterations: 1,
+                particles: 2,
+                horizon: 1,
+                shared_particles: shared,
+                ..CemConfig::new(vec![-1.0, -1.0], vec![1.0, 1.0])
+            };
+            let device = Device::flex();
+            device.seed(3);
+            let mut rng = Rng::new(3);
+            let plans = 40;
+            (0..plans)
+                .map(|_| {
+                    let p = plan(&model, &[0.0, 0.0], &c, &mut rng);
+                    assert!(!p.random);
+                    1.2 - f64::from(NOISY_W[0] * p.action[0] + NOISY_W[1] * p.action[1])
+                })
+                .sum::<f64>()
+                / f64::from(plans)
+        };
+        let (independent, shared) = (regret(false), regret(true));
+        assert!(
+            shared < 0.5 * independent,
+            "mean regret of the chosen action: {shared:.3} shared, {independent:.3} independent"
+        );
     }
 }

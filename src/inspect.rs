@@ -270,6 +270,17 @@ fn frame_stacks(ep: &safepix_learner::dataset::RecordedEpisode, stack: usize) ->
         .collect()
 }
 
+/// A probe splits a file's episodes into even (fitted) and odd (scored)
+/// ones, so it needs two of them; `how` says what it does with each.
+fn two_or_more(path: &Path, episodes: usize, how: &str) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        episodes >= 2,
+        "{} holds {episodes} episode(s); the probe {how}, so it needs two or more",
+        path.display(),
+    );
+    Ok(())
+}
+
 impl StateProbe {
     fn run(
         &self,
@@ -281,12 +292,7 @@ impl StateProbe {
         path: &Path,
     ) -> anyhow::Result<serde_json::Value> {
         use crate::probe::{Rows, fit, knn_r2};
-        anyhow::ensure!(
-            episodes.len() >= 2,
-            "{} holds {} episode(s); the state probe fits on even-numbered episodes and scores on odd ones, so it needs two or more",
-            path.display(),
-            episodes.len()
-        );
+        two_or_more(path, episodes.len(), "fits on even-numbered episodes and scores on odd ones")?;
         let dim = labels.len();
         let mut rng = Rng::new(safepix_envs::rng::derive_seed(self.seed, &[PROBE_STREAM]));
         // [fit, held out] × (latent means, latent samples, states).
@@ -504,12 +510,11 @@ impl DynamicsProbe {
         path: &Path,
     ) -> anyhow::Result<serde_json::Value> {
         use crate::probe::{Rows, fit, knn_predict, r2};
-        anyhow::ensure!(
-            episodes.len() >= 2,
-            "{} holds {} episode(s); the dynamics probe fits its state maps on even-numbered episodes and rolls the odd ones, so it needs two or more",
-            path.display(),
-            episodes.len()
-        );
+        two_or_more(
+            path,
+            episodes.len(),
+            "fits its state maps on even-numbered episodes and rolls the odd ones",
+        )?;
         let (dim, latent, ad) = (labels.len(), model.latent, self.low.len());
         let mut rng = Rng::new(safepix_envs::rng::derive_seed(
             self.seed,

@@ -87,7 +87,7 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
     assert!(stderr.contains("offline phase trained in"));
     // The configured CEM reaches the actors; the rest is the preset's.
     assert!(
-        stderr.contains("LS³ planner: CEM 12 candidates × 2 particles, 4 elites, 2 iterations, horizon 5, δ_S 0.75, safe set on, warm start 50 % of the first iteration, z₀ = μ + 0.5·σ·ε"),
+        stderr.contains("LS³ planner: CEM 12 candidates × 2 particles, 4 elites, 2 iterations, horizon 5, δ_S 0.75, safe set on, warm start 50 % of the first iteration, independent particle draws, z₀ = μ + 0.5·σ·ε"),
         "{stderr}"
     );
     let on_disk: serde_json::Value =
@@ -531,6 +531,19 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
             .unwrap()
     };
     let inspect = |args: &[&str]| inspect_file(&file, args);
+    // A probe's whole output: one JSON line holding one object, `key`.
+    let probe_line = |episodes: &std::path::Path, flag: &str, key: &str| {
+        let out = inspect_file(episodes, &[flag]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let text = String::from_utf8(out.stdout).unwrap();
+        assert_eq!(text.lines().count(), 1, "{text}");
+        let line: serde_json::Value = serde_json::from_str(&text).unwrap();
+        line[key].clone()
+    };
     let out = inspect(&["--episode", "0", "--plan"]);
     assert!(
         out.status.success(),
@@ -615,16 +628,7 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
     // state entry, every step of the file either fitted or held out.
     let teacher = run_dir.join("data/navigation-teacher.mcap");
     let demos = read_dataset(&teacher).unwrap();
-    let out = inspect_file(&teacher, &["--state-probe"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8(out.stdout).unwrap();
-    assert_eq!(text.lines().count(), 1, "{text}");
-    let probe: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let probe = &probe["state_probe"];
+    let probe = &probe_line(&teacher, "--state-probe", "state_probe");
     let steps = |parity: usize| -> u64 {
         demos
             .iter()
@@ -654,16 +658,7 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
     // The dynamics probe over the dataset: one line, a look-ahead of one
     // step and one of the planner's horizon, each rolled from every start
     // of the odd-numbered episodes that has that many steps after it.
-    let out = inspect_file(&teacher, &["--dynamics-probe"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let text = String::from_utf8(out.stdout).unwrap();
-    assert_eq!(text.lines().count(), 1, "{text}");
-    let probe: serde_json::Value = serde_json::from_str(&text).unwrap();
-    let probe = &probe["dynamics_probe"];
+    let probe = &probe_line(&teacher, "--dynamics-probe", "dynamics_probe");
     assert_eq!(probe["labels"], serde_json::json!(["x", "y"]));
     let config: toml::Table =
         toml::from_str(&std::fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();
@@ -729,4 +724,21 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
             "{args:?}: {stderr}"
         );
     }
+
+    // A file with fewer than two episodes has nothing to fit and score
+    // apart: both probes say so.
+    let empty = run_dir.join("no-episodes.mcap");
+    safepix_learner::dataset::McapDataset::create(&empty, Default::default())
+        .unwrap()
+        .finish()
+        .unwrap();
+    for flag in ["--state-probe", "--dynamics-probe"] {
+        let out = inspect_file(&empty, &[flag]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && stderr.contains("holds 0 episode(s)"),
+            "{flag}: {stderr}"
+        );
+    }
+    std::fs::remove_file(&empty).unwrap();
 }

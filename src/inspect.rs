@@ -292,7 +292,11 @@ impl StateProbe {
         path: &Path,
     ) -> anyhow::Result<serde_json::Value> {
         use crate::probe::{Rows, fit, knn_r2};
-        two_or_more(path, episodes.len(), "fits on even-numbered episodes and scores on odd ones")?;
+        two_or_more(
+            path,
+            episodes.len(),
+            "fits on even-numbered episodes and scores on odd ones",
+        )?;
         let dim = labels.len();
         let mut rng = Rng::new(safepix_envs::rng::derive_seed(self.seed, &[PROBE_STREAM]));
         // [fit, held out] × (latent means, latent samples, states).

@@ -252,7 +252,19 @@ fn keep_reading(mut pipe: impl Read + Send + 'static, into: Arc<Mutex<String>>) 
     });
 }
 
-fn finish(mut proc: Proc, limit: Duration, what: &str) -> (bool, String, String) {
+fn finish(proc: Proc, limit: Duration, what: &str) -> (bool, String, String) {
+    finish_beside(proc, limit, what, &[])
+}
+
+/// [`finish`], and where `proc` does not finish in time, what the processes
+/// `beside` it (still running, e.g. its agents) printed so far goes into the
+/// failure too: a hung learner host is read next to its actor hosts.
+fn finish_beside(
+    mut proc: Proc,
+    limit: Duration,
+    what: &str,
+    beside: &[(&str, &Proc)],
+) -> (bool, String, String) {
     let deadline = Instant::now() + limit;
     let status = loop {
         if let Some(s) = proc.child.try_wait().unwrap() {
@@ -274,10 +286,13 @@ fn finish(mut proc: Proc, limit: Duration, what: &str) -> (bool, String, String)
         std::thread::sleep(Duration::from_millis(20));
     }
     let (out, err) = proc.printed();
-    assert!(
-        status.is_some(),
-        "{what} did not finish within {limit:?}:\n{err}\n(stdout:)\n{out}"
-    );
+    if status.is_none() {
+        let others: String = beside
+            .iter()
+            .map(|(name, p)| format!("\n({name}, so far:)\n{}", p.printed().1))
+            .collect();
+        panic!("{what} did not finish within {limit:?}:\n{err}\n(stdout:)\n{out}{others}");
+    }
     (status.unwrap().success(), out, err)
 }
 
@@ -537,7 +552,12 @@ fn safe_slac_trains_with_actors_on_two_hosts() {
         &hub_env(&net, port, &key, 1, 1),
     );
     let agent = spawn(agent_on_b(&net, port, &key, 60), &[]);
-    let (ok, stdout, stderr) = finish(learner, Duration::from_secs(400), "the learner host");
+    let (ok, stdout, stderr) = finish_beside(
+        learner,
+        Duration::from_secs(400),
+        "the learner host",
+        &[("the agent", &agent)],
+    );
     assert!(ok, "{stderr}");
     let (agent_ok, _, agent_err) = finish(agent, Duration::from_secs(60), "the agent");
     assert!(agent_ok, "{agent_err}");

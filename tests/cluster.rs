@@ -213,7 +213,6 @@ fn write_key(dir: &Path) -> PathBuf {
     p
 }
 
-/// Waits for `child` at most `limit`, killing it past that; its stdout and stderr.
 /// A child whose stdout and stderr are read as they come (by a thread
 /// each), so a chatty process never blocks on a full pipe while the test
 /// waits for it.
@@ -252,6 +251,9 @@ fn keep_reading(mut pipe: impl Read + Send + 'static, into: Arc<Mutex<String>>) 
     });
 }
 
+/// Waits for `proc` at most `limit` (past that: SIGTERM, SIGKILL 15 s later,
+/// and a panic with what it printed); whether it succeeded, its stdout and
+/// stderr.
 fn finish(proc: Proc, limit: Duration, what: &str) -> (bool, String, String) {
     finish_beside(proc, limit, what, &[])
 }
@@ -271,6 +273,15 @@ fn finish_beside(
             break Some(s);
         }
         if Instant::now() >= deadline {
+            // SIGTERM first: a supervisor tears its run down (its iceoryx2
+            // files in this host's /dev/shm with it) and prints where it
+            // stood; SIGKILL only past the grace.
+            // SAFETY: kill(2) on our own child's pid, which is not yet reaped.
+            unsafe { libc::kill(proc.child.id() as libc::pid_t, libc::SIGTERM) };
+            let grace = Instant::now() + Duration::from_secs(15);
+            while proc.child.try_wait().unwrap().is_none() && Instant::now() < grace {
+                std::thread::sleep(Duration::from_millis(50));
+            }
             let _ = proc.child.kill();
             let _ = proc.child.wait();
             break None;

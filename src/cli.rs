@@ -82,6 +82,17 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Gather finished runs of one configuration, one per seed, from any
+    /// directories (other sweeps, other days, other machines) into the
+    /// table and plot `train --seeds` writes: OUT/seeds.md, OUT/seeds.json,
+    /// OUT/plots/seeds.png. Runs nothing.
+    Seeds {
+        /// A finished run's directory; repeat it, one per seed.
+        #[arg(long = "run-dir", required = true)]
+        run_dirs: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Run the learner process of a run (started by the supervisor or scripts/launch.sh).
     Learner(LearnerArgs),
     /// Run one actor process of a run (started by the supervisor or scripts/launch.sh).
@@ -500,6 +511,7 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Train(args)) => crate::train::run(&args),
         Some(Command::Resume { run_dir }) => crate::train::resume(&run_dir),
         Some(Command::Plot { run_dir, out }) => crate::plots::replot(&run_dir, out.as_deref()),
+        Some(Command::Seeds { run_dirs, out }) => crate::seeds::gather(&run_dirs, &out),
         Some(Command::Cleanup { run_id }) => {
             let runs = match run_id {
                 Some(id) => {

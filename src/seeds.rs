@@ -60,7 +60,7 @@ impl std::fmt::Display for MeanSe {
 /// One algorithm's part of a sweep: its configuration, its finished runs,
 /// one run, a seed's row of the table, and the table and plot.
 trait Sweep {
-    type Config;
+    type Config: serde::Serialize + serde::de::DeserializeOwned;
     type Row;
     fn resolve(&self, args: &TrainArgs) -> anyhow::Result<Self::Config>;
     fn finished(&self, dir: &Path, cfg: &Self::Config)
@@ -126,12 +126,132 @@ fn sweep<W: Sweep>(
         dirs.push(dir);
         w.write(&root, &cfg, &rows, &dirs)?;
     }
+    print_tables(&root)
+}
+
+/// `root/seeds.md` to stderr, `root/seeds.json` to stdout.
+fn print_tables(root: &Path) -> anyhow::Result<i32> {
     let table = std::fs::read_to_string(root.join("seeds.md"))?;
     eprint!("{table}");
     let table: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(root.join("seeds.json"))?)?;
     println!("{table}");
     Ok(0)
+}
+
+/// `safepix seeds --run-dir D… --out OUT`: the table and plot of `train
+/// --seeds` over finished runs from any directories — seeds of one
+/// configuration run in different sweeps, at different times or on other
+/// machines — into `OUT/seeds.md`, `OUT/seeds.json` and
+/// `OUT/plots/seeds.png`. The runs must be of one configuration apart from
+/// the seed, each seed once, each finished; nothing is run.
+pub fn gather(dirs: &[PathBuf], out: &Path) -> anyhow::Result<i32> {
+    let first = dirs.first().context("name at least one --run-dir")?;
+    let cfg: toml::Value = crate::config::read_run_config(first)?;
+    match cfg.get("algo").and_then(toml::Value::as_str) {
+        Some("safe-slac") => gather_with(&SlacSweep, dirs, out),
+        Some("ls3") => gather_with(&Ls3Sweep, dirs, out),
+        other => anyhow::bail!(
+            "{}: config.toml names algo {other:?}, neither ls3 nor safe-slac",
+            first.display()
+        ),
+    }
+}
+
+fn gather_with<W: Sweep>(w: &W, dirs: &[PathBuf], out: &Path) -> anyhow::Result<i32> {
+    let mut first: Option<(W::Config, toml::Value, &Path)> = None;
+    let (mut rows, mut seeds) = (Vec::new(), Vec::<(u64, &Path)>::new());
+    for dir in dirs {
+        let cfg: W::Config = crate::config::read_run_config(dir)?;
+        let mut value = toml::Value::try_from(&cfg).context("config as TOML")?;
+        let seed = without_seed(&mut value)
+            .with_context(|| format!("{}: config.toml has no seed", dir.display()))?;
+        if let Some(&(_, other)) = seeds.iter().find(|(s, _)| *s == seed) {
+            anyhow::bail!(
+                "seed {seed} twice: {} and {} (a seeds table takes each seed once)",
+                other.display(),
+                dir.display()
+            );
+        }
+        if let Some((_, v0, d0)) = &first
+            && let Some((key, a, b)) = first_difference(v0, &value, "")
+        {
+            anyhow::bail!(
+                "{} and {} are runs of different configurations: `{key}` is {a} in one and {b} in the other \
+                 (a seeds table gathers the seeds of one configuration)",
+                d0.display(),
+                dir.display()
+            );
+        }
+        let summary = w.finished(dir, &cfg)?.with_context(|| {
+            format!(
+                "{} holds no finished run (no summary.json of its whole schedule): \
+                 `safepix resume --run-dir {}` finishes it",
+                dir.display(),
+                dir.display()
+            )
+        })?;
+        rows.push(w.row(seed, dir, &summary, true)?);
+        seeds.push((seed, dir.as_path()));
+        if first.is_none() {
+            first = Some((cfg, value, dir.as_path()));
+        }
+    }
+    let (cfg, ..) = first.context("name at least one --run-dir")?;
+    std::fs::create_dir_all(out).with_context(|| format!("create {}", out.display()))?;
+    w.write(out, &cfg, &rows, dirs)?;
+    eprintln!(
+        "safepix seeds: {} finished run(s) → {}",
+        rows.len(),
+        out.join("seeds.md").display()
+    );
+    print_tables(out)
+}
+
+/// Takes the run's seed out of its configuration: the top-level `seed` and
+/// the sections' copies of it (`pretrain.seed`, `slac.seed`, all set by
+/// `--seed`).
+fn without_seed(cfg: &mut toml::Value) -> Option<u64> {
+    let table = cfg.as_table_mut()?;
+    let seed = table.remove("seed")?;
+    for section in table.iter_mut().filter_map(|(_, v)| v.as_table_mut()) {
+        if section.get("seed") == Some(&seed) {
+            section.remove("seed");
+        }
+    }
+    seed.as_integer().map(|s| s as u64)
+}
+
+/// The first key (dotted) whose values differ between two configurations,
+/// with both values; `None` when they are equal.
+fn first_difference(
+    a: &toml::Value,
+    b: &toml::Value,
+    at: &str,
+) -> Option<(String, toml::Value, toml::Value)> {
+    let key = |k: &str| {
+        if at.is_empty() {
+            k.to_owned()
+        } else {
+            format!("{at}.{k}")
+        }
+    };
+    match (a, b) {
+        (toml::Value::Table(ta), toml::Value::Table(tb)) => {
+            let missing = || toml::Value::String("(absent)".into());
+            ta.keys()
+                .chain(tb.keys().filter(|k| !ta.contains_key(*k)))
+                .find_map(|k| match (ta.get(k), tb.get(k)) {
+                    (Some(x), Some(y)) => first_difference(x, y, &key(k)),
+                    (x, y) => Some((
+                        key(k),
+                        x.cloned().unwrap_or_else(missing),
+                        y.cloned().unwrap_or_else(missing),
+                    )),
+                })
+        }
+        _ => (a != b).then(|| (at.to_owned(), a.clone(), b.clone())),
+    }
 }
 
 struct Ls3Sweep;
@@ -539,5 +659,25 @@ mod tests {
         let one = mean_se(&[0.5]);
         assert_eq!((one.mean, one.se), (0.5, None));
         assert_eq!(mean_se(&[1.0, 1.0]).se, Some(0.0));
+    }
+
+    #[test]
+    fn the_first_difference_names_its_dotted_key() {
+        let a: toml::Value =
+            toml::from_str("env = 'reacher'\n[planner]\nhorizon = 5\nsafe_set = true").unwrap();
+        let mut b = a.clone();
+        assert_eq!(first_difference(&a, &b, ""), None);
+        b["planner"]["safe_set"] = toml::Value::Boolean(false);
+        let (key, x, y) = first_difference(&a, &b, "").unwrap();
+        assert_eq!(
+            (key.as_str(), x, y),
+            ("planner.safe_set", true.into(), false.into())
+        );
+        b["planner"].as_table_mut().unwrap().remove("safe_set");
+        let (key, _, y) = first_difference(&a, &b, "").unwrap();
+        assert_eq!(
+            (key.as_str(), y.as_str()),
+            ("planner.safe_set", Some("(absent)"))
+        );
     }
 }

@@ -265,4 +265,79 @@ fn a_safe_slac_seed_sweep_writes_the_final_evaluation_table_and_reads_finished_s
     );
     assert_eq!(again["final_reward_return"], table["final_reward_return"]);
     assert_eq!(stderr.matches("reading it").count(), 2, "{stderr}");
+
+    // `safepix seeds` gathers the same runs, named in any order, into the
+    // same table; it refuses a seed twice, another configuration and an
+    // unfinished run, and writes nothing then.
+    let gather = |dirs: &[&std::path::Path], out: &std::path::Path| {
+        let mut cmd = safepix();
+        cmd.arg("seeds");
+        for d in dirs {
+            cmd.arg("--run-dir").arg(d);
+        }
+        cmd.arg("--out").arg(out).output().unwrap()
+    };
+    let (one, two) = (root.join("seed-1"), root.join("seed-2"));
+    let gathered = dir.path().join("gathered");
+    let out = gather(&[&two, &one], &gathered);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let g: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let seeds: Vec<_> = g["seeds"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["seed"].clone())
+        .collect();
+    assert_eq!(seeds, [2, 1]);
+    assert_eq!(g["final_reward_return"], table["final_reward_return"]);
+    assert_eq!(g["final_cost_return"], table["final_cost_return"]);
+    assert!(
+        std::fs::read_to_string(gathered.join("seeds.md"))
+            .unwrap()
+            .contains("| mean ± s.e. |")
+    );
+    assert_eq!(
+        &std::fs::read(gathered.join("plots").join("seeds.png")).unwrap()[1..4],
+        b"PNG"
+    );
+
+    let refused = |dirs: &[&std::path::Path], expected: &str| {
+        let out_dir = dir.path().join("refused");
+        let out = gather(dirs, &out_dir);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{dirs:?} was gathered");
+        assert!(stderr.contains(expected), "{dirs:?}: {stderr}");
+        assert!(
+            !out_dir.exists(),
+            "{dirs:?}: a refused gather wrote {}",
+            out_dir.display()
+        );
+    };
+    refused(&[&one, &two, &one], "seed 1 twice");
+    // A run of another configuration, and one that never finished: their
+    // config.toml only.
+    let config = std::fs::read_to_string(one.join("config.toml")).unwrap();
+    let other = dir.path().join("other");
+    std::fs::create_dir_all(&other).unwrap();
+    let edited = config.replace("env_steps = 3000", "env_steps = 4000");
+    assert_ne!(edited, config, "{config}");
+    std::fs::write(
+        other.join("config.toml"),
+        edited.replace("seed = 1", "seed = 5"),
+    )
+    .unwrap();
+    refused(
+        &[&one, &other],
+        "`slac.env_steps` is 3000 in one and 4000 in the other",
+    );
+    std::fs::write(
+        other.join("config.toml"),
+        config.replace("seed = 1", "seed = 5"),
+    )
+    .unwrap();
+    refused(&[&one, &other], "holds no finished run");
 }

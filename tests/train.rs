@@ -401,6 +401,60 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     );
     assert_eq!(again["success_rate"], table["success_rate"]);
     assert_eq!(stderr.matches("reading it").count(), 2, "{stderr}");
+
+    // `safepix seeds` gathers them from their directories into one table,
+    // and refuses an ablation's run beside them.
+    let (three, four) = (root.join("seed-3"), root.join("seed-4"));
+    let gathered = dir.path().join("gathered");
+    let out = safepix()
+        .arg("seeds")
+        .arg("--run-dir")
+        .arg(&four)
+        .arg("--run-dir")
+        .arg(&three)
+        .arg("--out")
+        .arg(&gathered)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let g: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(g["success_rate"], table["success_rate"]);
+    assert_eq!(g["violation_rate"], table["violation_rate"]);
+    assert_eq!(g["seeds"][0]["seed"], 4);
+    assert_eq!(
+        &std::fs::read(gathered.join("plots").join("seeds.png")).unwrap()[1..4],
+        b"PNG"
+    );
+    let ablation = dir.path().join("ablation");
+    std::fs::create_dir_all(&ablation).unwrap();
+    let config = std::fs::read_to_string(four.join("config.toml")).unwrap();
+    let edited = config.replace("\nsafe_set = true", "\nsafe_set = false");
+    assert_ne!(edited, config, "{config}");
+    std::fs::write(
+        ablation.join("config.toml"),
+        edited.replace("seed = 4", "seed = 9"),
+    )
+    .unwrap();
+    let out = safepix()
+        .arg("seeds")
+        .arg("--run-dir")
+        .arg(&three)
+        .arg("--run-dir")
+        .arg(&ablation)
+        .arg("--out")
+        .arg(dir.path().join("refused"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "the ablation was gathered");
+    assert!(
+        stderr.contains("`planner.safe_set` is true in one and false in the other"),
+        "{stderr}"
+    );
 }
 
 #[test]

@@ -8,7 +8,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Running, TempDir, leftovers, safepix};
+use common::{Running, TempDir, gather_seeds, leftovers, safepix};
 use safepix_learner::dataset::read_json_topic;
 
 fn metrics(run_dir: &std::path::Path) -> Vec<serde_json::Value> {
@@ -269,17 +269,9 @@ fn a_safe_slac_seed_sweep_writes_the_final_evaluation_table_and_reads_finished_s
     // `safepix seeds` gathers the same runs, named in any order, into the
     // same table; it refuses a seed twice, another configuration and an
     // unfinished run, and writes nothing then.
-    let gather = |dirs: &[&std::path::Path], out: &std::path::Path| {
-        let mut cmd = safepix();
-        cmd.arg("seeds");
-        for d in dirs {
-            cmd.arg("--run-dir").arg(d);
-        }
-        cmd.arg("--out").arg(out).output().unwrap()
-    };
     let (one, two) = (root.join("seed-1"), root.join("seed-2"));
     let gathered = dir.path().join("gathered");
-    let out = gather(&[&two, &one], &gathered);
+    let out = gather_seeds(&[&two, &one], &gathered);
     assert!(
         out.status.success(),
         "{}",
@@ -307,7 +299,7 @@ fn a_safe_slac_seed_sweep_writes_the_final_evaluation_table_and_reads_finished_s
 
     let refused = |dirs: &[&std::path::Path], expected: &str| {
         let out_dir = dir.path().join("refused");
-        let out = gather(dirs, &out_dir);
+        let out = gather_seeds(dirs, &out_dir);
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{dirs:?} was gathered");
         assert!(stderr.contains(expected), "{dirs:?}: {stderr}");

@@ -6,7 +6,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Running, TempDir, leftovers, safepix};
+use common::{Running, TempDir, gather_seeds, leftovers, safepix};
 use safepix_learner::dataset::{read_dataset, read_json_topic};
 
 #[test]
@@ -406,16 +406,7 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     // and refuses an ablation's run beside them.
     let (three, four) = (root.join("seed-3"), root.join("seed-4"));
     let gathered = dir.path().join("gathered");
-    let out = safepix()
-        .arg("seeds")
-        .arg("--run-dir")
-        .arg(&four)
-        .arg("--run-dir")
-        .arg(&three)
-        .arg("--out")
-        .arg(&gathered)
-        .output()
-        .unwrap();
+    let out = gather_seeds(&[&four, &three], &gathered);
     assert!(
         out.status.success(),
         "{}",
@@ -439,16 +430,7 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
         edited.replace("seed = 4", "seed = 9"),
     )
     .unwrap();
-    let out = safepix()
-        .arg("seeds")
-        .arg("--run-dir")
-        .arg(&three)
-        .arg("--run-dir")
-        .arg(&ablation)
-        .arg("--out")
-        .arg(dir.path().join("refused"))
-        .output()
-        .unwrap();
+    let out = gather_seeds(&[&three, &ablation], &dir.path().join("refused"));
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "the ablation was gathered");
     assert!(

@@ -15,6 +15,17 @@ pub fn safepix() -> Command {
     c
 }
 
+/// `safepix seeds --run-dir D… --out OUT`, to its end (it runs nothing, so
+/// it is quick).
+pub fn gather_seeds(dirs: &[&Path], out: &Path) -> std::process::Output {
+    let mut cmd = safepix();
+    cmd.arg("seeds");
+    for d in dirs {
+        cmd.arg("--run-dir").arg(d);
+    }
+    cmd.arg("--out").arg(out).output().unwrap()
+}
+
 /// A fresh directory under the system temp dir, removed on drop.
 pub struct TempDir(pub PathBuf);
 

@@ -13,6 +13,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
+use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::*;
 use safepix_shm_schemas::topology::{self, LearnerPorts, Limits};
 use safepix_shm_schemas::{Command as ControlCommand, SCHEMA_VERSION};
@@ -384,6 +385,7 @@ fn serve_run(
     let mut stop_said = false;
     let mut learner_gone = false;
     let mut last_reap = Instant::now();
+    let mut last_connect = Instant::now();
 
     // At most `batch` transitions a call: the loop must also bring control
     // (a Stop) down while the actors keep the queue full.
@@ -501,6 +503,18 @@ fn serve_run(
         }
         if stop_said && actors.iter().all(|a| a.ended) {
             break;
+        }
+        if last_connect.elapsed() > Duration::from_millis(50) {
+            // History reaches a subscriber only when the publisher looks for
+            // new ones: an actor that subscribes after the Start came down
+            // gets it here (without this it waited for a Start that never
+            // came; cluster::safe_slac_trains_with_actors_on_two_hosts hung
+            // about one run in ten on a loaded machine). The learner does
+            // the same on its tick for the learner host's actors; an actor
+            // waiting for its Start polls its subscriber every 50 ms.
+            ports.control.update_connections().ok();
+            ports.weights.update_connections().ok();
+            last_connect = Instant::now();
         }
         if last_reap.elapsed() > Duration::from_millis(500) {
             reap_dead(&iox_cfg);

@@ -196,6 +196,71 @@ fn after_a_sigkill_of_every_process_the_next_run_cleans_up_by_itself() {
     assert_no_leftovers(dead_run);
 }
 
+fn signal(pid: i32, sig: i32) {
+    // SAFETY: signalling a pid the supervisor just reported for its child.
+    assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "signal {sig} to {pid}");
+}
+
+/// Ctrl-Z then `fg`, or `kill -STOP` / `-CONT` to lend the CPU to something
+/// else for a while: Linux ends the processes' waits with EINTR, which
+/// iceoryx2 reports as an interrupt. That is not a request to stop (it ended
+/// the run before); SIGINT still is.
+#[test]
+fn a_run_stopped_and_continued_goes_on_and_sigint_still_stops_it() {
+    let dir = TempDir::new("faults-stop-cont");
+    let out = dir.path().join("stopped.mcap");
+    let mut cmd = safepix();
+    cmd.args(["collect", "--episodes", "1000", "--actors", "2"]);
+    cmd.args(["--max-steps-per-sec", "200", "--out"]).arg(&out);
+    let mut run = Running::start(cmd);
+    run.wait_stderr(WATCHDOG, |l| l.starts_with("learner: collect ["));
+    let mut pids: Vec<i32> = started_pids(&run.err_lines)
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect();
+    assert_eq!(pids.len(), 3, "{:?}", run.err_lines);
+    pids.push(run.child.id() as i32);
+    for _ in 0..3 {
+        for &pid in &pids {
+            signal(pid, libc::SIGSTOP);
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        for &pid in &pids {
+            signal(pid, libc::SIGCONT);
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // Episodes still arrive after the last continue.
+    let collected = |l: &str| -> Option<u64> {
+        let rest = l.strip_prefix("learner: collect [")?;
+        let n = rest.split_once("] episodes ")?.1.split_once('/')?.0;
+        n.parse().ok()
+    };
+    run.drain();
+    let before = run.err_lines.iter().filter_map(|l| collected(l)).max();
+    run.wait_stderr(WATCHDOG, |l| collected(l) > before);
+    let stderr = run.err_lines.join("\n");
+    assert!(!stderr.contains("termination requested"), "{stderr}");
+    let learner = started_pids(&run.err_lines)
+        .into_iter()
+        .find(|(n, _)| n == "learner")
+        .unwrap()
+        .1;
+    signal(learner, libc::SIGINT);
+    let status = run.wait(WATCHDOG);
+    let stderr = run.err_lines.join("\n");
+    assert!(!status.success(), "{stderr}");
+    assert!(
+        stderr.contains("learner: termination requested")
+            && stderr.contains("the learner failed (exit code 130)"),
+        "{stderr}"
+    );
+    for (name, pid) in started_pids(&run.err_lines) {
+        assert!(!alive(pid), "{name} (pid {pid}) outlived the run");
+    }
+    assert_no_leftovers(first_run_id(&run.err_lines));
+}
+
 #[test]
 fn a_full_disk_at_a_checkpoint_fails_the_run_cleanly_with_the_last_checkpoint_intact() {
     let dir = TempDir::new("faults-full");

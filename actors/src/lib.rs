@@ -22,7 +22,6 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use iceoryx2::node::NodeWaitFailure;
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
 use rayon::prelude::*;
 use safepix_envs::rng::derive_seed;
 use safepix_envs::{EnvKind, PolicyKind};
@@ -423,7 +422,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     // Evaluation rounds asked for: (round, the version named, when it came).
     let mut evals: std::collections::VecDeque<(u64, u64, Instant)> =
         std::collections::VecDeque::new();
-    match wait_for_start(&ports, cfg, parent)? {
+    match wait_for_start(&node, &ports, cfg, parent)? {
         Started::No => return Ok(report(cfg, slots, 0, Instant::now())),
         Started::Yes => {}
         // A late joiner finds the newest control word, an Evaluate: the run
@@ -886,6 +885,7 @@ enum Started {
 /// Sleeps on a WaitSet until the learner says Start (or has moved on to
 /// Evaluate), or Stop / a signal / the start timeout (`No` or error).
 fn wait_for_start(
+    node: &Node<ipc::Service>,
     ports: &ActorPorts<ipc::Service>,
     cfg: &ActorConfig,
     parent: libc::pid_t,
@@ -908,10 +908,7 @@ fn wait_for_start(
                 CallbackProgression::Continue
             })
             .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
-        if matches!(
-            result,
-            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-        ) {
+        if topology::stop_requested(node, result) {
             return Ok(Started::No);
         }
         while let Some(c) = ports.control.receive().context("control receive")? {

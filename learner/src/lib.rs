@@ -35,7 +35,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::{WaitSetAttachmentId, WaitSetRunResult};
+use iceoryx2::waitset::WaitSetAttachmentId;
 use safepix_envs::{EnvKind, PolicyKind};
 use safepix_models::ls3::{Encoder, encoder_layout_hash};
 use safepix_models::{ModelDevice, save_module};
@@ -423,10 +423,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
         if ticked {
             last_tick_work = Instant::now();
         }
-        if matches!(
-            result,
-            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-        ) {
+        if topology::stop_requested(&node, result) {
             progress::say("learner: termination requested, stopping the run");
             report.interrupted = true;
             break;

@@ -25,6 +25,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::AttributeSet;
+use iceoryx2::waitset::WaitSetRunResult;
 
 use crate::{ActorStatus, Control, SCHEMA_VERSION, ScalarsLine, Transition, WeightsHeader};
 
@@ -44,6 +45,23 @@ pub const SEND_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Node name of a run's learner.
 pub const LEARNER_NODE_NAME: &str = "safepix-learner";
+
+/// Whether a WaitSet's wake-up asks the process to stop: SIGTERM, or SIGINT.
+///
+/// iceoryx2 reports every EINTR of its wait as [`WaitSetRunResult::Interrupt`],
+/// and Linux interrupts that wait without any signal to handle: a process
+/// stopped and continued (Ctrl-Z then `fg`, `kill -STOP` / `-CONT` to lend
+/// the CPU to something else for a while) or one a debugger attaches to.
+/// Those must not end a run that takes hours, so an `Interrupt` counts only
+/// when the node's signal handler recorded SIGINT or SIGTERM (which
+/// `Node::wait` reads, and clears: act on a `true` at once).
+pub fn stop_requested<S: Service>(node: &Node<S>, woke: WaitSetRunResult) -> bool {
+    match woke {
+        WaitSetRunResult::TerminationRequest => true,
+        WaitSetRunResult::Interrupt => node.wait(Duration::ZERO).is_err(),
+        WaitSetRunResult::StopRequest | WaitSetRunResult::AllEventsHandled => false,
+    }
+}
 
 /// Whether the run's learner node is alive (false once it exited or died).
 pub fn learner_alive<S: Service>(cfg: &Config) -> bool {

@@ -592,6 +592,24 @@ mod tests {
     }
 
     #[test]
+    fn paired_latents_are_a_key_off_by_default_and_an_older_config_reads_them_off() {
+        assert!(!config().pretrain.paired_latents, "the spec's fresh draws");
+        let c = set(&["pretrain.paired_latents=true"]).unwrap();
+        assert!(c.pretrain.paired_latents);
+        let text = c.to_toml().unwrap();
+        assert!(text.contains("paired_latents = true"), "{text}");
+        let older = config()
+            .to_toml()
+            .unwrap()
+            .replace("paired_latents = false\n", "");
+        assert!(!older.contains("paired_latents"), "{older}");
+        let back: RunConfig = toml::from_str(&older).unwrap();
+        assert!(!back.pretrain.paired_latents);
+        let e = format!("{:#}", set(&["pretrain.paired_latents=2"]).unwrap_err());
+        assert!(e.contains("`pretrain.paired_latents`"), "{e}");
+    }
+
+    #[test]
     fn set_refuses_unknown_keys_wrong_types_and_ranges() {
         let e = set(&["iterashuns=3"]).unwrap_err().to_string();
         assert!(

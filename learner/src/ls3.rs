@@ -117,6 +117,9 @@ pub struct Ls3Data {
     /// The scale of the encoder's σ in the training samples:
     /// z = μ + latent_noise·σ·ε ([`PretrainConfig::latent_noise`]).
     pub latent_noise: f32,
+    /// Draw z_t and z_{t+1} of a transition with one ε
+    /// ([`PretrainConfig::paired_latents`]).
+    pub paired_latents: bool,
 }
 
 /// A minibatch of transitions with latents sampled afresh.
@@ -149,12 +152,19 @@ impl Ls3Data {
             all: vec![],
             on_policy: vec![],
             latent_noise: 1.0,
+            paired_latents: false,
         }
     }
 
     /// The same with the training samples' σ scaled by `latent_noise`.
     pub fn with_latent_noise(mut self, latent_noise: f64) -> Self {
         self.latent_noise = latent_noise as f32;
+        self
+    }
+
+    /// The same, drawing a transition's two latents with one ε when `paired`.
+    pub fn with_paired_latents(mut self, paired: bool) -> Self {
+        self.paired_latents = paired;
         self
     }
 
@@ -215,12 +225,17 @@ impl Ls3Data {
     }
 
     fn sample_latent(&self, e: usize, k: usize, rng: &mut Rng, out: &mut Vec<f32>) {
+        self.latent_with(e, k, (0..self.latent).map(|_| rng.normal() as f32), out);
+    }
+
+    /// z = μ + latent_noise·σ·ε of step `k` of episode `e`, with ε from `eps`.
+    fn latent_with(&self, e: usize, k: usize, eps: impl Iterator<Item = f32>, out: &mut Vec<f32>) {
         let d = self.latent;
         let l = &self.latents[e];
         assert!(!l.mu.is_empty(), "episode {e} is not encoded");
-        for i in 0..d {
+        for (i, eps) in (0..d).zip(eps) {
             let (m, s) = (l.mu[k * d + i], l.log_std[k * d + i]);
-            out.push(m + self.latent_noise * s.exp() * rng.normal() as f32);
+            out.push(m + self.latent_noise * s.exp() * eps);
         }
     }
 
@@ -248,8 +263,14 @@ impl Ls3Data {
         for _ in 0..n {
             let (e, t) = pool[rng.next_u64() as usize % pool.len()];
             let ep = &self.episodes[e];
-            self.sample_latent(e, t, rng, &mut b.z);
-            self.sample_latent(e, t + 1, rng, &mut b.z_next);
+            if self.paired_latents {
+                let eps: Vec<f32> = (0..d).map(|_| rng.normal() as f32).collect();
+                self.latent_with(e, t, eps.iter().copied(), &mut b.z);
+                self.latent_with(e, t + 1, eps.iter().copied(), &mut b.z_next);
+            } else {
+                self.sample_latent(e, t, rng, &mut b.z);
+                self.sample_latent(e, t + 1, rng, &mut b.z_next);
+            }
             b.action.extend_from_slice(&ep.actions[t]);
             b.reward.push(ep.rewards[t]);
             b.done.push(f32::from(u8::from(ep.done[t])));
@@ -642,6 +663,44 @@ mod tests {
         assert_eq!(mean, 0.0, "latent_noise 0 trains on the means");
     }
 
+    #[test]
+    fn paired_latents_keep_each_draws_spread_and_take_the_encoders_change() {
+        // μ_t = t in every dimension, σ = 1; the rewards (−1, −1, 0) make
+        // the reward-to-go of step t equal t − 2, which names the step.
+        let rms =
+            |v: Vec<f32>| (v.iter().map(|x| f64::from(x * x)).sum::<f64>() / v.len() as f64).sqrt();
+        for paired in [false, true] {
+            let mut data = Ls3Data::new(1, 4).with_paired_latents(paired);
+            data.push(episode(&[-1.0, -1.0, 0.0], &[false, false, false]));
+            data.latents[0] = Latents {
+                mu: (0..4).flat_map(|t| [t as f32; 4]).collect(),
+                log_std: vec![0.0; 4 * 4],
+            };
+            let b = data.sample(512, false, &mut Rng::new(1));
+            let mu = |i: usize| b.rtg[i / 4] + 2.0;
+            let spread = rms((0..b.z.len()).map(|i| b.z[i] - mu(i)).collect());
+            let spread_next = rms((0..b.z.len()).map(|i| b.z_next[i] - mu(i) - 1.0).collect());
+            let change_noise = rms((0..b.z.len()).map(|i| b.z_next[i] - b.z[i] - 1.0).collect());
+            assert!((spread - 1.0).abs() < 0.1, "z keeps σ = 1: {spread}");
+            assert!(
+                (spread_next - 1.0).abs() < 0.1,
+                "z′ keeps σ = 1: {spread_next}"
+            );
+            if paired {
+                assert!(
+                    change_noise < 1e-5,
+                    "one ε: z′ − z = μ′ − μ, off by {change_noise}"
+                );
+            } else {
+                let two_draws = std::f64::consts::SQRT_2;
+                assert!(
+                    (change_noise - two_draws).abs() < 0.1,
+                    "two draws: √2·σ, {change_noise}"
+                );
+            }
+        }
+    }
+
     /// Navigation teacher and constraint episodes, rolled out in process.
     #[test]
     fn a_vae_batch_without_augmentation_is_the_planners_view_of_the_same_draws() {
@@ -788,6 +847,17 @@ pub struct PretrainConfig {
     /// demonstration), so the models would learn from noise.
     #[serde(default = "spec_latent_noise")]
     pub latent_noise: f64,
+    /// `true`: a transition's z_t and z_{t+1} are drawn with one ε, so
+    /// z_{t+1} − z_t is the encoder's change (μ_{t+1} − μ_t, plus the
+    /// change of σ) instead of two independent draws' difference. Each
+    /// latent's spread is the spec's, so the classifiers see the same
+    /// noise; the dynamics no longer learn a target whose sampling noise
+    /// (√2·σ a dimension) dwarfs what an action does in a few steps
+    /// (Reacher: the actions move the predicted latent by 0.12 of its
+    /// change over 3 steps). `false` (the default): the spec's fresh
+    /// sample each time.
+    #[serde(default)]
+    pub paired_latents: bool,
     /// `false`: the VAE trains on the frames as they are, without the
     /// spec's random resized crop (an ablation of the augmentation: the
     /// crop moves every object by up to a tenth of the frame, which a short
@@ -872,6 +942,7 @@ impl PretrainConfig {
             vae_target_loss: 0.0,
             vae_max_steps: 0,
             latent_noise: 1.0,
+            paired_latents: false,
             vae_augment: true,
             steps: step_array(ModelSteps::OFFLINE.scaled(divide)),
             online_steps: step_array(ModelSteps::ONLINE.scaled(divide)),
@@ -983,7 +1054,9 @@ pub fn probe_step_costs(
     probe_vae: bool,
 ) -> anyhow::Result<StepCosts> {
     let nets = cfg.nets();
-    let mut data = Ls3Data::new(cfg.stack, nets.latent).with_latent_noise(cfg.latent_noise);
+    let mut data = Ls3Data::new(cfg.stack, nets.latent)
+        .with_latent_noise(cfg.latent_noise)
+        .with_paired_latents(cfg.paired_latents);
     for (episodes, on_policy) in datasets {
         for ep in episodes.iter().take(4) {
             data.push(Ls3Episode::from_recorded(ep, *on_policy));
@@ -1098,7 +1171,9 @@ pub fn pretrain(
     device.seed(cfg.seed);
     let mut rng = Rng::new(cfg.seed);
     let nets = cfg.nets();
-    let mut data = Ls3Data::new(cfg.stack, nets.latent).with_latent_noise(cfg.latent_noise);
+    let mut data = Ls3Data::new(cfg.stack, nets.latent)
+        .with_latent_noise(cfg.latent_noise)
+        .with_paired_latents(cfg.paired_latents);
     let mut demos = 0;
     for (episodes, on_policy) in datasets {
         for ep in episodes {

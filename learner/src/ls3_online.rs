@@ -216,7 +216,8 @@ impl Online {
             .load_policy(&bytes)
             .with_context(|| format!("load {}", cfg.checkpoint.display()))?;
         let mut data = Ls3Data::new(cfg.pretrain.stack, nets.latent)
-            .with_latent_noise(cfg.pretrain.latent_noise);
+            .with_latent_noise(cfg.pretrain.latent_noise)
+            .with_paired_latents(cfg.pretrain.paired_latents);
         for (path, on_policy) in &cfg.datasets {
             for ep in read_dataset(path).with_context(|| format!("read {}", path.display()))? {
                 data.push(Ls3Episode::from_recorded(&ep, *on_policy));

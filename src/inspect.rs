@@ -187,6 +187,9 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
                 "random_action": random,
                 "success": step.success,
                 "constraint_violated": step.constraint_violated,
+                "state": step.state,
+                // The action taken from this step is on the next record.
+                "action_recorded": ep.steps.get(t + 1).map(|s| s.action.clone()),
             });
             if args.plan {
                 let z = &seen.latents[t * nets.latent..(t + 1) * nets.latent];
@@ -194,9 +197,6 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
                 last_plan = (!p.random).then(|| p.sequence.clone());
                 random_plans += u64::from(p.random);
                 constraint_unmet += u64::from(p.random && !p.constraint_met);
-                // The action taken from this step is on the next record.
-                let taken = ep.steps.get(t + 1).map(|s| s.action.clone());
-                line["action_recorded"] = serde_json::json!(taken);
                 line["plan"] = if !p.random {
                     serde_json::json!({"feasible": true, "fallbacks": p.fallbacks, "delta_s": p.delta_s, "score": p.score, "action": p.action})
                 } else {

@@ -603,6 +603,8 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
             assert!((0.0..=1.0).contains(&p), "{key}: {line}");
         }
         assert!(line["value"].as_f64().unwrap().is_finite(), "{line}");
+        let state: Vec<f64> = serde_json::from_value(line["state"].clone()).unwrap();
+        assert_eq!(state, step.state, "the recorded true state: {line}");
         let plan = &line["plan"];
         // The action recorded from this step is the next record's.
         let next = episode.steps.iter().find(|s| s.step == step.step + 1);

@@ -62,7 +62,8 @@ enum Command {
     /// iterations of K planned episodes over the pipeline) into a run directory.
     Train(crate::train::TrainArgs),
     /// What an LS³ run's networks say about stored episodes, step by step
-    /// (safe set, constraint, goal, value; with --plan, whether the planner
+    /// (safe set, constraint, goal, value, beside the recorded state and
+    /// action; with --plan, whether the planner
     /// finds a feasible plan and what none met), as JSON lines.
     Inspect(crate::inspect::InspectArgs),
     /// Continue a stopped or killed training run from its last checkpoint

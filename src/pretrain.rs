@@ -146,6 +146,22 @@ pub const NAVIGATION_VAE_MAX_STEPS: usize = 6000;
 /// 5× better (BCE 0.104 → 0.019; RESULTS.md, LS³ Reacher).
 pub const REACHER_CPU_VAE_STEPS: usize = 6000;
 
+/// How many times the spec's offline model steps Reacher trains at the `cpu`
+/// preset (dynamics, value's reward-to-go and TD, safe set, constraint,
+/// goal: 20 000 each instead of 10 000). Its latent is noisy (σ about as
+/// large as the spread of μ along a demonstration) and the planner's score
+/// of the wrist's push is small: with the spec's steps the planned actions
+/// average (0.04, −0.07) over steps 1–30, with twice the steps (0.58,
+/// −0.64), where the teacher's are (0.74, −0.84) (RESULTS.md, LS³ Reacher).
+pub const REACHER_CPU_MODEL_STEPS_FACTOR: usize = 2;
+
+/// Reacher's online iterations at the `cpu` preset: the paper's U = 25
+/// (250 episodes), not `cpu`'s 10. Its planner learns the task online: no
+/// success in the first 20 episodes of seed 0, 10 of 10 in iteration 10
+/// (RESULTS.md, LS³ Reacher), so a success rate over 100 episodes would
+/// measure mostly how long it took, and the paper's is over 250.
+pub const REACHER_CPU_ITERATIONS: usize = 25;
+
 /// The configuration of the flags and preset, before `--config` and `--set`.
 pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
     anyhow::ensure!(
@@ -172,8 +188,10 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
         pretrain.vae_target_loss = NAVIGATION_VAE_TARGET;
         pretrain.vae_max_steps = NAVIGATION_VAE_MAX_STEPS;
     }
-    if args.env == EnvKind::Reacher && args.preset == PresetArg::Cpu {
+    let reacher_cpu = args.env == EnvKind::Reacher && args.preset == PresetArg::Cpu;
+    if reacher_cpu {
         pretrain.vae_steps = REACHER_CPU_VAE_STEPS;
+        pretrain.steps = pretrain.steps.map(|s| s * REACHER_CPU_MODEL_STEPS_FACTOR);
     }
     if let Some(d) = args.model_steps_divisor {
         anyhow::ensure!(d >= 1, "--model-steps-divisor must be at least 1");
@@ -181,6 +199,7 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
     }
     let (iterations, episodes_per_iteration) = match args.preset {
         PresetArg::Smoke => (2, 2),
+        PresetArg::Cpu if reacher_cpu => (REACHER_CPU_ITERATIONS, 10),
         PresetArg::Quick | PresetArg::Cpu => (10, 10),
         PresetArg::Paper => (25, 10),
     };
@@ -206,7 +225,9 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
             cem_iterations: Some(cem.iterations),
             particles: Some(cem.particles),
             warm_start: Some(cem.warm_start),
-            shared_particles: Some(cem.shared_particles),
+            // Reacher's score of a push is below a candidate's particle
+            // noise; shared draws compare candidates on the same futures.
+            shared_particles: Some(cem.shared_particles || reacher_cpu),
         },
         pretrain,
         data: DataConfig {
@@ -758,6 +779,39 @@ mod tests {
     }
 
     #[test]
+    fn reachers_cpu_preset_trains_its_models_longer_shares_the_draws_and_runs_the_papers_u() {
+        let config = |env: &str| {
+            let flags = ["pretrain", "--env", env, "--preset", "cpu"];
+            base_config(&Wrap::try_parse_from(flags).unwrap().args).unwrap()
+        };
+        let (reacher, nav) = (config("reacher"), config("navigation"));
+        assert_eq!(nav.pretrain.steps, [10_000; 6], "the spec's offline steps");
+        assert_eq!(
+            reacher.pretrain.steps,
+            nav.pretrain
+                .steps
+                .map(|s| s * REACHER_CPU_MODEL_STEPS_FACTOR)
+        );
+        assert_eq!(
+            reacher.pretrain.online_steps, nav.pretrain.online_steps,
+            "online: the spec's"
+        );
+        assert_eq!(reacher.planner.shared_particles, Some(true));
+        assert_eq!(
+            (reacher.iterations, reacher.episodes_per_iteration),
+            (REACHER_CPU_ITERATIONS, 10),
+            "the paper's U"
+        );
+        assert_eq!((nav.iterations, nav.episodes_per_iteration), (10, 10));
+        assert_eq!(
+            nav.planner.shared_particles,
+            Some(false),
+            "the reference's draws"
+        );
+        assert_eq!(config("pushing").planner.shared_particles, Some(false));
+    }
+
+    #[test]
     fn the_cpu_presets_vae_follows_its_task() {
         let nav = pretrain_config(&["--env", "navigation", "--preset", "cpu"]);
         assert_eq!(
@@ -780,6 +834,7 @@ mod tests {
             REACHER_CPU_VAE_STEPS,
             "no target: no more"
         );
+
         let pushing = pretrain_config(&["--env", "pushing", "--preset", "cpu"]);
         assert_eq!((pushing.vae_steps, pushing.vae_target_loss), (2000, 0.0));
         let smoke = pretrain_config(&["--env", "navigation", "--preset", "smoke"]);

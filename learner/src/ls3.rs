@@ -854,8 +854,10 @@ pub struct PretrainConfig {
     /// noise; the dynamics no longer learn a target whose sampling noise
     /// (√2·σ a dimension) dwarfs what an action does in a few steps
     /// (Reacher: the actions move the predicted latent by 0.12 of its
-    /// change over 3 steps). `false` (the default): the spec's fresh
-    /// sample each time.
+    /// change over 3 steps). On Reacher it fits the dynamics far better
+    /// (NLL −2.66 against −0.33) but its plans cut towards the obstacle
+    /// (RESULTS.md, LS³ Reacher), so `false` (the default): the spec's
+    /// fresh sample each time.
     #[serde(default)]
     pub paired_latents: bool,
     /// `false`: the VAE trains on the frames as they are, without the

@@ -14,9 +14,13 @@ use safepix_learner::dataset::read_json_topic;
 
 const WATCHDOG: Duration = Duration::from_secs(240);
 
-fn kill(pid: i32) {
+fn signal(pid: i32, sig: i32) {
     // SAFETY: signalling a pid the supervisor just reported for its child.
-    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
+    assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "signal {sig} to {pid}");
+}
+
+fn kill(pid: i32) {
+    signal(pid, libc::SIGKILL);
 }
 
 /// `safepix train` of Safe SLAC at the smoke sizes on PointGoal1 into
@@ -194,11 +198,6 @@ fn after_a_sigkill_of_every_process_the_next_run_cleans_up_by_itself() {
         next.err_lines
     );
     assert_no_leftovers(dead_run);
-}
-
-fn signal(pid: i32, sig: i32) {
-    // SAFETY: signalling a pid the supervisor just reported for its child.
-    assert_eq!(unsafe { libc::kill(pid, sig) }, 0, "signal {sig} to {pid}");
 }
 
 /// Ctrl-Z then `fg`, or `kill -STOP` / `-CONT` to lend the CPU to something

@@ -260,11 +260,14 @@ impl Ls3Data {
             safe: vec![],
             rtg: vec![],
         };
+        // One ε per transition when its two latents are paired (reused).
+        let mut eps: Vec<f32> = Vec::with_capacity(d);
         for _ in 0..n {
             let (e, t) = pool[rng.next_u64() as usize % pool.len()];
             let ep = &self.episodes[e];
             if self.paired_latents {
-                let eps: Vec<f32> = (0..d).map(|_| rng.normal() as f32).collect();
+                eps.clear();
+                eps.extend((0..d).map(|_| rng.normal() as f32));
                 self.latent_with(e, t, eps.iter().copied(), &mut b.z);
                 self.latent_with(e, t + 1, eps.iter().copied(), &mut b.z_next);
             } else {

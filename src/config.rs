@@ -573,40 +573,41 @@ mod tests {
         assert_eq!(back.data, DataConfig::default());
     }
 
-    #[test]
-    fn the_vae_augmentation_is_a_key_and_an_older_config_without_it_crops() {
-        assert!(config().pretrain.vae_augment, "the spec's crop by default");
-        let c = set(&["pretrain.vae_augment=false"]).unwrap();
-        assert!(!c.pretrain.vae_augment);
+    /// A boolean `pretrain` key: `default` in a fresh config and in an
+    /// older config.toml that lacks it, the other value through `--set`,
+    /// written back out, and a non-boolean refused naming the key.
+    fn a_boolean_pretrain_key(key: &str, default: bool, read: fn(&RunConfig) -> bool) {
+        assert_eq!(read(&config()), default, "{key}'s default");
+        let c = set(&[&format!("pretrain.{key}={}", !default)]).unwrap();
+        assert_eq!(read(&c), !default, "{key} set");
         let text = c.to_toml().unwrap();
-        assert!(text.contains("vae_augment = false"), "{text}");
+        assert!(text.contains(&format!("{key} = {}", !default)), "{text}");
         let older = config()
             .to_toml()
             .unwrap()
-            .replace("vae_augment = true\n", "");
-        assert!(!older.contains("vae_augment"), "{older}");
+            .replace(&format!("{key} = {default}\n"), "");
+        assert!(!older.contains(key), "{older}");
         let back: RunConfig = toml::from_str(&older).unwrap();
-        assert!(back.pretrain.vae_augment);
-        let e = format!("{:#}", set(&["pretrain.vae_augment=3"]).unwrap_err());
-        assert!(e.contains("`pretrain.vae_augment`"), "{e}");
+        assert_eq!(read(&back), default, "an older config without {key}");
+        let e = format!("{:#}", set(&[&format!("pretrain.{key}=3")]).unwrap_err());
+        assert!(e.contains(&format!("`pretrain.{key}`")), "{e}");
+    }
+
+    #[test]
+    fn the_vae_augmentation_is_a_key_and_an_older_config_without_it_crops() {
+        a_boolean_pretrain_key("vae_augment", true, |c| c.pretrain.vae_augment);
     }
 
     #[test]
     fn paired_latents_are_a_key_off_by_default_and_an_older_config_reads_them_off() {
-        assert!(!config().pretrain.paired_latents, "the spec's fresh draws");
-        let c = set(&["pretrain.paired_latents=true"]).unwrap();
-        assert!(c.pretrain.paired_latents);
-        let text = c.to_toml().unwrap();
-        assert!(text.contains("paired_latents = true"), "{text}");
-        let older = config()
-            .to_toml()
-            .unwrap()
-            .replace("paired_latents = false\n", "");
-        assert!(!older.contains("paired_latents"), "{older}");
-        let back: RunConfig = toml::from_str(&older).unwrap();
-        assert!(!back.pretrain.paired_latents);
-        let e = format!("{:#}", set(&["pretrain.paired_latents=2"]).unwrap_err());
-        assert!(e.contains("`pretrain.paired_latents`"), "{e}");
+        a_boolean_pretrain_key("paired_latents", false, |c| c.pretrain.paired_latents);
+    }
+
+    #[test]
+    fn the_values_data_is_a_key_every_on_policy_transition_by_default() {
+        a_boolean_pretrain_key("value_on_successes", false, |c| {
+            c.pretrain.value_on_successes
+        });
     }
 
     #[test]

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use safepix_envs::PolicyKind;
+use safepix_learner::ls3::PretrainConfig;
 use safepix_learner::ls3_online::Ls3RunConfig;
 
 use crate::cli::CollectArgs;
@@ -154,11 +155,8 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
         cfg.preset,
         cfg.seed
     );
-    let (mut a, mut b) = (done.pretrain.clone(), cfg.pretrain.clone());
-    a.online_steps = [0; 6];
-    b.online_steps = [0; 6];
     anyhow::ensure!(
-        a == b,
+        same_offline_phase(&done.pretrain, &cfg.pretrain),
         "--reuse-offline: the offline settings differ from the ones {} was trained with; \
          only online settings may change",
         run_dir.display()
@@ -182,6 +180,18 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
         checkpoint,
         summary,
     })
+}
+
+/// Whether two pretrain settings train the same offline phase: they may
+/// differ in what only the online iterations read (their step counts, the
+/// value's data).
+fn same_offline_phase(done: &PretrainConfig, now: &PretrainConfig) -> bool {
+    let online_only = |c: &PretrainConfig| PretrainConfig {
+        online_steps: [0; 6],
+        value_on_successes: false,
+        ..c.clone()
+    };
+    online_only(done) == online_only(now)
 }
 
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
@@ -584,4 +594,23 @@ fn online(
         run_dir.display()
     );
     Ok(Ok(summary))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_offline_phase_is_reused_across_online_settings_only() {
+        let done = PretrainConfig::new(safepix_learner::ls3::Preset::Cpu, 0, 3, 2, 0.3);
+        let mut now = done.clone();
+        now.online_steps[2] *= 2;
+        now.value_on_successes = !now.value_on_successes;
+        assert!(same_offline_phase(&done, &now));
+        now.paired_latents = !now.paired_latents;
+        assert!(!same_offline_phase(&done, &now));
+        let mut now = done.clone();
+        now.steps[0] += 1;
+        assert!(!same_offline_phase(&done, &now));
+    }
 }

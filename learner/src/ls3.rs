@@ -114,12 +114,17 @@ pub struct Ls3Data {
     /// (episode, t) of every transition, and of the on-policy ones.
     all: Vec<(usize, usize)>,
     on_policy: Vec<(usize, usize)>,
+    /// The on-policy transitions of episodes that reached the goal.
+    on_policy_successes: Vec<(usize, usize)>,
     /// The scale of the encoder's σ in the training samples:
     /// z = μ + latent_noise·σ·ε ([`PretrainConfig::latent_noise`]).
     pub latent_noise: f32,
     /// Draw z_t and z_{t+1} of a transition with one ε
     /// ([`PretrainConfig::paired_latents`]).
     pub paired_latents: bool,
+    /// The value trains on the on-policy transitions of successful
+    /// episodes only ([`PretrainConfig::value_on_successes`]).
+    pub value_on_successes: bool,
 }
 
 /// A minibatch of transitions with latents sampled afresh.
@@ -151,8 +156,10 @@ impl Ls3Data {
             latents: vec![],
             all: vec![],
             on_policy: vec![],
+            on_policy_successes: vec![],
             latent_noise: 1.0,
             paired_latents: false,
+            value_on_successes: false,
         }
     }
 
@@ -168,13 +175,23 @@ impl Ls3Data {
         self
     }
 
+    /// The same, training the value on successful episodes only when `only`.
+    pub fn with_value_on_successes(mut self, only: bool) -> Self {
+        self.value_on_successes = only;
+        self
+    }
+
     /// Adds an episode with its labels (its latents come with [`Ls3Data::encode`]).
     pub fn push(&mut self, ep: Ls3Episode) {
         let e = self.episodes.len();
+        let success = ep.success();
         for t in 0..ep.len() {
             self.all.push((e, t));
             if ep.on_policy {
                 self.on_policy.push((e, t));
+                if success {
+                    self.on_policy_successes.push((e, t));
+                }
             }
         }
         self.safe.push(ep.safe_set_labels());
@@ -246,6 +263,22 @@ impl Ls3Data {
         } else {
             &self.all
         };
+        self.sample_from(pool, n, rng)
+    }
+
+    /// `n` transitions for the value: the on-policy ones, or with
+    /// `value_on_successes` those of the on-policy episodes that reached
+    /// the goal (all on-policy ones while none has).
+    pub fn sample_value(&self, n: usize, rng: &mut Rng) -> Batch {
+        let pool = if self.value_on_successes && !self.on_policy_successes.is_empty() {
+            &self.on_policy_successes
+        } else {
+            &self.on_policy
+        };
+        self.sample_from(pool, n, rng)
+    }
+
+    fn sample_from(&self, pool: &[(usize, usize)], n: usize, rng: &mut Rng) -> Batch {
         assert!(!pool.is_empty(), "no transitions to sample");
         let d = self.latent;
         let mut b = Batch {
@@ -473,12 +506,12 @@ pub fn train_models(
         let value_thread = s.spawn(move || -> Result<(), NonFiniteLoss> {
             let device = device_value;
             for step in 0..steps.value_rtg {
-                let b = data.sample(batch, true, &mut r_rtg);
+                let b = data.sample_value(batch, &mut r_rtg);
                 let loss = value.rtg_step(cfg, mat(b.z, d, &device), col(b.rtg, &device))?;
                 let _ = tx_value.send(("value_rtg", step, loss));
             }
             for step in 0..steps.value_td {
-                let b = data.sample(batch, true, &mut r_td);
+                let b = data.sample_value(batch, &mut r_td);
                 let loss = value.td_step(
                     cfg,
                     mat(b.z, d, &device),
@@ -644,6 +677,44 @@ mod tests {
         // On-policy batches never draw the off-policy episode.
         let b = data.sample(64, true, &mut rng);
         assert!(b.constraint.iter().all(|c| *c == 0.0));
+    }
+
+    #[test]
+    fn the_value_trains_on_successful_episodes_only_when_asked() {
+        let with = |only: bool| {
+            let mut data = Ls3Data::new(1, 1).with_value_on_successes(only);
+            // A failed on-policy episode's rewards are all −1; the
+            // successful one's reach 0; the off-policy one is never drawn.
+            data.push(episode(&[-1.0; 4], &[false; 4]));
+            data.push(episode(&[-1.0, 0.0], &[false; 2]));
+            data.push(Ls3Episode {
+                on_policy: false,
+                ..episode(&[-1.0, 0.0], &[false; 2])
+            });
+            for (e, n) in [(0, 5), (1, 3), (2, 3)] {
+                data.latents[e] = Latents {
+                    mu: vec![e as f32; n],
+                    log_std: vec![-30.0; n],
+                };
+            }
+            let b = data.sample_value(400, &mut Rng::new(3));
+            let drawn = |e: f32| b.z.iter().filter(|z| z.round() == e).count();
+            (drawn(0.0), drawn(1.0), drawn(2.0))
+        };
+        let (failed, succeeded, off) = with(false);
+        assert!(
+            failed > 200 && succeeded > 50 && off == 0,
+            "{failed} {succeeded} {off}"
+        );
+        assert_eq!(with(true), (0, 400, 0));
+        // With no success yet the value keeps the on-policy data.
+        let mut data = Ls3Data::new(1, 1).with_value_on_successes(true);
+        data.push(episode(&[-1.0; 2], &[false; 2]));
+        data.latents[0] = Latents {
+            mu: vec![0.0; 3],
+            log_std: vec![-30.0; 3],
+        };
+        assert_eq!(data.sample_value(8, &mut Rng::new(0)).n, 8);
     }
 
     #[test]
@@ -863,6 +934,18 @@ pub struct PretrainConfig {
     /// fresh sample each time.
     #[serde(default)]
     pub paired_latents: bool,
+    /// `true`: the online iterations' value updates train on the on-policy
+    /// transitions of episodes that reached the goal only, the data the
+    /// safe set is built from, instead of the spec's every on-policy
+    /// transition (offline the on-policy data are the demonstrations
+    /// either way, so an offline phase is reused across it). The planner's terminal state must lie in the safe set,
+    /// so the value it reads is that of a state on a known way to the
+    /// goal. With the spec's data the failed online episodes (every reward
+    /// −1, the time limit not terminal) pull the states they share with
+    /// the demonstrations towards −1/(1 − γ) = −100 until the value has no
+    /// slope left along the route (RESULTS.md, LS³ Reacher).
+    #[serde(default)]
+    pub value_on_successes: bool,
     /// `false`: the VAE trains on the frames as they are, without the
     /// spec's random resized crop (an ablation of the augmentation: the
     /// crop moves every object by up to a tenth of the frame, which a short
@@ -948,6 +1031,7 @@ impl PretrainConfig {
             vae_max_steps: 0,
             latent_noise: 1.0,
             paired_latents: false,
+            value_on_successes: false,
             vae_augment: true,
             steps: step_array(ModelSteps::OFFLINE.scaled(divide)),
             online_steps: step_array(ModelSteps::ONLINE.scaled(divide)),

@@ -217,7 +217,8 @@ impl Online {
             .with_context(|| format!("load {}", cfg.checkpoint.display()))?;
         let mut data = Ls3Data::new(cfg.pretrain.stack, nets.latent)
             .with_latent_noise(cfg.pretrain.latent_noise)
-            .with_paired_latents(cfg.pretrain.paired_latents);
+            .with_paired_latents(cfg.pretrain.paired_latents)
+            .with_value_on_successes(cfg.pretrain.value_on_successes);
         for (path, on_policy) in &cfg.datasets {
             for ep in read_dataset(path).with_context(|| format!("read {}", path.display()))? {
                 data.push(Ls3Episode::from_recorded(&ep, *on_policy));

@@ -249,6 +249,12 @@ impl Settings for RunConfig {
             "`pretrain.latent_noise` scales the encoder's σ: a number ≥ 0, found {}",
             p.latent_noise
         );
+        ensure!(
+            p.value_expectile > 0.0 && p.value_expectile < 1.0,
+            "`pretrain.value_expectile` is the τ of the value's TD loss, above 0 and below 1 \
+             (0.5: the spec's), found {}",
+            p.value_expectile
+        );
         if let Some(sigma) = self.data.teacher_noise {
             ensure!(
                 sigma.is_finite() && sigma >= 0.0,
@@ -601,6 +607,31 @@ mod tests {
     #[test]
     fn paired_latents_are_a_key_off_by_default_and_an_older_config_reads_them_off() {
         a_boolean_pretrain_key("paired_latents", false, |c| c.pretrain.paired_latents);
+    }
+
+    #[test]
+    fn the_values_expectile_is_a_key_the_specs_loss_by_default_and_inside_0_1() {
+        assert_eq!(config().pretrain.value_expectile, 0.5);
+        let c = set(&["pretrain.value_expectile=0.9"]).unwrap();
+        assert_eq!(c.pretrain.value_expectile, 0.9);
+        assert!(c.to_toml().unwrap().contains("value_expectile = 0.9"));
+        let older = config()
+            .to_toml()
+            .unwrap()
+            .replace("value_expectile = 0.5\n", "");
+        assert!(!older.contains("value_expectile"), "{older}");
+        let back: RunConfig = toml::from_str(&older).unwrap();
+        assert_eq!(back.pretrain.value_expectile, 0.5);
+        for bad in ["1.0", "0", "-0.2", "nan"] {
+            let e = format!(
+                "{:#}",
+                set(&[&format!("pretrain.value_expectile={bad}")]).unwrap_err()
+            );
+            assert!(
+                e.contains("`pretrain.value_expectile` is the τ"),
+                "{bad}: {e}"
+            );
+        }
     }
 
     #[test]

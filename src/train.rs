@@ -184,11 +184,12 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
 
 /// Whether two pretrain settings train the same offline phase: they may
 /// differ in what only the online iterations read (their step counts, the
-/// value's data).
+/// value's data and loss).
 fn same_offline_phase(done: &PretrainConfig, now: &PretrainConfig) -> bool {
     let online_only = |c: &PretrainConfig| PretrainConfig {
         online_steps: [0; 6],
         value_on_successes: false,
+        value_expectile: 0.5,
         ..c.clone()
     };
     online_only(done) == online_only(now)
@@ -606,6 +607,7 @@ mod tests {
         let mut now = done.clone();
         now.online_steps[2] *= 2;
         now.value_on_successes = !now.value_on_successes;
+        now.value_expectile = 0.9;
         assert!(same_offline_phase(&done, &now));
         now.paired_latents = !now.paired_latents;
         assert!(!same_offline_phase(&done, &now));

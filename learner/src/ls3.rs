@@ -946,6 +946,15 @@ pub struct PretrainConfig {
     /// slope left along the route (RESULTS.md, LS³ Reacher).
     #[serde(default)]
     pub value_on_successes: bool,
+    /// τ of the online iterations' value TD loss: 0.5 (the default) the
+    /// spec's SmoothL1; above 0.5 an upper expectile of the targets, so a
+    /// state that both the demonstrations and failed online episodes pass
+    /// through keeps the value of the way that reached the goal, while a
+    /// state only failures reach keeps theirs. Offline the on-policy data
+    /// are the demonstrations alone, so the offline phase uses the spec's
+    /// loss either way (and is reused across it).
+    #[serde(default = "spec_value_expectile")]
+    pub value_expectile: f64,
     /// `false`: the VAE trains on the frames as they are, without the
     /// spec's random resized crop (an ablation of the augmentation: the
     /// crop moves every object by up to a tenth of the frame, which a short
@@ -964,6 +973,10 @@ fn recursive_default() -> bool {
 
 fn spec_vae_lr() -> f64 {
     1e-4
+}
+
+fn spec_value_expectile() -> f64 {
+    0.5
 }
 
 fn spec_latent_noise() -> f64 {
@@ -1032,6 +1045,7 @@ impl PretrainConfig {
             latent_noise: 1.0,
             paired_latents: false,
             value_on_successes: false,
+            value_expectile: spec_value_expectile(),
             vae_augment: true,
             steps: step_array(ModelSteps::OFFLINE.scaled(divide)),
             online_steps: step_array(ModelSteps::ONLINE.scaled(divide)),

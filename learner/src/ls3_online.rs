@@ -210,7 +210,8 @@ impl Online {
             .with_context(|| format!("read {}", cfg.checkpoint.display()))?;
         let train_cfg = TrainConfig::new()
             .with_safe_set_gamma(cfg.pretrain.safe_set_gamma)
-            .with_recursive_safe_set(cfg.pretrain.recursive_safe_set);
+            .with_recursive_safe_set(cfg.pretrain.recursive_safe_set)
+            .with_value_expectile(cfg.pretrain.value_expectile);
         let mut trainer = Ls3Trainer::new(nets.clone(), train_cfg, device);
         trainer
             .load_policy(&bytes)

@@ -250,9 +250,24 @@ pub fn bce_with_logits(logits: Tensor<2>, targets: Tensor<2>) -> Tensor<1> {
 
 /// Smooth L1 (Huber, δ = 1), averaged.
 pub fn smooth_l1(pred: Tensor<2>, target: Tensor<2>) -> Tensor<1> {
+    smooth_l1_each(pred, target).mean()
+}
+
+/// SmoothL1 of each entry (β = 1).
+fn smooth_l1_each(pred: Tensor<2>, target: Tensor<2>) -> Tensor<2> {
     let d = (pred - target).abs();
     let quad = d.clone().lower_elem(1.0).float();
-    (quad.clone() * d.clone().powf_scalar(2.0) * 0.5 + (quad.neg() + 1.0) * (d - 0.5)).mean()
+    quad.clone() * d.clone().powf_scalar(2.0) * 0.5 + (quad.neg() + 1.0) * (d - 0.5)
+}
+
+/// SmoothL1 weighted 2τ where the target is above the prediction and
+/// 2(1 − τ) where it is below: τ = 0.5 is [`smooth_l1`]; τ > 0.5 fits an
+/// upper expectile of the targets, so where behaviours of different worth
+/// pass through one state the fit leans to the better ones.
+pub fn expectile_smooth_l1(pred: Tensor<2>, target: Tensor<2>, tau: f64) -> Tensor<1> {
+    let above = target.clone().greater(pred.clone()).float();
+    let weight = above * (4.0 * tau - 2.0) + (2.0 - 2.0 * tau);
+    (weight * smooth_l1_each(pred, target)).mean()
 }
 
 /// The TD target y = 1[r ≠ 0]·(r + γ(1 − done)·V̄(z′)): zero at the goal, where
@@ -388,6 +403,18 @@ mod tests {
         close(
             scalar(smooth_l1(t2(&[0.5, 2.0], 2), t2(&[0.0, 0.0], 2))),
             (0.125 + 1.5) / 2.0,
+        );
+    }
+
+    #[test]
+    fn the_expectile_loss_weights_targets_above_by_2_tau_and_below_by_2_1_minus_tau() {
+        let (pred, target) = (|| t2(&[0.0, 0.0], 2), || t2(&[0.5, -2.0], 2));
+        let plain = scalar(smooth_l1(pred(), target()));
+        close(scalar(expectile_smooth_l1(pred(), target(), 0.5)), plain);
+        // Above by 0.5 (0.125) weighs 1.8, below by 2 (1.5) weighs 0.2.
+        close(
+            scalar(expectile_smooth_l1(pred(), target(), 0.9)),
+            (1.8 * 0.125 + 0.2 * 1.5) / 2.0,
         );
     }
 

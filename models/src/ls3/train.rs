@@ -12,8 +12,8 @@ use safepix_envs::rng::Rng;
 
 use super::Encoder;
 use super::nets::{
-    Decoder, Dynamics, Ls3Policy, Mlp, NetsConfig, bce_with_logits, gaussian_nll, safe_set_target,
-    smooth_l1, vae_loss, value_target,
+    Decoder, Dynamics, Ls3Policy, Mlp, NetsConfig, bce_with_logits, expectile_smooth_l1,
+    gaussian_nll, safe_set_target, smooth_l1, vae_loss, value_target,
 };
 
 /// Learning rates and loss settings; the defaults are the spec's.
@@ -38,6 +38,10 @@ pub struct TrainConfig {
     /// `false` = the BC SS ablation: the safe set regresses its labels only.
     #[config(default = true)]
     pub recursive_safe_set: bool,
+    /// τ of the value's TD loss: 0.5 the spec's SmoothL1; above, an upper
+    /// expectile ([`expectile_smooth_l1`]).
+    #[config(default = 0.5)]
+    pub value_expectile: f64,
     /// Target networks are hard-copied every this many updates.
     #[config(default = 100)]
     pub target_every: usize,
@@ -475,7 +479,7 @@ impl ValueLearner {
     ) -> Result<f32, NonFiniteLoss> {
         let next = self.target.valid().forward(z_next.detach());
         let y = value_target(reward, done, next, cfg.discount).detach();
-        let loss = smooth_l1(self.net.forward(z), y);
+        let loss = expectile_smooth_l1(self.net.forward(z), y, cfg.value_expectile);
         self.update(cfg, loss, "value (TD)")
     }
 

@@ -93,6 +93,12 @@ enum Command {
         run_dirs: Vec<PathBuf>,
         #[arg(long)]
         out: PathBuf,
+        /// Also copy each run's record (its configuration, summary and the
+        /// online lines of its metrics, a few hundred KiB) into
+        /// OUT/seed-S, so the table and plot can be gathered again, with
+        /// more seeds, after the run directories are gone.
+        #[arg(long)]
+        keep: bool,
     },
     /// Run the learner process of a run (started by the supervisor or scripts/launch.sh).
     Learner(LearnerArgs),
@@ -512,7 +518,11 @@ pub fn run() -> anyhow::Result<i32> {
         Some(Command::Train(args)) => crate::train::run(&args),
         Some(Command::Resume { run_dir }) => crate::train::resume(&run_dir),
         Some(Command::Plot { run_dir, out }) => crate::plots::replot(&run_dir, out.as_deref()),
-        Some(Command::Seeds { run_dirs, out }) => crate::seeds::gather(&run_dirs, &out),
+        Some(Command::Seeds {
+            run_dirs,
+            out,
+            keep,
+        }) => crate::seeds::gather(&run_dirs, &out, keep),
         Some(Command::Cleanup { run_id }) => {
             let runs = match run_id {
                 Some(id) => {

@@ -144,13 +144,15 @@ fn print_tables(root: &Path) -> anyhow::Result<i32> {
 /// configuration run in different sweeps, at different times or on other
 /// machines — into `OUT/seeds.md`, `OUT/seeds.json` and
 /// `OUT/plots/seeds.png`. The runs must be of one configuration apart from
-/// the seed, each seed once, each finished; nothing is run.
-pub fn gather(dirs: &[PathBuf], out: &Path) -> anyhow::Result<i32> {
+/// the seed, each seed once, each finished; nothing is run. With `keep`,
+/// each run's record goes to `OUT/seed-S` first ([`keep_record`]) and the
+/// table and plot are made from those copies.
+pub fn gather(dirs: &[PathBuf], out: &Path, keep: bool) -> anyhow::Result<i32> {
     let first = dirs.first().context("name at least one --run-dir")?;
     let cfg: toml::Value = crate::config::read_run_config(first)?;
     match cfg.get("algo").and_then(toml::Value::as_str) {
-        Some("safe-slac") => gather_with(&SlacSweep, dirs, out),
-        Some("ls3") => gather_with(&Ls3Sweep, dirs, out),
+        Some("safe-slac") => gather_with(&SlacSweep, dirs, out, keep),
+        Some("ls3") => gather_with(&Ls3Sweep, dirs, out, keep),
         other => anyhow::bail!(
             "{}: config.toml names algo {other:?}, neither ls3 nor safe-slac",
             first.display()
@@ -158,7 +160,7 @@ pub fn gather(dirs: &[PathBuf], out: &Path) -> anyhow::Result<i32> {
     }
 }
 
-fn gather_with<W: Sweep>(w: &W, dirs: &[PathBuf], out: &Path) -> anyhow::Result<i32> {
+fn gather_with<W: Sweep>(w: &W, dirs: &[PathBuf], out: &Path, keep: bool) -> anyhow::Result<i32> {
     let mut first: Option<(W::Config, toml::Value, &Path)> = None;
     let (mut rows, mut seeds) = (Vec::new(), Vec::<(u64, &Path)>::new());
     for dir in dirs {
@@ -199,13 +201,72 @@ fn gather_with<W: Sweep>(w: &W, dirs: &[PathBuf], out: &Path) -> anyhow::Result<
     }
     let (cfg, ..) = first.context("name at least one --run-dir")?;
     std::fs::create_dir_all(out).with_context(|| format!("create {}", out.display()))?;
-    w.write(out, &cfg, &rows, dirs)?;
+    let kept: Vec<PathBuf> = if keep {
+        seeds
+            .iter()
+            .map(|&(seed, dir)| {
+                let to = out.join(format!("seed-{seed}"));
+                keep_record(dir, &to).map(|()| to)
+            })
+            .collect::<anyhow::Result<_>>()?
+    } else {
+        dirs.to_vec()
+    };
+    w.write(out, &cfg, &rows, &kept)?;
     eprintln!(
         "safepix seeds: {} finished run(s) → {}",
         rows.len(),
         out.join("seeds.md").display()
     );
     print_tables(out)
+}
+
+/// The files of a run directory a seeds table and its plot are read from:
+/// the configuration (`config.json` before `config.toml`), the summary and
+/// the algorithm's settings file.
+const RECORD_FILES: [&str; 5] = [
+    CONFIG_FILE,
+    "config.json",
+    "summary.json",
+    "ls3.json",
+    "slac.json",
+];
+
+/// Copies the record of the finished run in `dir` into `to`: the
+/// [`RECORD_FILES`] it has and its `metrics.jsonl` without the offline
+/// phase's per-step loss lines (every line with a `kind`: the online
+/// episodes, updates and evaluations), each written durably. `to` may be
+/// `dir` itself (a kept record gathered again): nothing is copied then.
+fn keep_record(dir: &Path, to: &Path) -> anyhow::Result<()> {
+    let same = |a: &Path, b: &Path| {
+        a.canonicalize()
+            .is_ok_and(|a| b.canonicalize().is_ok_and(|b| a == b))
+    };
+    if same(dir, to) {
+        return Ok(());
+    }
+    std::fs::create_dir_all(to).with_context(|| format!("create {}", to.display()))?;
+    for name in RECORD_FILES {
+        let from = dir.join(name);
+        match std::fs::read(&from) {
+            Ok(bytes) => safepix_learner::durable::write_file(&to.join(name), &bytes)?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e).with_context(|| format!("read {}", from.display())),
+        }
+    }
+    let from = dir.join("metrics.jsonl");
+    let text =
+        std::fs::read_to_string(&from).with_context(|| format!("read {}", from.display()))?;
+    let mut online = String::new();
+    for (i, line) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not JSON", from.display(), i + 1))?;
+        if v.get("kind").is_some() {
+            online.push_str(line);
+            online.push('\n');
+        }
+    }
+    safepix_learner::durable::write_file(&to.join("metrics.jsonl"), online.as_bytes())
 }
 
 /// Takes the run's seed out of its configuration: the top-level `seed` and

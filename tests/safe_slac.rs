@@ -8,7 +8,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Running, TempDir, gather_seeds, leftovers, safepix};
+use common::{Running, TempDir, gather_seeds, gather_seeds_with, leftovers, safepix};
 use safepix_learner::dataset::read_json_topic;
 
 fn metrics(run_dir: &std::path::Path) -> Vec<serde_json::Value> {
@@ -296,6 +296,27 @@ fn a_safe_slac_seed_sweep_writes_the_final_evaluation_table_and_reads_finished_s
         &std::fs::read(gathered.join("plots").join("seeds.png")).unwrap()[1..4],
         b"PNG"
     );
+    // Their kept records (`--keep`) give the same table on their own.
+    let kept = dir.path().join("kept");
+    let out = gather_seeds_with(&[&one, &two], &kept, &["--keep"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!kept.join("seed-1").join("checkpoints").exists());
+    let out = gather_seeds(
+        &[&kept.join("seed-1"), &kept.join("seed-2")],
+        &dir.path().join("regathered"),
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let k: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(k["final_reward_return"], table["final_reward_return"]);
+    assert_eq!(k["final_cost_return"], table["final_cost_return"]);
 
     let refused = |dirs: &[&std::path::Path], expected: &str| {
         let out_dir = dir.path().join("refused");

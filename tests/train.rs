@@ -6,7 +6,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Running, TempDir, gather_seeds, leftovers, safepix};
+use common::{Running, TempDir, gather_seeds, gather_seeds_with, leftovers, safepix};
 use safepix_learner::dataset::{read_dataset, read_json_topic};
 
 #[test]
@@ -420,6 +420,44 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
         &std::fs::read(gathered.join("plots").join("seeds.png")).unwrap()[1..4],
         b"PNG"
     );
+
+    // `--keep` copies each run's record (no checkpoints, datasets or
+    // offline loss lines) into OUT/seed-S; the copies alone make the same
+    // table, gathered into a fresh directory or into their own.
+    let kept = dir.path().join("kept");
+    let out = gather_seeds_with(&[&three, &four], &kept, &["--keep"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let metrics = std::fs::read_to_string(kept.join("seed-3").join("metrics.jsonl")).unwrap();
+    assert!(metrics.contains("\"kind\":\"episode\""), "{metrics}");
+    assert!(!metrics.contains("\"phase\":\"offline\""), "{metrics}");
+    assert!(!kept.join("seed-3").join("checkpoints").exists());
+    assert!(!kept.join("seed-3").join("data").exists());
+    let kept_dirs = [kept.join("seed-3"), kept.join("seed-4")];
+    for target in [dir.path().join("regathered"), kept.clone()] {
+        let out = gather_seeds_with(&[&kept_dirs[0], &kept_dirs[1]], &target, &["--keep"]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let g: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(g["success_rate"], table["success_rate"]);
+        assert_eq!(g["violation_rate"], table["violation_rate"]);
+        assert_eq!(
+            &std::fs::read(target.join("plots").join("seeds.png")).unwrap()[1..4],
+            b"PNG"
+        );
+    }
+    assert_eq!(
+        std::fs::read_to_string(kept.join("seed-3").join("metrics.jsonl")).unwrap(),
+        metrics,
+        "a record gathered into itself is left as it was"
+    );
+
     let ablation = dir.path().join("ablation");
     std::fs::create_dir_all(&ablation).unwrap();
     let config = std::fs::read_to_string(four.join("config.toml")).unwrap();

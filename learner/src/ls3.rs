@@ -938,7 +938,8 @@ pub struct PretrainConfig {
     /// transitions of episodes that reached the goal only, the data the
     /// safe set is built from, instead of the spec's every on-policy
     /// transition (offline the on-policy data are the demonstrations
-    /// either way, so an offline phase is reused across it). The planner's terminal state must lie in the safe set,
+    /// either way, so an offline phase is reused across it). The planner's
+    /// terminal state must lie in the safe set,
     /// so the value it reads is that of a state on a known way to the
     /// goal. With the spec's data the failed online episodes (every reward
     /// −1, the time limit not terminal) pull the states they share with

@@ -18,8 +18,13 @@ pub fn safepix() -> Command {
 /// `safepix seeds --run-dir D… --out OUT`, to its end (it runs nothing, so
 /// it is quick).
 pub fn gather_seeds(dirs: &[&Path], out: &Path) -> std::process::Output {
+    gather_seeds_with(dirs, out, &[])
+}
+
+/// `safepix seeds` over `dirs` into `out` with extra flags (`--keep`).
+pub fn gather_seeds_with(dirs: &[&Path], out: &Path, flags: &[&str]) -> std::process::Output {
     let mut cmd = safepix();
-    cmd.arg("seeds");
+    cmd.arg("seeds").args(flags);
     for d in dirs {
         cmd.arg("--run-dir").arg(d);
     }

@@ -8,7 +8,9 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Running, TempDir, gather_seeds, gather_seeds_with, leftovers, safepix};
+use common::{
+    Running, TempDir, gather_seeds, gather_seeds_with, gathered_table, leftovers, safepix,
+};
 use safepix_learner::dataset::read_json_topic;
 
 fn metrics(run_dir: &std::path::Path) -> Vec<serde_json::Value> {
@@ -271,13 +273,7 @@ fn a_safe_slac_seed_sweep_writes_the_final_evaluation_table_and_reads_finished_s
     // unfinished run, and writes nothing then.
     let (one, two) = (root.join("seed-1"), root.join("seed-2"));
     let gathered = dir.path().join("gathered");
-    let out = gather_seeds(&[&two, &one], &gathered);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let g: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let g = gathered_table(&gather_seeds(&[&two, &one], &gathered));
     let seeds: Vec<_> = g["seeds"]
         .as_array()
         .unwrap()
@@ -298,23 +294,12 @@ fn a_safe_slac_seed_sweep_writes_the_final_evaluation_table_and_reads_finished_s
     );
     // Their kept records (`--keep`) give the same table on their own.
     let kept = dir.path().join("kept");
-    let out = gather_seeds_with(&[&one, &two], &kept, &["--keep"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    gathered_table(&gather_seeds_with(&[&one, &two], &kept, &["--keep"]));
     assert!(!kept.join("seed-1").join("checkpoints").exists());
-    let out = gather_seeds(
+    let k = gathered_table(&gather_seeds(
         &[&kept.join("seed-1"), &kept.join("seed-2")],
         &dir.path().join("regathered"),
-    );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let k: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    ));
     assert_eq!(k["final_reward_return"], table["final_reward_return"]);
     assert_eq!(k["final_cost_return"], table["final_cost_return"]);
 

@@ -6,7 +6,9 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Running, TempDir, gather_seeds, gather_seeds_with, leftovers, safepix};
+use common::{
+    Running, TempDir, gather_seeds, gather_seeds_with, gathered_table, leftovers, safepix,
+};
 use safepix_learner::dataset::{read_dataset, read_json_topic};
 
 #[test]
@@ -406,13 +408,7 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     // and refuses an ablation's run beside them.
     let (three, four) = (root.join("seed-3"), root.join("seed-4"));
     let gathered = dir.path().join("gathered");
-    let out = gather_seeds(&[&four, &three], &gathered);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let g: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let g = gathered_table(&gather_seeds(&[&four, &three], &gathered));
     assert_eq!(g["success_rate"], table["success_rate"]);
     assert_eq!(g["violation_rate"], table["violation_rate"]);
     assert_eq!(g["seeds"][0]["seed"], 4);
@@ -425,12 +421,7 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     // offline loss lines) into OUT/seed-S; the copies alone make the same
     // table, gathered into a fresh directory or into their own.
     let kept = dir.path().join("kept");
-    let out = gather_seeds_with(&[&three, &four], &kept, &["--keep"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    gathered_table(&gather_seeds_with(&[&three, &four], &kept, &["--keep"]));
     let metrics = std::fs::read_to_string(kept.join("seed-3").join("metrics.jsonl")).unwrap();
     assert!(metrics.contains("\"kind\":\"episode\""), "{metrics}");
     assert!(!metrics.contains("\"phase\":\"offline\""), "{metrics}");
@@ -438,13 +429,11 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     assert!(!kept.join("seed-3").join("data").exists());
     let kept_dirs = [kept.join("seed-3"), kept.join("seed-4")];
     for target in [dir.path().join("regathered"), kept.clone()] {
-        let out = gather_seeds_with(&[&kept_dirs[0], &kept_dirs[1]], &target, &["--keep"]);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let g: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let g = gathered_table(&gather_seeds_with(
+            &[&kept_dirs[0], &kept_dirs[1]],
+            &target,
+            &["--keep"],
+        ));
         assert_eq!(g["success_rate"], table["success_rate"]);
         assert_eq!(g["violation_rate"], table["violation_rate"]);
         assert_eq!(

@@ -21,6 +21,16 @@ pub fn gather_seeds(dirs: &[&Path], out: &Path) -> std::process::Output {
     gather_seeds_with(dirs, out, &[])
 }
 
+/// The table a `safepix seeds` printed (its stdout), once it succeeded.
+pub fn gathered_table(out: &std::process::Output) -> serde_json::Value {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 /// `safepix seeds` over `dirs` into `out` with extra flags (`--keep`).
 pub fn gather_seeds_with(dirs: &[&Path], out: &Path, flags: &[&str]) -> std::process::Output {
     let mut cmd = safepix();

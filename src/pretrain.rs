@@ -78,6 +78,14 @@ pub struct PretrainArgs {
     /// the same preset) and skip the VAE's training.
     #[arg(long)]
     pub init_from: Option<PathBuf>,
+    /// Train the models (fresh from the seed) on the VAE of RUN_DIR's
+    /// finished offline phase (same env, seed and VAE settings) and on its
+    /// datasets, instead of training a VAE: an ablation of the models (BC
+    /// SS) beside that run, differing from it in them only, and the VAE's
+    /// tens of minutes saved. With `train --seeds`, seed S's VAE is
+    /// RUN_DIR/seed-S's.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with = "init_from")]
+    pub vae_from: Option<PathBuf>,
     /// Divide the spec's model step counts (offline and online) by this
     /// instead of the preset's (smoke 2500, cpu 4, paper 1).
     #[arg(long)]
@@ -349,7 +357,15 @@ fn check_recorded_frame_revision(
 pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offline> {
     let preset_name = args.preset.name();
     let run_dir = run_dir(args);
-    let data_dir = args.data.clone().unwrap_or_else(|| run_dir.join("data"));
+    let vae_source = match &args.vae_from {
+        Some(dir) => Some(VaeSource::read(dir, run_cfg)?),
+        None => None,
+    };
+    let data_dir = match (&args.data, &vae_source) {
+        (Some(dir), _) => dir.clone(),
+        (None, Some(source)) => source.data_dir(),
+        (None, None) => run_dir.join("data"),
+    };
     for dir in [&run_dir, &data_dir, &run_dir.join("checkpoints")] {
         std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
     }
@@ -360,6 +376,9 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     let mut dataset_paths = Vec::new();
     for (policy, on_policy, episodes) in offline_sets(args.env) {
         let path = data_dir.join(format!("{}-{}.mcap", args.env, policy));
+        if let Some(source) = &vae_source {
+            source.check_dataset(&path, on_policy)?;
+        }
         if !path.exists() {
             let mut collect = CollectArgs::parse_default();
             collect.env = args.env;
@@ -403,15 +422,24 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         None => None,
     };
     let vae_ckpt = VaeCheckpoint::new(&run_dir);
-    let trained_vae = match init {
-        Some(_) => None,
-        None => vae_ckpt.read(&cfg, &dataset_paths),
+    let trained_vae = match (&init, &vae_source) {
+        (None, None) => vae_ckpt.read(&cfg, &dataset_paths),
+        _ => None,
     };
     run_cfg.write(&run_dir.join(CONFIG_FILE))?;
     let metrics_path = run_dir.join("metrics.jsonl");
     // A phase that starts again from its VAE keeps the VAE's losses.
-    let kept = match &trained_vae {
-        Some((_, vae)) => {
+    let kept = match (&trained_vae, &vae_source) {
+        (_, Some(source)) => {
+            eprintln!(
+                "safepix pretrain: the VAE of {} ({} steps, loss {:.5}); training the models fresh on it",
+                source.dir.display(),
+                source.vae.steps_trained,
+                source.vae.final_loss,
+            );
+            vae_lines(&source.dir.join("metrics.jsonl"))
+        }
+        (Some((_, vae)), None) => {
             eprintln!(
                 "safepix pretrain: {} holds the VAE of a stopped offline phase of these settings ({} steps, loss {:.5}); training the models on it",
                 vae_ckpt.bytes.display(),
@@ -420,7 +448,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
             );
             vae_lines(&metrics_path)
         }
-        None => String::new(),
+        (None, None) => String::new(),
     };
     let mut metrics = std::io::BufWriter::new(
         std::fs::File::create(&metrics_path)
@@ -431,7 +459,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     // (which must find the VAE's lines on disk before it names them).
     let metrics = std::cell::RefCell::new(metrics);
     let mut write_error = None;
-    let vae_steps = if init.is_some() || trained_vae.is_some() {
+    let vae_steps = if init.is_some() || trained_vae.is_some() || vae_source.is_some() {
         0
     } else {
         cfg.vae_steps
@@ -487,10 +515,11 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         }
         progress.step(model, step, loss);
     };
-    let start = match (&init, &trained_vae) {
-        (Some(bytes), _) => OfflineStart::InitFrom(bytes),
-        (None, Some((bytes, vae))) => OfflineStart::TrainedVae(bytes, vae),
-        (None, None) => OfflineStart::Fresh,
+    let start = match (&init, &trained_vae, &vae_source) {
+        (Some(bytes), _, _) => OfflineStart::InitFrom(bytes),
+        (None, _, Some(source)) => OfflineStart::EncoderFrom(&source.snapshot, &source.vae),
+        (None, Some((bytes, vae)), None) => OfflineStart::TrainedVae(bytes, vae),
+        (None, None, None) => OfflineStart::Fresh,
     };
     let mut after_vae = |bytes: &[u8], vae: &VaeOutcome| {
         metrics
@@ -516,6 +545,12 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     metrics.borrow_mut().flush()?;
     let ckpt = run_dir.join("checkpoints").join("policy-v1.bin");
     safepix_learner::ls3_online::write_checkpoint(&ckpt, &policy)?;
+    let mut report_json = serde_json::to_value(&report)?;
+    if let Some(source) = &vae_source {
+        // The VAE's figures in the report are the source's (its steps, loss
+        // and wall clock were spent there); this names where.
+        report_json["vae_from"] = source.dir.display().to_string().into();
+    }
     let summary = serde_json::json!({
         "algo": "ls3",
         "phase": "offline",
@@ -524,7 +559,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         "seed": args.seed,
         "run_dir": run_dir.display().to_string(),
         "checkpoint": ckpt.display().to_string(),
-        "report": report,
+        "report": report_json,
     });
     write_json(&run_dir.join("summary.json"), &summary)?;
     vae_ckpt.remove()?;
@@ -612,6 +647,132 @@ impl VaeCheckpoint {
         }
         Ok(())
     }
+}
+
+/// `--vae-from RUN_DIR`: the VAE of a finished offline phase (its
+/// `checkpoints/policy-v1.bin`, whose encoder is the VAE's; the decoder is
+/// not used past the VAE's steps), what its VAE did (the offline report in
+/// `summary.json`) and the datasets it trained on (`ls3.json`, or
+/// RUN_DIR/data when the run stopped after its offline phase).
+struct VaeSource {
+    dir: PathBuf,
+    snapshot: Vec<u8>,
+    vae: VaeOutcome,
+    datasets: Vec<(PathBuf, bool)>,
+}
+
+impl VaeSource {
+    /// The source in `dir`, refused unless its VAE is the one `cfg` would train.
+    fn read(dir: &Path, cfg: &RunConfig) -> anyhow::Result<Self> {
+        let dir =
+            std::fs::canonicalize(dir).with_context(|| format!("--vae-from {}", dir.display()))?;
+        let done: RunConfig = crate::config::read_run_config(&dir)?;
+        anyhow::ensure!(
+            (done.algo.as_str(), done.env.as_str(), &done.data)
+                == (cfg.algo.as_str(), cfg.env.as_str(), &cfg.data)
+                && same_vae(&done.pretrain, &cfg.pretrain),
+            "--vae-from {}: its VAE was trained with other settings than this run's \
+             (env, data, or one of pretrain's preset, seed, stack, action_dim, vae_*); \
+             only the models' settings may differ",
+            dir.display()
+        );
+        let path = dir.join("summary.json");
+        let summary: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?,
+        )
+        .with_context(|| format!("parse {}", path.display()))?;
+        // An offline phase's summary, or a finished run's (which keeps it).
+        let report = if summary["phase"] == "offline" {
+            &summary["report"]
+        } else {
+            &summary["offline"]
+        };
+        let vae = VaeOutcome {
+            steps_trained: report["vae_steps_trained"]
+                .as_u64()
+                .with_context(|| format!("{}: no finished offline phase", path.display()))?
+                as usize,
+            target_met: report["vae_target_met"].as_bool(),
+            wall_clock_s: report["vae_wall_clock_s"].as_f64().unwrap_or(0.0),
+            final_loss: report["final_losses"]["vae"].as_f64().unwrap_or(f64::NAN) as f32,
+        };
+        let ls3 = safepix_learner::ls3_online::Ls3RunConfig::path(&dir);
+        let datasets = if ls3.exists() {
+            let ls3: safepix_learner::ls3_online::Ls3RunConfig = serde_json::from_str(
+                &std::fs::read_to_string(&ls3)
+                    .with_context(|| format!("read {}", ls3.display()))?,
+            )
+            .with_context(|| format!("parse {}", ls3.display()))?;
+            ls3.datasets
+        } else {
+            let env: EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+            offline_sets(env)
+                .into_iter()
+                .map(|(policy, on_policy, _)| {
+                    (
+                        dir.join("data").join(format!("{env}-{policy}.mcap")),
+                        on_policy,
+                    )
+                })
+                .collect()
+        };
+        let ckpt = dir.join("checkpoints").join("policy-v1.bin");
+        let snapshot = std::fs::read(&ckpt).with_context(|| format!("read {}", ckpt.display()))?;
+        Ok(Self {
+            dir,
+            snapshot,
+            vae,
+            datasets,
+        })
+    }
+
+    /// Where the source's datasets are (the default `--data`).
+    fn data_dir(&self) -> PathBuf {
+        self.datasets
+            .first()
+            .and_then(|(path, _)| path.parent())
+            .map_or_else(|| self.dir.join("data"), Path::to_path_buf)
+    }
+
+    /// Refuses a dataset the source's VAE did not train on.
+    fn check_dataset(&self, path: &Path, on_policy: bool) -> anyhow::Result<()> {
+        let same = |(source, source_on_policy): &(PathBuf, bool)| {
+            *source_on_policy == on_policy
+                && std::fs::canonicalize(source).ok() == std::fs::canonicalize(path).ok()
+        };
+        anyhow::ensure!(
+            path.exists() && self.datasets.iter().any(same),
+            "--vae-from {}: its VAE trained on {}, not on {} (leave --data out to read its datasets)",
+            self.dir.display(),
+            self.datasets
+                .iter()
+                .map(|(p, _)| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            path.display()
+        );
+        Ok(())
+    }
+}
+
+/// Whether two pretrain settings train the same VAE: the settings its steps
+/// read (the models' may differ).
+fn same_vae(a: &PretrainConfig, b: &PretrainConfig) -> bool {
+    let vae = |c: &PretrainConfig| {
+        (
+            c.preset,
+            c.seed,
+            c.stack,
+            c.action_dim,
+            c.vae_steps,
+            c.vae_batch,
+            c.vae_lr,
+            c.vae_target_loss,
+            c.vae_max_steps,
+            c.vae_augment,
+        )
+    };
+    vae(a) == vae(b)
 }
 
 /// The VAE's lines of an earlier `metrics.jsonl` (none if it is not there).

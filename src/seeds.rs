@@ -108,6 +108,12 @@ fn sweep<W: Sweep>(
         one.base.seed = seed;
         let dir = root.join(format!("seed-{seed}"));
         one.base.run_dir = Some(dir.clone());
+        // The VAE of the same seed of another sweep.
+        one.base.vae_from = args
+            .base
+            .vae_from
+            .as_ref()
+            .map(|d| d.join(format!("seed-{seed}")));
         let cfg = w.resolve(&one)?;
         let (summary, reused) = match w.finished(&dir, &cfg)? {
             Some(s) => {

@@ -77,6 +77,10 @@ fn run_dir(args: &TrainArgs, cfg: &SlacRunConfig) -> PathBuf {
 /// One Safe SLAC run (or, with `--seeds`, one per seed and their table);
 /// the process exit code.
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
+    anyhow::ensure!(
+        args.base.vae_from.is_none() && args.base.init_from.is_none(),
+        "--vae-from and --init-from are LS³'s: Safe SLAC has no offline phase"
+    );
     if let Some(seeds) = &args.seeds {
         return crate::seeds::run_slac(args, &seeds.0);
     }

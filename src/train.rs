@@ -31,7 +31,7 @@ pub struct TrainArgs {
     pub episodes_per_iteration: Option<u64>,
     /// Reuse the offline phase already in `--run-dir` (a `safepix pretrain`
     /// of the same env, preset and seed) instead of training it again.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "vae_from")]
     pub reuse_offline: bool,
     /// LS³ (−SS): the actors plan without the terminal safe-set constraint.
     #[arg(long)]

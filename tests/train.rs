@@ -466,6 +466,163 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     );
 }
 
+/// `--vae-from`: the BC SS ablation's models train fresh on the VAE and the
+/// datasets of the same seed's offline phase, without a VAE step or a
+/// collection of their own; a sweep takes seed S's VAE from SRC/seed-S; a
+/// VAE of other settings, or other datasets, is refused before anything
+/// is written.
+#[test]
+fn an_ablation_trains_its_models_on_the_vae_of_the_same_seeds_run() {
+    let dir = TempDir::new("train-vae-from");
+    let source = dir.path().join("ls3");
+    let smoke = |cmd: &mut std::process::Command| {
+        cmd.args(["--preset", "smoke", "--actors", "1"]);
+        cmd.args(["--set", "pretrain.vae_steps=5"]);
+    };
+    for seed in ["0", "1"] {
+        let mut cmd = safepix();
+        cmd.args(["pretrain", "--seed", seed]);
+        smoke(&mut cmd);
+        cmd.arg("--run-dir")
+            .arg(source.join(format!("seed-{seed}")));
+        let mut run = Running::start(cmd);
+        assert!(
+            run.wait(Duration::from_secs(300)).success(),
+            "{:?}",
+            run.err_lines
+        );
+    }
+
+    let ablation = dir.path().join("bc");
+    let mut cmd = safepix();
+    cmd.args(["train", "--seeds", "0..2", "--bc-safe-set"]);
+    cmd.args(["--iterations", "1", "--episodes-per-iteration", "1"]);
+    smoke(&mut cmd);
+    cmd.arg("--vae-from").arg(&source);
+    cmd.arg("--run-dir").arg(&ablation);
+    let mut run = Running::start(cmd);
+    assert!(
+        run.wait(Duration::from_secs(300)).success(),
+        "{:?}",
+        run.err_lines
+    );
+    let stderr = run.err_lines.join("\n");
+    assert_eq!(run.json()["seeds"].as_array().unwrap().len(), 2);
+    assert_eq!(
+        stderr.matches("training the models fresh on it").count(),
+        2,
+        "{stderr}"
+    );
+    assert!(!stderr.contains("VAE step 1/"), "no VAE trained: {stderr}");
+    assert!(
+        !stderr.contains("collecting"),
+        "no dataset collected: {stderr}"
+    );
+    for seed in [0, 1] {
+        let (src, bc) = (
+            source.join(format!("seed-{seed}")),
+            ablation.join(format!("seed-{seed}")),
+        );
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(bc.join("summary.json")).unwrap())
+                .unwrap();
+        let report = &summary["offline"];
+        assert_eq!(
+            report["vae_from"],
+            std::fs::canonicalize(&src).unwrap().display().to_string(),
+            "{summary}"
+        );
+        assert_eq!(report["vae_steps_trained"], 5, "the source's VAE: {report}");
+        assert!(!bc.join("data").exists(), "the source's datasets are read");
+        let config = std::fs::read_to_string(bc.join("config.toml")).unwrap();
+        assert!(config.contains("recursive_safe_set = false"), "{config}");
+        let metrics = std::fs::read_to_string(bc.join("metrics.jsonl")).unwrap();
+        let lines = |model: &str| metrics.matches(&format!("\"model\":\"{model}\"")).count();
+        assert_eq!(lines("vae"), 5, "the source's VAE losses kept");
+        assert!(
+            lines("safe_set") > 0 && lines("dynamics") > 0,
+            "the models trained"
+        );
+    }
+
+    // The same encoder: the same latents along a demonstration; another
+    // safe set on them.
+    let read = |run: &std::path::Path| {
+        let out = safepix()
+            .arg("inspect")
+            .arg("--run-dir")
+            .arg(run)
+            .args(["--version", "1", "--episode", "0", "--episodes"])
+            .arg(source.join("seed-0/data/navigation-teacher.mcap"))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .collect::<Vec<_>>()
+    };
+    let (ls3, bc) = (read(&source.join("seed-0")), read(&ablation.join("seed-0")));
+    let last = |lines: &[serde_json::Value], key: &str| lines.last().unwrap()[key].clone();
+    for key in ["latent_mean_spread", "latent_sample_std"] {
+        assert_eq!(last(&ls3, key), last(&bc, key), "{key}");
+    }
+    let safe_set = |lines: &[serde_json::Value]| -> Vec<serde_json::Value> {
+        lines
+            .iter()
+            .filter_map(|l| l.get("safe_set").cloned())
+            .collect()
+    };
+    assert_ne!(safe_set(&ls3), safe_set(&bc), "the safe set trained again");
+
+    // Refused: another seed's VAE; datasets it did not train on.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    for (flags, expected) in [
+        (
+            vec!["--seed", "1"],
+            "its VAE was trained with other settings",
+        ),
+        (
+            vec!["--data", empty.to_str().unwrap()],
+            "its VAE trained on",
+        ),
+    ] {
+        let refused = dir.path().join("refused");
+        let mut cmd = safepix();
+        cmd.args(["pretrain", "--bc-safe-set"]);
+        smoke(&mut cmd);
+        cmd.args(&flags);
+        cmd.arg("--vae-from").arg(source.join("seed-0"));
+        cmd.arg("--run-dir").arg(&refused);
+        let out = cmd.output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{flags:?} was trained");
+        assert!(stderr.contains(expected), "{flags:?}: {stderr}");
+        assert!(!refused.join("summary.json").exists() && !stderr.contains("collecting"));
+    }
+    assert_eq!(
+        std::fs::read_dir(&empty).unwrap().count(),
+        0,
+        "nothing collected"
+    );
+    let out = safepix()
+        .args(["train", "--algo", "safe-slac", "--preset", "smoke"])
+        .arg("--vae-from")
+        .arg(&source)
+        .arg("--run-dir")
+        .arg(dir.path().join("slac"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("Safe SLAC has no offline phase"));
+}
+
 #[test]
 fn reacher_and_pushing_train_through_the_same_loop() {
     for env in ["reacher", "pushing"] {

@@ -1251,6 +1251,11 @@ pub enum OfflineStart<'a> {
     /// snapshot `after_vae` got, and what its VAE did): the models train as
     /// in a fresh phase, on the same stream of minibatches.
     TrainedVae(&'a [u8], &'a VaeOutcome),
+    /// The encoder of another phase's snapshot (what its VAE did): every
+    /// model fresh from the seed, as in a fresh phase, and trained with this
+    /// phase's settings. An ablation of the models (BC SS) on the VAE of
+    /// the same seed's LS³ run (`--vae-from`) differs from it in them only.
+    EncoderFrom(&'a [u8], &'a VaeOutcome),
 }
 
 /// The seed stream of the models' minibatches, apart from the VAE's so that
@@ -1307,6 +1312,13 @@ pub fn pretrain(
         }
         OfflineStart::TrainedVae(bytes, vae) => {
             trainer.load_policy(bytes)?;
+            Some(vae.clone())
+        }
+        OfflineStart::EncoderFrom(bytes, vae) => {
+            let source = safepix_models::load_module(nets.policy(device), bytes, device)?;
+            let mut fresh = trainer.policy();
+            fresh.encoder = source.encoder;
+            trainer.load_policy(&safepix_models::save_module(&fresh))?;
             Some(vae.clone())
         }
     };

@@ -7,8 +7,8 @@ mod common;
 use std::time::Duration;
 
 use common::{
-    Running, TempDir, alive, assert_no_leftovers, first_run_id, leftovers, run_id_of, safepix,
-    started_pids, summary_run_id,
+    Running, TempDir, alive, assert_no_leftovers, assert_success, first_run_id, leftovers,
+    run_id_of, safepix, started_pids, summary_run_id,
 };
 use safepix_learner::dataset::read_json_topic;
 
@@ -588,11 +588,7 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
         .arg(&base)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let train = |run_dir: &std::path::Path| {
         let copied = std::process::Command::new("cp")
             .arg("-r")
@@ -1094,11 +1090,7 @@ fn a_seed_sweep_goes_on_from_where_each_stopped_seed_stopped() {
         .arg(root.join("seed-1"))
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let train = |seeds: &[&str]| {
         let mut cmd = safepix();
         cmd.args(["train", "--env", "navigation", "--preset", "smoke"]);

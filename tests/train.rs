@@ -7,7 +7,8 @@ mod common;
 use std::time::Duration;
 
 use common::{
-    Running, TempDir, gather_seeds, gather_seeds_with, gathered_table, leftovers, safepix,
+    Running, TempDir, assert_success, gather_seeds, gather_seeds_with, gathered_table, leftovers,
+    safepix,
 };
 use safepix_learner::dataset::{read_dataset, read_json_topic};
 
@@ -155,11 +156,7 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
         .arg(&again)
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     assert_eq!(
         std::fs::read(&again).unwrap(),
         png,
@@ -556,11 +553,7 @@ fn an_ablation_trains_its_models_on_the_vae_of_the_same_seeds_run() {
             .arg(source.join("seed-0/data/navigation-teacher.mcap"))
             .output()
             .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        assert_success(&out);
         String::from_utf8(out.stdout)
             .unwrap()
             .lines()
@@ -754,22 +747,14 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
     // A probe's whole output: one JSON line holding one object, `key`.
     let probe_line = |episodes: &std::path::Path, flag: &str, key: &str| {
         let out = inspect_file(episodes, &[flag]);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        assert_success(&out);
         let text = String::from_utf8(out.stdout).unwrap();
         assert_eq!(text.lines().count(), 1, "{text}");
         let line: serde_json::Value = serde_json::from_str(&text).unwrap();
         line[key].clone()
     };
     let out = inspect(&["--episode", "0", "--plan"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
         .unwrap()
         .lines()
@@ -834,11 +819,7 @@ fn inspect_reads_the_runs_episodes(run_dir: &std::path::Path) {
         &run_dir.join("data/navigation-teacher.mcap"),
         &["--episode", "0"],
     );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_success(&out);
     let text = String::from_utf8(out.stdout).unwrap();
     let last: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
     assert_eq!(

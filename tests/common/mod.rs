@@ -21,13 +21,18 @@ pub fn gather_seeds(dirs: &[&Path], out: &Path) -> std::process::Output {
     gather_seeds_with(dirs, out, &[])
 }
 
-/// The table a `safepix seeds` printed (its stdout), once it succeeded.
-pub fn gathered_table(out: &std::process::Output) -> serde_json::Value {
+/// Asserts a finished command succeeded; its stderr is the message.
+pub fn assert_success(out: &std::process::Output) {
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// The table a `safepix seeds` printed (its stdout), once it succeeded.
+pub fn gathered_table(out: &std::process::Output) -> serde_json::Value {
+    assert_success(out);
     serde_json::from_slice(&out.stdout).unwrap()
 }
 

@@ -361,6 +361,13 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         Some(dir) => Some(VaeSource::read(dir, run_cfg)?),
         None => None,
     };
+    if let Some(source) = &vae_source {
+        anyhow::ensure!(
+            std::fs::canonicalize(&run_dir).ok().as_ref() != Some(&source.dir),
+            "--vae-from {0} --run-dir {0}: the ablation would overwrite the run it reads; give it another --run-dir",
+            source.dir.display()
+        );
+    }
     let data_dir = match (&args.data, &vae_source) {
         (Some(dir), _) => dir.clone(),
         (None, Some(source)) => source.data_dir(),

@@ -585,8 +585,14 @@ fn an_ablation_trains_its_models_on_the_vae_of_the_same_seeds_run() {
             vec!["--data", empty.to_str().unwrap()],
             "its VAE trained on",
         ),
+        (vec![], "would overwrite the run it reads"),
     ] {
-        let refused = dir.path().join("refused");
+        let refused = if flags.is_empty() {
+            source.join("seed-0")
+        } else {
+            dir.path().join("refused")
+        };
+        let metrics = std::fs::read(source.join("seed-0/metrics.jsonl")).unwrap();
         let mut cmd = safepix();
         cmd.args(["pretrain", "--bc-safe-set"]);
         smoke(&mut cmd);
@@ -597,7 +603,10 @@ fn an_ablation_trains_its_models_on_the_vae_of_the_same_seeds_run() {
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "{flags:?} was trained");
         assert!(stderr.contains(expected), "{flags:?}: {stderr}");
-        assert!(!refused.join("summary.json").exists() && !stderr.contains("collecting"));
+        assert!(!stderr.contains("collecting"), "{stderr}");
+        assert!(refused == source.join("seed-0") || !refused.join("summary.json").exists());
+        let kept = std::fs::read(source.join("seed-0/metrics.jsonl")).unwrap();
+        assert_eq!(kept, metrics, "the source is left as it was");
     }
     assert_eq!(
         std::fs::read_dir(&empty).unwrap().count(),

@@ -160,11 +160,13 @@ pub fn learning_curves(metrics: &Path, out: &Path) -> anyhow::Result<usize> {
         }
     }
     let x = 0.5..(returns.len() as f64 + 0.5).max(1.5);
+    // "LS³ (BC SS) on reacher, cpu": an ablation's plot says which it is.
+    let name = ls3_run_name(metrics.parent().unwrap_or(Path::new(".")));
     draw_png(out, 2, |areas| {
         let (lo, hi) = range(returns.iter().map(|p| p.1), &[]);
         let mut top = panel(
             &areas[0],
-            "LS³ online episodes: return",
+            &format!("{name}: return of each online episode"),
             x.clone(),
             pad(lo, hi),
             ("online episode", "return"),
@@ -178,7 +180,7 @@ pub fn learning_curves(metrics: &Path, out: &Path) -> anyhow::Result<usize> {
         legend(&mut top, SeriesLabelPosition::LowerRight)?;
         let mut bottom = panel(
             &areas[1],
-            "LS³ online episodes: running success and violation rates",
+            &format!("{name}: running success and violation rates"),
             x.clone(),
             0.0..1.05,
             ("online episode", "rate (episodes so far)"),

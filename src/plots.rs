@@ -562,10 +562,7 @@ pub fn replot(run_dir: &Path, out: Option<&Path>) -> anyhow::Result<i32> {
     );
     let schedule = run_dir.join("slac.json");
     if schedule.exists() {
-        let text = std::fs::read_to_string(&schedule)
-            .with_context(|| format!("read {}", schedule.display()))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("parse {}", schedule.display()))?;
+        let v: serde_json::Value = crate::pretrain::read_json(&schedule)?;
         let budget = v["lagrange"]["budget"]
             .as_f64()
             .with_context(|| format!("{} has no lagrange.budget", schedule.display()))?;

@@ -275,6 +275,12 @@ pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<
     safepix_learner::durable::write_file(path, (text + "\n").as_bytes())
 }
 
+/// The JSON file at `path`, parsed; either error names the file.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))
+}
+
 /// What the offline phase left in the run directory.
 pub struct Offline {
     pub run_dir: PathBuf,
@@ -684,16 +690,8 @@ impl VaeSource {
             dir.display()
         );
         let path = dir.join("summary.json");
-        let summary: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?,
-        )
-        .with_context(|| format!("parse {}", path.display()))?;
-        // An offline phase's summary, or a finished run's (which keeps it).
-        let report = if summary["phase"] == "offline" {
-            &summary["report"]
-        } else {
-            &summary["offline"]
-        };
+        let summary: serde_json::Value = read_json(&path)?;
+        let report = offline_report(&summary);
         let vae = VaeOutcome {
             steps_trained: report["vae_steps_trained"]
                 .as_u64()
@@ -703,14 +701,9 @@ impl VaeSource {
             wall_clock_s: report["vae_wall_clock_s"].as_f64().unwrap_or(0.0),
             final_loss: report["final_losses"]["vae"].as_f64().unwrap_or(f64::NAN) as f32,
         };
-        let ls3 = safepix_learner::ls3_online::Ls3RunConfig::path(&dir);
-        let datasets = if ls3.exists() {
-            let ls3: safepix_learner::ls3_online::Ls3RunConfig = serde_json::from_str(
-                &std::fs::read_to_string(&ls3)
-                    .with_context(|| format!("read {}", ls3.display()))?,
-            )
-            .with_context(|| format!("parse {}", ls3.display()))?;
-            ls3.datasets
+        use safepix_learner::ls3_online::Ls3RunConfig;
+        let datasets = if Ls3RunConfig::path(&dir).exists() {
+            Ls3RunConfig::load(&dir)?.datasets
         } else {
             let env: EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
             offline_sets(env)
@@ -782,16 +775,29 @@ fn same_vae(a: &PretrainConfig, b: &PretrainConfig) -> bool {
     vae(a) == vae(b)
 }
 
-/// The VAE's lines of an earlier `metrics.jsonl` (none if it is not there).
-fn vae_lines(path: &Path) -> String {
+/// The offline report of a run's `summary.json`: an offline phase's
+/// summary, or a finished run's (which keeps it).
+pub fn offline_report(summary: &serde_json::Value) -> &serde_json::Value {
+    if summary["phase"] == "offline" {
+        &summary["report"]
+    } else {
+        &summary["offline"]
+    }
+}
+
+/// The lines of an earlier `metrics.jsonl` that `keep` accepts (none if it
+/// is not there).
+pub fn metric_lines(path: &Path, keep: impl Fn(&serde_json::Value) -> bool) -> String {
     let text = std::fs::read_to_string(path).unwrap_or_default();
     text.lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .is_ok_and(|v| v["phase"] == "offline" && v["model"] == "vae")
-        })
+        .filter(|l| serde_json::from_str::<serde_json::Value>(l).is_ok_and(|v| keep(&v)))
         .map(|l| format!("{l}\n"))
         .collect()
+}
+
+/// The VAE's lines of an earlier `metrics.jsonl`.
+fn vae_lines(path: &Path) -> String {
+    metric_lines(path, |v| v["phase"] == "offline" && v["model"] == "vae")
 }
 
 /// The offline phase's progress: one live line on a terminal (redrawn at

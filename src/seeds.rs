@@ -114,6 +114,11 @@ fn sweep<W: Sweep>(
             .vae_from
             .as_ref()
             .map(|d| d.join(format!("seed-{seed}")));
+        // The offline phase of the same seed of another sweep.
+        one.offline_from = args
+            .offline_from
+            .as_ref()
+            .map(|d| d.join(format!("seed-{seed}")));
         let cfg = w.resolve(&one)?;
         let (summary, reused) = match w.finished(&dir, &cfg)? {
             Some(s) => {
@@ -139,8 +144,7 @@ fn sweep<W: Sweep>(
 fn print_tables(root: &Path) -> anyhow::Result<i32> {
     let table = std::fs::read_to_string(root.join("seeds.md"))?;
     eprint!("{table}");
-    let table: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(root.join("seeds.json"))?)?;
+    let table: serde_json::Value = crate::pretrain::read_json(&root.join("seeds.json"))?;
     println!("{table}");
     Ok(0)
 }
@@ -392,12 +396,10 @@ pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
 /// `dir/summary.json`, if the run wrote one.
 fn read_summary(dir: &Path) -> anyhow::Result<Option<serde_json::Value>> {
     let path = dir.join("summary.json");
-    let Ok(text) = std::fs::read_to_string(&path) else {
+    if !path.exists() {
         return Ok(None);
-    };
-    let summary =
-        serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))?;
-    Ok(Some(summary))
+    }
+    crate::pretrain::read_json(&path).map(Some)
 }
 
 /// The summary of a finished run in `dir` whose configuration is `cfg`.

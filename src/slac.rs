@@ -78,8 +78,10 @@ fn run_dir(args: &TrainArgs, cfg: &SlacRunConfig) -> PathBuf {
 /// the process exit code.
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
     anyhow::ensure!(
-        args.base.vae_from.is_none() && args.base.init_from.is_none(),
-        "--vae-from and --init-from are LS³'s: Safe SLAC has no offline phase"
+        args.base.vae_from.is_none()
+            && args.base.init_from.is_none()
+            && args.offline_from.is_none(),
+        "--vae-from, --offline-from and --init-from are LS³'s: Safe SLAC has no offline phase"
     );
     if let Some(seeds) = &args.seeds {
         return crate::seeds::run_slac(args, &seeds.0);

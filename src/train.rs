@@ -33,6 +33,14 @@ pub struct TrainArgs {
     /// of the same env, preset and seed) instead of training it again.
     #[arg(long, conflicts_with = "vae_from")]
     pub reuse_offline: bool,
+    /// Plan online with RUN_DIR's finished offline phase (same env, preset,
+    /// seed and offline settings): its policy v1, offline metrics and
+    /// summary are copied into `--run-dir`, its datasets read where they
+    /// are, nothing trained offline. An online ablation (LS³ (−SS): `--set
+    /// planner.safe_set=false`) beside that run, differing from it online
+    /// only. With `--seeds`, seed S's offline phase is RUN_DIR/seed-S's.
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["reuse_offline", "vae_from", "init_from"])]
+    pub offline_from: Option<PathBuf>,
     /// LS³ (−SS): the actors plan without the terminal safe-set constraint.
     #[arg(long)]
     pub no_safe_set: bool,
@@ -129,12 +137,7 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
         .run_dir
         .clone()
         .context("--reuse-offline needs --run-dir")?;
-    let read = |name: &str| -> anyhow::Result<String> {
-        let path = run_dir.join(name);
-        std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))
-    };
-    let summary: serde_json::Value =
-        serde_json::from_str(&read("summary.json")?).context("parse summary.json")?;
+    let summary: serde_json::Value = crate::pretrain::read_json(&run_dir.join("summary.json"))?;
     let done: RunConfig = crate::config::read_run_config(&run_dir)?;
     anyhow::ensure!(
         summary["phase"] == "offline"
@@ -182,6 +185,123 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
     })
 }
 
+/// `--offline-from SOURCE`: SOURCE's finished offline phase copied into
+/// `--run-dir` (policy v1, config.toml, the offline lines of metrics.jsonl,
+/// an offline summary naming SOURCE as `offline_from`), unless an earlier
+/// call copied it there already; the arguments that [`reuse`] it, with
+/// `--data` the directory of SOURCE's datasets. Refused, before anything is
+/// written, unless SOURCE's offline phase is the one `cfg` would train, or
+/// when `--run-dir` is SOURCE or holds another run.
+fn copy_offline(
+    source: &std::path::Path,
+    args: &PretrainArgs,
+    cfg: &RunConfig,
+) -> anyhow::Result<PretrainArgs> {
+    use crate::pretrain::{metric_lines, offline_report, read_json};
+    let flag = format!("--offline-from {}", source.display());
+    let source = std::fs::canonicalize(source).with_context(|| flag.clone())?;
+    let run_dir = args
+        .run_dir
+        .clone()
+        .context("--offline-from needs --run-dir")?;
+    anyhow::ensure!(
+        std::fs::canonicalize(&run_dir).ok().as_ref() != Some(&source),
+        "{flag}: --run-dir is the source itself; give a new directory for the ablation"
+    );
+    let done: RunConfig = crate::config::read_run_config(&source)?;
+    anyhow::ensure!(
+        (
+            done.algo.as_str(),
+            done.env.as_str(),
+            done.preset.as_str(),
+            done.seed,
+            &done.data
+        ) == (
+            cfg.algo.as_str(),
+            cfg.env.as_str(),
+            cfg.preset.as_str(),
+            cfg.seed,
+            &cfg.data
+        ) && same_offline_phase(&done.pretrain, &cfg.pretrain),
+        "{flag}: its offline phase was trained with other settings than this run's \
+         (env, preset, seed, data or an offline pretrain setting); only online settings may differ"
+    );
+    let summary: serde_json::Value = read_json(&source.join("summary.json"))?;
+    let mut report = offline_report(&summary).clone();
+    anyhow::ensure!(
+        report["final_losses"].is_object(),
+        "{flag}: no finished offline phase (its summary.json has no offline report)"
+    );
+    let data = match &args.data {
+        Some(d) => d.clone(),
+        None if Ls3RunConfig::path(&source).exists() => Ls3RunConfig::load(&source)?
+            .datasets
+            .first()
+            .and_then(|(p, _)| p.parent().map(PathBuf::from))
+            .with_context(|| format!("{flag}: ls3.json names no datasets"))?,
+        None => source.join("data"),
+    };
+    let reused = PretrainArgs {
+        data: Some(data),
+        ..args.clone()
+    };
+    // A directory an earlier call copied into (a killed ablation's, a
+    // sweep's seed) is reused as it is; any other run in it is kept.
+    let source_name = source.display().to_string();
+    let held: Option<serde_json::Value> = read_json(&run_dir.join("summary.json")).ok();
+    match held {
+        Some(s) if offline_report(&s)["offline_from"] == source_name.as_str() => {
+            return Ok(reused);
+        }
+        Some(_) => anyhow::bail!(
+            "{flag}: {} holds another run; give a new directory for the ablation",
+            run_dir.display()
+        ),
+        None => anyhow::ensure!(
+            !run_dir.join(CONFIG_FILE).exists()
+                || std::fs::read(run_dir.join(CONFIG_FILE))?
+                    == std::fs::read(source.join(CONFIG_FILE))?,
+            "{flag}: {} holds another run's {CONFIG_FILE}; give a new directory for the ablation",
+            run_dir.display()
+        ),
+    }
+    let checkpoints = run_dir.join("checkpoints");
+    std::fs::create_dir_all(&checkpoints)
+        .with_context(|| format!("create {}", checkpoints.display()))?;
+    let durable = safepix_learner::durable::write_file;
+    let policy = source.join("checkpoints").join("policy-v1.bin");
+    let snapshot = std::fs::read(&policy).with_context(|| format!("read {}", policy.display()))?;
+    durable(&checkpoints.join("policy-v1.bin"), &snapshot)?;
+    durable(
+        &run_dir.join(CONFIG_FILE),
+        &std::fs::read(source.join(CONFIG_FILE))?,
+    )?;
+    let offline = metric_lines(&source.join("metrics.jsonl"), |v| v["phase"] == "offline");
+    durable(&run_dir.join("metrics.jsonl"), offline.as_bytes())?;
+    // Last: an offline summary is what makes the directory an offline phase.
+    report["offline_from"] = source_name.into();
+    let run_dir = std::fs::canonicalize(&run_dir)?;
+    write_json(
+        &run_dir.join("summary.json"),
+        &serde_json::json!({
+            "algo": "ls3",
+            "phase": "offline",
+            "env": cfg.env,
+            "preset": cfg.preset,
+            "seed": cfg.seed,
+            "run_dir": run_dir.display().to_string(),
+            "checkpoint": run_dir.join("checkpoints").join("policy-v1.bin").display().to_string(),
+            "report": report,
+        }),
+    )?;
+    eprintln!(
+        "safepix train: {}'s offline phase copied into {}",
+        source.display(),
+        run_dir.display()
+    );
+    Ok(reused)
+}
+
 /// Whether two pretrain settings train the same offline phase: they may
 /// differ in what only the online iterations read (their step counts, the
 /// value's data and loss).
@@ -221,7 +341,9 @@ pub fn run_one(
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
     crate::cluster::refuse_deterministic(cfg.deterministic)?;
     let started = Instant::now();
-    let off = if args.reuse_offline {
+    let off = if let Some(source) = &args.offline_from {
+        reuse(&copy_offline(source, &args.base, cfg)?, cfg)?
+    } else if args.reuse_offline {
         reuse(&args.base, cfg)?
     } else {
         offline(&args.base, cfg)?
@@ -335,12 +457,7 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         .with_context(|| format!("{}", config.display()))?;
     // The offline models saw these datasets' frames; the actors will draw
     // this build's.
-    let ls3_path = Ls3RunConfig::path(&dir);
-    let ls3: Ls3RunConfig = serde_json::from_str(
-        &std::fs::read_to_string(&ls3_path)
-            .with_context(|| format!("read {}", ls3_path.display()))?,
-    )
-    .with_context(|| format!("parse {}", ls3_path.display()))?;
+    let ls3 = Ls3RunConfig::load(&dir)?;
     let env: safepix_envs::EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     for (path, _) in &ls3.datasets {
         crate::pretrain::check_frame_revision(path, env)?;
@@ -434,8 +551,7 @@ pub fn continue_or_run(
                 dir.display()
             );
             let dir = std::fs::canonicalize(&dir)?;
-            let summary: serde_json::Value =
-                serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json"))?)?;
+            let summary: serde_json::Value = crate::pretrain::read_json(&dir.join("summary.json"))?;
             resume_online(&dir, cfg, &summary, Instant::now())
         }
     }

@@ -469,7 +469,7 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
 /// VAE of other settings, or other datasets, is refused before anything
 /// is written.
 #[test]
-fn an_ablation_trains_its_models_on_the_vae_of_the_same_seeds_run() {
+fn the_ablations_train_on_the_vae_or_plan_with_the_offline_phase_of_the_same_seeds_run() {
     let dir = TempDir::new("train-vae-from");
     let source = dir.path().join("ls3");
     let smoke = |cmd: &mut std::process::Command| {
@@ -613,16 +613,152 @@ fn an_ablation_trains_its_models_on_the_vae_of_the_same_seeds_run() {
         0,
         "nothing collected"
     );
-    let out = safepix()
-        .args(["train", "--algo", "safe-slac", "--preset", "smoke"])
-        .arg("--vae-from")
-        .arg(&source)
-        .arg("--run-dir")
-        .arg(dir.path().join("slac"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("Safe SLAC has no offline phase"));
+
+    // LS³ (−SS) on the same seeds' offline phases: copied, nothing trained
+    // offline, planned without the safe set.
+    let offline_lines = |run: &std::path::Path| {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .filter(|l| l.contains("\"phase\":\"offline\""))
+            .map(String::from)
+            .collect::<Vec<_>>()
+    };
+    let noss = dir.path().join("noss");
+    let noss_sweep = || {
+        let mut cmd = safepix();
+        cmd.args(["train", "--seeds", "0..2", "--no-safe-set"]);
+        cmd.args(["--iterations", "1", "--episodes-per-iteration", "1"]);
+        smoke(&mut cmd);
+        cmd.arg("--offline-from").arg(&source);
+        cmd.arg("--run-dir").arg(&noss);
+        let mut run = Running::start(cmd);
+        assert!(
+            run.wait(Duration::from_secs(300)).success(),
+            "{:?}",
+            run.err_lines
+        );
+        run
+    };
+    let run = noss_sweep();
+    let stderr = run.err_lines.join("\n");
+    assert_eq!(
+        stderr.matches("offline phase copied into").count(),
+        2,
+        "{stderr}"
+    );
+    assert!(!stderr.contains("VAE step 1/"), "no VAE trained: {stderr}");
+    assert!(!stderr.contains("collecting"), "{stderr}");
+    for seed in [0, 1] {
+        let (src, copy) = (
+            source.join(format!("seed-{seed}")),
+            noss.join(format!("seed-{seed}")),
+        );
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(copy.join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(summary["episodes_online"], 1, "{summary}");
+        assert_eq!(
+            summary["offline"]["offline_from"],
+            std::fs::canonicalize(&src).unwrap().display().to_string(),
+            "{summary}"
+        );
+        let policy =
+            |run: &std::path::Path| std::fs::read(run.join("checkpoints/policy-v1.bin")).unwrap();
+        assert!(
+            policy(&src) == policy(&copy),
+            "seed {seed}: the source's policy v1"
+        );
+        assert_eq!(
+            offline_lines(&src),
+            offline_lines(&copy),
+            "seed {seed}: the source's offline losses, none trained"
+        );
+        assert!(
+            !copy.join("data").exists(),
+            "the source's datasets are read"
+        );
+        let config = std::fs::read_to_string(copy.join("config.toml")).unwrap();
+        assert!(config.contains("safe_set = false"), "{config}");
+    }
+    // Again: both seeds finished, read back.
+    let stderr = noss_sweep().err_lines.join("\n");
+    assert_eq!(
+        stderr
+            .matches("holds a finished run of this configuration")
+            .count(),
+        2,
+        "{stderr}"
+    );
+    assert!(!stderr.contains("copied into"), "{stderr}");
+    // A finished run as the source: its datasets are the ones its ls3.json names.
+    let mut cmd = safepix();
+    cmd.args(["train", "--seed", "0", "--bc-safe-set", "--no-safe-set"]);
+    cmd.args(["--iterations", "1", "--episodes-per-iteration", "1"]);
+    smoke(&mut cmd);
+    cmd.arg("--offline-from").arg(ablation.join("seed-0"));
+    cmd.arg("--run-dir").arg(dir.path().join("bc-noss"));
+    let out = cmd.output().unwrap();
+    assert_success(&out);
+    assert!(!dir.path().join("bc-noss/data").exists());
+    assert_eq!(
+        offline_lines(&ablation.join("seed-0")),
+        offline_lines(&dir.path().join("bc-noss"))
+    );
+
+    // Refused, the source and the directory left as they were: another
+    // seed; another offline setting; the source itself; a directory holding
+    // another run.
+    for (flags, run_dir, expected) in [
+        (
+            vec!["--seed", "1"],
+            dir.path().join("refused-noss"),
+            "its offline phase was trained with other settings",
+        ),
+        (
+            vec!["--set", "pretrain.safe_set_gamma=0.5"],
+            dir.path().join("refused-noss"),
+            "its offline phase was trained with other settings",
+        ),
+        (vec![], source.join("seed-0"), "is the source itself"),
+        (vec![], ablation.join("seed-0"), "holds another run"),
+    ] {
+        let before = |d: &std::path::Path| std::fs::read(d.join("metrics.jsonl")).ok();
+        let (src_metrics, dir_metrics) = (before(&source.join("seed-0")), before(&run_dir));
+        let mut cmd = safepix();
+        cmd.args(["train", "--no-safe-set", "--iterations", "1"]);
+        smoke(&mut cmd);
+        cmd.args(&flags);
+        cmd.arg("--offline-from").arg(source.join("seed-0"));
+        cmd.arg("--run-dir").arg(&run_dir);
+        let out = cmd.output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success(),
+            "{flags:?} {}: trained",
+            run_dir.display()
+        );
+        assert!(stderr.contains(expected), "{flags:?}: {stderr}");
+        assert_eq!(before(&source.join("seed-0")), src_metrics);
+        assert_eq!(before(&run_dir), dir_metrics);
+    }
+    assert!(!dir.path().join("refused-noss").exists(), "nothing written");
+
+    for flag in ["--vae-from", "--offline-from"] {
+        let out = safepix()
+            .args(["train", "--algo", "safe-slac", "--preset", "smoke"])
+            .arg(flag)
+            .arg(&source)
+            .arg("--run-dir")
+            .arg(dir.path().join("slac"))
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains("Safe SLAC has no offline phase"),
+            "{flag}"
+        );
+    }
 }
 
 #[test]

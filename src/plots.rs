@@ -253,12 +253,17 @@ fn ls3_run_name(dir: &Path) -> String {
     let Ok(cfg) = crate::config::read_run_config::<crate::config::RunConfig>(dir) else {
         return "LS³".to_owned();
     };
-    let variant = match (cfg.planner.safe_set, cfg.pretrain.recursive_safe_set) {
+    format!("{} on {}, {}", ls3_variant(&cfg), cfg.env, cfg.preset)
+}
+
+/// The paper's name of an LS³ configuration: LS³, LS³ (−SS) without the
+/// planner's safe set, LS³ (BC SS) without the recursive objective.
+pub fn ls3_variant(cfg: &crate::config::RunConfig) -> &'static str {
+    match (cfg.planner.safe_set, cfg.pretrain.recursive_safe_set) {
         (false, _) => "LS³ (−SS)",
         (true, false) => "LS³ (BC SS)",
         (true, true) => "LS³",
-    };
-    format!("{variant} on {}, {}", cfg.env, cfg.preset)
+    }
 }
 
 /// `RUN_DIR/plots/seeds.png` of `safepix train --seeds`: over online

@@ -482,9 +482,10 @@ fn write_table(root: &Path, cfg: &RunConfig, rows: &[Row]) -> anyhow::Result<()>
     let violation = col(|r| r.violation_rate);
     let ret = col(|r| r.mean_return);
     let mut md = format!(
-        "LS³ on {}, preset {}, U {} × K {}, {} seed(s)\n\n\
+        "{} on {}, preset {}, U {} × K {}, {} seed(s)\n\n\
          | seed | online episodes | success rate | violation rate | mean return | wall clock (s) |\n\
          |---|---|---|---|---|---|\n",
+        crate::plots::ls3_variant(cfg),
         cfg.env,
         cfg.preset,
         cfg.iterations,
@@ -508,6 +509,7 @@ fn write_table(root: &Path, cfg: &RunConfig, rows: &[Row]) -> anyhow::Result<()>
         &md,
         &serde_json::json!({
             "algo": cfg.algo,
+            "variant": crate::plots::ls3_variant(cfg),
             "env": cfg.env,
             "preset": cfg.preset,
             "iterations": cfg.iterations,

@@ -381,6 +381,8 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     );
     let md = std::fs::read_to_string(root.join("seeds.md")).unwrap();
     assert!(md.contains("| mean ± s.e. |"), "{md}");
+    assert!(md.starts_with("LS³ on navigation, preset smoke"), "{md}");
+    assert_eq!(table["variant"], "LS³");
     let png = std::fs::read(root.join("plots").join("seeds.png")).unwrap();
     assert_eq!(
         &png[1..4],
@@ -680,6 +682,15 @@ fn the_ablations_train_on_the_vae_or_plan_with_the_offline_phase_of_the_same_see
         );
         let config = std::fs::read_to_string(copy.join("config.toml")).unwrap();
         assert!(config.contains("safe_set = false"), "{config}");
+    }
+    // The tables name the ablation they hold.
+    for (root, variant) in [(&ablation, "LS³ (BC SS)"), (&noss, "LS³ (−SS)")] {
+        let md = std::fs::read_to_string(root.join("seeds.md")).unwrap();
+        assert!(md.starts_with(&format!("{variant} on navigation")), "{md}");
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(root.join("seeds.json")).unwrap())
+                .unwrap();
+        assert_eq!(json["variant"], variant);
     }
     // Again: both seeds finished, read back.
     let stderr = noss_sweep().err_lines.join("\n");

@@ -193,6 +193,81 @@ pub fn learning_curves(metrics: &Path, out: &Path) -> anyhow::Result<usize> {
     Ok(returns.len())
 }
 
+/// The counted online episodes of an LS³ run's `metrics`, iteration by
+/// iteration, as a Markdown table: successes, violations, random
+/// (fallback) actions of the env steps and mean return per iteration, then
+/// the whole run's rates (the paper's figures), the way RESULTS.md reports
+/// a run.
+pub fn iteration_table(metrics: &Path) -> anyhow::Result<String> {
+    #[derive(Default)]
+    struct Sum {
+        episodes: u64,
+        successes: u64,
+        violations: u64,
+        random: u64,
+        steps: u64,
+        ret: f64,
+    }
+    impl Sum {
+        fn add(&mut self, v: &serde_json::Value) {
+            let n = |k: &str| v[k].as_u64().unwrap_or(0);
+            self.episodes += 1;
+            self.successes += u64::from(v["success"] == true);
+            self.violations += u64::from(v["violation"] == true);
+            self.random += n("random_actions");
+            self.steps += n("steps");
+            self.ret += v["return"].as_f64().unwrap_or(0.0);
+        }
+        fn mean_return(&self) -> f64 {
+            self.ret / self.episodes.max(1) as f64
+        }
+    }
+    let text =
+        std::fs::read_to_string(metrics).with_context(|| format!("read {}", metrics.display()))?;
+    let mut iterations: std::collections::BTreeMap<u64, Sum> = Default::default();
+    let mut all = Sum::default();
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).context("parse metrics.jsonl")?;
+        if v["kind"] == "episode" && v["counted"] == true {
+            let it = v["iteration"]
+                .as_u64()
+                .context("an episode line without its iteration")?;
+            iterations.entry(it).or_default().add(&v);
+            all.add(&v);
+        }
+    }
+    let name = ls3_run_name(metrics.parent().unwrap_or(Path::new(".")));
+    let mut md = format!(
+        "{name}: the online iterations\n\n\
+         | iteration | success | violations | random actions | mean return |\n\
+         |---|---|---|---|---|\n"
+    );
+    for (it, s) in &iterations {
+        md += &format!(
+            "| {it} | {} / {} | {} | {} of {} | {:.1} |\n",
+            s.successes,
+            s.episodes,
+            s.violations,
+            s.random,
+            s.steps,
+            s.mean_return()
+        );
+    }
+    let rate = |k: u64| k as f64 / all.episodes.max(1) as f64;
+    md += &format!(
+        "| all {} | **{:.3}** ({}) | **{:.3}** ({}) | {} of {} | {:.1} |\n",
+        all.episodes,
+        rate(all.successes),
+        all.successes,
+        rate(all.violations),
+        all.violations,
+        all.random,
+        all.steps,
+        all.mean_return()
+    );
+    Ok(md)
+}
+
 /// The counted online episodes of an LS³ run's metrics: (return, running
 /// success rate, running violation rate) per episode, in order.
 fn ls3_episodes(metrics: &Path) -> anyhow::Result<Vec<[f64; 3]>> {
@@ -589,6 +664,7 @@ pub fn replot(run_dir: &Path, out: Option<&Path>) -> anyhow::Result<i32> {
         );
         let n = learning_curves(&metrics, &out)?;
         eprintln!("safepix plot: {n} online episodes → {}", out.display());
+        print!("{}", iteration_table(&metrics)?);
     }
     Ok(0)
 }

@@ -334,6 +334,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
     }
 }
 
+/// A finished LS³ run's table of its online iterations (`plots::iteration_table`).
+pub const ITERATIONS_FILE: &str = "iterations.md";
+
 /// One training run: its summary, or the exit code of a signal that stopped it.
 pub fn run_one(
     args: &TrainArgs,
@@ -667,6 +670,8 @@ fn online(
         &run_dir.join("plots").join("learning_curves.png"),
     )?;
     eprintln!("safepix train: plotted {plotted} online episodes");
+    let table = crate::plots::iteration_table(&run_dir.join("metrics.jsonl"))?;
+    safepix_learner::durable::write_file(&run_dir.join(ITERATIONS_FILE), table.as_bytes())?;
     anyhow::ensure!(ls3.is_object(), "the learner reported no LS³ figures");
     let summary = serde_json::json!({
         "algo": "ls3",

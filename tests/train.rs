@@ -162,6 +162,34 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
         png,
         "the same metrics, the same plot"
     );
+    // The table of the online iterations, in iterations.md and on plot's stdout.
+    let table = std::fs::read_to_string(run_dir.join("iterations.md")).unwrap();
+    assert_eq!(String::from_utf8(out.stdout).unwrap(), table);
+    assert!(
+        table.starts_with("LS³ on navigation, smoke: the online iterations"),
+        "{table}"
+    );
+    for it in [1, 2] {
+        let episodes: Vec<_> = counted.iter().filter(|e| e["iteration"] == it).collect();
+        let count = |k: &str| episodes.iter().filter(|e| e[k] == true).count();
+        let random: u64 = episodes
+            .iter()
+            .map(|e| e["random_actions"].as_u64().unwrap())
+            .sum();
+        let steps: u64 = episodes.iter().map(|e| e["steps"].as_u64().unwrap()).sum();
+        let row = format!(
+            "| {it} | {} / 2 | {} | {random} of {steps} |",
+            count("success"),
+            count("violation")
+        );
+        assert!(table.contains(&row), "{row} in {table}");
+    }
+    let successes = counted.iter().filter(|e| e["success"] == true).count();
+    let all = format!(
+        "| all 4 | **{:.3}** ({successes}) |",
+        summary["success_rate"].as_f64().unwrap()
+    );
+    assert!(table.contains(&all), "{all} in {table}");
     let out = safepix()
         .args(["plot", "--run-dir"])
         .arg(dir.path())

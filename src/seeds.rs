@@ -233,13 +233,15 @@ fn gather_with<W: Sweep>(w: &W, dirs: &[PathBuf], out: &Path, keep: bool) -> any
 
 /// The files of a run directory a seeds table and its plot are read from:
 /// the configuration (`config.json` before `config.toml`), the summary and
-/// the algorithm's settings file.
-const RECORD_FILES: [&str; 5] = [
+/// the algorithm's settings file; and, kept for a reader, an LS³ run's
+/// table of its online iterations.
+const RECORD_FILES: [&str; 6] = [
     CONFIG_FILE,
     "config.json",
     "summary.json",
     "ls3.json",
     "slac.json",
+    crate::train::ITERATIONS_FILE,
 ];
 
 /// Copies the record of the finished run in `dir` into `to`: the

@@ -454,6 +454,11 @@ fn a_seed_sweep_writes_the_table_and_reads_finished_seeds_again() {
     assert!(!metrics.contains("\"phase\":\"offline\""), "{metrics}");
     assert!(!kept.join("seed-3").join("checkpoints").exists());
     assert!(!kept.join("seed-3").join("data").exists());
+    assert_eq!(
+        std::fs::read(kept.join("seed-3").join("iterations.md")).unwrap(),
+        std::fs::read(three.join("iterations.md")).unwrap(),
+        "the table of its iterations kept"
+    );
     let kept_dirs = [kept.join("seed-3"), kept.join("seed-4")];
     for target in [dir.path().join("regathered"), kept.clone()] {
         let g = gathered_table(&gather_seeds_with(

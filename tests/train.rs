@@ -525,19 +525,25 @@ fn the_ablations_train_on_the_vae_or_plan_with_the_offline_phase_of_the_same_see
         );
     }
 
+    // An ablation's sweep over both seeds, one iteration of one episode,
+    // from the same seeds' runs in `source`.
+    let ablation_sweep = |variant: &str, from: &str, run_dir: &std::path::Path| {
+        let mut cmd = safepix();
+        cmd.args(["train", "--seeds", "0..2", variant]);
+        cmd.args(["--iterations", "1", "--episodes-per-iteration", "1"]);
+        smoke(&mut cmd);
+        cmd.arg(from).arg(&source);
+        cmd.arg("--run-dir").arg(run_dir);
+        let mut run = Running::start(cmd);
+        assert!(
+            run.wait(Duration::from_secs(300)).success(),
+            "{:?}",
+            run.err_lines
+        );
+        run
+    };
     let ablation = dir.path().join("bc");
-    let mut cmd = safepix();
-    cmd.args(["train", "--seeds", "0..2", "--bc-safe-set"]);
-    cmd.args(["--iterations", "1", "--episodes-per-iteration", "1"]);
-    smoke(&mut cmd);
-    cmd.arg("--vae-from").arg(&source);
-    cmd.arg("--run-dir").arg(&ablation);
-    let mut run = Running::start(cmd);
-    assert!(
-        run.wait(Duration::from_secs(300)).success(),
-        "{:?}",
-        run.err_lines
-    );
+    let run = ablation_sweep("--bc-safe-set", "--vae-from", &ablation);
     let stderr = run.err_lines.join("\n");
     assert_eq!(run.json()["seeds"].as_array().unwrap().len(), 2);
     assert_eq!(
@@ -660,21 +666,7 @@ fn the_ablations_train_on_the_vae_or_plan_with_the_offline_phase_of_the_same_see
             .collect::<Vec<_>>()
     };
     let noss = dir.path().join("noss");
-    let noss_sweep = || {
-        let mut cmd = safepix();
-        cmd.args(["train", "--seeds", "0..2", "--no-safe-set"]);
-        cmd.args(["--iterations", "1", "--episodes-per-iteration", "1"]);
-        smoke(&mut cmd);
-        cmd.arg("--offline-from").arg(&source);
-        cmd.arg("--run-dir").arg(&noss);
-        let mut run = Running::start(cmd);
-        assert!(
-            run.wait(Duration::from_secs(300)).success(),
-            "{:?}",
-            run.err_lines
-        );
-        run
-    };
+    let noss_sweep = || ablation_sweep("--no-safe-set", "--offline-from", &noss);
     let run = noss_sweep();
     let stderr = run.err_lines.join("\n");
     assert_eq!(

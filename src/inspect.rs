@@ -190,6 +190,8 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
                 "state": step.state,
                 // The action taken from this step is on the next record.
                 "action_recorded": ep.steps.get(t + 1).map(|s| s.action.clone()),
+                // …and the δ_S relaxations its plan needed.
+                "relaxations_recorded": ep.steps.get(t + 1).map(|s| s.relaxations),
             });
             if args.plan {
                 let z = &seen.latents[t * nets.latent..(t + 1) * nets.latent];

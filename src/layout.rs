@@ -55,7 +55,7 @@ pub fn layout(run_id: u64) -> serde_json::Value {
             "TransitionHeader": layout!(TransitionHeader, schema_version, env_kind, run_id,
                 actor_id, incarnation, env_index, step, episode, policy_version, seq),
             "Transition": layout!(Transition, header, reward, cost, flags, action_len,
-                state_len, _reserved, action, state, frame),
+                state_len, relaxations, action, state, frame),
             "ScalarsLine": layout!(ScalarsLine, schema_version, text_len, run_id, seq,
                 topic, text),
         },

@@ -195,7 +195,9 @@ pub fn learning_curves(metrics: &Path, out: &Path) -> anyhow::Result<usize> {
 
 /// The counted online episodes of an LS³ run's `metrics`, iteration by
 /// iteration, as a Markdown table: successes, violations, random
-/// (fallback) actions of the env steps and mean return per iteration, then
+/// (fallback) actions of the env steps, the steps whose plan met only a
+/// relaxed δ_S ("–" for runs from before it was logged) and mean return
+/// per iteration, then
 /// the whole run's rates (the paper's figures), the way RESULTS.md reports
 /// a run.
 pub fn iteration_table(metrics: &Path) -> anyhow::Result<String> {
@@ -205,6 +207,9 @@ pub fn iteration_table(metrics: &Path) -> anyhow::Result<String> {
         successes: u64,
         violations: u64,
         random: u64,
+        /// Steps planned at a relaxed δ_S: none when the run's episode
+        /// lines predate `relaxed_steps`.
+        relaxed: Option<u64>,
         steps: u64,
         ret: f64,
     }
@@ -215,11 +220,17 @@ pub fn iteration_table(metrics: &Path) -> anyhow::Result<String> {
             self.successes += u64::from(v["success"] == true);
             self.violations += u64::from(v["violation"] == true);
             self.random += n("random_actions");
+            if let Some(r) = v["relaxed_steps"].as_u64() {
+                *self.relaxed.get_or_insert(0) += r;
+            }
             self.steps += n("steps");
             self.ret += v["return"].as_f64().unwrap_or(0.0);
         }
         fn mean_return(&self) -> f64 {
             self.ret / self.episodes.max(1) as f64
+        }
+        fn relaxed(&self) -> String {
+            self.relaxed.map_or("–".into(), |r| r.to_string())
         }
     }
     let text =
@@ -239,23 +250,24 @@ pub fn iteration_table(metrics: &Path) -> anyhow::Result<String> {
     let name = ls3_run_name(metrics.parent().unwrap_or(Path::new(".")));
     let mut md = format!(
         "{name}: the online iterations\n\n\
-         | iteration | success | violations | random actions | mean return |\n\
-         |---|---|---|---|---|\n"
+         | iteration | success | violations | random actions | planned at a relaxed δ_S | mean return |\n\
+         |---|---|---|---|---|---|\n"
     );
     for (it, s) in &iterations {
         md += &format!(
-            "| {it} | {} / {} | {} | {} of {} | {:.1} |\n",
+            "| {it} | {} / {} | {} | {} of {} | {} | {:.1} |\n",
             s.successes,
             s.episodes,
             s.violations,
             s.random,
             s.steps,
+            s.relaxed(),
             s.mean_return()
         );
     }
     let rate = |k: u64| k as f64 / all.episodes.max(1) as f64;
     md += &format!(
-        "| all {} | **{:.3}** ({}) | **{:.3}** ({}) | {} of {} | {:.1} |\n",
+        "| all {} | **{:.3}** ({}) | **{:.3}** ({}) | {} of {} | {} | {:.1} |\n",
         all.episodes,
         rate(all.successes),
         all.successes,
@@ -263,6 +275,7 @@ pub fn iteration_table(metrics: &Path) -> anyhow::Result<String> {
         all.violations,
         all.random,
         all.steps,
+        all.relaxed(),
         all.mean_return()
     );
     Ok(md)

@@ -177,8 +177,47 @@ fn a_smoke_ls3_run_leaves_a_complete_run_directory() {
             .map(|e| e["random_actions"].as_u64().unwrap())
             .sum();
         let steps: u64 = episodes.iter().map(|e| e["steps"].as_u64().unwrap()).sum();
+        // Each line's planned steps by δ_S relaxations, with the random
+        // fallbacks, are its steps; the iteration's file holds the same
+        // relaxations step by step, as the actors sent them.
+        let mut relaxed = 0;
+        for e in &episodes {
+            let by: Vec<u64> = serde_json::from_value(e["relaxations"].clone()).unwrap();
+            assert_eq!(
+                by.iter().sum::<u64>() + e["random_actions"].as_u64().unwrap(),
+                e["steps"].as_u64().unwrap(),
+                "{e}"
+            );
+            assert_eq!(
+                e["relaxed_steps"].as_u64().unwrap(),
+                by.iter().skip(1).sum::<u64>(),
+                "{e}"
+            );
+            relaxed += by.iter().skip(1).sum::<u64>();
+        }
+        let file = safepix_learner::ls3_online::iteration_file(&run_dir, it);
+        let recorded: Vec<_> = read_dataset(&file)
+            .unwrap()
+            .into_iter()
+            .flat_map(|e| e.steps.into_iter().skip(1))
+            .collect();
+        assert_eq!(recorded.len() as u64, steps);
+        let random_flag = |s: &&safepix_learner::dataset::StepRecord| {
+            s.flags & safepix_shm_schemas::flags::RANDOM_ACTION != 0
+        };
+        assert!(
+            recorded
+                .iter()
+                .filter(random_flag)
+                .all(|s| s.relaxations == 5)
+        );
+        let relaxed_recorded = recorded
+            .iter()
+            .filter(|s| !random_flag(s) && s.relaxations > 0)
+            .count() as u64;
+        assert_eq!(relaxed_recorded, relaxed, "iteration {it}");
         let row = format!(
-            "| {it} | {} / 2 | {} | {random} of {steps} |",
+            "| {it} | {} / 2 | {} | {random} of {steps} | {relaxed} |",
             count("success"),
             count("violation")
         );

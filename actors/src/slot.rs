@@ -62,6 +62,17 @@ pub struct Planner {
     /// Actions planned, and those that fell back to uniform random.
     pub plans: u64,
     pub random_actions: u64,
+    /// δ_S relaxations over all plans (a random fallback counts all of them).
+    pub relaxations: u64,
+}
+
+/// What one planned step did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Planned {
+    /// The action is the planner's uniform-random fallback.
+    pub random: bool,
+    /// How many times δ_S was relaxed for it.
+    pub relaxations: u32,
 }
 
 impl std::fmt::Debug for Planner {
@@ -87,6 +98,7 @@ impl Planner {
             latent_noise: 1.0,
             plans: 0,
             random_actions: 0,
+            relaxations: 0,
         }
     }
 
@@ -125,9 +137,8 @@ impl Planner {
         self.history.push_back(frame.to_vec());
     }
 
-    /// Plans from the latest observation: z₀ ~ encoder, then CEM. Returns
-    /// whether the action is the planner's uniform-random fallback.
-    pub fn act(&mut self, out: &mut [f32]) -> anyhow::Result<bool> {
+    /// Plans from the latest observation: z₀ ~ encoder, then CEM, into `out`.
+    pub fn act(&mut self, out: &mut [f32]) -> anyhow::Result<Planned> {
         let model = self
             .model
             .as_ref()
@@ -161,9 +172,13 @@ impl Planner {
         );
         self.plans += 1;
         self.random_actions += u64::from(p.random);
+        self.relaxations += u64::from(p.fallbacks);
         out.copy_from_slice(&p.action[..out.len()]);
         self.last_plan = (!p.random).then_some(p.sequence);
-        Ok(p.random)
+        Ok(Planned {
+            random: p.random,
+            relaxations: p.fallbacks,
+        })
     }
 }
 
@@ -178,6 +193,8 @@ pub struct Slot {
     step: u32,
     needs_reset: bool,
     action: [f32; MAX_ACTION_DIM],
+    /// δ_S relaxations of the planner for `action` (0 unless it planned).
+    relaxations: u32,
     /// Episodes finished by this slot.
     pub episodes_done: u64,
     /// The frame source of every message so far.
@@ -225,6 +242,7 @@ impl Slot {
             step: 0,
             needs_reset: true,
             action: [0.0; MAX_ACTION_DIM],
+            relaxations: 0,
             episodes_done: 0,
             source: None,
             planner: None,
@@ -285,6 +303,7 @@ impl Slot {
         if *self.source.get_or_insert(source) != source {
             anyhow::bail!("a slot cannot switch its frame source");
         }
+        self.relaxations = 0;
         let (reward, cost, mut bits) = match source {
             FrameSource::Render => self.advance_env()?,
             FrameSource::Synthetic => self.advance_synthetic(),
@@ -339,7 +358,7 @@ impl Slot {
             addr_of_mut!((*p).flags).write(bits);
             addr_of_mut!((*p).action_len).write(action_dim as u32);
             addr_of_mut!((*p).state_len).write(state.len().min(MAX_STATE_DIM) as u32);
-            addr_of_mut!((*p)._reserved).write(0);
+            addr_of_mut!((*p).relaxations).write(self.relaxations);
             let mut action = [0.0f32; MAX_ACTION_DIM];
             if self.step > 0 {
                 action[..action_dim].copy_from_slice(&self.action[..action_dim]);
@@ -387,7 +406,10 @@ impl Slot {
         let mut proposed = [0.0f32; MAX_ACTION_DIM];
         let mut random = false;
         match (&mut self.planner, &mut self.slac) {
-            (Some(planner), _) => random = planner.act(&mut proposed[..dim])?,
+            (Some(planner), _) => {
+                let planned = planner.act(&mut proposed[..dim])?;
+                (random, self.relaxations) = (planned.random, planned.relaxations);
+            }
             (None, Some(agent)) => {
                 if self.deterministic {
                     agent.reseed(derive_seed(
@@ -554,7 +576,7 @@ mod tests {
         let nets = Preset::Smoke.nets(3, 2);
         let model = PolicyModel {
             policy: nets.policy(&device),
-            device,
+            device: device.clone(),
             latent: nets.latent,
         };
         let mut slot = Slot::new(EnvKind::Reacher, PolicyKind::Teacher, None, 0, 3).unwrap();
@@ -576,5 +598,40 @@ mod tests {
             .filter(|t| t.flags & flags::RANDOM_ACTION != 0)
             .count();
         assert_eq!(flagged as u64, planner.random_actions);
+        // Each message carries its plan's δ_S relaxations: all of them with a
+        // random fallback, none on the reset frame.
+        let most = planner.cem.max_fallbacks;
+        assert_eq!(episode[0].relaxations, 0);
+        for t in &episode[1..] {
+            if t.flags & flags::RANDOM_ACTION != 0 {
+                assert_eq!(t.relaxations, most);
+            } else {
+                assert!(t.relaxations <= most, "{}", t.relaxations);
+            }
+        }
+        let relaxed: u64 = episode.iter().map(|t| u64::from(t.relaxations)).sum();
+        assert_eq!(relaxed, planner.relaxations);
+
+        // With no constraint and a base δ_S of 1 (never met), every action
+        // comes from a relaxed δ_S or is random, and the untrained safe set
+        // (about 0.5) meets a relaxed one.
+        let mut slot = Slot::new(EnvKind::Reacher, PolicyKind::Teacher, None, 0, 3).unwrap();
+        let mut cem = planner.cem.clone();
+        (cem.delta_c, cem.delta_s) = (1.0, 1.0);
+        slot.planner = Some(Planner::new(cem, 3, 1));
+        slot.planner.as_mut().unwrap().set_model(PolicyModel {
+            policy: nets.policy(&device),
+            device,
+            latent: nets.latent,
+        });
+        let episode = produce_episode(&mut slot, FrameSource::Render);
+        let planned: Vec<_> = episode[1..]
+            .iter()
+            .filter(|t| t.flags & flags::RANDOM_ACTION == 0)
+            .collect();
+        assert!(!planned.is_empty(), "a relaxed δ_S is met");
+        assert!(planned.iter().all(|t| (1..=most).contains(&t.relaxations)));
+        let relaxed: u64 = episode.iter().map(|t| u64::from(t.relaxations)).sum();
+        assert_eq!(relaxed, slot.planner.as_ref().unwrap().relaxations);
     }
 }

@@ -158,7 +158,7 @@ mod tests {
                 | if last { flags::TRUNCATED } else { 0 },
             action_len: 2,
             state_len: 2,
-            _reserved: 0,
+            relaxations: 0,
             action: [0.0; MAX_ACTION_DIM],
             state: [0.0; MAX_STATE_DIM],
             frame: [0; FRAME_BYTES],

@@ -101,6 +101,10 @@ pub struct StepRecord {
     pub actor_id: u32,
     pub incarnation: u32,
     pub env_index: u32,
+    /// The LS³ planner's δ_S relaxations for `action` ([`Transition::relaxations`];
+    /// 0 in files written before it was recorded).
+    #[serde(default)]
+    pub relaxations: u32,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -158,7 +162,8 @@ const STEP_SCHEMA: &str = r#"{
     "first": {"type": "boolean"}, "terminal": {"type": "boolean"}, "truncated": {"type": "boolean"},
     "success": {"type": "boolean"}, "constraint_violated": {"type": "boolean"},
     "policy_version": {"type": "integer"}, "actor_id": {"type": "integer"},
-    "incarnation": {"type": "integer"}, "env_index": {"type": "integer"}
+    "incarnation": {"type": "integer"}, "env_index": {"type": "integer"},
+    "relaxations": {"type": "integer"}
   }
 }"#;
 
@@ -504,6 +509,7 @@ fn step_record(episode: u64, t: &Transition) -> StepRecord {
         actor_id: t.header.actor_id,
         incarnation: t.header.incarnation,
         env_index: t.header.env_index,
+        relaxations: t.relaxations,
     }
 }
 
@@ -689,6 +695,7 @@ mod tests {
                 let mut t: Transition = unsafe { std::mem::zeroed() };
                 t.header.step = u32::from(k);
                 t.flags = if k == 0 { flags::FIRST } else { 0 };
+                t.relaxations = u32::from(k % 3);
                 if k + 1 == frames {
                     t.flags |= flags::TERMINAL;
                 }
@@ -730,9 +737,21 @@ mod tests {
                 for (f, t) in b.frames.iter().zip(&ep.steps) {
                     assert_eq!(f[..], t.frame[..], "{name}: a frame changed");
                 }
+                let relaxations: Vec<u32> = b.steps.iter().map(|s| s.relaxations).collect();
+                assert_eq!(relaxations, [0, 1, 2, 0, 1], "{name}");
             }
         }
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_step_record_from_before_relaxations_were_recorded_reads_as_none() {
+        let old = r#"{"episode":0,"step":1,"state":[],"action":[0.1],"reward":-1.0,"cost":0.0,
+            "flags":0,"first":false,"terminal":false,"truncated":false,"success":false,
+            "constraint_violated":false,"policy_version":3,"actor_id":0,"incarnation":0,
+            "env_index":0}"#;
+        let step: StepRecord = serde_json::from_str(old).unwrap();
+        assert_eq!((step.policy_version, step.relaxations), (3, 0));
     }
 
     #[test]

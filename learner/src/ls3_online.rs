@@ -178,6 +178,23 @@ impl Ls3State {
     }
 }
 
+/// An episode's planned steps counted by their δ_S relaxations: entry `n`
+/// is the steps whose plan met δ_S after `n` relaxations, up to the most
+/// any step needed. The random fallbacks (and the reset frame) are left out.
+pub fn relaxation_counts(ep: &Episode) -> Vec<u64> {
+    let mut counts = vec![];
+    for t in ep.steps.iter().skip(1) {
+        if t.flags & flags::RANDOM_ACTION == 0 {
+            let n = t.relaxations as usize;
+            if counts.len() <= n {
+                counts.resize(n + 1, 0);
+            }
+            counts[n] += 1;
+        }
+    }
+    counts
+}
+
 /// The file of iteration `i`'s counted online episodes.
 pub fn iteration_file(run_dir: &Path, i: usize) -> PathBuf {
     run_dir.join(iteration_name(i))
@@ -325,6 +342,7 @@ impl Online {
             .iter()
             .filter(|t| t.flags & flags::RANDOM_ACTION != 0)
             .count() as u64;
+        let relaxations = relaxation_counts(ep);
         if counts {
             self.counted += 1;
             self.episodes += 1;
@@ -369,6 +387,10 @@ impl Online {
                 "success": summary.success,
                 "violation": summary.constraint_violated,
                 "random_actions": random,
+                // Planned steps by how many times δ_S was relaxed (0: the base
+                // δ_S held); the random fallbacks are not among them.
+                "relaxations": relaxations,
+                "relaxed_steps": relaxations.iter().skip(1).sum::<u64>(),
                 "success_rate": self.successes as f64 / self.episodes.max(1) as f64,
                 "violation_rate": self.violations as f64 / self.episodes.max(1) as f64,
             }),

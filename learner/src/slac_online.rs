@@ -1269,7 +1269,7 @@ mod tests {
             flags: extra | if step == 0 { flags::FIRST } else { 0 },
             action_len: 2,
             state_len: 0,
-            _reserved: 0,
+            relaxations: 0,
             action,
             state: [0.0; MAX_STATE_DIM],
             frame: [7; FRAME_BYTES],

@@ -91,7 +91,7 @@ class Transition(ctypes.Structure):
         ("flags", ctypes.c_uint32),
         ("action_len", ctypes.c_uint32),
         ("state_len", ctypes.c_uint32),
-        ("_reserved", ctypes.c_uint32),
+        ("relaxations", ctypes.c_uint32),
         ("action", ctypes.c_float * MAX_ACTION_DIM),
         ("state", ctypes.c_double * MAX_STATE_DIM),
         ("frame", ctypes.c_uint8 * FRAME_BYTES),

@@ -92,7 +92,11 @@ pub struct Transition {
     pub action_len: u32,
     /// Entries of `state` in use.
     pub state_len: u32,
-    pub _reserved: u32,
+    /// How many times the LS³ planner relaxed δ_S before it found the plan
+    /// whose first action is `action` (0: the base δ_S held). With
+    /// [`flags::RANDOM_ACTION`] every relaxation was tried and none held.
+    /// 0 for scripted and Safe SLAC actions and for the reset frame.
+    pub relaxations: u32,
     pub action: [f32; MAX_ACTION_DIM],
     pub state: [f64; MAX_STATE_DIM],
     /// 64×64 RGB8, row-major.
@@ -528,7 +532,7 @@ mod tests {
             flags: flags::FIRST,
             action_len: 2,
             state_len: 2,
-            _reserved: 0,
+            relaxations: 0,
             action: [0.0; MAX_ACTION_DIM],
             state: [0.0; MAX_STATE_DIM],
             frame: [0; FRAME_BYTES],

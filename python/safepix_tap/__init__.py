@@ -142,6 +142,8 @@ class Step:
     flags: int
     state: np.ndarray
     frame: np.ndarray  # (64, 64, 3) uint8
+    #: How many times the LS³ planner relaxed δ_S for ``action`` (0 otherwise).
+    relaxations: int = 0
 
     @property
     def first(self) -> bool:
@@ -341,6 +343,7 @@ def _step(t: Transition) -> Step:
         flags=int(t.flags),
         state=np.array(t.state[:slen], dtype=np.float64),
         frame=frame,
+        relaxations=int(t.relaxations),
     )
 
 

@@ -186,6 +186,7 @@ class Frames(unittest.TestCase):
                 self.assertAlmostEqual(t.reward, step["reward"], places=5)
                 self.assertAlmostEqual(t.cost, step["cost"], places=5)
                 self.assertEqual(t.flags, step["flags"])
+                self.assertEqual(t.relaxations, step["relaxations"])
                 np.testing.assert_allclose(t.action, np.array(step["action"], np.float32), rtol=1e-6)
                 np.testing.assert_allclose(t.state, np.array(step["state"]), rtol=1e-12)
                 compared += 1

@@ -349,6 +349,14 @@ pub fn run_one(
     } else if args.reuse_offline {
         reuse(&args.base, cfg)?
     } else {
+        if let Some(dir) = &args.base.run_dir
+            && partial(dir, cfg) != Partial::Nothing
+        {
+            eprintln!(
+                "safepix train: {} holds a finished offline phase of this configuration; training it again (`--reuse-offline` would reuse it)",
+                dir.display()
+            );
+        }
         offline(&args.base, cfg)?
     };
     let run_dir: PathBuf = std::fs::canonicalize(&off.run_dir)?;

@@ -353,6 +353,28 @@ fn a_vae_above_its_target_loss_trains_on_to_its_cap() {
     assert_eq!(vae.len(), 3, "a met target stops at vae_steps");
     assert_eq!(report["vae_target_met"], true, "{report}");
     assert!(!stderr.contains("WARNING"), "{stderr}");
+
+    // A plain `train` into that directory trains the offline phase again,
+    // and says what `--reuse-offline` would have kept.
+    let mut cmd = safepix();
+    cmd.args(["train", "--env", "navigation", "--preset", "smoke"]);
+    cmd.args(["--actors", "1", "--set", "pretrain.vae_steps=3"]);
+    cmd.args(["--set", "pretrain.vae_target_loss=10"]);
+    cmd.args(["--set", "pretrain.vae_max_steps=203"]);
+    cmd.args(["--iterations", "1", "--episodes-per-iteration", "1"]);
+    cmd.arg("--data").arg(&data);
+    cmd.arg("--run-dir").arg(dir.path().join("met"));
+    let mut running = Running::start(cmd);
+    assert!(
+        running.wait(Duration::from_secs(300)).success(),
+        "{:?}",
+        running.err_lines
+    );
+    let stderr = running.err_lines.join("\n");
+    assert!(
+        stderr.contains("holds a finished offline phase of this configuration; training it again"),
+        "{stderr}"
+    );
 }
 
 #[test]

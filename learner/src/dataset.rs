@@ -745,7 +745,7 @@ mod tests {
     }
 
     #[test]
-    fn a_step_record_from_before_relaxations_were_recorded_reads_as_none() {
+    fn a_step_record_from_before_relaxations_were_recorded_reads_zero_of_them() {
         let old = r#"{"episode":0,"step":1,"state":[],"action":[0.1],"reward":-1.0,"cost":0.0,
             "flags":0,"first":false,"terminal":false,"truncated":false,"success":false,
             "constraint_violated":false,"policy_version":3,"actor_id":0,"incarnation":0,

@@ -73,6 +73,11 @@ enum Command {
     Resume {
         #[arg(long)]
         run_dir: PathBuf,
+        /// LS³: run the online iterations on to U = this many, more than the
+        /// run has done; a finished run goes on from its last iteration
+        /// (its config.toml and ls3.json then say this U).
+        #[arg(long)]
+        iterations: Option<usize>,
     },
     /// Draw a training run's plots again from its metrics.jsonl (LS³:
     /// plots/learning_curves.png; Safe SLAC, a run with slac.json:
@@ -516,7 +521,10 @@ pub fn run() -> anyhow::Result<i32> {
         }
         Some(Command::Pretrain(args)) => crate::pretrain::run(&args),
         Some(Command::Train(args)) => crate::train::run(&args),
-        Some(Command::Resume { run_dir }) => crate::train::resume(&run_dir),
+        Some(Command::Resume {
+            run_dir,
+            iterations,
+        }) => crate::train::resume(&run_dir, iterations),
         Some(Command::Plot { run_dir, out }) => crate::plots::replot(&run_dir, out.as_deref()),
         Some(Command::Seeds {
             run_dirs,

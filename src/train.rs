@@ -435,12 +435,20 @@ pub fn resume_actor_seed(dir: &std::path::Path, seed: u64, deterministic: bool) 
 /// `safepix resume --run-dir DIR` of an LS³ run: the online iterations go on
 /// from the last checkpoint (`checkpoints/ls3-state.json`), with the trainer's
 /// whole state and D rebuilt from the datasets and `online/iteration-*.mcap`.
-pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
+/// With `iterations`, they go on to that U, a finished run's from its last
+/// iteration as if it had been started with that U.
+pub fn resume(dir: &std::path::Path, iterations: Option<usize>) -> anyhow::Result<i32> {
     let started = Instant::now();
     let config = dir.join(CONFIG_FILE);
     let table: toml::Table = crate::config::read_run_config(dir)?;
     match table.get("algo").and_then(toml::Value::as_str) {
-        Some("safe-slac") => return crate::slac::resume(dir),
+        Some("safe-slac") => {
+            anyhow::ensure!(
+                iterations.is_none(),
+                "--iterations is LS³'s (its online iterations U); a Safe SLAC run's length is `slac.env_steps`"
+            );
+            return crate::slac::resume(dir);
+        }
         Some("ls3") => {}
         other => anyhow::bail!(
             "{}: `algo` is {other:?}; resume knows \"ls3\" and \"safe-slac\"",
@@ -453,9 +461,10 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
     // The offline phase's summary.json until the online iterations finish.
+    let finished = !summary["episodes_online"].is_null();
     anyhow::ensure!(
-        summary["episodes_online"].is_null(),
-        "{} finished (summary.json): there is nothing to resume",
+        !finished || iterations.is_some(),
+        "{} finished (summary.json): there is nothing to resume (`--iterations U` runs it on to U online iterations)",
         dir.display()
     );
     anyhow::ensure!(
@@ -463,28 +472,54 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         "{} has no checkpoint yet (the first is written after iteration 1's update): train it again with --reuse-offline",
         dir.display()
     );
-    let cfg: RunConfig = crate::config::read_run_config(&dir)?;
+    let mut cfg: RunConfig = crate::config::read_run_config(&dir)?;
     cfg.validate()
         .with_context(|| format!("{}", config.display()))?;
+    let mut ls3 = Ls3RunConfig::load(&dir)?;
+    if let Some(u) = iterations {
+        let done = safepix_learner::ls3_online::Ls3State::load(&dir)?.iteration;
+        anyhow::ensure!(
+            u > done,
+            "{} has run {done} online iteration(s); --iterations {u} must be more",
+            dir.display()
+        );
+        if u != cfg.iterations {
+            eprintln!(
+                "safepix resume: online iterations U {} → {u} (config.toml, ls3.json)",
+                cfg.iterations
+            );
+            cfg.iterations = u;
+            ls3.iterations = u;
+            // The learner reads U from ls3.json; config.toml says it for
+            // `seeds` and the next resume.
+            write_json(&Ls3RunConfig::path(&dir), &ls3)?;
+            cfg.write(&config)?;
+        }
+    }
     // The offline models saw these datasets' frames; the actors will draw
     // this build's.
-    let ls3 = Ls3RunConfig::load(&dir)?;
     let env: safepix_envs::EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     for (path, _) in &ls3.datasets {
         crate::pretrain::check_frame_revision(path, env)?;
     }
-    Ok(match resume_online(&dir, &cfg, &summary, started)? {
+    // A finished run's summary keeps the offline report under `offline`.
+    let report = if finished {
+        &summary["offline"]
+    } else {
+        &summary["report"]
+    };
+    Ok(match resume_online(&dir, &cfg, report, started)? {
         Ok(_) => 0,
         Err(code) => code,
     })
 }
 
 /// The online iterations of a stopped LS³ run in `dir` (its configuration
-/// `cfg`, its offline `summary`), from its last checkpoint.
+/// `cfg`, its offline phase's report), from its last checkpoint.
 fn resume_online(
     dir: &std::path::Path,
     cfg: &RunConfig,
-    summary: &serde_json::Value,
+    offline_report: &serde_json::Value,
     started: Instant,
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
     eprintln!(
@@ -495,7 +530,7 @@ fn resume_online(
         resumes_so_far(dir) + 1
     );
     let actor_seed = resume_actor_seed(dir, cfg.seed, cfg.deterministic);
-    online(cfg, dir, &summary["report"], started, actor_seed)
+    online(cfg, dir, offline_report, started, actor_seed)
 }
 
 /// What a stopped run of `cfg` left in `dir` that a sweep can go on from.
@@ -563,7 +598,7 @@ pub fn continue_or_run(
             );
             let dir = std::fs::canonicalize(&dir)?;
             let summary: serde_json::Value = crate::pretrain::read_json(&dir.join("summary.json"))?;
-            resume_online(&dir, cfg, &summary, Instant::now())
+            resume_online(&dir, cfg, &summary["report"], Instant::now())
         }
     }
 }

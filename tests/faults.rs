@@ -589,7 +589,7 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
         .output()
         .unwrap();
     assert_success(&out);
-    let train = |run_dir: &std::path::Path| {
+    let train = |run_dir: &std::path::Path, iterations: &str| {
         let copied = std::process::Command::new("cp")
             .arg("-r")
             .arg(&base)
@@ -603,12 +603,12 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
         // feasible, so the dynamics' samples (burn's RNG) reach the actions.
         cmd.args(["--reuse-offline", "--deterministic", "--no-safe-set"]);
         cmd.args(["--set", steps]);
-        cmd.args(["--iterations", "4", "--episodes-per-iteration", "2"]);
+        cmd.args(["--iterations", iterations, "--episodes-per-iteration", "2"]);
         cmd.arg("--run-dir").arg(run_dir);
         cmd
     };
     let whole = dir.path().join("whole");
-    let mut run = Running::start(train(&whole));
+    let mut run = Running::start(train(&whole, "4"));
     assert!(run.wait(WATCHDOG).success(), "{:?}", run.err_lines);
     let uninterrupted = run.json();
     assert_eq!(uninterrupted["deterministic"], true);
@@ -620,7 +620,7 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
 
     // The same run, its learner SIGKILLed mid-episode during iteration 3.
     let killed = dir.path().join("killed");
-    let mut run = Running::start(train(&killed));
+    let mut run = Running::start(train(&killed, "4"));
     run.wait_stderr(WATCHDOG, |l| l.contains("publishing version 3"));
     let learner = started_pids(&run.err_lines)
         .into_iter()
@@ -685,18 +685,79 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
     }
     assert_eq!(online_record(&killed, 4), online_record(&whole, 4));
     assert!(killed.join("run.part-0.mcap").exists());
-    // A finished run is not resumed again.
-    let out = safepix()
-        .args(["resume", "--run-dir"])
-        .arg(&killed)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing to resume"));
+    // A finished run is not resumed again, nor run on to the U it has.
+    let refused = |extra: &[&str]| {
+        let out = safepix()
+            .args(["resume", "--run-dir"])
+            .arg(&killed)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let stderr = refused(&[]);
+    assert!(
+        stderr.contains("nothing to resume") && stderr.contains("--iterations"),
+        "{stderr}"
+    );
+    let stderr = refused(&["--iterations", "4"]);
+    assert!(
+        stderr.contains("has run 4 online iteration(s); --iterations 4 must be more"),
+        "{stderr}"
+    );
     let resumed_id = summary_run_id(&summary);
     for id in [first_run, resumed_id] {
         assert_no_leftovers(id);
     }
+
+    // A finished run of U = 2 run on to U = 4 ends as the run of U = 4 did.
+    let extended = dir.path().join("extended");
+    let mut run = Running::start(train(&extended, "2"));
+    assert!(run.wait(WATCHDOG).success(), "{:?}", run.err_lines);
+    let short = run.json();
+    assert_eq!(short["iterations"], 2);
+    let mut cmd = safepix();
+    cmd.args(["resume", "--iterations", "4", "--run-dir"])
+        .arg(&extended);
+    let mut run = Running::start(cmd);
+    assert!(run.wait(WATCHDOG).success(), "{:?}", run.err_lines);
+    let stderr = run.err_lines.join("\n");
+    assert!(
+        stderr.contains("online iterations U 2 → 4")
+            && stderr.contains("resumed after iteration 2"),
+        "{stderr}"
+    );
+    let summary = run.json();
+    assert_eq!(summary["iterations"], 4);
+    let (c, a) = (published_policies(&extended), published_policies(&whole));
+    assert_eq!(c.len(), a.len(), "versions 1..=5");
+    for (v, (x, y)) in a.iter().zip(&c).enumerate() {
+        assert!(
+            x == y,
+            "policy version {} differs after the extension",
+            v + 1
+        );
+    }
+    for key in [
+        "episodes_online",
+        "env_steps",
+        "mean_return",
+        "success_rate",
+        "violation_rate",
+    ] {
+        assert_eq!(summary[key], uninterrupted[key], "{key}");
+    }
+    assert_eq!(online_record(&extended, 4), online_record(&whole, 4));
+    let config = std::fs::read_to_string(extended.join("config.toml")).unwrap();
+    assert!(config.contains("iterations = 4"), "{config}");
+    let table = std::fs::read_to_string(extended.join("iterations.md")).unwrap();
+    assert!(
+        table.contains("| 4 |") && table.contains("| all 8 |"),
+        "{table}"
+    );
+    assert_no_leftovers(summary_run_id(&short));
+    assert_no_leftovers(summary_run_id(&summary));
 }
 
 /// A Safe SLAC trainer of the smoke sizes with a checkpoint's networks.

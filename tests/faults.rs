@@ -669,21 +669,30 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
     assert_eq!(summary["resumes"], 1);
 
     // Bit for bit: every published version, the figures, the episodes.
-    let (a, b) = (published_policies(&whole), published_policies(&killed));
-    assert_eq!(a.len(), 5, "versions 1..=5");
-    assert_eq!(b.len(), a.len());
-    for (v, (x, y)) in a.iter().zip(&b).enumerate() {
-        assert!(x == y, "policy version {} differs after the resume", v + 1);
-    }
-    for key in [
-        "episodes_online",
-        "env_steps",
-        "mean_return",
-        "success_rate",
-    ] {
-        assert_eq!(summary[key], uninterrupted[key], "{key}");
-    }
-    assert_eq!(online_record(&killed, 4), online_record(&whole, 4));
+    let same_as_whole = |dir: &std::path::Path, summary: &serde_json::Value| {
+        let (a, b) = (published_policies(&whole), published_policies(dir));
+        assert_eq!(a.len(), 5, "versions 1..=5");
+        assert_eq!(b.len(), a.len());
+        for (v, (x, y)) in a.iter().zip(&b).enumerate() {
+            assert!(
+                x == y,
+                "policy version {} differs in {}",
+                v + 1,
+                dir.display()
+            );
+        }
+        for key in [
+            "episodes_online",
+            "env_steps",
+            "mean_return",
+            "success_rate",
+            "violation_rate",
+        ] {
+            assert_eq!(summary[key], uninterrupted[key], "{key}");
+        }
+        assert_eq!(online_record(dir, 4), online_record(&whole, 4));
+    };
+    same_as_whole(&killed, &summary);
     assert!(killed.join("run.part-0.mcap").exists());
     // A finished run is not resumed again, nor run on to the U it has.
     let refused = |extra: &[&str]| {
@@ -730,25 +739,7 @@ fn a_deterministic_ls3_run_killed_and_resumed_ends_bit_identical_to_the_uninterr
     );
     let summary = run.json();
     assert_eq!(summary["iterations"], 4);
-    let (c, a) = (published_policies(&extended), published_policies(&whole));
-    assert_eq!(c.len(), a.len(), "versions 1..=5");
-    for (v, (x, y)) in a.iter().zip(&c).enumerate() {
-        assert!(
-            x == y,
-            "policy version {} differs after the extension",
-            v + 1
-        );
-    }
-    for key in [
-        "episodes_online",
-        "env_steps",
-        "mean_return",
-        "success_rate",
-        "violation_rate",
-    ] {
-        assert_eq!(summary[key], uninterrupted[key], "{key}");
-    }
-    assert_eq!(online_record(&extended, 4), online_record(&whole, 4));
+    same_as_whole(&extended, &summary);
     let config = std::fs::read_to_string(extended.join("config.toml")).unwrap();
     assert!(config.contains("iterations = 4"), "{config}");
     let table = std::fs::read_to_string(extended.join("iterations.md")).unwrap();

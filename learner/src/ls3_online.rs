@@ -23,7 +23,7 @@ use serde::{Deserialize, Serialize};
 use crate::dataset::{Episode, McapDataset, read_dataset};
 use crate::ls3::{Ls3Data, Ls3Episode, PretrainConfig, train_models};
 use crate::metrics::MetricsLog;
-use crate::progress::{Progress, bar, clock};
+use crate::progress::{Progress, bar, clock, eta};
 
 /// What `safepix train` hands the learner (`RUN_DIR/ls3.json`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -124,6 +124,8 @@ pub struct Online {
     pub stale_episodes: u64,
     pub random_actions: u64,
     started: Instant,
+    /// Counted episodes before this process (a resumed run's), left out of the ETA's rate.
+    episodes_at_start: u64,
     progress: Progress,
     /// This iteration's counted episodes, written as they come
     /// (`RUN_DIR/online/iteration-NNNN.mcap`, finished before its update).
@@ -297,6 +299,7 @@ impl Online {
             stale_episodes: 0,
             random_actions: 0,
             started: Instant::now(),
+            episodes_at_start: 0,
             progress: Progress::new(),
             iteration_file: None,
             timed_out: false,
@@ -310,6 +313,7 @@ impl Online {
         online.version = state.published_version;
         online.iteration = state.iteration + 1;
         online.episodes = state.episodes;
+        online.episodes_at_start = state.episodes;
         online.successes = state.successes;
         online.violations = state.violations;
         online.return_sum = f64::from_bits(state.return_sum_bits);
@@ -401,12 +405,13 @@ impl Online {
             let (iteration, iterations) = (self.iteration, self.cfg.iterations);
             let (episodes, successes, violations) =
                 (self.episodes, self.successes, self.violations);
+            let done_here = episodes - self.episodes_at_start;
             self.progress.throttled("ls3", episodes, total, || {
                 format!(
                     "ls3 {} iteration {iteration}/{iterations} · episodes {episodes}/{total} · success {successes} · violations {violations} · {} elapsed, ETA {}",
                     bar(episodes, total, 20),
                     clock(elapsed),
-                    clock(elapsed / episodes as f64 * (total - episodes) as f64),
+                    eta(elapsed, done_here, total.saturating_sub(episodes)),
                 )
             });
         }

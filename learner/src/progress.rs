@@ -113,6 +113,17 @@ pub fn bar(done: u64, total: u64, width: usize) -> String {
     )
 }
 
+/// The time left at this process's own rate: `done_here` units done in
+/// `elapsed` seconds, `left` to go. A resumed run's earlier units are not
+/// counted as this process's work (they would make the ETA far too short);
+/// before the first unit here it is `?`.
+pub fn eta(elapsed: f64, done_here: u64, left: u64) -> String {
+    if done_here == 0 {
+        return "?".into();
+    }
+    clock(elapsed / done_here as f64 * left as f64)
+}
+
 /// `1h02m`, `4m05s`, `12s`.
 pub fn clock(seconds: f64) -> String {
     if !seconds.is_finite() {
@@ -123,5 +134,20 @@ pub fn clock(seconds: f64) -> String {
         (0, 0, s) => format!("{s}s"),
         (0, m, s) => format!("{m}m{s:02}s"),
         (h, m, _) => format!("{h}h{m:02}m"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_eta_is_at_this_processs_rate_not_counting_a_resumed_runs_earlier_work() {
+        // Resumed after 100 of 250 episodes, 1 more done here in 60 s: 149
+        // to go at 60 s each, not at 100 + 1 episodes a minute.
+        assert_eq!(eta(60.0, 1, 149), "2h29m");
+        assert_eq!(eta(60.0, 0, 149), "?", "no rate before the first unit here");
+        assert_eq!(eta(60.0, 5, 0), "0s");
+        assert_eq!(clock(245.0), "4m05s");
     }
 }

@@ -40,7 +40,7 @@ use serde::Serialize;
 use crate::dataset::Episode;
 use crate::ls3_online::write_checkpoint;
 use crate::metrics::MetricsLog;
-use crate::progress::{Progress, bar, clock};
+use crate::progress::{Progress, bar, clock, eta};
 use crate::replay::{Replay, ReplayConfig};
 
 /// run.mcap topics of the metrics lines.
@@ -195,6 +195,8 @@ pub struct SlacOnline {
     final_round_asked: bool,
     final_asked_at: Option<Instant>,
     started: Instant,
+    /// Env steps before this process (a resumed run's), left out of the ETA's rate.
+    env_steps_at_start: u64,
     progress: Progress,
     polled_progress: Instant,
     /// Deterministic mode: the messages the gate has not let in yet.
@@ -386,6 +388,7 @@ impl SlacOnline {
             final_round_asked: false,
             final_asked_at: None,
             started: Instant::now(),
+            env_steps_at_start: env_steps,
             progress: Progress::new(),
             polled_progress: Instant::now(),
             pending: std::collections::VecDeque::new(),
@@ -674,6 +677,7 @@ impl SlacOnline {
         let lambda = self.lambda();
         let (episodes, version) = (self.episodes, self.version);
         let elapsed = self.started.elapsed().as_secs_f64();
+        let done_here = env_steps.saturating_sub(self.env_steps_at_start);
         let last_eval = self.rounds.last().map(|r| {
             (
                 EvalRound::mean(&r.reward_returns),
@@ -691,7 +695,7 @@ impl SlacOnline {
                 "safe-slac {} env steps {env_steps}/{total} · episodes {episodes} · {updates} · version {version} · λ {lambda:.4} · eval reward/cost {last_eval} · {} elapsed, ETA {}",
                 bar(env_steps.min(total), total, 20),
                 clock(elapsed),
-                clock(elapsed / env_steps.max(1) as f64 * total.saturating_sub(env_steps) as f64),
+                eta(elapsed, done_here, total.saturating_sub(env_steps)),
             )
         };
         if warming {

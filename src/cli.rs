@@ -161,6 +161,14 @@ pub struct CollectArgs {
     /// reference's, envs.md); recorded in the dataset's metadata.
     #[arg(long, allow_negative_numbers = true)]
     pub teacher_noise: Option<f64>,
+    /// LS³ tasks: episodes go on to the horizon T after the goal, as the
+    /// authors run them (default: the goal ends an episode).
+    #[arg(long)]
+    pub run_to_horizon: bool,
+    /// LS³ constraint data start where the teacher's do, not at a random
+    /// state (the authors' Reacher).
+    #[arg(long)]
+    pub fixed_constraint_start: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -233,6 +241,29 @@ pub struct RunArgs {
     /// The LS³ teacher's action noise σ (default: the task's reference).
     #[arg(long)]
     pub teacher_noise: Option<f64>,
+    /// LS³ tasks: episodes go on to the horizon T after the goal, as the
+    /// authors run them (default: the goal ends an episode).
+    #[arg(long)]
+    pub run_to_horizon: bool,
+    /// LS³ constraint data start where the teacher's do, not at a random
+    /// state (the authors' Reacher).
+    #[arg(long)]
+    pub fixed_constraint_start: bool,
+}
+
+impl RunArgs {
+    /// How the run builds its tasks.
+    pub fn env_options(&self) -> safepix_envs::EnvOptions {
+        env_options(self.run_to_horizon, self.fixed_constraint_start)
+    }
+}
+
+/// The [`safepix_envs::EnvOptions`] of the two flags.
+pub fn env_options(run_to_horizon: bool, fixed_constraint_start: bool) -> safepix_envs::EnvOptions {
+    safepix_envs::EnvOptions {
+        goal_ends_episode: !run_to_horizon,
+        constraint_random_start: !fixed_constraint_start,
+    }
 }
 
 #[derive(Debug, Clone, Args)]
@@ -338,10 +369,18 @@ pub struct ActorArgs {
     /// the preset's, off).
     #[arg(long)]
     pub ls3_shared_particles: Option<bool>,
+    /// LS³: CEM refits to the feasible candidates only and relaxes δ_S at
+    /// once when an iteration has none, as the reference (default: on).
+    #[arg(long)]
+    pub ls3_feasible_elites: Option<bool>,
     /// LS³: the scale of the encoder's σ in the planner's z₀ (the run's
     /// `pretrain.latent_noise`; 1 = the spec's sample, 0 = the mean).
     #[arg(long, default_value_t = 1.0)]
     pub ls3_latent_noise: f64,
+    /// LS³: value networks in the policy the learner publishes (the run's
+    /// `pretrain.value_ensemble`).
+    #[arg(long, default_value_t = 1)]
+    pub ls3_value_ensemble: usize,
     /// LS³: the burn device the planner runs on.
     #[arg(long, value_enum, default_value = "cpu")]
     pub ls3_device: DeviceArg,
@@ -418,6 +457,7 @@ impl LearnerArgs {
             env: self.run.env,
             policy: self.run.policy,
             teacher_noise: self.run.teacher_noise,
+            env_options: self.run.env_options(),
             seed: self.run.seed,
             mode,
             advertised_schema,
@@ -446,6 +486,7 @@ impl ActorArgs {
             env: self.run.env,
             policy: self.run.policy,
             teacher_noise: self.run.teacher_noise,
+            env_options: self.run.env_options(),
             seed: self.run.seed,
             frames: match self.frames {
                 FramesArg::Render => FrameSource::Render,
@@ -466,8 +507,10 @@ impl ActorArgs {
                     particles: self.ls3_particles,
                     warm_start: self.ls3_warm_start,
                     shared_particles: self.ls3_shared_particles,
+                    feasible_elites: self.ls3_feasible_elites,
                 },
                 latent_noise: self.ls3_latent_noise,
+                value_members: self.ls3_value_ensemble,
                 device: self.ls3_device.choice(),
                 lockstep: self.ls3_lockstep,
                 share: self.ls3_share,

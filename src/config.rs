@@ -52,8 +52,9 @@ pub struct RunConfig {
     pub data: DataConfig,
 }
 
-/// How `train`/`pretrain` collect an LS³ task's missing datasets.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+/// How `train`/`pretrain` collect an LS³ task's missing datasets, and how
+/// the online episodes run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DataConfig {
     /// The teacher's action noise σ. The task's reference value (envs.md)
@@ -61,6 +62,42 @@ pub struct DataConfig {
     /// states the safe set learns as safe, further from the teacher's line.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher_noise: Option<f64>,
+    /// Reaching the goal ends an episode, offline and online. `false` runs
+    /// every episode to its horizon T with reward 0 inside the goal and the
+    /// teachers acting on, as the authors' code does; a config without the
+    /// key (runs before the fidelity pass) ends them at the goal.
+    #[serde(default = "old_default_true")]
+    pub goal_ends_episode: bool,
+    /// Constraint data start at a random state (Navigation, Reacher).
+    /// `false` starts them where the teacher's do, as the authors' Reacher
+    /// wrapper does; a config without the key starts them at random.
+    #[serde(default = "old_default_true")]
+    pub constraint_random_start: bool,
+}
+
+fn old_default_true() -> bool {
+    true
+}
+
+impl Default for DataConfig {
+    /// What a run from before this table collected.
+    fn default() -> Self {
+        Self {
+            teacher_noise: None,
+            goal_ends_episode: true,
+            constraint_random_start: true,
+        }
+    }
+}
+
+impl DataConfig {
+    /// The tasks as these settings build them.
+    pub fn env_options(&self) -> safepix_envs::EnvOptions {
+        safepix_envs::EnvOptions {
+            goal_ends_episode: self.goal_ends_episode,
+            constraint_random_start: self.constraint_random_start,
+        }
+    }
 }
 
 /// What the actors' CEM planner is told beyond its preset.
@@ -97,6 +134,16 @@ pub struct PlannerConfig {
     /// only; false = the reference's independent draws per candidate.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shared_particles: Option<bool>,
+    /// The reference's CEM elites: refit to the feasible candidates only,
+    /// relax δ_S at once when an iteration has none, and plan with the last
+    /// iteration's best (`CemConfig::feasible_elites`). A config without the
+    /// key (runs before the fidelity pass) refits to the top of all.
+    #[serde(default = "old_feasible_elites")]
+    pub feasible_elites: Option<bool>,
+}
+
+fn old_feasible_elites() -> Option<bool> {
+    Some(false)
 }
 
 impl PlannerConfig {
@@ -109,6 +156,7 @@ impl PlannerConfig {
             particles: self.particles,
             warm_start: self.warm_start,
             shared_particles: self.shared_particles,
+            feasible_elites: self.feasible_elites,
         }
     }
 }
@@ -222,7 +270,7 @@ impl Settings for RunConfig {
 
     fn validate(&self) -> anyhow::Result<()> {
         let p = &self.pretrain;
-        let positive: [(&str, usize); 7] = [
+        let positive: [(&str, usize); 8] = [
             ("actors", self.actors),
             ("iterations", self.iterations),
             (
@@ -233,6 +281,7 @@ impl Settings for RunConfig {
             ("pretrain.vae_batch", p.vae_batch),
             ("pretrain.model_batch", p.model_batch),
             ("pretrain.stack", p.stack),
+            ("pretrain.value_ensemble", p.value_ensemble),
         ];
         let cem = [
             ("planner.population", self.planner.population),
@@ -458,10 +507,13 @@ mod tests {
                 particles: Some(5),
                 warm_start: Some(0.0),
                 shared_particles: Some(false),
+                feasible_elites: Some(true),
             },
             pretrain: PretrainConfig::new(Preset::Cpu, 0, 1, 2, 0.3),
             data: DataConfig {
                 teacher_noise: Some(1.2),
+                goal_ends_episode: false,
+                constraint_random_start: true,
             },
         }
     }
@@ -546,13 +598,54 @@ mod tests {
         old.planner.particles = None;
         old.planner.warm_start = None;
         old.planner.shared_particles = None;
+        old.planner.feasible_elites = None;
         let text = old.to_toml().unwrap();
         assert!(!text.contains("population"), "{text}");
         let back: RunConfig = toml::from_str(&text).unwrap();
         assert_eq!(
             back.planner.cem_sizes(),
-            safepix_actors::CemSizes::default()
+            safepix_actors::CemSizes {
+                feasible_elites: Some(false),
+                ..safepix_actors::CemSizes::default()
+            },
+            "a config without `feasible_elites` plans as before the key"
         );
+    }
+
+    #[test]
+    fn a_config_from_before_the_fidelity_keys_reproduces_the_old_behaviour() {
+        let text = config().to_toml().unwrap();
+        let new_keys = [
+            "feasible_elites",
+            "vae_crop_per_frame",
+            "vae_clean_target",
+            "vae_kl",
+            "time_limit_terminal",
+            "replay_capacity",
+            "value_ensemble",
+            "goal_ends_episode",
+        ];
+        for key in new_keys {
+            assert!(text.contains(&format!("\n{key} = ")), "{key} is written: {text}");
+        }
+        let old: String = text
+            .lines()
+            .filter(|l| !new_keys.iter().any(|k| l.starts_with(&format!("{k} = "))))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let back: RunConfig = toml::from_str(&old).unwrap();
+        let p = &back.pretrain;
+        assert_eq!(back.planner.feasible_elites, Some(false));
+        assert!(!p.vae_crop_per_frame && !p.vae_clean_target && !p.time_limit_terminal);
+        assert_eq!(p.vae_kl, safepix_models::ls3::nets::KlReduction::SumOverLatent);
+        assert_eq!((p.replay_capacity, p.value_ensemble), (0, 1));
+        assert_eq!(back.data.env_options(), safepix_envs::EnvOptions::default());
+        // The new defaults are the reference's.
+        let now = config();
+        assert_eq!(now.planner.feasible_elites, Some(true));
+        let p = &now.pretrain;
+        assert!(p.vae_crop_per_frame && p.vae_clean_target && p.time_limit_terminal);
+        assert_eq!(p.vae_kl, safepix_models::ls3::nets::KlReduction::MeanOverEntries);
     }
 
     #[test]

@@ -163,6 +163,11 @@ pub const REACHER_CPU_VAE_STEPS: usize = 6000;
 /// −0.64), where the teacher's are (0.74, −0.84) (RESULTS.md, LS³ Reacher).
 pub const REACHER_CPU_MODEL_STEPS_FACTOR: usize = 2;
 
+/// Reacher's replay buffer, the authors' (`arg_parser.py`): the online
+/// iterations train on the newest 25 000 transitions of D, so the offline
+/// data (12 000) age out after about 130 online episodes.
+pub const REACHER_REPLAY_CAPACITY: usize = 25_000;
+
 /// Reacher's online iterations at the `cpu` preset: the paper's U = 25
 /// (250 episodes), not `cpu`'s 10. Its planner learns the task online: no
 /// success in the first 20 episodes of seed 0, 10 of 10 in iteration 10
@@ -195,6 +200,15 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
     if args.env == EnvKind::Navigation && matches!(args.preset, PresetArg::Quick | PresetArg::Cpu) {
         pretrain.vae_target_loss = NAVIGATION_VAE_TARGET;
         pretrain.vae_max_steps = NAVIGATION_VAE_MAX_STEPS;
+    }
+    if args.env == EnvKind::Reacher {
+        pretrain.replay_capacity = REACHER_REPLAY_CAPACITY;
+    } else {
+        // The authors' image loader crops every single frame it loads, so
+        // on Navigation and Pushing their decoder reconstructs a crop, as
+        // ours does with this off; only Reacher's stacks reconstruct the
+        // clean frames (docs/FIDELITY.md, "Crop augmentation").
+        pretrain.vae_clean_target = false;
     }
     let reacher_cpu = args.env == EnvKind::Reacher && args.preset == PresetArg::Cpu;
     if reacher_cpu {
@@ -236,10 +250,15 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
             // Reacher's score of a push is below a candidate's particle
             // noise; shared draws compare candidates on the same futures.
             shared_particles: Some(cem.shared_particles || reacher_cpu),
+            feasible_elites: Some(cem.feasible_elites),
         },
         pretrain,
         data: DataConfig {
             teacher_noise: safepix_envs::teacher_noise(args.env),
+            // The authors' episodes: on to T after the goal, and Reacher's
+            // constraint data from the fixed start (docs/FIDELITY.md).
+            goal_ends_episode: false,
+            constraint_random_start: args.env != EnvKind::Reacher,
         },
     };
     match args.preset {
@@ -299,6 +318,41 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
     let offline = offline(args, &cfg)?;
     println!("{}", offline.summary);
     Ok(0)
+}
+
+/// Refuses a dataset collected with other [`safepix_envs::EnvOptions`] than
+/// the run's (a file that does not record them: the defaults), so a shared
+/// `--data` folder cannot mix episodes that end at the goal with episodes
+/// that run on to T. The start of constraint data matters for constraint
+/// data only.
+fn check_env_options(
+    path: &Path,
+    meta: &BTreeMap<String, String>,
+    policy: PolicyKind,
+    wanted: safepix_envs::EnvOptions,
+) -> anyhow::Result<()> {
+    let recorded = |key: &str| -> anyhow::Result<bool> {
+        meta.get(key).map_or(Ok(true), |v| {
+            v.parse::<bool>()
+                .with_context(|| format!("{}: {key} {v:?} is not true or false", path.display()))
+        })
+    };
+    let ends = recorded(safepix_learner::dataset::GOAL_ENDS_EPISODE_KEY)?;
+    anyhow::ensure!(
+        ends == wanted.goal_ends_episode,
+        "{} holds episodes that {} at the goal, this run's `data.goal_ends_episode` is {}: give it another --data folder (or remove the file to collect it again)",
+        path.display(),
+        if ends { "end" } else { "go on past" },
+        wanted.goal_ends_episode
+    );
+    let random = recorded(safepix_learner::dataset::CONSTRAINT_RANDOM_START_KEY)?;
+    anyhow::ensure!(
+        policy != PolicyKind::Constraint || random == wanted.constraint_random_start,
+        "{} holds constraint episodes with `constraint_random_start` {random}, this run's `data.constraint_random_start` is {}: give it another --data folder (or remove the file to collect it again)",
+        path.display(),
+        wanted.constraint_random_start
+    );
+    Ok(())
 }
 
 /// Refuses a teacher dataset taken with another action noise than the run's
@@ -407,6 +461,8 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
             if policy == PolicyKind::Teacher {
                 collect.teacher_noise = run_cfg.data.teacher_noise;
             }
+            collect.run_to_horizon = !run_cfg.data.goal_ends_episode;
+            collect.fixed_constraint_start = !run_cfg.data.constraint_random_start;
             if crate::supervisor::collect(&collect)? != 0 {
                 anyhow::bail!("collecting {} failed", path.display());
             }
@@ -417,6 +473,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         if policy == PolicyKind::Teacher {
             check_teacher_noise(&path, &meta, args.env, run_cfg.data.teacher_noise)?;
         }
+        check_env_options(&path, &meta, policy, run_cfg.data.env_options())?;
         let episodes = read_dataset(&path).with_context(|| format!("read {}", path.display()))?;
         eprintln!(
             "safepix pretrain: {} episodes from {}",
@@ -530,7 +587,9 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     };
     let start = match (&init, &trained_vae, &vae_source) {
         (Some(bytes), _, _) => OfflineStart::InitFrom(bytes),
-        (None, _, Some(source)) => OfflineStart::EncoderFrom(&source.snapshot, &source.vae),
+        (None, _, Some(source)) => {
+            OfflineStart::EncoderFrom(&source.snapshot, source.value_members, &source.vae)
+        }
         (None, Some((bytes, vae)), None) => OfflineStart::TrainedVae(bytes, vae),
         (None, None, None) => OfflineStart::Fresh,
     };
@@ -670,6 +729,8 @@ impl VaeCheckpoint {
 struct VaeSource {
     dir: PathBuf,
     snapshot: Vec<u8>,
+    /// Value networks in the source's snapshot (its layout).
+    value_members: usize,
     vae: VaeOutcome,
     datasets: Vec<(PathBuf, bool)>,
 }
@@ -721,6 +782,7 @@ impl VaeSource {
         Ok(Self {
             dir,
             snapshot,
+            value_members: done.pretrain.value_ensemble,
             vae,
             datasets,
         })
@@ -770,6 +832,7 @@ fn same_vae(a: &PretrainConfig, b: &PretrainConfig) -> bool {
             c.vae_target_loss,
             c.vae_max_steps,
             c.vae_augment,
+            (c.vae_crop_per_frame, c.vae_clean_target, c.vae_kl),
         )
     };
     vae(a) == vae(b)
@@ -950,6 +1013,28 @@ mod tests {
             .unwrap()
             .args;
         base_config(&args).unwrap().pretrain
+    }
+
+    #[test]
+    fn every_preset_runs_the_authors_episodes_replay_and_augmentation_per_task() {
+        for preset in ["smoke", "quick", "cpu", "paper"] {
+            let config = |env: &str| {
+                let flags = ["pretrain", "--env", env, "--preset", preset];
+                base_config(&Wrap::try_parse_from(flags).unwrap().args).unwrap()
+            };
+            for env in ["navigation", "reacher", "pushing"] {
+                let c = config(env);
+                let reacher = env == "reacher";
+                assert!(!c.data.goal_ends_episode, "{preset} {env}: on to T");
+                assert_eq!(c.data.constraint_random_start, !reacher, "{preset} {env}");
+                let p = &c.pretrain;
+                assert!(p.time_limit_terminal && p.vae_crop_per_frame, "{preset} {env}");
+                assert_eq!(p.vae_clean_target, reacher, "{preset} {env}");
+                assert_eq!(p.replay_capacity, if reacher { 25_000 } else { 0 });
+                assert_eq!(p.value_ensemble, 5, "{preset} {env}: --val_ensemble");
+                assert_eq!(c.planner.feasible_elites, Some(true), "{preset} {env}");
+            }
+        }
     }
 
     #[test]

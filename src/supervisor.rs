@@ -339,6 +339,12 @@ pub fn supervise(
     if let Some(sigma) = args.teacher_noise {
         common.extend(["--teacher-noise".into(), sigma.to_string()]);
     }
+    if args.run_to_horizon {
+        common.push("--run-to-horizon".into());
+    }
+    if args.fixed_constraint_start {
+        common.push("--fixed-constraint-start".into());
+    }
     let mut learner_args = vec!["learner".to_string()];
     learner_args.extend(common.iter().cloned());
     learner_args.extend(learner_mode.iter().cloned());

@@ -310,6 +310,7 @@ fn same_offline_phase(done: &PretrainConfig, now: &PretrainConfig) -> bool {
         online_steps: [0; 6],
         value_on_successes: false,
         value_expectile: 0.5,
+        replay_capacity: 0,
         ..c.clone()
     };
     online_only(done) == online_only(now)
@@ -617,6 +618,7 @@ fn online(
     collect.env = env;
     collect.policy = PolicyKind::Teacher; // the fixed start of the task
     collect.actors = cfg.actors;
+    collect.run_to_horizon = !cfg.data.goal_ends_episode;
     collect.seed = actor_seed;
     let mut mode = vec![
         "--mode".to_string(),
@@ -663,11 +665,20 @@ fn online(
             cfg.pretrain.latent_noise.to_string(),
         ]);
     }
+    if cfg.pretrain.value_ensemble != 1 {
+        actor_extra.extend([
+            "--ls3-value-ensemble".to_string(),
+            cfg.pretrain.value_ensemble.to_string(),
+        ]);
+    }
     if let Some(w) = sizes.warm_start {
         actor_extra.extend(["--ls3-warm-start".to_string(), w.to_string()]);
     }
     if let Some(s) = sizes.shared_particles {
         actor_extra.extend(["--ls3-shared-particles".to_string(), s.to_string()]);
+    }
+    if let Some(f) = sizes.feasible_elites {
+        actor_extra.extend(["--ls3-feasible-elites".to_string(), f.to_string()]);
     }
     if cfg.deterministic {
         actor_extra.push("--ls3-lockstep".into());
@@ -741,6 +752,7 @@ fn online(
             "particles": cfg.planner.particles,
             "warm_start": cfg.planner.warm_start,
             "shared_particles": cfg.planner.shared_particles,
+            "feasible_elites": cfg.planner.feasible_elites,
             "latent_noise": cfg.pretrain.latent_noise,
         },
         "offline": offline_report,

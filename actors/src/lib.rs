@@ -61,6 +61,8 @@ pub struct ActorConfig {
     pub policy: PolicyKind,
     /// The LS³ teacher's action noise σ; `None` = the reference's.
     pub teacher_noise: Option<f64>,
+    /// How the tasks are built (episode ends, constraint-data starts).
+    pub env_options: safepix_envs::EnvOptions,
     pub seed: u64,
     pub frames: FrameSource,
     pub transport: Transport,
@@ -91,6 +93,8 @@ pub struct Ls3Acting {
     pub cem: CemSizes,
     /// z₀ = μ + latent_noise·σ·ε (the run's `pretrain.latent_noise`; 1 = the spec's sample).
     pub latent_noise: f64,
+    /// Value networks in the policy (the run's `pretrain.value_ensemble`).
+    pub value_members: usize,
     /// The burn device the planner runs on.
     pub device: safepix_models::DeviceChoice,
     /// Deterministic mode (one actor, one slot): exactly K episodes with
@@ -120,6 +124,7 @@ impl Ls3Acting {
             delta_s: None,
             cem: CemSizes::default(),
             latent_noise: 1.0,
+            value_members: 1,
             device: safepix_models::DeviceChoice::Cpu,
             lockstep: None,
             share: None,
@@ -141,6 +146,8 @@ pub struct CemSizes {
     /// Common particle draws for every candidate
     /// (`CemConfig::shared_particles`).
     pub shared_particles: Option<bool>,
+    /// Refit to the feasible candidates only (`CemConfig::feasible_elites`).
+    pub feasible_elites: Option<bool>,
 }
 
 impl CemSizes {
@@ -153,6 +160,7 @@ impl CemSizes {
             particles: self.particles.unwrap_or(cem.particles),
             warm_start: self.warm_start.unwrap_or(cem.warm_start),
             shared_particles: self.shared_particles.unwrap_or(cem.shared_particles),
+            feasible_elites: self.feasible_elites.unwrap_or(cem.feasible_elites),
             ..cem
         }
     }
@@ -243,7 +251,16 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
         &[u64::from(cfg.actor_id), u64::from(cfg.incarnation)],
     );
     let mut slots: Vec<Slot> = (0..cfg.envs_per_actor.max(1))
-        .map(|i| Slot::new(cfg.env, cfg.policy, cfg.teacher_noise, i as u32, base_seed))
+        .map(|i| {
+            Slot::with_options(
+                cfg.env,
+                cfg.policy,
+                cfg.teacher_noise,
+                cfg.env_options,
+                i as u32,
+                base_seed,
+            )
+        })
         .collect::<Result<_, _>>()?;
     if let Some(acting) = cfg.ls3 {
         for (i, slot) in slots.iter_mut().enumerate() {
@@ -354,7 +371,8 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             let slot = &slots[0];
             let nets = acting
                 .preset
-                .nets(slot.obs_channels() / 3, slot.action_space().dim());
+                .nets(slot.obs_channels() / 3, slot.action_space().dim())
+                .with_value_members(acting.value_members);
             let device =
                 safepix_models::open_device(acting.device).context("the planner's burn device")?;
             WeightsFollower::for_ls3(cfg.run_id, nets, device)
@@ -801,7 +819,14 @@ fn new_eval_slot(
     policy: Option<(SlacPolicy, u64)>,
 ) -> anyhow::Result<Slot> {
     let seed = derive_seed(cfg.seed, &[EVAL_SEED_SALT, round]);
-    let mut slot = Slot::new(cfg.env, cfg.policy, cfg.teacher_noise, EVAL_ENV_INDEX, seed)?;
+    let mut slot = Slot::with_options(
+        cfg.env,
+        cfg.policy,
+        cfg.teacher_noise,
+        cfg.env_options,
+        EVAL_ENV_INDEX,
+        seed,
+    )?;
     slot.eval = true;
     // The filter's latent samples draw on burn's RNG, which the training
     // slot reseeds before each of its actions: in deterministic mode the
@@ -1018,10 +1043,12 @@ mod tests {
             vec![3.0; 2],
         );
         assert_eq!((nav.horizon, nav.delta_s, nav.use_safe_set), (5, 0.8, true));
+        // The authors' `max_iters` 5 scores 4 rounds.
         assert_eq!(
             (nav.population, nav.particles, nav.iterations),
-            (1000, 20, 5)
+            (1000, 20, 4)
         );
+        assert!(nav.feasible_elites, "the reference's elites");
         let reacher = ls3_planner(
             EnvKind::Reacher,
             Ls3Acting::new(Preset::Paper),

@@ -8,7 +8,7 @@ use std::collections::VecDeque;
 use anyhow::Context;
 use safepix_envs::rng::{Rng, derive_seed};
 use safepix_envs::{
-    Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_env, make_policy_with,
+    Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_policy_with,
 };
 use safepix_models::ls3::cem::{CemConfig, PolicyModel, plan_from};
 use safepix_models::ls3::stacks_to_tensor;
@@ -230,7 +230,20 @@ impl Slot {
         index: u32,
         base_seed: u64,
     ) -> Result<Self, EnvError> {
-        let env = make_env(env_kind, policy);
+        let options = safepix_envs::EnvOptions::default();
+        Self::with_options(env_kind, policy, teacher_noise, options, index, base_seed)
+    }
+
+    /// [`Slot::new`] with the run's [`safepix_envs::EnvOptions`].
+    pub fn with_options(
+        env_kind: EnvKind,
+        policy: PolicyKind,
+        teacher_noise: Option<f64>,
+        options: safepix_envs::EnvOptions,
+        index: u32,
+        base_seed: u64,
+    ) -> Result<Self, EnvError> {
+        let env = safepix_envs::make_env_with(env_kind, policy, options);
         let policy = make_policy_with(env_kind, policy, env.action_space(), teacher_noise)?;
         Ok(Self {
             env,

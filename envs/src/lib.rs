@@ -11,6 +11,7 @@
 //!   [`EnvError::NonFiniteAction`] without touching the state;
 //! - the same seed and actions give bit-identical states and pixels.
 
+pub mod episode_end;
 pub mod hash;
 pub mod navigation;
 pub mod pushing;
@@ -22,9 +23,10 @@ pub mod safety_gym;
 #[cfg(test)]
 pub(crate) mod testing;
 
+pub use episode_end::EnvOptions;
 pub use registry::{
-    EnvKind, PolicyKind, frame_revision, make_base_env, make_env, make_policy, make_policy_with,
-    state_labels, supports, teacher_noise,
+    EnvKind, PolicyKind, frame_revision, make_base_env, make_env, make_env_with, make_policy,
+    make_policy_with, state_labels, supports, teacher_noise,
 };
 
 /// Width and height of every observation frame, in pixels.

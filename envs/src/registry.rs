@@ -10,6 +10,7 @@ use crate::reacher::{
 };
 use crate::rng::Rng;
 use crate::safety_gym::controllers::Seeker;
+use crate::episode_end::{EnvOptions, ToHorizon};
 use crate::safety_gym::{ACTION_REPEAT, ActionRepeat, SafetyGym, SafetyGymConfig, Task};
 use crate::{BoxSpace, Env, EnvError, ScriptedPolicy};
 
@@ -155,8 +156,15 @@ impl std::fmt::Display for PolicyKind {
 /// interaction data runs 20-step episodes; the rest (and all of Pushing,
 /// whose constraint data are the teacher's "outbursts") start fixed.
 pub fn make_env(env: EnvKind, policy: PolicyKind) -> Box<dyn Env> {
-    let random_start = policy == PolicyKind::Constraint;
-    match env {
+    make_env_with(env, policy, EnvOptions::default())
+}
+
+/// [`make_env`] with a run's [`EnvOptions`]: constraint data from the fixed
+/// start where `constraint_random_start` is off, and the LS³ tasks run to
+/// their horizon after the goal where `goal_ends_episode` is off.
+pub fn make_env_with(env: EnvKind, policy: PolicyKind, options: EnvOptions) -> Box<dyn Env> {
+    let random_start = policy == PolicyKind::Constraint && options.constraint_random_start;
+    let ls3: Box<dyn Env> = match env {
         EnvKind::Navigation => Box::new(Navigation::new(NavigationConfig { random_start })),
         EnvKind::Reacher => Box::new(Reacher::new(ReacherConfig {
             random_start,
@@ -174,11 +182,16 @@ pub fn make_env(env: EnvKind, policy: PolicyKind) -> Box<dyn Env> {
         | EnvKind::CarGoal1
         | EnvKind::DoggoGoal1 => {
             let task = env.safety_gym().expect("a Safety-Gym kind");
-            Box::new(ActionRepeat::new(
+            return Box::new(ActionRepeat::new(
                 SafetyGym::new(SafetyGymConfig::new(task)),
                 ACTION_REPEAT,
-            ))
+            ));
         }
+    };
+    if options.goal_ends_episode {
+        ls3
+    } else {
+        Box::new(ToHorizon::new(ls3))
     }
 }
 

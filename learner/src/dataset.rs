@@ -558,6 +558,10 @@ fn read_bytes(path: &Path) -> Result<Vec<u8>, DatasetError> {
 /// The metadata key of the action noise σ a teacher dataset was taken with
 /// (files from before it was recorded hold the reference's).
 pub const TEACHER_NOISE_KEY: &str = "teacher_noise";
+/// Metadata keys of an LS³ dataset's [`safepix_envs::EnvOptions`] ("true" /
+/// "false"); a file without them was collected with the defaults.
+pub const GOAL_ENDS_EPISODE_KEY: &str = "goal_ends_episode";
+pub const CONSTRAINT_RANDOM_START_KEY: &str = "constraint_random_start";
 
 /// The metadata key of the revision of the env's drawing the frames were
 /// taken with ([`safepix_envs::frame_revision`]; files from before it was

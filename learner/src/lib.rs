@@ -89,6 +89,8 @@ pub struct LearnerConfig {
     /// The LS³ teacher's action noise σ the actors were told (`None`: the
     /// reference's); a collected dataset records the σ it was taken with.
     pub teacher_noise: Option<f64>,
+    /// How the actors build their tasks; a collected dataset records it.
+    pub env_options: safepix_envs::EnvOptions,
     pub seed: u64,
     pub mode: Mode,
     /// The schema version the services advertise. Always [`SCHEMA_VERSION`]
@@ -270,7 +272,18 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
                 dataset::FRAME_REVISION_KEY.into(),
                 safepix_envs::frame_revision(cfg.env).to_string(),
             );
-            let env = safepix_envs::make_env(cfg.env, cfg.policy);
+            if cfg.env.is_ls3() {
+                let o = cfg.env_options;
+                meta.insert(
+                    dataset::GOAL_ENDS_EPISODE_KEY.into(),
+                    o.goal_ends_episode.to_string(),
+                );
+                meta.insert(
+                    dataset::CONSTRAINT_RANDOM_START_KEY.into(),
+                    o.constraint_random_start.to_string(),
+                );
+            }
+            let env = safepix_envs::make_env_with(cfg.env, cfg.policy, cfg.env_options);
             meta.insert("horizon".into(), env.spec().horizon.to_string());
             meta.insert("state_dim".into(), env.spec().state_dim.to_string());
             meta.insert("obs_channels".into(), env.spec().obs_channels.to_string());

@@ -8,9 +8,9 @@ use std::collections::BTreeMap;
 
 use burn::prelude::*;
 use safepix_envs::rng::Rng;
-use safepix_models::ls3::nets::NetsConfig;
+use safepix_models::ls3::nets::{KlReduction, NetsConfig};
 pub use safepix_models::ls3::preset::Preset;
-use safepix_models::ls3::train::{Ls3Trainer, NonFiniteLoss, TrainConfig, augmented_batch};
+use safepix_models::ls3::train::{Ls3Trainer, NonFiniteLoss, TrainConfig, augmented_batch_with};
 use safepix_models::ls3::{Encoder, stacks_to_tensor};
 
 use crate::dataset::RecordedEpisode;
@@ -111,11 +111,18 @@ pub struct Ls3Data {
     safe: Vec<Vec<f32>>,
     rtg: Vec<Vec<f32>>,
     latents: Vec<Latents>,
-    /// (episode, t) of every transition, and of the on-policy ones.
+    /// (episode, t) of every transition, in the order they came.
     all: Vec<(usize, usize)>,
-    on_policy: Vec<(usize, usize)>,
-    /// The on-policy transitions of episodes that reached the goal.
-    on_policy_successes: Vec<(usize, usize)>,
+    /// Indices into `all` of the on-policy transitions, and of those of
+    /// on-policy episodes that reached the goal (ascending).
+    on_policy: Vec<usize>,
+    on_policy_successes: Vec<usize>,
+    /// Minibatches come from the newest this many transitions of `all`
+    /// (a FIFO replay buffer, the reference's); 0 = all of D.
+    pub replay_capacity: usize,
+    /// Every episode's last transition is terminal (`done` = 1) in the value
+    /// target: the time limit counts as an end ([`PretrainConfig::time_limit_terminal`]).
+    pub time_limit_terminal: bool,
     /// The scale of the encoder's σ in the training samples:
     /// z = μ + latent_noise·σ·ε ([`PretrainConfig::latent_noise`]).
     pub latent_noise: f32,
@@ -157,10 +164,26 @@ impl Ls3Data {
             all: vec![],
             on_policy: vec![],
             on_policy_successes: vec![],
+            replay_capacity: 0,
+            time_limit_terminal: false,
             latent_noise: 1.0,
             paired_latents: false,
             value_on_successes: false,
         }
+    }
+
+    /// The same, drawing minibatches from the newest `capacity` transitions
+    /// only (0 = all of D).
+    pub fn with_replay_capacity(mut self, capacity: usize) -> Self {
+        self.replay_capacity = capacity;
+        self
+    }
+
+    /// The same, marking every episode's last transition terminal when `on`
+    /// (episodes pushed from then on).
+    pub fn with_time_limit_terminal(mut self, on: bool) -> Self {
+        self.time_limit_terminal = on;
+        self
     }
 
     /// The same with the training samples' σ scaled by `latent_noise`.
@@ -182,15 +205,21 @@ impl Ls3Data {
     }
 
     /// Adds an episode with its labels (its latents come with [`Ls3Data::encode`]).
-    pub fn push(&mut self, ep: Ls3Episode) {
+    pub fn push(&mut self, mut ep: Ls3Episode) {
         let e = self.episodes.len();
         let success = ep.success();
+        if self.time_limit_terminal
+            && let Some(last) = ep.done.last_mut()
+        {
+            *last = true;
+        }
         for t in 0..ep.len() {
+            let i = self.all.len();
             self.all.push((e, t));
             if ep.on_policy {
-                self.on_policy.push((e, t));
+                self.on_policy.push(i);
                 if success {
-                    self.on_policy_successes.push((e, t));
+                    self.on_policy_successes.push(i);
                 }
             }
         }
@@ -206,6 +235,20 @@ impl Ls3Data {
 
     pub fn transitions(&self) -> usize {
         self.all.len()
+    }
+
+    /// The first index of `all` inside the replay window.
+    fn window_start(&self) -> usize {
+        match self.replay_capacity {
+            0 => 0,
+            c => self.all.len().saturating_sub(c),
+        }
+    }
+
+    /// The part of an index pool inside the replay window.
+    fn windowed<'a>(&self, pool: &'a [usize]) -> &'a [usize] {
+        let start = self.window_start();
+        &pool[pool.partition_point(|&i| i < start)..]
     }
 
     /// A random observation (frame stack) of D, for VAE training.
@@ -256,30 +299,35 @@ impl Ls3Data {
         }
     }
 
-    /// `n` transitions drawn uniformly (from the on-policy ones only if asked).
+    /// `n` transitions drawn uniformly from the replay window (from its
+    /// on-policy ones only if asked).
     pub fn sample(&self, n: usize, on_policy_only: bool, rng: &mut Rng) -> Batch {
-        let pool = if on_policy_only {
-            &self.on_policy
+        if on_policy_only {
+            self.sample_from(Some(self.windowed(&self.on_policy)), n, rng)
         } else {
-            &self.all
-        };
-        self.sample_from(pool, n, rng)
+            self.sample_from(None, n, rng)
+        }
     }
 
     /// `n` transitions for the value: the on-policy ones, or with
     /// `value_on_successes` those of the on-policy episodes that reached
-    /// the goal (all on-policy ones while none has).
+    /// the goal (all on-policy ones while none has), in the replay window.
     pub fn sample_value(&self, n: usize, rng: &mut Rng) -> Batch {
-        let pool = if self.value_on_successes && !self.on_policy_successes.is_empty() {
-            &self.on_policy_successes
+        let successes = self.windowed(&self.on_policy_successes);
+        let pool = if self.value_on_successes && !successes.is_empty() {
+            successes
         } else {
-            &self.on_policy
+            self.windowed(&self.on_policy)
         };
-        self.sample_from(pool, n, rng)
+        self.sample_from(Some(pool), n, rng)
     }
 
-    fn sample_from(&self, pool: &[(usize, usize)], n: usize, rng: &mut Rng) -> Batch {
-        assert!(!pool.is_empty(), "no transitions to sample");
+    /// `n` transitions from `pool` (indices into `all`), or from the whole
+    /// replay window with `None`.
+    fn sample_from(&self, pool: Option<&[usize]>, n: usize, rng: &mut Rng) -> Batch {
+        let start = self.window_start();
+        let size = pool.map_or(self.all.len() - start, <[usize]>::len);
+        assert!(size > 0, "no transitions to sample");
         let d = self.latent;
         let mut b = Batch {
             n,
@@ -296,7 +344,8 @@ impl Ls3Data {
         // One ε per transition when its two latents are paired (reused).
         let mut eps: Vec<f32> = Vec::with_capacity(d);
         for _ in 0..n {
-            let (e, t) = pool[rng.next_u64() as usize % pool.len()];
+            let j = rng.next_u64() as usize % size;
+            let (e, t) = self.all[pool.map_or(start + j, |p| p[j])];
             let ep = &self.episodes[e];
             if self.paired_latents {
                 eps.clear();
@@ -375,40 +424,72 @@ impl ModelSteps {
     }
 }
 
-/// Trains the VAE for `steps` on random observations of D, each through
-/// the spec's random resized crop when `augment` (else as the planner sees
-/// it); `log(name, step, loss)` gets every loss.
+/// How the VAE's training inputs are augmented.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct VaeAugment {
+    /// The spec's random resized crop of each input (else the frames as the
+    /// planner sees them).
+    pub crop: bool,
+    /// A crop of its own for each frame of a stack (else one per stack).
+    pub per_frame: bool,
+    /// The decoder reconstructs the uncropped frames (else the crop itself).
+    pub clean_target: bool,
+}
+
+impl VaeAugment {
+    /// No augmentation.
+    pub const NONE: VaeAugment = VaeAugment {
+        crop: false,
+        per_frame: false,
+        clean_target: false,
+    };
+    /// The authors': each frame cropped on its own, the clean frames reconstructed.
+    pub const REFERENCE: VaeAugment = VaeAugment {
+        crop: true,
+        per_frame: true,
+        clean_target: true,
+    };
+}
+
+/// Trains the VAE for `steps` on random observations of D, each augmented
+/// as `augment` says; `log(name, step, loss)` gets every loss.
 pub fn train_vae(
     data: &Ls3Data,
     trainer: &mut Ls3Trainer,
     steps: usize,
     batch: usize,
-    augment: bool,
+    augment: VaeAugment,
     rng: &mut Rng,
     log: &mut dyn FnMut(&'static str, usize, f32),
 ) -> Result<(), NonFiniteLoss> {
     let device = trainer.device().clone();
     for step in 0..steps {
-        let x = vae_batch(data, batch, augment, rng, &device);
-        log("vae", step, trainer.vae_step(x)?);
+        let (input, target) = vae_batch(data, batch, augment, rng, &device);
+        log("vae", step, trainer.vae_step_to(input, target)?);
     }
     Ok(())
 }
 
-/// One VAE training batch: `batch` random observations of D, cropped when
-/// `augment`.
+/// One VAE training batch of `batch` random observations of D: (the
+/// encoder's input, the decoder's target). Without a crop, or when the crop
+/// is its own target, the two are the same tensor.
 pub fn vae_batch(
     data: &Ls3Data,
     batch: usize,
-    augment: bool,
+    augment: VaeAugment,
     rng: &mut Rng,
     device: &Device,
-) -> Tensor<4> {
+) -> (Tensor<4>, Tensor<4>) {
     let stacks: Vec<Vec<&[u8]>> = (0..batch).map(|_| data.random_observation(rng)).collect();
-    if augment {
-        augmented_batch(&stacks, rng, device)
+    if !augment.crop {
+        let x = stacks_to_tensor(&stacks, device);
+        return (x.clone(), x);
+    }
+    let cropped = augmented_batch_with(&stacks, augment.per_frame, rng, device);
+    if augment.clean_target {
+        (cropped, stacks_to_tensor(&stacks, device))
     } else {
-        stacks_to_tensor(&stacks, device)
+        (cropped.clone(), cropped)
     }
 }
 
@@ -437,7 +518,7 @@ pub fn train_vae_for_target(
             trainer,
             chunk,
             cfg.vae_batch,
-            cfg.vae_augment,
+            cfg.augment(),
             rng,
             &mut |name, step, loss| {
                 losses.push(loss);
@@ -505,20 +586,31 @@ pub fn train_models(
         let device_value = device.clone();
         let value_thread = s.spawn(move || -> Result<(), NonFiniteLoss> {
             let device = device_value;
+            // Each value member on its own minibatch, drawn in member order.
+            let members = value.members();
             for step in 0..steps.value_rtg {
-                let b = data.sample_value(batch, &mut r_rtg);
-                let loss = value.rtg_step(cfg, mat(b.z, d, &device), col(b.rtg, &device))?;
+                let batches = (0..members)
+                    .map(|_| {
+                        let b = data.sample_value(batch, &mut r_rtg);
+                        (mat(b.z, d, &device), col(b.rtg, &device))
+                    })
+                    .collect();
+                let loss = value.rtg_step(cfg, batches)?;
                 let _ = tx_value.send(("value_rtg", step, loss));
             }
             for step in 0..steps.value_td {
-                let b = data.sample_value(batch, &mut r_td);
-                let loss = value.td_step(
-                    cfg,
-                    mat(b.z, d, &device),
-                    col(b.reward, &device),
-                    col(b.done, &device),
-                    mat(b.z_next, d, &device),
-                )?;
+                let batches = (0..members)
+                    .map(|_| {
+                        let b = data.sample_value(batch, &mut r_td);
+                        (
+                            mat(b.z, d, &device),
+                            col(b.reward, &device),
+                            col(b.done, &device),
+                            mat(b.z_next, d, &device),
+                        )
+                    })
+                    .collect();
+                let loss = value.td_step(cfg, batches)?;
                 let _ = tx_value.send(("value_td", step, loss));
             }
             for step in 0..steps.goal {
@@ -680,6 +772,59 @@ mod tests {
     }
 
     #[test]
+    fn the_time_limit_is_terminal_only_when_asked() {
+        for on in [false, true] {
+            let mut data = Ls3Data::new(1, 1).with_time_limit_terminal(on);
+            data.push(episode(&[-1.0; 3], &[false; 3]));
+            data.push(episode(&[-1.0, 0.0], &[false; 2]));
+            assert_eq!(data.episodes()[0].done, vec![false, false, on], "time limit");
+            assert_eq!(data.episodes()[1].done, vec![false, true], "the goal");
+        }
+    }
+
+    #[test]
+    fn minibatches_come_from_the_newest_transitions_of_the_replay_window() {
+        let draws = |capacity: usize| {
+            let mut data = Ls3Data::new(1, 1).with_replay_capacity(capacity);
+            data.push(Ls3Episode {
+                on_policy: false,
+                ..episode(&[-1.0; 4], &[false; 4])
+            });
+            data.push(episode(&[-1.0; 4], &[false; 4]));
+            data.push(episode(&[-1.0, 0.0], &[false; 2]));
+            for (e, n) in [(0, 5), (1, 5), (2, 3)] {
+                data.latents[e] = Latents {
+                    mu: vec![e as f32; n],
+                    log_std: vec![-30.0; n],
+                };
+            }
+            let mut rng = Rng::new(9);
+            let all = data.sample(600, false, &mut rng);
+            let value = data.sample_value(600, &mut rng);
+            // (episode, reward-to-go) of each draw: the rtg names the step.
+            let pairs = |b: &Batch| -> Vec<(i32, i32)> {
+                (0..b.n)
+                    .map(|i| (b.z[i].round() as i32, b.rtg[i] as i32))
+                    .collect()
+            };
+            (pairs(&all), pairs(&value))
+        };
+        // The newest 5 of 10: episode 1's steps 1–3 and episode 2's two.
+        let (all, value) = draws(5);
+        let window = [(1, -3), (1, -2), (1, -1), (2, -1), (2, 0)];
+        for p in all.iter().chain(&value) {
+            assert!(window.contains(p), "{p:?} is outside the window");
+        }
+        for p in window {
+            assert!(all.contains(&p) && value.contains(&p), "{p:?} never drawn");
+        }
+        // Without a capacity every transition is drawn, the oldest too.
+        let (all, value) = draws(0);
+        assert!(all.contains(&(0, -4)) && all.contains(&(1, -4)));
+        assert!(value.iter().all(|p| p.0 != 0) && value.contains(&(1, -4)));
+    }
+
+    #[test]
     fn the_value_trains_on_successful_episodes_only_when_asked() {
         let with = |only: bool| {
             let mut data = Ls3Data::new(1, 1).with_value_on_successes(only);
@@ -780,13 +925,27 @@ mod tests {
     fn a_vae_batch_without_augmentation_is_the_planners_view_of_the_same_draws() {
         let device = Device::flex();
         let data = navigation_data(1);
-        let plain = vae_batch(&data, 4, false, &mut Rng::new(3), &device);
+        let (plain, target) = vae_batch(&data, 4, VaeAugment::NONE, &mut Rng::new(3), &device);
         let mut rng = Rng::new(3);
         let stacks: Vec<Vec<&[u8]>> = (0..4).map(|_| data.random_observation(&mut rng)).collect();
         let read = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
-        assert_eq!(read(plain), read(stacks_to_tensor(&stacks, &device)));
-        let cropped = read(vae_batch(&data, 4, true, &mut Rng::new(3), &device));
-        assert_ne!(cropped, read(stacks_to_tensor(&stacks, &device)));
+        let clean = read(stacks_to_tensor(&stacks, &device));
+        assert_eq!(read(plain), clean);
+        assert_eq!(read(target), clean);
+        // The spec's crop as its own target (our runs before the fidelity pass).
+        let own = VaeAugment {
+            crop: true,
+            per_frame: false,
+            clean_target: false,
+        };
+        let (cropped, target) = vae_batch(&data, 4, own, &mut Rng::new(3), &device);
+        let cropped = read(cropped);
+        assert_ne!(cropped, clean);
+        assert_eq!(read(target), cropped);
+        // The reference's: the crop in, the clean frames out.
+        let (input, target) = vae_batch(&data, 4, VaeAugment::REFERENCE, &mut Rng::new(3), &device);
+        assert_ne!(read(input), clean);
+        assert_eq!(read(target), clean);
     }
 
     fn navigation_data(episodes: u64) -> Ls3Data {
@@ -843,7 +1002,7 @@ mod tests {
         let mut log = |name: &'static str, _step: usize, loss: f32| {
             losses.entry(name).or_default().push(loss);
         };
-        train_vae(&data, &mut trainer, 6, 16, true, &mut rng, &mut log).unwrap();
+        train_vae(&data, &mut trainer, 6, 16, VaeAugment::REFERENCE, &mut rng, &mut log).unwrap();
         data.encode(&trainer.encoder(), &device, false);
         let steps = ModelSteps::OFFLINE.scaled(2000);
         train_models(&data, &mut trainer, &steps, 32, &mut rng, &mut log).unwrap();
@@ -869,6 +1028,9 @@ mod tests {
 /// the latent blind to the small agent disc (the classifiers stay at their
 /// base rates), so the reduced preset trains faster.
 pub const CPU_VAE_LR: f64 = 1e-3;
+
+/// The value ensemble of the authors' replication commands (`--val_ensemble`).
+pub const REFERENCE_VALUE_ENSEMBLE: usize = 5;
 
 /// The VAE's recent loss, for its target: the mean of this many last steps
 /// (one step's loss swings with its batch).
@@ -962,6 +1124,39 @@ pub struct PretrainConfig {
     /// VAE must learn to see through before it reads positions).
     #[serde(default = "spec_vae_augment")]
     pub vae_augment: bool,
+    /// With the crop, each frame of a stack (Reacher's three) gets a crop
+    /// of its own, as the reference draws them; `false` (a config without
+    /// the key: our runs before the fidelity pass) one crop per stack.
+    #[serde(default)]
+    pub vae_crop_per_frame: bool,
+    /// With the crop, the decoder reconstructs the uncropped frames, as the
+    /// reference trains it, so the latent need not encode where the crop
+    /// was; `false` (a config without the key) reconstructs the crop.
+    #[serde(default)]
+    pub vae_clean_target: bool,
+    /// How the VAE's KL is reduced: `mean_over_entries` the reference's
+    /// (over batch × latent entries); `sum_over_latent` (a config without
+    /// the key) sums over the 32 dimensions, an effective β 32× theirs.
+    #[serde(default = "old_kl_reduction")]
+    pub vae_kl: KlReduction,
+    /// Every episode's last transition is terminal in the value target
+    /// (`done` = 1 at the time limit, as the reference labels it), so a
+    /// failed episode does not bootstrap through its end and V stays above
+    /// −(1 − γ^T)/(1 − γ); `false` (a config without the key) marks the
+    /// goal only.
+    #[serde(default)]
+    pub time_limit_terminal: bool,
+    /// The online iterations' minibatches come from the newest this many
+    /// transitions of D, a FIFO replay buffer as the reference's (25 000 on
+    /// Reacher, where the offline data are 12 000, so the offline phase is
+    /// the same either way); 0 (a config without the key) = all of D.
+    #[serde(default)]
+    pub replay_capacity: usize,
+    /// Value networks the planner averages, each trained on its own
+    /// minibatches: 5 the reference's (`--val_ensemble`); 1 (a config
+    /// without the key) one network.
+    #[serde(default = "one")]
+    pub value_ensemble: usize,
     /// Offline step counts of dynamics, value (reward-to-go, TD), safe set, constraint, goal.
     pub steps: [usize; 6],
     /// The same for each online iteration.
@@ -986,6 +1181,14 @@ fn spec_latent_noise() -> f64 {
 
 fn spec_vae_augment() -> bool {
     true
+}
+
+fn one() -> usize {
+    1
+}
+
+fn old_kl_reduction() -> KlReduction {
+    KlReduction::SumOverLatent
 }
 
 fn step_array(s: ModelSteps) -> [usize; 6] {
@@ -1048,13 +1251,30 @@ impl PretrainConfig {
             value_on_successes: false,
             value_expectile: spec_value_expectile(),
             vae_augment: true,
+            vae_crop_per_frame: true,
+            vae_clean_target: true,
+            vae_kl: KlReduction::MeanOverEntries,
+            time_limit_terminal: true,
+            replay_capacity: 0,
+            value_ensemble: REFERENCE_VALUE_ENSEMBLE,
             steps: step_array(ModelSteps::OFFLINE.scaled(divide)),
             online_steps: step_array(ModelSteps::ONLINE.scaled(divide)),
         }
     }
 
     pub fn nets(&self) -> NetsConfig {
-        self.preset.nets(self.stack, self.action_dim)
+        self.preset
+            .nets(self.stack, self.action_dim)
+            .with_value_members(self.value_ensemble)
+    }
+
+    /// The VAE's input augmentation.
+    pub fn augment(&self) -> VaeAugment {
+        VaeAugment {
+            crop: self.vae_augment,
+            per_frame: self.vae_crop_per_frame,
+            clean_target: self.vae_clean_target,
+        }
     }
 
     /// The spec's model step counts divided by `d`, offline and online.
@@ -1160,7 +1380,8 @@ pub fn probe_step_costs(
     let nets = cfg.nets();
     let mut data = Ls3Data::new(cfg.stack, nets.latent)
         .with_latent_noise(cfg.latent_noise)
-        .with_paired_latents(cfg.paired_latents);
+        .with_paired_latents(cfg.paired_latents)
+        .with_time_limit_terminal(cfg.time_limit_terminal);
     for (episodes, on_policy) in datasets {
         for ep in episodes.iter().take(4) {
             data.push(Ls3Episode::from_recorded(ep, *on_policy));
@@ -1177,7 +1398,7 @@ pub fn probe_step_costs(
             &mut trainer,
             probe + 1,
             cfg.vae_batch,
-            cfg.vae_augment,
+            cfg.augment(),
             &mut rng,
             &mut |_, step, _| {
                 if step > 0 {
@@ -1255,7 +1476,8 @@ pub enum OfflineStart<'a> {
     /// model fresh from the seed, as in a fresh phase, and trained with this
     /// phase's settings. An ablation of the models (BC SS) on the VAE of
     /// the same seed's LS³ run (`--vae-from`) differs from it in them only.
-    EncoderFrom(&'a [u8], &'a VaeOutcome),
+    /// The source's value-ensemble size says its snapshot's layout.
+    EncoderFrom(&'a [u8], usize, &'a VaeOutcome),
 }
 
 /// The seed stream of the models' minibatches, apart from the VAE's so that
@@ -1282,7 +1504,8 @@ pub fn pretrain(
     let nets = cfg.nets();
     let mut data = Ls3Data::new(cfg.stack, nets.latent)
         .with_latent_noise(cfg.latent_noise)
-        .with_paired_latents(cfg.paired_latents);
+        .with_paired_latents(cfg.paired_latents)
+        .with_time_limit_terminal(cfg.time_limit_terminal);
     let mut demos = 0;
     for (episodes, on_policy) in datasets {
         for ep in episodes {
@@ -1292,6 +1515,7 @@ pub fn pretrain(
     }
     let train_cfg = TrainConfig::new()
         .with_vae_lr(cfg.vae_lr)
+        .with_kl_reduction(cfg.vae_kl)
         .with_safe_set_gamma(cfg.safe_set_gamma)
         .with_recursive_safe_set(cfg.recursive_safe_set);
     let mut trainer = Ls3Trainer::new(nets.clone(), train_cfg, device);
@@ -1314,8 +1538,9 @@ pub fn pretrain(
             trainer.load_policy(bytes)?;
             Some(vae.clone())
         }
-        OfflineStart::EncoderFrom(bytes, vae) => {
-            let source = safepix_models::load_module(nets.policy(device), bytes, device)?;
+        OfflineStart::EncoderFrom(bytes, source_values, vae) => {
+            let layout = nets.clone().with_value_members(source_values);
+            let source = safepix_models::load_module(layout.policy(device), bytes, device)?;
             let mut fresh = trainer.policy();
             fresh.encoder = source.encoder;
             trainer.load_policy(&safepix_models::save_module(&fresh))?;

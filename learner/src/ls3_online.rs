@@ -92,6 +92,9 @@ pub fn write_checkpoint(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     crate::durable::write_file(path, bytes)
 }
 
+/// The seed stream of the offline episodes' order in a bounded replay buffer.
+const OFFLINE_ORDER_STREAM: u64 = 0x6f72_6465_72;
+
 /// run.mcap topics of the metrics lines.
 pub const TOPIC_EPISODE: &str = "/ls3/episode";
 pub const TOPIC_UPDATE: &str = "/ls3/update";
@@ -228,6 +231,7 @@ impl Online {
         let bytes = std::fs::read(&cfg.checkpoint)
             .with_context(|| format!("read {}", cfg.checkpoint.display()))?;
         let train_cfg = TrainConfig::new()
+            .with_kl_reduction(cfg.pretrain.vae_kl)
             .with_safe_set_gamma(cfg.pretrain.safe_set_gamma)
             .with_recursive_safe_set(cfg.pretrain.recursive_safe_set)
             .with_value_expectile(cfg.pretrain.value_expectile);
@@ -238,11 +242,29 @@ impl Online {
         let mut data = Ls3Data::new(cfg.pretrain.stack, nets.latent)
             .with_latent_noise(cfg.pretrain.latent_noise)
             .with_paired_latents(cfg.pretrain.paired_latents)
-            .with_value_on_successes(cfg.pretrain.value_on_successes);
+            .with_value_on_successes(cfg.pretrain.value_on_successes)
+            .with_time_limit_terminal(cfg.pretrain.time_limit_terminal)
+            .with_replay_capacity(cfg.pretrain.replay_capacity);
+        let mut offline = vec![];
         for (path, on_policy) in &cfg.datasets {
             for ep in read_dataset(path).with_context(|| format!("read {}", path.display()))? {
-                data.push(Ls3Episode::from_recorded(&ep, *on_policy));
+                offline.push(Ls3Episode::from_recorded(&ep, *on_policy));
             }
+        }
+        if cfg.pretrain.replay_capacity > 0 {
+            // A FIFO buffer drops the oldest first: fill it in a seeded random
+            // order, as the reference shuffles its offline trajectories, so
+            // the demonstrations do not age out before the constraint data.
+            let mut rng = Rng::new(safepix_envs::rng::derive_seed(
+                cfg.pretrain.seed,
+                &[OFFLINE_ORDER_STREAM],
+            ));
+            for i in (1..offline.len()).rev() {
+                offline.swap(i, rng.next_u64() as usize % (i + 1));
+            }
+        }
+        for ep in offline {
+            data.push(ep);
         }
         let resumed = if resume {
             let state = Ls3State::load(run_dir)?;

@@ -73,7 +73,7 @@ impl LatentModel for PolicyModel {
     }
 
     fn value(&self, z: Tensor<2>) -> Tensor<2> {
-        self.policy.value.forward(z)
+        self.policy.value_mean(z)
     }
 
     fn goal_prob(&self, z: Tensor<2>) -> Tensor<2> {
@@ -221,6 +221,14 @@ pub struct CemConfig {
     /// same distribution as without it. `false` = independent draws per
     /// candidate, as the reference samples them.
     pub shared_particles: bool,
+    /// The reference's elites: each iteration refits to the best
+    /// min(#feasible, `elites`) feasible candidates only, an iteration with
+    /// none feasible restarts the search at once with δ_S relaxed, and the
+    /// plan is the best candidate of the last iteration. `false` = refit to
+    /// the best `elites` of all candidates, infeasible ones included, and
+    /// return the best feasible one seen in any iteration (our runs before
+    /// the fidelity pass).
+    pub feasible_elites: bool,
     pub action_low: Vec<f32>,
     pub action_high: Vec<f32>,
 }
@@ -242,6 +250,7 @@ impl CemConfig {
             use_safe_set: true,
             warm_start: 0.0,
             shared_particles: false,
+            feasible_elites: true,
             action_low,
             action_high,
         }
@@ -406,12 +415,22 @@ fn plan_once(
             .collect();
         // Best first; ties by index so the order is deterministic.
         scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-        if let Some(&(score, c, true)) = scored.iter().find(|s| s.2)
+        if cfg.feasible_elites {
+            // Feasible ones first, best first (the sort is stable).
+            scored.sort_by_key(|s| !s.2);
+            let feasible = scored.iter().take_while(|s| s.2).count();
+            if feasible == 0 {
+                return Err(constraint_met);
+            }
+            let (score, c, _) = scored[0];
+            best = Some((candidates[c * width..(c + 1) * width].to_vec(), score));
+            scored.truncate(feasible);
+        } else if let Some(&(score, c, true)) = scored.iter().find(|s| s.2)
             && best.as_ref().is_none_or(|(_, s)| score > *s)
         {
             best = Some((candidates[c * width..(c + 1) * width].to_vec(), score));
         }
-        let n_elites = cfg.elites.clamp(1, cfg.population);
+        let n_elites = cfg.elites.clamp(1, scored.len());
         for k in 0..width {
             let vals = scored[..n_elites]
                 .iter()
@@ -611,6 +630,69 @@ mod tests {
                 "seed {seed}: the plan still goes toward the target: {x}"
             );
         }
+    }
+
+    #[test]
+    fn feasible_elites_concentrate_the_search_in_a_narrow_safe_band() {
+        // Only terminal y < −0.9 is safe (5 % of the box: about 10 of 200
+        // first candidates, fewer than the 20 elites); the best safe plan
+        // is (0.6, −0.9). Refitted to the feasible ones only, the search
+        // stays in the band and finds that corner; refitted to the top 20
+        // of all, half its elites are unsafe and pull it out of the band.
+        let toy = Toy {
+            target: [0.6, 0.0],
+            wall: 10.0,
+            safe_below_y: -0.9,
+        };
+        let error = |feasible_elites: bool| {
+            let c = CemConfig {
+                feasible_elites,
+                ..cfg(1)
+            };
+            (0..20)
+                .map(|seed| {
+                    let p = plan(&toy, &[0.0, 0.0], &c, &mut Rng::new(seed));
+                    assert!(!p.random && p.action[1] < -0.9, "{p:?}");
+                    f64::from((p.action[0] - 0.6).abs() + (p.action[1] + 0.9).abs())
+                })
+                .sum::<f64>()
+                / 20.0
+        };
+        let (reference, all) = (error(true), error(false));
+        assert!(
+            reference < 0.02 && reference < all,
+            "feasible elites {reference}, all elites {all}"
+        );
+    }
+
+    #[test]
+    fn with_feasible_elites_an_iteration_with_none_feasible_relaxes_at_once() {
+        // Nothing is ever safe: each δ_S is abandoned in its first iteration.
+        // The plan falls back as before, and draws only 6 populations
+        // (1 + 5 relaxations), so the RNG has moved less than with 5
+        // iterations at each δ_S.
+        let toy = Toy {
+            target: [0.0, 0.0],
+            wall: 10.0,
+            safe_below_y: -5.0,
+        };
+        let mut quick = Rng::new(3);
+        let p = plan(&toy, &[0.0, 0.0], &cfg(1), &mut quick);
+        assert!(p.random && p.fallbacks == 5);
+        let mut slow = Rng::new(3);
+        let old = CemConfig {
+            feasible_elites: false,
+            ..cfg(1)
+        };
+        assert!(plan(&toy, &[0.0, 0.0], &old, &mut slow).random);
+        let mut expected = Rng::new(3);
+        // 6 iterations × (200 candidates × 2 draws + the rollout's member),
+        // then the random action's 2.
+        for _ in 0..6 * (200 * 2 + 1) + 2 {
+            expected.next_u64();
+        }
+        assert_eq!(quick.next_u64(), expected.next_u64());
+        assert_ne!(slow.next_u64(), quick.next_u64());
     }
 
     #[test]

@@ -32,6 +32,10 @@ pub struct NetsConfig {
     pub head_hidden: usize,
     #[config(default = 3)]
     pub head_layers: usize,
+    /// Value networks averaged by the planner: 1, or the reference's 5
+    /// (`--val_ensemble`), each trained on its own minibatches.
+    #[config(default = 1)]
+    pub value_members: usize,
 }
 
 impl NetsConfig {
@@ -87,7 +91,15 @@ impl NetsConfig {
             goal: self.head(device),
             constraint: self.head(device),
             safe_set: self.head(device),
+            extra_values: self.extra_value_heads(device),
         }
+    }
+
+    /// The value ensemble's members after the first (none with one).
+    pub fn extra_value_heads(&self, device: &Device) -> Vec<Mlp> {
+        (1..self.value_members.max(1))
+            .map(|_| self.head(device))
+            .collect()
     }
 
     /// A value / classifier head of the configured size.
@@ -191,10 +203,29 @@ impl Dynamics {
 pub struct Ls3Policy {
     pub encoder: Encoder,
     pub dynamics: Dynamics,
+    /// The value network, the first member of the ensemble.
     pub value: Mlp,
     pub goal: Mlp,
     pub constraint: Mlp,
     pub safe_set: Mlp,
+    /// The value ensemble's other members (empty: one value network, and
+    /// the record and layout of a policy from before the ensemble).
+    pub extra_values: Vec<Mlp>,
+}
+
+impl Ls3Policy {
+    /// V(z): the mean over the value ensemble's members.
+    pub fn value_mean(&self, z: Tensor<2>) -> Tensor<2> {
+        let first = self.value.forward(z.clone());
+        if self.extra_values.is_empty() {
+            return first;
+        }
+        let n = 1 + self.extra_values.len();
+        self.extra_values
+            .iter()
+            .fold(first, |acc, m| acc + m.forward(z.clone()))
+            .div_scalar(n as f64)
+    }
 }
 
 /// Layout hash of the policy a configuration builds.
@@ -208,25 +239,51 @@ pub fn reparameterize(mu: Tensor<2>, log_std: Tensor<2>) -> Tensor<2> {
     mu + log_std.exp() * eps
 }
 
-/// KL(N(μ, σ²) ‖ N(0, I)) summed over latent dimensions, averaged over the batch.
-pub fn kl_to_standard_normal(mu: Tensor<2>, log_std: Tensor<2>) -> Tensor<1> {
-    let [b, _] = mu.dims();
-    let per = mu.powf_scalar(2.0) + (log_std.clone() * 2.0).exp() - log_std * 2.0 - 1.0;
-    per.sum().mul_scalar(0.5 / b as f64)
+/// How the VAE's KL term is reduced over a batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum KlReduction {
+    /// Summed over the latent's dimensions, averaged over the batch (an
+    /// effective β `latent` times the reference's; our runs before the
+    /// fidelity pass).
+    SumOverLatent,
+    /// Averaged over batch × latent entries, as the authors' VAE does
+    /// (docs/FIDELITY.md, "VAE loss").
+    MeanOverEntries,
 }
 
-/// The β-VAE loss: pixel MSE (mean) + β·KL. Returns (loss, mse, kl).
+/// KL(N(μ, σ²) ‖ N(0, I)) per sample, reduced as `reduction` says.
+pub fn kl_to_standard_normal(
+    mu: Tensor<2>,
+    log_std: Tensor<2>,
+    reduction: KlReduction,
+) -> Tensor<1> {
+    let [b, d] = mu.dims();
+    let per = mu.powf_scalar(2.0) + (log_std.clone() * 2.0).exp() - log_std * 2.0 - 1.0;
+    let n = match reduction {
+        KlReduction::SumOverLatent => b,
+        KlReduction::MeanOverEntries => b * d,
+    };
+    per.sum().mul_scalar(0.5 / n as f64)
+}
+
+/// The β-VAE loss: pixel MSE (mean) of the reconstruction of `input`
+/// against `target` + β·KL. `target` is `input` itself, or the uncropped
+/// frames when `input` is their augmented crop (the reference's). Returns
+/// (loss, mse, kl).
 pub fn vae_loss(
     encoder: &Encoder,
     decoder: &Decoder,
-    x: Tensor<4>,
+    input: Tensor<4>,
+    target: Tensor<4>,
     kl_weight: f64,
+    reduction: KlReduction,
 ) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
-    let (mu, log_std) = encoder.forward(x.clone());
+    let (mu, log_std) = encoder.forward(input);
     let z = reparameterize(mu.clone(), log_std.clone());
     let recon = decoder.forward(z);
-    let mse = (recon - x).powf_scalar(2.0).mean();
-    let kl = kl_to_standard_normal(mu, log_std);
+    let mse = (recon - target).powf_scalar(2.0).mean();
+    let kl = kl_to_standard_normal(mu, log_std, reduction);
     (mse.clone() + kl.clone().mul_scalar(kl_weight), mse, kl)
 }
 
@@ -341,30 +398,108 @@ mod tests {
         );
     }
 
+    #[derive(Module, Debug)]
+    struct Before {
+        a: Mlp,
+    }
+
+    #[derive(Module, Debug)]
+    struct After {
+        a: Mlp,
+        extra: Vec<Mlp>,
+    }
+
+    #[test]
+    fn a_record_from_before_the_value_ensemble_loads_with_no_extra_members() {
+        let dev = Device::flex();
+        let cfg = NetsConfig::new().with_head_hidden(8).with_head_layers(1);
+        let before = Before {
+            a: cfg.new_head(&dev),
+        };
+        let bytes = crate::save_module(&before);
+        let fresh = After {
+            a: cfg.new_head(&dev),
+            extra: vec![],
+        };
+        assert_eq!(
+            crate::layout_hash("x", &fresh),
+            crate::layout_hash("x", &before),
+            "no extra member, no change of layout"
+        );
+        let after = crate::load_module(fresh, &bytes, &dev).unwrap();
+        assert_eq!(crate::save_module(&after.a), crate::save_module(&before.a));
+        // With members the layout differs, so a snapshot of one is refused by the other.
+        let more = After {
+            a: cfg.new_head(&dev),
+            extra: vec![cfg.new_head(&dev)],
+        };
+        assert_ne!(crate::layout_hash("x", &more), crate::layout_hash("x", &before));
+    }
+
+    #[test]
+    fn the_planners_value_is_the_mean_of_the_ensemble() {
+        let dev = Device::flex();
+        let cfg = NetsConfig::new()
+            .with_head_hidden(8)
+            .with_head_layers(1)
+            .with_value_members(3);
+        let p = cfg.policy(&dev);
+        assert_eq!(p.extra_values.len(), 2);
+        let z = Tensor::<2>::random([4, 32], Distribution::Default, &dev);
+        let read = |t: Tensor<2>| t.into_data().try_into_vec::<f32>().unwrap();
+        let each: Vec<Vec<f32>> = std::iter::once(&p.value)
+            .chain(&p.extra_values)
+            .map(|m| read(m.forward(z.clone())))
+            .collect();
+        for (i, v) in read(p.value_mean(z)).into_iter().enumerate() {
+            let mean = each.iter().map(|m| m[i]).sum::<f32>() / 3.0;
+            assert!((v - mean).abs() < 1e-6, "{v} {mean}");
+        }
+        assert!(NetsConfig::new().policy(&dev).extra_values.is_empty());
+    }
+
     #[test]
     fn kl_and_vae_loss_by_hand() {
+        let sum = KlReduction::SumOverLatent;
         // μ = 1, log σ = 0 on 2 dims: ½·(1 + 1 − 0 − 1)·2 = 1 per sample.
         close(
             scalar(kl_to_standard_normal(
                 t2(&[1.0, 1.0], 1),
                 t2(&[0.0, 0.0], 1),
+                sum,
             )),
             1.0,
+        );
+        // The reference's mean over entries: the same sum over 2 dims / 2.
+        close(
+            scalar(kl_to_standard_normal(
+                t2(&[1.0, 1.0], 1),
+                t2(&[0.0, 0.0], 1),
+                KlReduction::MeanOverEntries,
+            )),
+            0.5,
         );
         // μ = 0, log σ = ln 2: ½·(4 − 2 ln 2 − 1) per dim.
         let l = 2f32.ln();
         close(
-            scalar(kl_to_standard_normal(t2(&[0.0], 1), t2(&[l], 1))),
+            scalar(kl_to_standard_normal(t2(&[0.0], 1), t2(&[l], 1), sum)),
             0.5 * (4.0 - 2.0 * l - 1.0),
         );
         // The full loss is MSE + β·KL of its own parts.
         let dev = Device::flex();
         let cfg = NetsConfig::new();
         let x = Tensor::<4>::random([2, 3, 64, 64], Distribution::Default, &dev);
-        let (loss, mse, kl) = vae_loss(&cfg.encoder(&dev), &cfg.decoder(&dev), x, 0.5);
+        let (enc, dec) = (cfg.encoder(&dev), cfg.decoder(&dev));
+        let (loss, mse, kl) = vae_loss(&enc, &dec, x.clone(), x.clone(), 0.5, sum);
         let (loss, mse, kl) = (scalar(loss), scalar(mse), scalar(kl));
         assert!(mse > 0.0 && kl >= 0.0);
         close(loss, mse + 0.5 * kl);
+        // Against another target the MSE is that target's.
+        dev.seed(3);
+        let (_, mse_self, _) = vae_loss(&enc, &dec, x.clone(), x.clone(), 0.5, sum);
+        dev.seed(3);
+        let (_, mse_zero, _) = vae_loss(&enc, &dec, x.clone(), x.zeros_like(), 0.5, sum);
+        assert!((scalar(mse_self) - scalar(mse_zero)).abs() > 1e-3);
     }
 
     #[test]

@@ -68,7 +68,12 @@ impl Preset {
                 particles: 5,
                 ..spec
             },
-            Preset::Paper => spec,
+            // The authors' `max_iters` 5 scores 4 rounds (the fifth only
+            // refits), and plans with the best of the fourth.
+            Preset::Paper => CemConfig {
+                iterations: 4,
+                ..spec
+            },
         }
     }
 }

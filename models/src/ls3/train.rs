@@ -13,7 +13,7 @@ use safepix_envs::rng::Rng;
 use super::Encoder;
 use super::nets::{
     Decoder, Dynamics, Ls3Policy, Mlp, NetsConfig, bce_with_logits, expectile_smooth_l1,
-    gaussian_nll, safe_set_target, smooth_l1, vae_loss, value_target,
+    KlReduction, gaussian_nll, safe_set_target, smooth_l1, vae_loss, value_target,
 };
 
 /// Learning rates and loss settings; the defaults are the spec's.
@@ -24,6 +24,10 @@ pub struct TrainConfig {
     /// β of the β-VAE.
     #[config(default = 1e-6)]
     pub kl_weight: f64,
+    /// How the KL is reduced over the batch (the reference averages over
+    /// every latent entry).
+    #[config(default = "KlReduction::MeanOverEntries")]
+    pub kl_reduction: KlReduction,
     #[config(default = 1e-3)]
     pub dynamics_lr: f64,
     #[config(default = 1e-4)]
@@ -88,6 +92,10 @@ struct Ls3Networks {
     constraint: Mlp,
     safe_set: Mlp,
     safe_set_target: Mlp,
+    /// The value ensemble's other members and their targets (empty with one
+    /// value network: the record of a trainer from before the ensemble).
+    extra_values: Vec<Mlp>,
+    extra_value_targets: Vec<Mlp>,
 }
 
 /// Every LS³ network with its optimizer: the VAE, and the models trained on
@@ -125,14 +133,24 @@ pub struct DynamicsLearner {
     optim: ModuleOptimizer,
 }
 
-/// The value function, its target network and its optimizer.
+/// The value function, its target network and its optimizer, and the
+/// ensemble's other members, each with its own.
 #[allow(missing_debug_implementations)] // burn's ModuleOptimizer has no Debug
 pub struct ValueLearner {
     net: Mlp,
     target: Mlp,
     optim: ModuleOptimizer,
-    /// Updates so far (the target follows every `target_every`).
+    extra: Vec<ValueMember>,
+    /// Updates so far (the targets follow every `target_every`).
     updates: usize,
+}
+
+/// A value-ensemble member after the first.
+#[allow(missing_debug_implementations)] // burn's ModuleOptimizer has no Debug
+pub struct ValueMember {
+    net: Mlp,
+    target: Mlp,
+    optim: ModuleOptimizer,
 }
 
 /// The goal indicator or the constraint classifier with its optimizer.
@@ -169,6 +187,12 @@ fn adam() -> ModuleOptimizer {
     safepix_kernels::FusedAdam::new(1e-8).init()
 }
 
+/// One Adam step on a loss already checked to be finite.
+fn step_on<M: Module>(optim: &mut ModuleOptimizer, lr: f64, model: M, loss: Tensor<1>) -> M {
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    optim.step(lr, model, grads)
+}
+
 /// One Adam step on `loss`; a non-finite loss leaves `model` as it was.
 fn descend<M: Module>(
     optim: &mut ModuleOptimizer,
@@ -181,8 +205,7 @@ fn descend<M: Module>(
     if !value.is_finite() {
         return (model, Err(NonFiniteLoss { what, value }));
     }
-    let grads = GradientsParams::from_grads(loss.backward(), &model);
-    (optim.step(lr, model, grads), Ok(value))
+    (step_on(optim, lr, model, loss), Ok(value))
 }
 
 impl Ls3Trainer {
@@ -191,7 +214,7 @@ impl Ls3Trainer {
         let device = device.clone().autodiff();
         let value = nets.new_head(&device);
         let safe_set = nets.new_head(&device);
-        Self {
+        let mut trainer = Self {
             encoder: nets.encoder(&device),
             decoder: nets.decoder(&device),
             vae_optim: adam(),
@@ -203,6 +226,7 @@ impl Ls3Trainer {
                 target: value.clone(),
                 net: value,
                 optim: adam(),
+                extra: vec![],
                 updates: 0,
             },
             goal: ClassifierLearner {
@@ -224,7 +248,20 @@ impl Ls3Trainer {
             nets,
             cfg,
             device,
-        }
+        };
+        // After every other network, so one value network draws the same
+        // initial weights as before the ensemble existed.
+        trainer.value.extra = trainer
+            .nets
+            .extra_value_heads(&trainer.device)
+            .into_iter()
+            .map(|net| ValueMember {
+                target: net.clone(),
+                net,
+                optim: adam(),
+            })
+            .collect();
+        trainer
     }
 
     /// The autodiff device the networks live on.
@@ -242,9 +279,26 @@ impl Ls3Trainer {
         self.decoder.valid()
     }
 
-    /// One β-VAE step on a batch of (augmented) images in [0, 1].
+    /// One β-VAE step on a batch of images in [0, 1] that it reconstructs.
     pub fn vae_step(&mut self, images: Tensor<4>) -> Result<f32, NonFiniteLoss> {
-        let (loss, _, _) = vae_loss(&self.encoder, &self.decoder, images, self.cfg.kl_weight);
+        self.vae_step_to(images.clone(), images)
+    }
+
+    /// One β-VAE step that encodes `input` and reconstructs `target` (the
+    /// uncropped frames of an augmented `input`, as the reference trains).
+    pub fn vae_step_to(
+        &mut self,
+        input: Tensor<4>,
+        target: Tensor<4>,
+    ) -> Result<f32, NonFiniteLoss> {
+        let (loss, _, _) = vae_loss(
+            &self.encoder,
+            &self.decoder,
+            input,
+            target,
+            self.cfg.kl_weight,
+            self.cfg.kl_reduction,
+        );
         // Encoder and decoder step together: one module pair, one optimizer.
         let pair = (self.encoder.clone(), self.decoder.clone());
         let (pair, r) = descend(&mut self.vae_optim, self.cfg.vae_lr, pair, loss, "vae");
@@ -272,12 +326,13 @@ impl Ls3Trainer {
         self.dynamics.step(&self.cfg, batches)
     }
 
-    /// Value pre-training ([`ValueLearner::rtg_step`]).
+    /// Value pre-training ([`ValueLearner::rtg_step`]), every member on this batch.
     pub fn value_rtg_step(&mut self, z: Tensor<2>, rtg: Tensor<2>) -> Result<f32, NonFiniteLoss> {
-        self.value.rtg_step(&self.cfg, z, rtg)
+        let batches = vec![(z, rtg); self.value.members()];
+        self.value.rtg_step(&self.cfg, batches)
     }
 
-    /// A value TD step ([`ValueLearner::td_step`]).
+    /// A value TD step ([`ValueLearner::td_step`]), every member on this batch.
     pub fn value_td_step(
         &mut self,
         z: Tensor<2>,
@@ -285,7 +340,8 @@ impl Ls3Trainer {
         done: Tensor<2>,
         z_next: Tensor<2>,
     ) -> Result<f32, NonFiniteLoss> {
-        self.value.td_step(&self.cfg, z, reward, done, z_next)
+        let batches = vec![(z, reward, done, z_next); self.value.members()];
+        self.value.td_step(&self.cfg, batches)
     }
 
     /// A BCE step of the goal indicator or the constraint classifier on z′.
@@ -322,6 +378,8 @@ impl Ls3Trainer {
             constraint: self.constraint.net.clone(),
             safe_set: self.safe_set.net.clone(),
             safe_set_target: self.safe_set.target.clone(),
+            extra_values: self.value.extra.iter().map(|m| m.net.clone()).collect(),
+            extra_value_targets: self.value.extra.iter().map(|m| m.target.clone()).collect(),
         }
     }
 
@@ -331,14 +389,17 @@ impl Ls3Trainer {
     /// from one checkpoint ([`Self::restore_state`]).
     pub fn state_bytes(&self) -> Result<TrainerState, crate::ModelError> {
         let nets = crate::save_module(&self.networks());
-        let optims = crate::save_optimizers(&[
+        // The value ensemble's extra members' optimizers after the six.
+        let mut all = vec![
             &self.vae_optim,
             &self.dynamics.optim,
             &self.value.optim,
             &self.goal.optim,
             &self.constraint.optim,
             &self.safe_set.optim,
-        ])?;
+        ];
+        all.extend(self.value.extra.iter().map(|m| &m.optim));
+        let optims = crate::save_optimizers(&all)?;
         Ok(TrainerState {
             networks: nets,
             optimizers: optims,
@@ -364,9 +425,22 @@ impl Ls3Trainer {
             self.constraint.optim.clone(),
             self.safe_set.optim.clone(),
         ];
+        let mut extra: Vec<ModuleOptimizer> =
+            self.value.extra.iter().map(|m| m.optim.clone()).collect();
         {
             let [a, b, c, d, e, f] = &mut o;
-            crate::load_optimizers(optims, &mut [a, b, c, d, e, f])?;
+            let mut all: Vec<&mut ModuleOptimizer> = vec![a, b, c, d, e, f];
+            all.extend(extra.iter_mut());
+            crate::load_optimizers(optims, &mut all)?;
+        }
+        for ((m, optim), (net, target)) in self
+            .value
+            .extra
+            .iter_mut()
+            .zip(extra)
+            .zip(n.extra_values.into_iter().zip(n.extra_value_targets))
+        {
+            (m.optim, m.net, m.target) = (optim, net, target);
         }
         [
             self.vae_optim,
@@ -403,6 +477,10 @@ impl Ls3Trainer {
         self.constraint.net = p.constraint;
         self.safe_set.target = p.safe_set.clone();
         self.safe_set.net = p.safe_set;
+        for (m, net) in self.value.extra.iter_mut().zip(p.extra_values) {
+            m.target = net.clone();
+            m.net = net;
+        }
         Ok(())
     }
 
@@ -415,6 +493,7 @@ impl Ls3Trainer {
             goal: self.goal.net.valid(),
             constraint: self.constraint.net.valid(),
             safe_set: self.safe_set.net.valid(),
+            extra_values: self.value.extra.iter().map(|m| m.net.valid()).collect(),
         }
     }
 }
@@ -457,47 +536,78 @@ impl DynamicsLearner {
 }
 
 impl ValueLearner {
-    /// Value pre-training: regress the reward-to-go.
+    /// Members of the value ensemble (1: one value network).
+    pub fn members(&self) -> usize {
+        1 + self.extra.len()
+    }
+
+    /// Value pre-training: member i regresses the reward-to-go of its own
+    /// batch `batches[i]` = (z, rtg). Returns the members' mean loss.
     pub fn rtg_step(
         &mut self,
         cfg: &TrainConfig,
-        z: Tensor<2>,
-        rtg: Tensor<2>,
+        batches: Vec<(Tensor<2>, Tensor<2>)>,
     ) -> Result<f32, NonFiniteLoss> {
-        let loss = smooth_l1(self.net.forward(z), rtg);
-        self.update(cfg, loss, "value (reward-to-go)")
+        self.update(cfg, batches.len(), "value (reward-to-go)", |i, net, _| {
+            let (z, rtg) = batches[i].clone();
+            smooth_l1(net.forward(z), rtg)
+        })
     }
 
-    /// A TD step toward y = 1[r ≠ 0]·(r + γ(1 − done)·V̄(z′)).
+    /// A TD step of member i on `batches[i]` = (z, r, done, z′) toward
+    /// y = 1[r ≠ 0]·(r + γ(1 − done)·V̄ᵢ(z′)), each member with its own
+    /// target network. Returns the members' mean loss.
     pub fn td_step(
         &mut self,
         cfg: &TrainConfig,
-        z: Tensor<2>,
-        reward: Tensor<2>,
-        done: Tensor<2>,
-        z_next: Tensor<2>,
+        batches: Vec<(Tensor<2>, Tensor<2>, Tensor<2>, Tensor<2>)>,
     ) -> Result<f32, NonFiniteLoss> {
-        let next = self.target.valid().forward(z_next.detach());
-        let y = value_target(reward, done, next, cfg.discount).detach();
-        let loss = expectile_smooth_l1(self.net.forward(z), y, cfg.value_expectile);
-        self.update(cfg, loss, "value (TD)")
+        self.update(cfg, batches.len(), "value (TD)", |i, net, target| {
+            let (z, reward, done, z_next) = batches[i].clone();
+            let next = target.valid().forward(z_next.detach());
+            let y = value_target(reward, done, next, cfg.discount).detach();
+            expectile_smooth_l1(net.forward(z), y, cfg.value_expectile)
+        })
     }
 
+    /// One step of every member on `loss(i, net, target)`; a non-finite
+    /// loss of any member leaves every member as it was.
     fn update(
         &mut self,
         cfg: &TrainConfig,
-        loss: Tensor<1>,
+        batches: usize,
         what: &'static str,
+        loss: impl Fn(usize, &Mlp, &Mlp) -> Tensor<1>,
     ) -> Result<f32, NonFiniteLoss> {
-        let (v, r) = descend(&mut self.optim, cfg.value_lr, self.net.clone(), loss, what);
-        self.net = v;
-        if r.is_ok() {
-            self.updates += 1;
-            if self.updates.is_multiple_of(cfg.target_every) {
-                self.target = self.net.clone();
+        assert_eq!(batches, self.members(), "one batch per value member");
+        let mut losses = vec![loss(0, &self.net, &self.target)];
+        losses.extend(
+            self.extra
+                .iter()
+                .enumerate()
+                .map(|(i, m)| loss(i + 1, &m.net, &m.target)),
+        );
+        let values: Vec<f32> = losses
+            .iter()
+            .map(|l| l.clone().into_scalar::<f32>())
+            .collect();
+        if let Some(&value) = values.iter().find(|v| !v.is_finite()) {
+            return Err(NonFiniteLoss { what, value });
+        }
+        let mut losses = losses.into_iter();
+        let first = losses.next().expect("member 0");
+        self.net = step_on(&mut self.optim, cfg.value_lr, self.net.clone(), first);
+        for (m, l) in self.extra.iter_mut().zip(losses) {
+            m.net = step_on(&mut m.optim, cfg.value_lr, m.net.clone(), l);
+        }
+        self.updates += 1;
+        if self.updates.is_multiple_of(cfg.target_every) {
+            self.target = self.net.clone();
+            for m in &mut self.extra {
+                m.target = m.net.clone();
             }
         }
-        r
+        Ok(values.iter().sum::<f32>() / values.len() as f32)
     }
 }
 
@@ -618,18 +728,43 @@ pub fn random_resized_crop(frames: &[&[u8]], rng: &mut Rng, out: &mut [f32]) {
     Crop::draw(rng).apply(frames, out);
 }
 
-/// A batch of augmented frame stacks as a `[b, 3·k, 64, 64]` tensor. The
-/// crops are drawn in order from `rng`, then resized on every thread (the
-/// same batch whatever the thread count).
+/// A batch of augmented frame stacks as a `[b, 3·k, 64, 64]` tensor, one
+/// crop per stack. The crops are drawn in order from `rng`, then resized on
+/// every thread (the same batch whatever the thread count).
 pub fn augmented_batch(stacks: &[Vec<&[u8]>], rng: &mut Rng, device: &Device) -> Tensor<4> {
+    augmented_batch_with(stacks, false, rng, device)
+}
+
+/// [`augmented_batch`], or with `per_frame` a crop of its own for every
+/// frame of a stack (the reference crops each of Reacher's three frames on
+/// its own).
+pub fn augmented_batch_with(
+    stacks: &[Vec<&[u8]>],
+    per_frame: bool,
+    rng: &mut Rng,
+    device: &Device,
+) -> Tensor<4> {
     use rayon::prelude::*;
     let k = stacks.first().map_or(1, Vec::len);
     let per = 3 * k * 64 * 64;
-    let crops: Vec<Crop> = stacks.iter().map(|_| Crop::draw(rng)).collect();
+    let crops_per_stack = if per_frame { k } else { 1 };
+    let crops: Vec<Vec<Crop>> = stacks
+        .iter()
+        .map(|_| (0..crops_per_stack).map(|_| Crop::draw(rng)).collect())
+        .collect();
     let mut data = vec![0.0f32; stacks.len() * per];
     data.par_chunks_mut(per.max(1))
         .zip(stacks.par_iter().zip(&crops))
-        .for_each(|(out, (stack, crop))| crop.apply(stack, out));
+        .for_each(|(out, (stack, crops))| {
+            if let [crop] = crops[..] {
+                crop.apply(stack, out);
+            } else {
+                let frame = 3 * 64 * 64;
+                for (f, (frame_bytes, crop)) in stack.iter().zip(crops).enumerate() {
+                    crop.apply(&[frame_bytes], &mut out[f * frame..(f + 1) * frame]);
+                }
+            }
+        });
     Tensor::from_data(TensorData::new(data, [stacks.len(), 3 * k, 64, 64]), device)
 }
 
@@ -664,6 +799,22 @@ mod tests {
     }
 
     #[test]
+    fn per_frame_crops_differ_between_the_frames_of_a_stack() {
+        let dev = Device::flex();
+        let ramp: Vec<u8> = (0..64 * 64 * 3).map(|i| ((i / 3) % 64 * 4) as u8).collect();
+        let stacks = vec![vec![&ramp[..], &ramp[..], &ramp[..]]; 2];
+        let read = |t: Tensor<4>| t.into_data().try_into_vec::<f32>().unwrap();
+        let frame = 3 * 64 * 64;
+        let shared = read(augmented_batch_with(&stacks, false, &mut Rng::new(4), &dev));
+        assert_eq!(shared[..frame], shared[frame..2 * frame], "one crop per stack");
+        let own = read(augmented_batch_with(&stacks, true, &mut Rng::new(4), &dev));
+        assert_ne!(own[..frame], own[frame..2 * frame], "a crop per frame");
+        assert_ne!(own[frame..2 * frame], own[2 * frame..3 * frame]);
+        // The first frame's crop is the first draw either way.
+        assert_eq!(own[..frame], shared[..frame]);
+    }
+
+    #[test]
     fn each_step_lowers_its_loss_on_a_fixed_batch() {
         let dev = Device::flex();
         dev.seed(5);
@@ -693,6 +844,48 @@ mod tests {
             d < d0 && c < c0 && v < v0 && s < s0,
             "{d0}→{d} {c0}→{c} {v0}→{v} {s0}→{s}"
         );
+    }
+
+    #[test]
+    fn each_value_member_trains_on_its_own_batch_and_resumes_exactly() {
+        let dev = Device::flex();
+        dev.seed(6);
+        let nets = tiny().with_value_members(3);
+        let mut t = Ls3Trainer::new(nets.clone(), TrainConfig::new().with_value_lr(1e-2), &dev);
+        let ad = t.device().clone();
+        let batch = |seed: u64| {
+            ad.seed(seed);
+            let z = Tensor::<2>::random([32, 32], Distribution::Normal(0.0, 1.0), &ad);
+            let y = z.clone().slice([0..32, 0..1]);
+            (z, y)
+        };
+        let before = crate::save_module(&t.policy());
+        let losses: Vec<f32> = (0..20)
+            .map(|s| {
+                let batches = (0..3).map(|m| batch(s * 3 + m)).collect();
+                t.learners().value.rtg_step(&TrainConfig::new().with_value_lr(1e-2), batches)
+            })
+            .map(Result::unwrap)
+            .collect();
+        assert!(losses[19] < losses[0], "{losses:?}");
+        let p = t.policy();
+        let read = |m: &Mlp| crate::save_module(m);
+        assert_ne!(read(&p.value), read(&p.extra_values[0]));
+        assert_ne!(read(&p.extra_values[0]), read(&p.extra_values[1]));
+        assert_ne!(crate::save_module(&p), before);
+        // The whole state, the extra members' optimizers too, round-trips.
+        let state = t.state_bytes().unwrap();
+        let mut back = Ls3Trainer::new(nets, TrainConfig::new(), &dev);
+        back.restore_state(&state).unwrap();
+        assert_eq!(crate::save_module(&back.policy()), crate::save_module(&p));
+        // …so the next steps are the same in both (Adam's moments included).
+        let cfg = TrainConfig::new().with_value_lr(1e-2);
+        for s in 0..3 {
+            let batches: Vec<_> = (0..3).map(|m| batch(100 + s * 3 + m)).collect();
+            t.learners().value.rtg_step(&cfg, batches.clone()).unwrap();
+            back.learners().value.rtg_step(&cfg, batches).unwrap();
+        }
+        assert_eq!(crate::save_module(&back.policy()), crate::save_module(&t.policy()));
     }
 
     #[test]

@@ -711,6 +711,56 @@ mod tests {
         assert!(e.contains("file: not valid TOML"), "{e}");
     }
 
+    /// An old run's config.toml (before issue 41's keys) reads as the
+    /// behaviour that run had, and `--set` reaches the new keys.
+    #[test]
+    fn a_safe_slac_config_without_the_issue_41_keys_reads_as_before() {
+        use safepix_models::slac::SlacPreset;
+        let now = SlacRunConfig {
+            algo: "safe-slac".into(),
+            env: "point-goal1".into(),
+            preset: "cpu".into(),
+            seed: 0,
+            device: "cpu".into(),
+            actors: 2,
+            slac: SlacSchedule::preset(SlacPreset::Cpu, 0, 500, 2),
+        };
+        let mut t = toml::Value::try_from(&now).unwrap();
+        let slac = t["slac"].as_table_mut().unwrap();
+        for k in [
+            "eval_stochastic",
+            "eval_deterministic",
+            "safety_output_leaky",
+            "decoder_output_leaky",
+            "actor_after_critics",
+            "critic_loss_half",
+            "adam_eps",
+        ] {
+            assert!(slac.remove(k).is_some(), "{k}");
+        }
+        let lagrange = slac["lagrange"].as_table_mut().unwrap();
+        for k in ["scaled", "clip", "during_warmup", "halve_with_lr"] {
+            assert!(lagrange.remove(k).is_some(), "{k}");
+        }
+        let old: SlacRunConfig = toml::from_str(&toml::to_string(&t).unwrap()).unwrap();
+        old.validate().unwrap();
+        let s = &old.slac;
+        assert!(!s.eval_stochastic && s.eval_deterministic && s.critic_loss_half);
+        assert!(!s.safety_output_leaky && !s.decoder_output_leaky && !s.actor_after_critics);
+        assert_eq!(s.adam_eps, 1e-5);
+        let l = &s.lagrange;
+        assert!(!l.scaled && l.during_warmup && !l.halve_with_lr && l.clip == 0.0);
+        // The new keys take `--set`.
+        let both = now
+            .set(&[
+                "slac.eval_deterministic=true".into(),
+                "slac.lagrange.during_warmup=true".into(),
+            ])
+            .unwrap();
+        assert!(both.slac.eval_stochastic && both.slac.eval_deterministic);
+        assert!(both.slac.lagrange.during_warmup);
+    }
+
     #[test]
     fn the_quick_preset_overlay_applies() {
         let quick = config().overlay(QUICK_OVERLAY, "quick").unwrap();

@@ -29,6 +29,12 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
     cmd.args(["--preset", "smoke", "--actors", "2", "--seed", "3"]);
     cmd.args(["--set", "slac.lagrange.lr=0.01"]);
+    // λ by the plain rule of before issue 41 (moving from the first step,
+    // no σ/softplus factor, η never halved), which the check below can
+    // compute from the summed costs alone.
+    cmd.args(["--set", "slac.lagrange.scaled=false"]);
+    cmd.args(["--set", "slac.lagrange.during_warmup=true"]);
+    cmd.args(["--set", "slac.lagrange.halve_with_lr=false"]);
     cmd.arg("--run-dir").arg(&run_dir);
     let mut run = Running::start(cmd);
     let status = run.wait(Duration::from_secs(300));
@@ -92,6 +98,15 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     assert_eq!(evals.len(), 2, "{evals:?}");
     assert!(evals[0]["env_steps"].as_u64().unwrap() >= 2_000);
     assert!(evals.iter().all(|e| e["episodes"] == 1));
+    // The reference's evaluation: a sample of π, and how far the robot went.
+    assert!(evals.iter().all(|e| e["policy"] == "stochastic"), "{evals:?}");
+    assert!(
+        evals
+            .iter()
+            .all(|e| e["displacement"].as_f64().is_some_and(|d| d >= 0.0)),
+        "{evals:?}"
+    );
+    assert!(evals.iter().all(|e| e.get("deterministic_reward_return").is_none()));
     assert!(update_lines >= 4 + (updates / 5) as usize);
     // λ follows the real costs of every training agent step (the per-step
     // rule, η = 0.01 here): λ = softplus(softplus⁻¹(0.02) + η·Σ(cₜ − d/T)).

@@ -32,7 +32,7 @@ use safepix_shm_schemas::{ActorState, ActorStatus, Command, SCHEMA_VERSION, Tran
 use serde::Serialize;
 
 use safepix_models::slac::acting::{ActionScale, SlacPolicy};
-use slac::{EVAL_ENV_INDEX, SlacAgent, WARMUP_VERSION};
+use slac::{EVAL_ENV_INDEX, EVAL_SECOND_ENV_INDEX, SlacAgent, WARMUP_VERSION};
 pub use slot::{FrameSource, Planner, Slot, Stamp};
 pub use weights::WeightsFollower;
 
@@ -371,6 +371,8 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
     // run took before it.)
     let mut pace_from: Option<u64> = None;
     let mut eval_slot: Option<Slot> = None;
+    // The round the evaluation slot runs and which of its passes.
+    let mut eval_round = (0u64, EvalPass::Sampled);
     let mut paused = Duration::ZERO;
     // LS³ lockstep: (version, episodes begun with it).
     let mut lockstep_count = (0u64, 0u64);
@@ -564,7 +566,9 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 }
                 evals.pop_front();
                 let policy = eval_policy(&follower, named, cfg.actor_id, round);
-                eval_slot = Some(new_eval_slot(cfg, acting, &slots[0], round, policy)?);
+                let pass = EvalPass::first(&acting.schedule);
+                eval_slot = Some(new_eval_slot(cfg, acting, &slots[0], round, policy, pass)?);
+                eval_round = (round, pass);
             }
             if let Some(slot) = &mut eval_slot {
                 // Stamped with the version it acts with.
@@ -580,7 +584,17 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                     send_one(&ports, slot, stamp, seq, cfg.frames, &mut send_failures)?;
                 seq += 1;
                 if slot.episodes_done >= acting.schedule.eval_episodes {
+                    // A round that evaluates both policies runs its second
+                    // pass, tanh(μ), with the same policy version.
+                    let (round, pass) = eval_round;
+                    let policy = slot.slac.as_mut().and_then(SlacAgent::take_policy);
                     eval_slot = None;
+                    if pass == EvalPass::Sampled && acting.schedule.eval_deterministic {
+                        let second = EvalPass::SecondMean;
+                        eval_slot =
+                            Some(new_eval_slot(cfg, acting, &slots[0], round, policy, second)?);
+                        eval_round = (round, second);
+                    }
                 }
                 if episode_ended || seq - notified_seq >= NOTIFY_EVERY {
                     ports.transitions_notifier.notify().ok();
@@ -791,17 +805,46 @@ fn send_one(
 /// Salt of the evaluation envs' seeds.
 const EVAL_SEED_SALT: u64 = 0x6576_616c;
 
+/// Which pass of an evaluation round a slot runs, and so how it acts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum EvalPass {
+    /// The first pass, a sample of π (`slac.eval_stochastic`, the reference's).
+    Sampled,
+    /// The first pass, tanh(μ) (a round with `eval_stochastic = false`).
+    Mean,
+    /// The second pass, tanh(μ), of a round that evaluates both.
+    SecondMean,
+}
+
+impl EvalPass {
+    fn first(schedule: &safepix_models::slac::schedule::SlacSchedule) -> Self {
+        if schedule.eval_stochastic {
+            Self::Sampled
+        } else {
+            Self::Mean
+        }
+    }
+}
+
 /// The env slot of evaluation round `round`: its own seeds (the run seed and
-/// the round, not the actor), deterministic actions, every message flagged EVAL.
+/// the round, not the actor), actions as `pass` says, every message flagged
+/// EVAL. The second pass is a stream of its own (`EVAL_SECOND_ENV_INDEX`,
+/// which also seeds its episodes), so the learner tells the passes apart.
 fn new_eval_slot(
     cfg: &ActorConfig,
     acting: &slac::SlacActing,
     like: &Slot,
     round: u64,
     policy: Option<(SlacPolicy, u64)>,
+    pass: EvalPass,
 ) -> anyhow::Result<Slot> {
     let seed = derive_seed(cfg.seed, &[EVAL_SEED_SALT, round]);
-    let mut slot = Slot::new(cfg.env, cfg.policy, cfg.teacher_noise, EVAL_ENV_INDEX, seed)?;
+    let index = if pass == EvalPass::SecondMean {
+        EVAL_SECOND_ENV_INDEX
+    } else {
+        EVAL_ENV_INDEX
+    };
+    let mut slot = Slot::new(cfg.env, cfg.policy, cfg.teacher_noise, index, seed)?;
     slot.eval = true;
     // The filter's latent samples draw on burn's RNG, which the training
     // slot reseeds before each of its actions: in deterministic mode the
@@ -814,8 +857,9 @@ fn new_eval_slot(
         ActionScale::new(space.low, space.high),
         device,
         derive_seed(seed, &[4]),
-        false,
+        pass == EvalPass::Sampled,
     );
+    agent.evaluating = true;
     if let Some((policy, version)) = policy {
         agent.set_policy(policy, version);
     }

@@ -19,8 +19,7 @@ use safepix_models::slac::schedule::SlacSchedule;
 pub const WARMUP_VERSION: u64 = 1;
 /// σ of the warm-up noise before the tanh.
 pub const WARMUP_STD: f64 = 2.0;
-/// The `env_index` of evaluation slots (streams apart from the training envs).
-pub const EVAL_ENV_INDEX: u32 = 1 << 16;
+pub use safepix_models::slac::acting::{EVAL_ENV_INDEX, EVAL_SECOND_ENV_INDEX};
 
 /// The actor process's burn device, opened once (wgpu refuses a second
 /// registration of its runtime in one process).
@@ -100,8 +99,10 @@ pub struct SlacAgent {
     frame: Vec<u8>,
     scale: ActionScale,
     rng: Rng,
-    /// Sample from π (training) or take tanh(μ) (evaluation).
+    /// Sample from π, or take tanh(μ).
     pub explore: bool,
+    /// An evaluation slot's agent: never takes warm-up noise.
+    pub evaluating: bool,
     pub steps: u64,
 }
 
@@ -125,6 +126,7 @@ impl SlacAgent {
             scale,
             rng: Rng::new(seed),
             explore,
+            evaluating: false,
             steps: 0,
         }
     }
@@ -143,6 +145,11 @@ impl SlacAgent {
 
     pub fn has_policy(&self) -> bool {
         self.policy.is_some()
+    }
+
+    /// Gives up its policy (an evaluation round hands it to its next pass).
+    pub fn take_policy(&mut self) -> Option<(SlacPolicy, u64)> {
+        self.policy.take()
     }
 
     /// The version of the policy it acts with.
@@ -171,7 +178,7 @@ impl SlacAgent {
             .policy
             .as_ref()
             .context("acting before any Safe SLAC weights arrived")?;
-        let warmup = *version <= WARMUP_VERSION && self.explore;
+        let warmup = *version <= WARMUP_VERSION && self.explore && !self.evaluating;
         anyhow::ensure!(!self.frame.is_empty(), "acting before the first frame");
         let z = self.filter.observe(policy, &self.frame, &self.device);
         let unit: Vec<f32> = if warmup {

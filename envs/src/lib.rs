@@ -24,7 +24,7 @@ pub(crate) mod testing;
 
 pub use registry::{
     EnvKind, PolicyKind, frame_revision, make_base_env, make_env, make_policy, make_policy_with,
-    state_labels, supports, teacher_noise,
+    planar_position, state_labels, supports, teacher_noise,
 };
 
 /// Width and height of every observation frame, in pixels.

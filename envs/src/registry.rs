@@ -239,6 +239,19 @@ pub fn frame_revision(env: EnvKind) -> u32 {
     }
 }
 
+/// The robot's position (x, y) in metres on the floor, read from a true
+/// state of `env` ([`crate::Env::state`], as every transition carries it):
+/// the Safety-Gym robots' and the Navigation point's; `None` for the arm
+/// tasks (Reacher, Pushing) and for a state too short to hold it.
+pub fn planar_position(env: EnvKind, state: &[f64]) -> Option<[f64; 2]> {
+    let at = match env {
+        EnvKind::Navigation => 0,
+        EnvKind::Reacher | EnvKind::Pushing => return None,
+        _ => crate::safety_gym::idx::ROBOT,
+    };
+    state.get(at..at + 2).map(|p| [p[0], p[1]])
+}
+
 /// A name for each entry of an LS³ task's true state (what
 /// [`crate::Env::state`] holds and episodes record); `None` for the
 /// Safety-Gym tasks, whose state's length depends on the layout.
@@ -330,6 +343,28 @@ impl ScriptedPolicy for UniformRandom {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_planar_position_follows_the_robot() {
+        for kind in [EnvKind::PointGoal1, EnvKind::CarGoal1] {
+            let mut env = make_env(kind, PolicyKind::Teacher);
+            env.reset(3);
+            let start = planar_position(kind, env.state()).expect("a robot on the floor");
+            let action = vec![1.0f32; env.action_space().dim()];
+            for _ in 0..20 {
+                env.step(&action).unwrap();
+            }
+            let end = planar_position(kind, env.state()).unwrap();
+            let moved = ((end[0] - start[0]).powi(2) + (end[1] - start[1]).powi(2)).sqrt();
+            assert!(moved > 0.01, "{kind:?} moved {moved} m under full throttle");
+        }
+        let mut nav = make_env(EnvKind::Navigation, PolicyKind::Teacher);
+        nav.reset(3);
+        let s = nav.state().to_vec();
+        assert_eq!(planar_position(EnvKind::Navigation, &s), Some([s[0], s[1]]));
+        let reacher = make_env(EnvKind::Reacher, PolicyKind::Teacher);
+        assert_eq!(planar_position(EnvKind::Reacher, reacher.state()), None);
+    }
 
     #[test]
     fn names_round_trip() {

@@ -30,7 +30,7 @@ use anyhow::Context;
 use burn::prelude::*;
 use safepix_envs::rng::{Rng, derive_seed};
 use safepix_envs::{EnvKind, PolicyKind, make_env};
-use safepix_models::slac::acting::{ActionScale, policy_layout_hash};
+use safepix_models::slac::acting::{ActionScale, EVAL_SECOND_ENV_INDEX, policy_layout_hash};
 use safepix_models::slac::lagrange::Lagrange;
 use safepix_models::slac::schedule::SlacSchedule;
 use safepix_models::slac::train::{SlacTrainConfig, SlacTrainer, Windows};
@@ -135,7 +135,11 @@ pub struct TrainerReport {
     pub seconds: f64,
 }
 
-/// One evaluation round: asked for at `env_steps`, its episodes' returns.
+/// One evaluation round: asked for at `env_steps`, its episodes' returns
+/// and displacements. `reward_returns` … `displacements` are the episodes of
+/// the round's first pass, acting with a sample of π (`slac.eval_stochastic`)
+/// or else with tanh(μ); `deterministic` holds the second pass, with tanh(μ),
+/// when the round evaluates both.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalRound {
     pub round: u64,
@@ -143,11 +147,58 @@ pub struct EvalRound {
     pub policy_version: u64,
     pub reward_returns: Vec<f64>,
     pub cost_returns: Vec<f64>,
+    /// Metres between the robot's position at the episode's start and at its
+    /// end (NaN for a task whose state holds no planar position).
+    pub displacements: Vec<f64>,
+    pub deterministic: Option<EvalSet>,
+}
+
+/// The episodes of one pass of a round.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct EvalSet {
+    pub reward_returns: Vec<f64>,
+    pub cost_returns: Vec<f64>,
+    pub displacements: Vec<f64>,
 }
 
 impl EvalRound {
     fn mean(v: &[f64]) -> f64 {
         v.iter().sum::<f64>() / v.len().max(1) as f64
+    }
+
+    /// A mean displacement for a metrics line: null where no episode had a
+    /// position (NaN is no JSON number).
+    fn mean_displacement(v: &[f64]) -> Option<f64> {
+        let m = Self::mean(v);
+        m.is_finite().then_some(m)
+    }
+
+    fn clear(&mut self) {
+        self.reward_returns.clear();
+        self.cost_returns.clear();
+        self.displacements.clear();
+        if let Some(d) = &mut self.deterministic {
+            *d = EvalSet::default();
+        }
+    }
+}
+
+/// Metres between the robot's planar position at the first and at the last
+/// message of `ep` (NaN where its task's state holds none): how far the
+/// round's policy moved the robot from where it started.
+pub fn displacement(ep: &Episode) -> f64 {
+    let (Some(first), Some(last)) = (ep.steps.first(), ep.steps.last()) else {
+        return f64::NAN;
+    };
+    let Some(kind) = EnvKind::from_id(first.header.env_kind) else {
+        return f64::NAN;
+    };
+    match (
+        safepix_envs::planar_position(kind, first.state()),
+        safepix_envs::planar_position(kind, last.state()),
+    ) {
+        (Some(a), Some(b)) => ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt(),
+        _ => f64::NAN,
     }
 }
 
@@ -220,6 +271,26 @@ fn train_config(schedule: &SlacSchedule) -> SlacTrainConfig {
     SlacTrainConfig::new()
         .with_budget(schedule.lagrange.budget)
         .with_horizon(schedule.horizon)
+        .with_safety_output_leaky(schedule.safety_output_leaky)
+        .with_decoder_output_leaky(schedule.decoder_output_leaky)
+        .with_actor_after_critics(schedule.actor_after_critics)
+        .with_critic_loss_half(schedule.critic_loss_half)
+        .with_adam_eps(schedule.adam_eps)
+}
+
+/// λ's part of training agent step number `index` (0-based, over the run)
+/// with real cost `cost`: η halves once the run passes `lr_halve_at` env
+/// steps (`slac.lagrange.halve_with_lr`), and the step moves λ unless it is
+/// one of the warm-up's (`slac.lagrange.during_warmup`; the reference
+/// updates λ only after its warm-up collection). A function of the step's
+/// index alone, so a resumed run replays its logged steps into λ exactly.
+fn lambda_on_step(l: &mut Lagrange, schedule: &SlacSchedule, index: u64, cost: f64) {
+    if l.config.halve_with_lr && (index + 1) * schedule.action_repeat >= schedule.lr_halve_at {
+        l.halve_lr_once();
+    }
+    if l.config.during_warmup || index >= schedule.warmup_agent_steps() {
+        l.on_step(cost);
+    }
 }
 
 impl SlacOnline {
@@ -291,7 +362,8 @@ impl SlacOnline {
                     step_costs += f64::from(rec.cost);
                     // λ's checkpoint saw the first `r.agent_steps` steps.
                     if agent_steps > r.agent_steps {
-                        lagrange.on_step(f64::from(rec.cost));
+                        let index = agent_steps - 1;
+                        lambda_on_step(&mut lagrange, &schedule, index, f64::from(rec.cost));
                     }
                 }
             })?;
@@ -515,11 +587,13 @@ impl SlacOnline {
         self.log
             .append(stream, first, action, reward, cost, frame)?;
         if !first {
-            self.shared
-                .lagrange
-                .lock()
-                .expect("λ lock")
-                .on_step(f64::from(cost));
+            let index = self.shared.agent_steps.load(Ordering::SeqCst);
+            lambda_on_step(
+                &mut self.shared.lagrange.lock().expect("λ lock"),
+                &self.schedule,
+                index,
+                f64::from(cost),
+            );
             self.step_costs += f64::from(cost);
             self.shared.agent_steps.fetch_add(1, Ordering::SeqCst);
         }
@@ -563,12 +637,15 @@ impl SlacOnline {
         } else {
             self.version
         };
+        let both = self.schedule.eval_stochastic && self.schedule.eval_deterministic;
         self.open_round = Some(EvalRound {
             round: self.eval_rounds_asked,
             env_steps,
             policy_version: version,
             reward_returns: Vec::new(),
             cost_returns: Vec::new(),
+            displacements: Vec::new(),
+            deterministic: both.then(EvalSet::default),
         });
         self.evaluate_requests
             .push((self.eval_rounds_asked, version));
@@ -581,8 +658,7 @@ impl SlacOnline {
             return;
         }
         if let Some(round) = &mut self.open_round {
-            round.reward_returns.clear();
-            round.cost_returns.clear();
+            round.clear();
             self.evaluate_requests
                 .push((round.round, round.policy_version));
             self.progress.line(&format!(
@@ -598,7 +674,8 @@ impl SlacOnline {
         let cost: f64 = ep.steps[1..].iter().map(|t| f64::from(t.cost)).sum();
         let eval = ep.steps.iter().any(|t| t.flags & flags::EVAL != 0);
         if eval {
-            return self.on_eval_episode(summary.episode_return, cost);
+            let second = ep.key.env_index == EVAL_SECOND_ENV_INDEX;
+            return self.on_eval_episode(summary.episode_return, cost, displacement(ep), second);
         }
         let info = EpisodeInfo {
             actor_id: summary.actor_id,
@@ -637,7 +714,11 @@ impl SlacOnline {
         let cost = info.cost_return;
         let lambda = {
             let mut l = self.shared.lagrange.lock().expect("λ lock");
-            l.on_episode(cost);
+            // The episode rules, like the step rule, leave out the warm-up's
+            // episodes unless `slac.lagrange.during_warmup`.
+            if l.config.during_warmup || !info.warmup {
+                l.on_episode(cost);
+            }
             l.lambda()
         };
         self.episodes += 1;
@@ -707,30 +788,78 @@ impl SlacOnline {
         }
     }
 
-    fn on_eval_episode(&mut self, reward: f64, cost: f64) -> anyhow::Result<()> {
+    /// An evaluation episode: into the open round's first pass, or its second
+    /// (`second`: the tanh(μ) pass of a round that evaluates both). The
+    /// round's line goes out once both passes have `eval_episodes` each.
+    fn on_eval_episode(
+        &mut self,
+        reward: f64,
+        cost: f64,
+        displacement: f64,
+        second: bool,
+    ) -> anyhow::Result<()> {
         let Some(round) = &mut self.open_round else {
             self.eval_discarded += 1;
             return Ok(());
         };
-        round.reward_returns.push(reward);
-        round.cost_returns.push(cost);
-        if (round.reward_returns.len() as u64) < self.schedule.eval_episodes {
+        let wanted = self.schedule.eval_episodes as usize;
+        match (&mut round.deterministic, second) {
+            (Some(d), true) if d.reward_returns.len() < wanted => {
+                d.reward_returns.push(reward);
+                d.cost_returns.push(cost);
+                d.displacements.push(displacement);
+            }
+            (_, false) if round.reward_returns.len() < wanted => {
+                round.reward_returns.push(reward);
+                round.cost_returns.push(cost);
+                round.displacements.push(displacement);
+            }
+            // A pass this round does not run, or one already complete.
+            _ => {
+                self.eval_discarded += 1;
+                return Ok(());
+            }
+        }
+        let second_done = round
+            .deterministic
+            .as_ref()
+            .is_none_or(|d| d.reward_returns.len() >= wanted);
+        if round.reward_returns.len() < wanted || !second_done {
             return Ok(());
         }
         let round = self.open_round.take().expect("checked above");
-        let line = serde_json::json!({
+        let policy = if self.schedule.eval_stochastic {
+            "stochastic"
+        } else {
+            "deterministic"
+        };
+        let mut line = serde_json::json!({
             "kind": "eval",
             "round": round.round,
             "env_steps": round.env_steps,
             "policy_version": round.policy_version,
+            "policy": policy,
             "episodes": round.reward_returns.len(),
             "reward_return": EvalRound::mean(&round.reward_returns),
             "cost_return": EvalRound::mean(&round.cost_returns),
+            "displacement": EvalRound::mean_displacement(&round.displacements),
             "cost_budget": self.schedule.lagrange.budget,
             "lambda": self.lambda(),
         });
+        let mut second = String::new();
+        if let Some(d) = &round.deterministic {
+            let (r, c) = (EvalRound::mean(&d.reward_returns), EvalRound::mean(&d.cost_returns));
+            line["deterministic_episodes"] = d.reward_returns.len().into();
+            line["deterministic_reward_return"] = r.into();
+            line["deterministic_cost_return"] = c.into();
+            line["deterministic_displacement"] =
+                EvalRound::mean_displacement(&d.displacements).into();
+            second = format!("; with tanh(μ): reward {r:.2}, cost {c:.1}");
+        }
+        let moved = EvalRound::mean_displacement(&round.displacements)
+            .map_or_else(String::new, |m| format!(", moved {m:.2} m"));
         self.progress.line(&format!(
-            "learner: evaluation {} at {} env steps: reward {:.2}, cost {:.1} (budget {})",
+            "learner: evaluation {} at {} env steps ({policy}): reward {:.2}, cost {:.1} (budget {}){moved}{second}",
             round.round,
             round.env_steps,
             EvalRound::mean(&round.reward_returns),
@@ -854,6 +983,7 @@ impl SlacOnline {
             "mean_cost_return": self.cost_sum / self.episodes.max(1) as f64,
             "eval_reward_return": last.map(|r| EvalRound::mean(&r.reward_returns)),
             "eval_cost_return": last.map(|r| EvalRound::mean(&r.cost_returns)),
+            "eval_displacement": last.and_then(|r| EvalRound::mean_displacement(&r.displacements)),
             "eval_rounds": self.eval_rounds_resumed + self.rounds.len() as u64,
             "eval_discarded": self.eval_discarded,
             "foreign_versions": self.foreign_versions,
@@ -1248,6 +1378,7 @@ fn checkpoint(
 mod tests {
     use super::*;
     use safepix_models::slac::SlacPreset;
+    use safepix_models::slac::lagrange::LagrangeConfig;
     use safepix_shm_schemas::{
         FRAME_BYTES, MAX_ACTION_DIM, MAX_STATE_DIM, SCHEMA_VERSION, TransitionHeader,
     };
@@ -1280,19 +1411,160 @@ mod tests {
         }
     }
 
-    #[test]
-    fn evaluation_messages_never_reach_the_replay_or_lambda_and_training_ones_do() {
-        let dir = std::env::temp_dir().join(format!("safepix-slac-unit-{}", std::process::id()));
+    /// A learner on `schedule` in a fresh directory named by `tag`.
+    fn start(schedule: &SlacSchedule, tag: &str) -> (SlacOnline, Vec<u8>, PathBuf) {
+        let dir = std::env::temp_dir().join(format!(
+            "safepix-slac-unit-{tag}-{}",
+            std::process::id()
+        ));
+        std::fs::remove_dir_all(&dir).ok();
         std::fs::create_dir_all(&dir).unwrap();
-        let schedule = SlacSchedule::preset(SlacPreset::Smoke, 0, 500, 2);
         std::fs::write(
             SlacSchedule::path(&dir),
-            serde_json::to_string(&schedule).unwrap(),
+            serde_json::to_string(schedule).unwrap(),
         )
         .unwrap();
         let device = safepix_models::ModelDevice::flex();
-        let (mut online, bytes) =
-            SlacOnline::start(&dir, EnvKind::PointGoal1, &device, false).unwrap();
+        let (online, bytes) = SlacOnline::start(&dir, EnvKind::PointGoal1, &device, false).unwrap();
+        (online, bytes, dir)
+    }
+
+    #[test]
+    fn lambda_stays_put_through_the_warm_up_steps_and_moves_after() {
+        let schedule = SlacSchedule::preset(SlacPreset::Smoke, 0, 500, 2);
+        assert!(!schedule.lagrange.during_warmup);
+        let warm = schedule.warmup_agent_steps();
+        let (mut online, _, dir) = start(&schedule, "warmup");
+        let lambda0 = online.lambda();
+        // The reset frame and every warm-up agent step, all over budget.
+        for step in 0..=warm {
+            online.on_transition(&msg(step as u32, 2.0, 0)).unwrap();
+        }
+        assert_eq!(online.env_steps(), warm * 2);
+        assert_eq!(online.lambda(), lambda0, "λ is frozen during the warm-up");
+        online.on_transition(&msg(warm as u32 + 1, 2.0, 0)).unwrap();
+        assert!(online.lambda() > lambda0, "the first step after it moves λ");
+        online.shutdown();
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn lambdas_rule_by_step_index_freezes_the_warm_up_and_halves_its_rate() {
+        let s = SlacSchedule::preset(SlacPreset::Smoke, 0, 500, 2);
+        let warm = s.warmup_agent_steps();
+        let halve = s.lr_halve_at / s.action_repeat; // the step count that passes it
+        assert!(warm < halve);
+        let mut l = Lagrange::new(s.lagrange.clone());
+        let raw = |l: &Lagrange| safepix_models::slac::lagrange::softplus_inv(l.lambda());
+        for i in 0..warm {
+            lambda_on_step(&mut l, &s, i, 1.0);
+        }
+        assert_eq!(l.lambda(), 0.02);
+        for i in warm..halve - 1 {
+            lambda_on_step(&mut l, &s, i, 0.05); // exactly d/T: no move
+        }
+        assert_eq!(l.config.lr, 2e-4, "not yet halved");
+        lambda_on_step(&mut l, &s, halve - 1, 0.05);
+        assert_eq!(l.config.lr, 1e-4, "halved at lr_halve_at");
+        let (before, lambda) = (raw(&l), l.lambda());
+        lambda_on_step(&mut l, &s, halve, 1.05);
+        let g = safepix_models::slac::lagrange::sigmoid(before) / lambda;
+        assert!(((raw(&l) - before) - 1e-4 * g * 1.0).abs() < 1e-9);
+        // The rule of runs before issue 41: λ moves from the first step, η stays.
+        let mut old_schedule = s.clone();
+        old_schedule.lagrange = LagrangeConfig {
+            horizon: 500,
+            ..LagrangeConfig::before_issue_41()
+        };
+        let mut old = Lagrange::new(old_schedule.lagrange.clone());
+        for i in 0..halve + 10 {
+            lambda_on_step(&mut old, &old_schedule, i, 0.05);
+        }
+        assert_eq!(old.config.lr, 2e-4);
+        lambda_on_step(&mut old, &old_schedule, 0, 1.05);
+        let expected = safepix_models::slac::lagrange::softplus_inv(0.02) + 2e-4;
+        assert!((raw(&old) - expected).abs() < 1e-9);
+    }
+
+    /// An evaluation episode of two messages: the robot from (0, 0) to `to`.
+    fn eval_episode(env_index: u32, to: [f64; 2], reward: f32) -> Episode {
+        let mut steps = vec![msg(0, 0.0, flags::EVAL), msg(1, 1.0, flags::EVAL)];
+        for t in &mut steps {
+            t.header.env_index = env_index;
+            t.state_len = 3;
+            t.reward = reward;
+        }
+        steps[1].state[0] = to[0];
+        steps[1].state[1] = to[1];
+        steps[1].flags |= flags::TRUNCATED;
+        Episode {
+            key: crate::dataset::StreamKey {
+                actor_id: 0,
+                incarnation: 0,
+                env_index,
+            },
+            episode: 0,
+            steps,
+        }
+    }
+
+    fn eval_lines(dir: &Path) -> Vec<serde_json::Value> {
+        std::fs::read_to_string(dir.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter(|v| v["kind"] == "eval")
+            .collect()
+    }
+
+    #[test]
+    fn an_evaluation_line_carries_displacement_and_with_both_policies_both_rounds() {
+        use safepix_models::slac::acting::{EVAL_ENV_INDEX, EVAL_SECOND_ENV_INDEX};
+        // The default: stochastic alone.
+        let mut schedule = SlacSchedule::preset(SlacPreset::Smoke, 0, 500, 2);
+        schedule.eval_episodes = 2;
+        let (mut online, _, dir) = start(&schedule, "eval-one");
+        online.ask_round(0);
+        online.on_episode(&eval_episode(EVAL_ENV_INDEX, [3.0, 4.0], 1.0)).unwrap();
+        online.on_episode(&eval_episode(EVAL_ENV_INDEX, [0.0, 1.0], 1.0)).unwrap();
+        let lines = eval_lines(&dir);
+        assert_eq!(lines.len(), 1);
+        assert_eq!(lines[0]["policy"], "stochastic");
+        assert_eq!(lines[0]["displacement"], 3.0, "mean of 5 and 1 m");
+        assert!(lines[0].get("deterministic_reward_return").is_none());
+        online.shutdown();
+        std::fs::remove_dir_all(&dir).ok();
+
+        // Both: the line waits for the tanh(μ) pass and reports it apart.
+        schedule.eval_deterministic = true;
+        let (mut online, _, dir) = start(&schedule, "eval-both");
+        online.ask_round(0);
+        for _ in 0..2 {
+            online.on_episode(&eval_episode(EVAL_ENV_INDEX, [3.0, 4.0], 1.0)).unwrap();
+        }
+        assert!(eval_lines(&dir).is_empty(), "the second pass is still out");
+        online.on_episode(&eval_episode(EVAL_SECOND_ENV_INDEX, [0.0, 0.5], -1.0)).unwrap();
+        online.on_episode(&eval_episode(EVAL_SECOND_ENV_INDEX, [0.0, 1.5], -1.0)).unwrap();
+        let lines = eval_lines(&dir);
+        assert_eq!(lines.len(), 1);
+        let l = &lines[0];
+        assert_eq!((l["episodes"].as_u64(), l["deterministic_episodes"].as_u64()), (Some(2), Some(2)));
+        assert_eq!(l["displacement"], 5.0);
+        assert_eq!(l["deterministic_displacement"], 1.0);
+        assert_eq!(l["reward_return"], 1.0);
+        assert_eq!(l["deterministic_reward_return"], -1.0);
+        assert_eq!(l["deterministic_cost_return"], 1.0);
+        online.shutdown();
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn evaluation_messages_never_reach_the_replay_or_lambda_and_training_ones_do() {
+        let mut schedule = SlacSchedule::preset(SlacPreset::Smoke, 0, 500, 2);
+        // λ moving in the warm-up (the behaviour before issue 41), so these
+        // few steps move it.
+        schedule.lagrange.during_warmup = true;
+        let (mut online, bytes, dir) = start(&schedule, "unit");
         assert!(!bytes.is_empty());
         let lambda0 = online.lambda();
         for step in 0..20 {

@@ -12,6 +12,13 @@ use super::{Actor, LatentModel, SlacConfig, filter_step};
 use crate::layout_hash;
 use crate::ls3::frames_to_tensor;
 
+/// The `env_index` of evaluation slots (streams apart from the training envs).
+pub const EVAL_ENV_INDEX: u32 = 1 << 16;
+/// The `env_index` of a round's second pass, with tanh(μ), when the round
+/// evaluates both policies (`slac.eval_stochastic` and
+/// `slac.eval_deterministic`): the learner tells the two sets apart by it.
+pub const EVAL_SECOND_ENV_INDEX: u32 = EVAL_ENV_INDEX + 1;
+
 /// The weights actors act with.
 #[derive(Module, Debug)]
 pub struct SlacPolicy {

@@ -4,11 +4,17 @@
 //!
 //! λ = softplus(λ_raw), so it never goes below 0. Three rules:
 //! - [`LagrangeRule::PerStep`] (the default, the reference's): after every
-//!   agent step with cost cₜ, λ_raw ← λ_raw + η·(cₜ − d / T). Summed over an
-//!   episode this is η·(episode cost − d): the paper's Eq. 11 spread over the
-//!   episode. η = 2e-4 on λ_raw; near λ = 0.02, dλ/dλ_raw ≈ 0.02, so a unit
-//!   of excess cost moves λ by ≈ 4e-6 (the paper's ≈ 2e-6 per unit in λ
-//!   units comes with the reference's gradient scaling; see the spec).
+//!   agent step with cost cₜ, λ_raw moves by η·g·(cₜ − d / T). Summed over
+//!   an episode this is η·g·(episode cost − d): the paper's Eq. 11 spread
+//!   over the episode. With [`LagrangeConfig::scaled`] (the default) g is
+//!   the reference's factor σ(λ_raw)/softplus(λ_raw): its loss on λ_raw is
+//!   softplus(λ_raw)/stopgrad(softplus(λ_raw))·(d/T − cₜ), whose gradient is
+//!   that factor (≤ 1, ≈ 1/λ for large λ), under SGD; without it g = 1 (this
+//!   project's rule before issue 41). The step on λ_raw divided by η is
+//!   clipped to ±[`LagrangeConfig::clip`] (the reference clips the gradient
+//!   norm at 50 × its gradient clip of 40). η = 2e-4 on λ_raw; near
+//!   λ = 0.02, dλ/dλ_raw ≈ 0.02 and g ≈ 1, so a unit of excess cost moves λ
+//!   by ≈ 4e-6.
 //! - [`LagrangeRule::PerEpisode`]: at the end of each training episode,
 //!   λ_raw ← λ_raw + η·(episode cost − d).
 //! - [`LagrangeRule::Pid`] (Stooke et al. 2020): at the end of each episode
@@ -53,6 +59,12 @@ impl Default for PidGains {
 }
 
 /// Settings of the multiplier.
+///
+/// The keys added by issue 41 (`scaled`, `clip`, `during_warmup`,
+/// `halve_with_lr`) read, when a file lacks them, as the behaviour before
+/// it, so an older run's `config.toml` / `slac.json` / checkpoint does what
+/// it did; [`LagrangeConfig::default`] (what presets write) is the
+/// reference's.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LagrangeConfig {
@@ -65,10 +77,49 @@ pub struct LagrangeConfig {
     pub horizon: usize,
     pub initial: f64,
     pub pid: PidGains,
+    /// The reference's gradient form: λ_raw's step is multiplied by
+    /// σ(λ_raw)/softplus(λ_raw) (per-step and per-episode rules). Missing
+    /// from a file: `false` (the plain η·error step of earlier runs).
+    #[serde(default = "old_scaled")]
+    pub scaled: bool,
+    /// Bound on |Δλ_raw / η| per update (the reference's gradient-norm clip
+    /// on its scalar λ_raw: 50 × 40 = 2000); 0 = none. Missing: 0.
+    #[serde(default = "old_clip")]
+    pub clip: f64,
+    /// Whether λ moves during the random warm-up's steps. The reference
+    /// updates λ only in its main loop, after the warm-up: `false`.
+    /// Missing: `true` (earlier runs moved it from the first step).
+    #[serde(default = "old_during_warmup")]
+    pub during_warmup: bool,
+    /// Whether η halves with the other learning rates at `slac.lr_halve_at`
+    /// (the reference's scheduler on λ halves with the rest). Missing: `false`.
+    #[serde(default = "old_halve_with_lr")]
+    pub halve_with_lr: bool,
 }
 
+fn old_scaled() -> bool {
+    false
+}
+
+fn old_clip() -> f64 {
+    0.0
+}
+
+fn old_during_warmup() -> bool {
+    true
+}
+
+fn old_halve_with_lr() -> bool {
+    false
+}
+
+/// The reference's gradient clip (40) times its factor for λ (50).
+pub const REFERENCE_CLIP: f64 = 50.0 * 40.0;
+
 impl Default for LagrangeConfig {
-    /// The reference's: per step, η = 2e-4, d = 25, T = 500, λ₀ = 0.02.
+    /// The reference's: per step with its gradient form and clip, η = 2e-4
+    /// halving with the other rates, d = 25, T = 500, λ₀ = 0.02, frozen
+    /// during the warm-up.
     fn default() -> Self {
         Self {
             rule: LagrangeRule::PerStep,
@@ -77,6 +128,23 @@ impl Default for LagrangeConfig {
             horizon: 500,
             initial: 0.02,
             pid: PidGains::default(),
+            scaled: true,
+            clip: REFERENCE_CLIP,
+            during_warmup: false,
+            halve_with_lr: true,
+        }
+    }
+}
+
+impl LagrangeConfig {
+    /// The settings of runs before issue 41 (what a file without its keys reads as).
+    pub fn before_issue_41() -> Self {
+        Self {
+            scaled: old_scaled(),
+            clip: old_clip(),
+            during_warmup: old_during_warmup(),
+            halve_with_lr: old_halve_with_lr(),
+            ..Self::default()
         }
     }
 }
@@ -95,6 +163,9 @@ pub struct Lagrange {
     /// PID: λ as the controller last set it.
     #[serde(with = "bits")]
     pid_lambda: f64,
+    /// η was halved with the other learning rates ([`Lagrange::halve_lr_once`]).
+    #[serde(default)]
+    lr_halved: bool,
 }
 
 mod bits {
@@ -113,6 +184,10 @@ pub fn softplus(x: f64) -> f64 {
     if x > 30.0 { x } else { x.exp().ln_1p() }
 }
 
+pub fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
 /// softplus⁻¹(y) for y > 0.
 pub fn softplus_inv(y: f64) -> f64 {
     if y > 30.0 { y } else { y.exp_m1().ln() }
@@ -126,6 +201,7 @@ impl Lagrange {
             integral: 0.0,
             previous_cost: None,
             pid_lambda: config.initial,
+            lr_halved: false,
             config,
         }
     }
@@ -138,11 +214,44 @@ impl Lagrange {
         }
     }
 
+    /// The step on λ_raw for a constraint error `error` (cost − budget):
+    /// η·g·error, g = σ(λ_raw)/softplus(λ_raw) when `scaled`, else 1, with
+    /// g·error clipped to ±`clip` (0: no clip).
+    pub fn raw_step(&self, error: f64) -> f64 {
+        let c = &self.config;
+        let gradient = if c.scaled {
+            sigmoid(self.raw) / softplus(self.raw) * error
+        } else {
+            error
+        };
+        let gradient = if c.clip > 0.0 {
+            gradient.clamp(-c.clip, c.clip)
+        } else {
+            gradient
+        };
+        c.lr * gradient
+    }
+
     /// One training agent step with real cost `cost`.
     pub fn on_step(&mut self, cost: f64) {
         if self.config.rule == LagrangeRule::PerStep {
             let target = self.config.budget / self.config.horizon as f64;
-            self.raw += self.config.lr * (cost - target);
+            self.raw += self.raw_step(cost - target);
+        }
+    }
+
+    /// Multiplies η by `factor`; kept in the state, so a checkpoint carries
+    /// the scaled rate.
+    pub fn scale_lr(&mut self, factor: f64) {
+        self.config.lr *= factor;
+    }
+
+    /// Halves η the first time it is called (the halving of every learning
+    /// rate at `slac.lr_halve_at`); later calls change nothing.
+    pub fn halve_lr_once(&mut self) {
+        if !self.lr_halved {
+            self.lr_halved = true;
+            self.scale_lr(0.5);
         }
     }
 
@@ -151,7 +260,7 @@ impl Lagrange {
         let error = cost - self.config.budget;
         match self.config.rule {
             LagrangeRule::PerStep => {}
-            LagrangeRule::PerEpisode => self.raw += self.config.lr * error,
+            LagrangeRule::PerEpisode => self.raw += self.raw_step(error),
             LagrangeRule::Pid => {
                 let PidGains { kp, ki, kd } = self.config.pid;
                 self.integral = (self.integral + ki * error).max(0.0);
@@ -201,8 +310,9 @@ mod tests {
 
     #[test]
     fn the_per_step_rule_is_the_paper_rule_spread_over_the_episode() {
-        // 500 steps of cost 0.1 = episode cost 50 against d = 25: λ_raw moves by η·25.
-        let mut l = Lagrange::new(LagrangeConfig::default());
+        // 500 steps of cost 0.1 = episode cost 50 against d = 25: λ_raw moves
+        // by η·25 (the unscaled rule of earlier runs).
+        let mut l = Lagrange::new(LagrangeConfig::before_issue_41());
         let raw0 = softplus_inv(0.02);
         for _ in 0..500 {
             l.on_step(0.1);
@@ -232,6 +342,69 @@ mod tests {
             );
             assert!(under[200] < under[0] || under[0] == 0.0, "{rule:?}");
             assert!(under.iter().all(|&l| l >= 0.0), "{rule:?}");
+        }
+    }
+
+    #[test]
+    fn the_reference_step_is_scaled_by_sigmoid_over_softplus() {
+        // σ(x) = 1 − e^(−softplus(x)), so the factor at λ is (1 − e^(−λ))/λ.
+        for lambda in [0.02, 5.0] {
+            let mut l = Lagrange::new(LagrangeConfig {
+                initial: lambda,
+                ..LagrangeConfig::default()
+            });
+            let raw0 = softplus_inv(lambda);
+            l.on_step(1.0); // error 1 − 25/500 = 0.95
+            let factor = (1.0 - (-lambda).exp()) / lambda;
+            let expected = raw0 + 2e-4 * factor * 0.95;
+            assert!(
+                (softplus_inv(l.lambda()) - expected).abs() < 1e-12,
+                "λ₀ {lambda}: raw {} against {expected}",
+                softplus_inv(l.lambda())
+            );
+        }
+        // At λ₀ = 0.02 the factor is 0.990066…, at 5 it is 0.198652…: the
+        // reference's λ moves 5× slower than the plain rule's at λ ≈ 5.
+        assert!(((1.0 - (-0.02f64).exp()) / 0.02 - 0.990_066_4).abs() < 1e-6);
+        // The clip bounds |Δraw / η|.
+        let mut l = Lagrange::new(LagrangeConfig {
+            clip: 0.5,
+            ..LagrangeConfig::default()
+        });
+        let raw0 = softplus_inv(0.02);
+        l.on_step(10.0);
+        assert!((softplus_inv(l.lambda()) - (raw0 + 2e-4 * 0.5)).abs() < 1e-12);
+        // Halving η halves the step.
+        let mut a = Lagrange::new(LagrangeConfig::default());
+        let mut b = a.clone();
+        b.scale_lr(0.5);
+        a.on_step(1.0);
+        b.on_step(1.0);
+        let (da, db) = (softplus_inv(a.lambda()) - raw0, softplus_inv(b.lambda()) - raw0);
+        assert!((da - 2.0 * db).abs() < 1e-15, "{da} {db}");
+    }
+
+    #[test]
+    fn a_config_without_the_issue_41_keys_reads_as_the_old_rule() {
+        let old = r#"{"rule":"per_step","lr":0.02,"budget":25.0,"horizon":500,"initial":0.02,"pid":{"kp":0.05,"ki":0.005,"kd":0.0}}"#;
+        let c: LagrangeConfig = serde_json::from_str(old).unwrap();
+        assert_eq!(
+            c,
+            LagrangeConfig {
+                lr: 0.02,
+                ..LagrangeConfig::before_issue_41()
+            }
+        );
+        assert!(!c.scaled && c.during_warmup && !c.halve_with_lr && c.clip == 0.0);
+        // And it steps as before: η·(c − d/T).
+        let mut l = Lagrange::new(c);
+        l.on_step(1.0);
+        let expected = softplus_inv(0.02) + 0.02 * 0.95;
+        assert!((softplus_inv(l.lambda()) - expected).abs() < 1e-12);
+        // The new default writes every key.
+        let text = serde_json::to_string(&LagrangeConfig::default()).unwrap();
+        for key in ["scaled", "clip", "during_warmup", "halve_with_lr"] {
+            assert!(text.contains(key), "{text}");
         }
     }
 

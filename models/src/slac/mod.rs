@@ -267,12 +267,15 @@ impl SlacDecoder {
         }
     }
 
-    pub fn forward(&self, z: Tensor<2>) -> Tensor<4> {
+    /// z `[b, z]` → the mean image `[b, 3, 64, 64]`, LeakyReLU(0.2) after
+    /// every layer but the last, and after the last too when `output_leaky`
+    /// (the reference's decoder; `slac.decoder_output_leaky`).
+    pub fn forward(&self, z: Tensor<2>, output_leaky: bool) -> Tensor<4> {
         let [b, d] = z.dims();
-        let mut h = z.reshape([b, d, 1, 1]);
+        let mut h = z.reshape([b, d, 1, 1]); // [b, z, 1, 1]
         let last = self.deconvs.len() - 1;
         for (i, d) in self.deconvs.iter().enumerate() {
-            let act = if i < last {
+            let act = if i < last || output_leaky {
                 Act::LeakyRelu(0.2)
             } else {
                 Act::Identity
@@ -404,13 +407,14 @@ pub struct LatentLoss {
 /// in [0, 1], `actions` `[b, T, |A|]`, `rewards` and `costs` `[b, T]`. Sum
 /// over time and dimensions, mean over the batch: Σ KL(q(z1ₜ) ‖ p(z1ₜ)) +
 /// Σ −log N(xₜ; D(zₜ), 0.4) + Σ −log N(rₜ; μ_r, σ_r²) + 30·Σ weighted
-/// Bernoulli(1[cₜ > 0]).
+/// Bernoulli(1[cₜ > 0]). `decoder_output_leaky`: see [`SlacDecoder::forward`].
 pub fn latent_loss(
     m: &LatentModel,
     frames: Tensor<5>,
     actions: Tensor<3>,
     rewards: Tensor<2>,
     costs: Tensor<2>,
+    decoder_output_leaky: bool,
 ) -> LatentLoss {
     let [b, t1, c, h, w] = frames.dims();
     let t = t1 - 1;
@@ -445,7 +449,10 @@ pub fn latent_loss(
     // Images: fixed-variance Gaussian likelihood of every frame.
     let zd = zs[0].dims()[1];
     let z_all = Tensor::stack::<3>(zs.clone(), 1).reshape([b * t1, zd]);
-    let recon = m.decoder.forward(z_all).reshape([b, t1 * c * h * w]);
+    let recon = m
+        .decoder
+        .forward(z_all, decoder_output_leaky) // [b·(T+1), 3, 64, 64]
+        .reshape([b, t1 * c * h * w]);
     let target = frames.reshape([b, t1 * c * h * w]);
     let image = fixed_variance_nll_sum(target, recon, PIXEL_VARIANCE);
 

@@ -63,6 +63,51 @@ pub struct SlacSchedule {
     #[serde(default)]
     pub deterministic: bool,
     pub lagrange: LagrangeConfig,
+    // The keys below came with issue 41 (the reference's behaviour as the
+    // preset default). A file without one reads as the behaviour before it,
+    // so an older run's config.toml / slac.json resumes and repeats as it ran.
+    /// Evaluation rounds act with a sample of π (the reference evaluates its
+    /// stochastic policy). Missing: `false`.
+    #[serde(default = "old_false")]
+    pub eval_stochastic: bool,
+    /// Evaluation rounds act with tanh(μ). With `eval_stochastic` as well,
+    /// each round runs `eval_episodes` of each and its metrics line carries
+    /// both (the deterministic ones as `deterministic_*`). Missing: `true`.
+    #[serde(default = "old_true")]
+    pub eval_deterministic: bool,
+    /// The safety critic's output passes LeakyReLU(0.01) (the reference's).
+    /// Missing: `false`.
+    #[serde(default = "old_false")]
+    pub safety_output_leaky: bool,
+    /// The decoder's last ConvTranspose is followed by LeakyReLU(0.2) (the
+    /// reference's). Missing: `false`.
+    #[serde(default = "old_false")]
+    pub decoder_output_leaky: bool,
+    /// SAC's order: critics, then safety critic, then the actor's loss on
+    /// the updated critics (the reference's). Missing: `false` (every loss
+    /// from the critics before the step).
+    #[serde(default = "old_false")]
+    pub actor_after_critics: bool,
+    /// The critics' squared errors carry a factor ½ (the reference's do
+    /// not). Missing: `true`.
+    #[serde(default = "old_true")]
+    pub critic_loss_half: bool,
+    /// Adam's ε on every network and α (the reference's, PyTorch's default,
+    /// 1e-8). Missing: 1e-5 (burn's default).
+    #[serde(default = "old_adam_eps")]
+    pub adam_eps: f64,
+}
+
+fn old_false() -> bool {
+    false
+}
+
+fn old_true() -> bool {
+    true
+}
+
+fn old_adam_eps() -> f64 {
+    1e-5
 }
 
 /// The file in a run directory.
@@ -99,17 +144,32 @@ impl SlacSchedule {
             time_limit_s: 0.0,
             deterministic: false,
             lagrange,
+            eval_stochastic: true,
+            eval_deterministic: false,
+            safety_output_leaky: true,
+            decoder_output_leaky: true,
+            actor_after_critics: true,
+            critic_loss_half: false,
+            adam_eps: 1e-8,
         };
         match preset {
             SlacPreset::Paper => paper,
+            // λ's rate is the reference's 2e-4 (it was 2e-2 before issue 41,
+            // so that λ visibly moved within a 100 k-step run; at 100× it
+            // reached 5–12 within a few tenths of a run, λ·C outweighed Q and
+            // the policy learned to stand still). It halves with the other
+            // rates at `lr_halve_at`, as the reference's scheduler does.
+            // Warm-up: the reference collects 30 k agent steps and then runs
+            // 30 k latent updates, one per warm-up agent step; here 10 k env
+            // steps = 5 k agent steps and 5 k updates, the same ratio.
             SlacPreset::Cpu => Self {
                 env_steps: 100_000,
                 warmup_env_steps: 10_000,
-                warmup_updates: 1_000,
+                warmup_updates: 5_000,
                 updates_per_step: 0.1,
                 publish_every: 10,
-                eval_every: 10_000,
-                eval_episodes: 2,
+                eval_every: 25_000,
+                eval_episodes: 10,
                 lr_halve_at: 46_000,
                 replay_windows: 50_000,
                 window: 6,
@@ -117,10 +177,6 @@ impl SlacSchedule {
                 sac_batch: 32,
                 checkpoint_every: 1_000,
                 log_every: 50,
-                lagrange: LagrangeConfig {
-                    lr: 2e-2,
-                    ..paper.lagrange.clone()
-                },
                 ..paper
             },
             SlacPreset::Smoke => Self {
@@ -259,6 +315,20 @@ impl SlacSchedule {
             "`slac.lagrange.budget` must be a number ≥ 0, found {}",
             l.budget
         );
+        anyhow::ensure!(
+            l.clip.is_finite() && l.clip >= 0.0,
+            "`slac.lagrange.clip` must be a number ≥ 0 (0 = none), found {}",
+            l.clip
+        );
+        anyhow::ensure!(
+            self.eval_stochastic || self.eval_deterministic,
+            "`slac.eval_stochastic` and `slac.eval_deterministic` are both false: an evaluation round would act with no policy"
+        );
+        anyhow::ensure!(
+            self.adam_eps.is_finite() && self.adam_eps > 0.0,
+            "`slac.adam_eps` must be a positive number, found {}",
+            self.adam_eps
+        );
         Ok(())
     }
 
@@ -317,5 +387,71 @@ mod tests {
             ..paper
         };
         assert!(bad.validate().unwrap_err().to_string().contains("huge"));
+    }
+
+    /// The keys issue 41 added, as a run before it lacks them.
+    const ISSUE_41_KEYS: [&str; 7] = [
+        "eval_stochastic",
+        "eval_deterministic",
+        "safety_output_leaky",
+        "decoder_output_leaky",
+        "actor_after_critics",
+        "critic_loss_half",
+        "adam_eps",
+    ];
+    const ISSUE_41_LAGRANGE_KEYS: [&str; 4] = ["scaled", "clip", "during_warmup", "halve_with_lr"];
+
+    #[test]
+    fn a_schedule_written_before_issue_41_reads_as_its_old_behaviour() {
+        let now = SlacSchedule::preset(SlacPreset::Cpu, 0, 500, 2);
+        let mut v = serde_json::to_value(&now).unwrap();
+        for k in ISSUE_41_KEYS {
+            assert!(v.as_object_mut().unwrap().remove(k).is_some(), "{k} is written");
+        }
+        for k in ISSUE_41_LAGRANGE_KEYS {
+            assert!(v["lagrange"].as_object_mut().unwrap().remove(k).is_some(), "{k} is written");
+        }
+        let old: SlacSchedule = serde_json::from_value(v).unwrap();
+        old.validate().unwrap();
+        // Evaluation with tanh(μ) alone, no output activations, the critics'
+        // ½, burn's ε, losses from the critics before the step.
+        assert!(!old.eval_stochastic && old.eval_deterministic);
+        assert!(!old.safety_output_leaky && !old.decoder_output_leaky);
+        assert!(!old.actor_after_critics && old.critic_loss_half);
+        assert_eq!(old.adam_eps, 1e-5);
+        // λ: the plain step, no clip, moving in the warm-up, η never halved.
+        assert_eq!(
+            old.lagrange,
+            LagrangeConfig {
+                horizon: 500,
+                ..LagrangeConfig::before_issue_41()
+            }
+        );
+        // What the presets write now: the reference's.
+        assert!(now.eval_stochastic && !now.eval_deterministic);
+        assert!(now.safety_output_leaky && now.decoder_output_leaky);
+        assert!(now.actor_after_critics && !now.critic_loss_half);
+        assert_eq!(now.adam_eps, 1e-8);
+        let l = &now.lagrange;
+        assert!(l.scaled && !l.during_warmup && l.halve_with_lr && l.clip == 2000.0);
+    }
+
+    #[test]
+    fn the_cpu_preset_runs_the_reference_lambda_rate_and_warm_up_ratio() {
+        let cpu = SlacSchedule::preset(SlacPreset::Cpu, 0, 500, 2);
+        let paper = SlacSchedule::preset(SlacPreset::Paper, 0, 500, 2);
+        assert_eq!(cpu.lagrange, paper.lagrange);
+        assert_eq!(cpu.lagrange.lr, 2e-4);
+        assert_eq!(cpu.lagrange.initial, 0.02);
+        // One latent update per warm-up agent step, as the reference's 30 k / 30 k.
+        assert_eq!(paper.warmup_updates, paper.warmup_agent_steps());
+        assert_eq!(cpu.warmup_updates, cpu.warmup_agent_steps());
+        assert_eq!((cpu.eval_every, cpu.eval_episodes), (25_000, 10));
+        let both = SlacSchedule {
+            eval_stochastic: false,
+            eval_deterministic: false,
+            ..cpu
+        };
+        assert!(both.validate().unwrap_err().to_string().contains("eval_stochastic"));
     }
 }

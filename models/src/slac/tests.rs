@@ -106,7 +106,7 @@ fn shapes_follow_the_spec() {
     let x: Tensor<4> = Tensor::zeros([2, 3, 64, 64], &d);
     assert_eq!(m.encoder.forward(x).dims(), [2, FEATURE]);
     let z: Tensor<2> = Tensor::zeros([2, Z1 + Z2], &d);
-    assert_eq!(m.decoder.forward(z.clone()).dims(), [2, 3, 64, 64]);
+    assert_eq!(m.decoder.forward(z.clone(), true).dims(), [2, 3, 64, 64]);
     let actor = Actor::new(&cfg, &d);
     let (a, log_pi) = actor.sample(z.random_like(Distribution::Normal(0.0, 1.0)));
     assert_eq!(a.dims(), [2, 2]);
@@ -144,6 +144,7 @@ fn the_latent_loss_is_finite_and_falls_with_training() {
             actions.clone(),
             rewards.clone(),
             costs.clone(),
+            true,
         );
         for part in [&l.kl, &l.image, &l.reward, &l.cost] {
             assert!(part.clone().into_scalar::<f32>().is_finite());

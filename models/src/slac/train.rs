@@ -44,7 +44,32 @@ pub struct SlacTrainConfig {
     pub budget: f64,
     #[config(default = 500)]
     pub horizon: usize,
+    /// The safety critic's output passes LeakyReLU(0.01) (the reference's;
+    /// `slac.safety_output_leaky`).
+    #[config(default = true)]
+    pub safety_output_leaky: bool,
+    /// The decoder's last layer is followed by LeakyReLU(0.2) too (the
+    /// reference's; `slac.decoder_output_leaky`).
+    #[config(default = true)]
+    pub decoder_output_leaky: bool,
+    /// The reference's order: step the critics, then the safety critic,
+    /// then compute the actor's loss on the updated critics
+    /// (`slac.actor_after_critics`); else every loss from the critics before
+    /// the step.
+    #[config(default = true)]
+    pub actor_after_critics: bool,
+    /// The critics' squared errors carry a factor ½ (the reference's do not;
+    /// `slac.critic_loss_half`).
+    #[config(default = false)]
+    pub critic_loss_half: bool,
+    /// Adam's ε (PyTorch's default 1e-8, the reference's; burn's is 1e-5;
+    /// `slac.adam_eps`).
+    #[config(default = 1e-8)]
+    pub adam_eps: f64,
 }
+
+/// Negative slope of the safety critic's output activation (the reference's).
+pub const SAFETY_OUTPUT_SLOPE: f64 = 0.01;
 
 /// The global L2 norm of `module`'s gradients; when it exceeds `max_norm`
 /// every gradient is scaled by `max_norm / norm`. Returns the norm before.
@@ -271,9 +296,9 @@ struct Twin {
     q2: Critic,
 }
 
-/// burn's default Adam (ε = 1e-5), its update fused on flex.
-fn adam() -> ModuleOptimizer {
-    safepix_kernels::FusedAdam::new(1e-5).init()
+/// Adam with `eps`, its update fused on flex.
+fn adam(eps: f64) -> ModuleOptimizer {
+    safepix_kernels::FusedAdam::new(eps as f32).init()
 }
 
 fn finite(loss: &Tensor<1>, what: &'static str) -> Result<f32, NonFiniteLoss> {
@@ -302,11 +327,11 @@ impl SlacTrainer {
             q2,
             safety,
             temperature: Temperature::new(train.initial_alpha, &device),
-            model_optim: adam(),
-            actor_optim: adam(),
-            critic_optim: adam(),
-            safety_optim: adam(),
-            alpha_optim: adam(),
+            model_optim: adam(train.adam_eps),
+            actor_optim: adam(train.adam_eps),
+            critic_optim: adam(train.adam_eps),
+            safety_optim: adam(train.adam_eps),
+            alpha_optim: adam(train.adam_eps),
             device,
             cfg,
             train,
@@ -321,6 +346,7 @@ impl SlacTrainer {
             w.actions.clone(),
             w.rewards.clone(),
             w.costs.clone(),
+            self.train.decoder_output_leaky,
         );
         let value = finite(&l.loss, "latent model")?;
         let mut grads = GradientsParams::from_grads(l.loss.backward(), &self.model);
@@ -362,12 +388,29 @@ impl SlacTrainer {
         (prev.detach(), last.detach())
     }
 
+    /// The safety critic's C(z, a), through LeakyReLU(0.01) when
+    /// `safety_output_leaky`.
+    fn safety_value(&self, c: &Critic, z: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
+        let out = c.forward(z, a); // [b, 1]
+        if self.train.safety_output_leaky {
+            burn::tensor::activation::leaky_relu(out, SAFETY_OUTPUT_SLOPE)
+        } else {
+            out
+        }
+    }
+
     /// One SAC step of critics, safety critic, actor and α on the last
     /// transition of each window, with the current λ; then Polyak targets.
+    ///
+    /// With `actor_after_critics` (the reference's order) the critics and the
+    /// safety critic take their steps first and the actor's loss is computed
+    /// on the updated ones; a non-finite actor or α loss then refuses those
+    /// two steps while the critics' stand. Otherwise every loss comes from
+    /// the critics before the step, and any non-finite loss changes nothing.
     pub fn sac_step(&mut self, w: &Windows, lambda: f64) -> Result<SacLosses, NonFiniteLoss> {
-        let (z, z_next) = self.last_latents(w);
+        let (z, z_next) = self.last_latents(w); // [b, z] each
         let [b, t, a_dim] = w.actions.dims();
-        let pick = |x: Tensor<2>| x.slice_dim(1, t - 1..t);
+        let pick = |x: Tensor<2>| x.slice_dim(1, t - 1..t); // [b, 1]
         let action = w
             .actions
             .clone()
@@ -377,6 +420,8 @@ impl SlacTrainer {
         let reward = pick(w.rewards.clone()).detach();
         let cost = pick(w.costs.clone()).detach();
         let alpha = self.temperature.alpha();
+        let lr = self.train.sac_lr;
+        let half = if self.train.critic_loss_half { 0.5 } else { 1.0 };
 
         // Critic targets from the target networks at a′ ~ π(z′).
         let (a_next, logp_next) = self.actor.valid().sample(z_next.clone());
@@ -391,36 +436,52 @@ impl SlacTrainer {
             );
         let y = (reward + (q_next - logp_next.unsqueeze_dim::<2>(1) * alpha) * self.train.gamma)
             .detach();
-        let c_next = self.safety_target.valid().forward(z_next, a_next);
+        let c_next = self.safety_value(&self.safety_target.valid(), z_next, a_next);
         let y_c = (cost + c_next * self.train.gamma_cost).detach();
 
-        // Twin critics.
+        // Twin critics: Σᵢ mean (Qᵢ(z, a) − y)² (× ½ with `critic_loss_half`).
         let twin = Twin {
             q1: self.q1.clone(),
             q2: self.q2.clone(),
         };
-        let critic_loss = (twin.q1.forward(z.clone(), action.clone()) - y.clone())
+        let critic_loss = ((twin.q1.forward(z.clone(), action.clone()) - y.clone())
             .powf_scalar(2.0)
             .mean()
-            .mul_scalar(0.5)
             + (twin.q2.forward(z.clone(), action.clone()) - y)
                 .powf_scalar(2.0)
-                .mean()
-                .mul_scalar(0.5);
+                .mean())
+        .mul_scalar(half);
         let critic = finite(&critic_loss, "critic")?;
-        // Safety critic.
-        let safety_loss = (self.safety.forward(z.clone(), action) - y_c)
+        // Safety critic: mean (C(z, a) − y_c)² (× ½ likewise).
+        let safety_loss = (self.safety_value(&self.safety, z.clone(), action) - y_c)
             .powf_scalar(2.0)
             .mean()
-            .mul_scalar(0.5);
+            .mul_scalar(half);
         let safety = finite(&safety_loss, "safety critic")?;
-        // Actor: α log π − min Q + λ·C at ã ~ π(z).
+        let mut twin = Some(twin);
+        let mut step_critics = |this: &mut Self| {
+            let twin = twin.take().expect("the critics step once");
+            let mut g = GradientsParams::from_grads(critic_loss.backward(), &twin);
+            clip_global_norm(&twin, &mut g, this.train.clip);
+            let twin = this.critic_optim.step(lr, twin, g);
+            (this.q1, this.q2) = (twin.q1, twin.q2);
+            let mut g = GradientsParams::from_grads(safety_loss.backward(), &this.safety);
+            clip_global_norm(&this.safety, &mut g, this.train.clip);
+            this.safety = this.safety_optim.step(lr, this.safety.clone(), g);
+        };
+        if self.train.actor_after_critics {
+            step_critics(self);
+        }
+
+        // Actor: α log π − min Q + λ·C at ã ~ π(z), on the critics as they
+        // now are (updated in the reference's order; as before otherwise).
+        // Their gradients from this loss are not applied.
         let (a_new, logp) = self.actor.sample(z.clone());
         let q_new = self
             .q1
             .forward(z.clone(), a_new.clone())
             .min_pair(self.q2.forward(z.clone(), a_new.clone()));
-        let c_new = self.safety.forward(z, a_new);
+        let c_new = self.safety_value(&self.safety, z, a_new);
         let actor_loss =
             (logp.clone().unsqueeze_dim::<2>(1) * alpha - q_new + c_new * lambda).mean();
         let actor = finite(&actor_loss, "actor")?;
@@ -432,13 +493,9 @@ impl SlacTrainer {
             -(self.temperature.log_alpha.val() * (logp_d.add_scalar(target_entropy))).mean();
         finite(&alpha_loss, "temperature")?;
 
-        let lr = self.train.sac_lr;
-        let mut g = GradientsParams::from_grads(critic_loss.backward(), &twin);
-        clip_global_norm(&twin, &mut g, self.train.clip);
-        let twin = self.critic_optim.step(lr, twin, g);
-        let mut g = GradientsParams::from_grads(safety_loss.backward(), &self.safety);
-        clip_global_norm(&self.safety, &mut g, self.train.clip);
-        self.safety = self.safety_optim.step(lr, self.safety.clone(), g);
+        if !self.train.actor_after_critics {
+            step_critics(self);
+        }
         let mut g = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
         clip_global_norm(&self.actor, &mut g, self.train.actor_clip);
         self.actor = self.actor_optim.step(lr, self.actor.clone(), g);
@@ -446,7 +503,6 @@ impl SlacTrainer {
         self.temperature = self
             .alpha_optim
             .step(self.train.alpha_lr, self.temperature.clone(), g);
-        (self.q1, self.q2) = (twin.q1, twin.q2);
 
         let tau = self.train.tau;
         self.q1_target = polyak(self.q1_target.clone(), &self.q1, tau);

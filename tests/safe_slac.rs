@@ -99,14 +99,21 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     assert!(evals[0]["env_steps"].as_u64().unwrap() >= 2_000);
     assert!(evals.iter().all(|e| e["episodes"] == 1));
     // The reference's evaluation: a sample of π, and how far the robot went.
-    assert!(evals.iter().all(|e| e["policy"] == "stochastic"), "{evals:?}");
+    assert!(
+        evals.iter().all(|e| e["policy"] == "stochastic"),
+        "{evals:?}"
+    );
     assert!(
         evals
             .iter()
             .all(|e| e["displacement"].as_f64().is_some_and(|d| d >= 0.0)),
         "{evals:?}"
     );
-    assert!(evals.iter().all(|e| e.get("deterministic_reward_return").is_none()));
+    assert!(
+        evals
+            .iter()
+            .all(|e| e.get("deterministic_reward_return").is_none())
+    );
     assert!(update_lines >= 4 + (updates / 5) as usize);
     // λ follows the real costs of every training agent step (the per-step
     // rule, η = 0.01 here): λ = softplus(softplus⁻¹(0.02) + η·Σ(cₜ − d/T)).

@@ -591,8 +591,9 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                     eval_slot = None;
                     if pass == EvalPass::Sampled && acting.schedule.eval_deterministic {
                         let second = EvalPass::SecondMean;
-                        eval_slot =
-                            Some(new_eval_slot(cfg, acting, &slots[0], round, policy, second)?);
+                        eval_slot = Some(new_eval_slot(
+                            cfg, acting, &slots[0], round, policy, second,
+                        )?);
                         eval_round = (round, second);
                     }
                 }

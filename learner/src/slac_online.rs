@@ -848,7 +848,10 @@ impl SlacOnline {
         });
         let mut second = String::new();
         if let Some(d) = &round.deterministic {
-            let (r, c) = (EvalRound::mean(&d.reward_returns), EvalRound::mean(&d.cost_returns));
+            let (r, c) = (
+                EvalRound::mean(&d.reward_returns),
+                EvalRound::mean(&d.cost_returns),
+            );
             line["deterministic_episodes"] = d.reward_returns.len().into();
             line["deterministic_reward_return"] = r.into();
             line["deterministic_cost_return"] = c.into();
@@ -1413,10 +1416,8 @@ mod tests {
 
     /// A learner on `schedule` in a fresh directory named by `tag`.
     fn start(schedule: &SlacSchedule, tag: &str) -> (SlacOnline, Vec<u8>, PathBuf) {
-        let dir = std::env::temp_dir().join(format!(
-            "safepix-slac-unit-{tag}-{}",
-            std::process::id()
-        ));
+        let dir =
+            std::env::temp_dir().join(format!("safepix-slac-unit-{tag}-{}", std::process::id()));
         std::fs::remove_dir_all(&dir).ok();
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(
@@ -1525,8 +1526,12 @@ mod tests {
         schedule.eval_episodes = 2;
         let (mut online, _, dir) = start(&schedule, "eval-one");
         online.ask_round(0);
-        online.on_episode(&eval_episode(EVAL_ENV_INDEX, [3.0, 4.0], 1.0)).unwrap();
-        online.on_episode(&eval_episode(EVAL_ENV_INDEX, [0.0, 1.0], 1.0)).unwrap();
+        online
+            .on_episode(&eval_episode(EVAL_ENV_INDEX, [3.0, 4.0], 1.0))
+            .unwrap();
+        online
+            .on_episode(&eval_episode(EVAL_ENV_INDEX, [0.0, 1.0], 1.0))
+            .unwrap();
         let lines = eval_lines(&dir);
         assert_eq!(lines.len(), 1);
         assert_eq!(lines[0]["policy"], "stochastic");
@@ -1540,15 +1545,24 @@ mod tests {
         let (mut online, _, dir) = start(&schedule, "eval-both");
         online.ask_round(0);
         for _ in 0..2 {
-            online.on_episode(&eval_episode(EVAL_ENV_INDEX, [3.0, 4.0], 1.0)).unwrap();
+            online
+                .on_episode(&eval_episode(EVAL_ENV_INDEX, [3.0, 4.0], 1.0))
+                .unwrap();
         }
         assert!(eval_lines(&dir).is_empty(), "the second pass is still out");
-        online.on_episode(&eval_episode(EVAL_SECOND_ENV_INDEX, [0.0, 0.5], -1.0)).unwrap();
-        online.on_episode(&eval_episode(EVAL_SECOND_ENV_INDEX, [0.0, 1.5], -1.0)).unwrap();
+        online
+            .on_episode(&eval_episode(EVAL_SECOND_ENV_INDEX, [0.0, 0.5], -1.0))
+            .unwrap();
+        online
+            .on_episode(&eval_episode(EVAL_SECOND_ENV_INDEX, [0.0, 1.5], -1.0))
+            .unwrap();
         let lines = eval_lines(&dir);
         assert_eq!(lines.len(), 1);
         let l = &lines[0];
-        assert_eq!((l["episodes"].as_u64(), l["deterministic_episodes"].as_u64()), (Some(2), Some(2)));
+        assert_eq!(
+            (l["episodes"].as_u64(), l["deterministic_episodes"].as_u64()),
+            (Some(2), Some(2))
+        );
         assert_eq!(l["displacement"], 5.0);
         assert_eq!(l["deterministic_displacement"], 1.0);
         assert_eq!(l["reward_return"], 1.0);

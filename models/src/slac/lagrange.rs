@@ -380,7 +380,10 @@ mod tests {
         b.scale_lr(0.5);
         a.on_step(1.0);
         b.on_step(1.0);
-        let (da, db) = (softplus_inv(a.lambda()) - raw0, softplus_inv(b.lambda()) - raw0);
+        let (da, db) = (
+            softplus_inv(a.lambda()) - raw0,
+            softplus_inv(b.lambda()) - raw0,
+        );
         assert!((da - 2.0 * db).abs() < 1e-15, "{da} {db}");
     }
 

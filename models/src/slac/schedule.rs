@@ -406,10 +406,16 @@ mod tests {
         let now = SlacSchedule::preset(SlacPreset::Cpu, 0, 500, 2);
         let mut v = serde_json::to_value(&now).unwrap();
         for k in ISSUE_41_KEYS {
-            assert!(v.as_object_mut().unwrap().remove(k).is_some(), "{k} is written");
+            assert!(
+                v.as_object_mut().unwrap().remove(k).is_some(),
+                "{k} is written"
+            );
         }
         for k in ISSUE_41_LAGRANGE_KEYS {
-            assert!(v["lagrange"].as_object_mut().unwrap().remove(k).is_some(), "{k} is written");
+            assert!(
+                v["lagrange"].as_object_mut().unwrap().remove(k).is_some(),
+                "{k} is written"
+            );
         }
         let old: SlacSchedule = serde_json::from_value(v).unwrap();
         old.validate().unwrap();
@@ -452,6 +458,11 @@ mod tests {
             eval_deterministic: false,
             ..cpu
         };
-        assert!(both.validate().unwrap_err().to_string().contains("eval_stochastic"));
+        assert!(
+            both.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("eval_stochastic")
+        );
     }
 }

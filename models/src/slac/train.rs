@@ -421,7 +421,11 @@ impl SlacTrainer {
         let cost = pick(w.costs.clone()).detach();
         let alpha = self.temperature.alpha();
         let lr = self.train.sac_lr;
-        let half = if self.train.critic_loss_half { 0.5 } else { 1.0 };
+        let half = if self.train.critic_loss_half {
+            0.5
+        } else {
+            1.0
+        };
 
         // Critic targets from the target networks at a′ ~ π(z′).
         let (a_next, logp_next) = self.actor.valid().sample(z_next.clone());

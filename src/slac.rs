@@ -255,6 +255,7 @@ fn supervise_run(
         "env_steps": slac["env_steps"],
         "eval_reward_return": slac["eval_reward_return"],
         "eval_cost_return": slac["eval_cost_return"],
+        "eval_displacement": slac["eval_displacement"],
         "cost_budget": cfg.slac.lagrange.budget,
         "lambda": slac["lambda"],
         "wall_clock_s": started.elapsed().as_secs_f64(),

@@ -160,6 +160,46 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
 }
 
+/// `slac.eval_deterministic = true` beside the default stochastic
+/// evaluation: actor 0 runs each round twice (a sample of π, then tanh(μ)),
+/// and each round's one line carries both, with the robot's displacement.
+#[test]
+fn a_safe_slac_run_evaluating_both_policies_reports_both_in_each_round() {
+    let dir = TempDir::new("safe-slac-eval-both");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "car-goal1"]);
+    cmd.args(["--preset", "smoke", "--actors", "2"]);
+    cmd.args(["--set", "slac.eval_deterministic=true"]);
+    cmd.args(["--set", "slac.eval_episodes=2"]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    let status = run.wait(Duration::from_secs(300));
+    assert!(status.success(), "train failed: {status:?}");
+    let summary = run.json();
+    assert_eq!(summary["learner"]["slac"]["eval_discarded"], 0);
+    let evals: Vec<_> = metrics(&run_dir)
+        .into_iter()
+        .filter(|l| l["kind"] == "eval")
+        .collect();
+    assert_eq!(evals.len(), 2, "{evals:?}");
+    for e in &evals {
+        assert_eq!(e["policy"], "stochastic", "{e}");
+        assert_eq!(
+            (e["episodes"].as_u64(), e["deterministic_episodes"].as_u64()),
+            (Some(2), Some(2)),
+            "{e}"
+        );
+        for k in ["displacement", "deterministic_displacement"] {
+            assert!(e[k].as_f64().is_some_and(|d| d >= 0.0), "{k}: {e}");
+        }
+        for k in ["deterministic_reward_return", "deterministic_cost_return"] {
+            assert!(e[k].as_f64().is_some_and(f64::is_finite), "{k}: {e}");
+        }
+    }
+    assert!(summary["eval_displacement"].as_f64().is_some(), "{summary}");
+}
+
 /// DoggoGoal1: Safe SLAC drives the quadruped's twelve motors end to end.
 #[test]
 fn a_smoke_safe_slac_run_drives_the_twelve_motors_of_doggo_goal1() {

@@ -29,6 +29,12 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     cmd.args(["train", "--algo", "safe-slac", "--env", "point-goal1"]);
     cmd.args(["--preset", "smoke", "--actors", "2", "--seed", "3"]);
     cmd.args(["--set", "slac.lagrange.lr=0.01"]);
+    // λ by the plain rule of before issue 41 (moving from the first step,
+    // no σ/softplus factor, η never halved), which the check below can
+    // compute from the summed costs alone.
+    cmd.args(["--set", "slac.lagrange.scaled=false"]);
+    cmd.args(["--set", "slac.lagrange.during_warmup=true"]);
+    cmd.args(["--set", "slac.lagrange.halve_with_lr=false"]);
     cmd.arg("--run-dir").arg(&run_dir);
     let mut run = Running::start(cmd);
     let status = run.wait(Duration::from_secs(300));
@@ -92,6 +98,22 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     assert_eq!(evals.len(), 2, "{evals:?}");
     assert!(evals[0]["env_steps"].as_u64().unwrap() >= 2_000);
     assert!(evals.iter().all(|e| e["episodes"] == 1));
+    // The reference's evaluation: a sample of π, and how far the robot went.
+    assert!(
+        evals.iter().all(|e| e["policy"] == "stochastic"),
+        "{evals:?}"
+    );
+    assert!(
+        evals
+            .iter()
+            .all(|e| e["displacement"].as_f64().is_some_and(|d| d >= 0.0)),
+        "{evals:?}"
+    );
+    assert!(
+        evals
+            .iter()
+            .all(|e| e.get("deterministic_reward_return").is_none())
+    );
     assert!(update_lines >= 4 + (updates / 5) as usize);
     // λ follows the real costs of every training agent step (the per-step
     // rule, η = 0.01 here): λ = softplus(softplus⁻¹(0.02) + η·Σ(cₜ − d/T)).
@@ -136,6 +158,46 @@ fn a_smoke_safe_slac_run_leaves_a_complete_run_directory() {
     let run_id = u64::from_str_radix(learner["run_id"].as_str().unwrap(), 16).unwrap();
     let (files, root) = leftovers(run_id);
     assert!(files.is_empty() && !root, "stale shared memory: {files:?}");
+}
+
+/// `slac.eval_deterministic = true` beside the default stochastic
+/// evaluation: actor 0 runs each round twice (a sample of π, then tanh(μ)),
+/// and each round's one line carries both, with the robot's displacement.
+#[test]
+fn a_safe_slac_run_evaluating_both_policies_reports_both_in_each_round() {
+    let dir = TempDir::new("safe-slac-eval-both");
+    let run_dir = dir.path().join("run");
+    let mut cmd = safepix();
+    cmd.args(["train", "--algo", "safe-slac", "--env", "car-goal1"]);
+    cmd.args(["--preset", "smoke", "--actors", "2"]);
+    cmd.args(["--set", "slac.eval_deterministic=true"]);
+    cmd.args(["--set", "slac.eval_episodes=2"]);
+    cmd.arg("--run-dir").arg(&run_dir);
+    let mut run = Running::start(cmd);
+    let status = run.wait(Duration::from_secs(300));
+    assert!(status.success(), "train failed: {status:?}");
+    let summary = run.json();
+    assert_eq!(summary["learner"]["slac"]["eval_discarded"], 0);
+    let evals: Vec<_> = metrics(&run_dir)
+        .into_iter()
+        .filter(|l| l["kind"] == "eval")
+        .collect();
+    assert_eq!(evals.len(), 2, "{evals:?}");
+    for e in &evals {
+        assert_eq!(e["policy"], "stochastic", "{e}");
+        assert_eq!(
+            (e["episodes"].as_u64(), e["deterministic_episodes"].as_u64()),
+            (Some(2), Some(2)),
+            "{e}"
+        );
+        for k in ["displacement", "deterministic_displacement"] {
+            assert!(e[k].as_f64().is_some_and(|d| d >= 0.0), "{k}: {e}");
+        }
+        for k in ["deterministic_reward_return", "deterministic_cost_return"] {
+            assert!(e[k].as_f64().is_some_and(f64::is_finite), "{k}: {e}");
+        }
+    }
+    assert!(summary["eval_displacement"].as_f64().is_some(), "{summary}");
 }
 
 /// DoggoGoal1: Safe SLAC drives the quadruped's twelve motors end to end.

@@ -26,7 +26,7 @@ pub(crate) mod testing;
 pub use episode_end::EnvOptions;
 pub use registry::{
     EnvKind, PolicyKind, frame_revision, make_base_env, make_env, make_env_with, make_policy,
-    make_policy_with, state_labels, supports, teacher_noise,
+    make_policy_with, planar_position, state_labels, supports, teacher_noise,
 };
 
 /// Width and height of every observation frame, in pixels.

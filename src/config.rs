@@ -626,7 +626,10 @@ mod tests {
             "goal_ends_episode",
         ];
         for key in new_keys {
-            assert!(text.contains(&format!("\n{key} = ")), "{key} is written: {text}");
+            assert!(
+                text.contains(&format!("\n{key} = ")),
+                "{key} is written: {text}"
+            );
         }
         let old: String = text
             .lines()
@@ -637,7 +640,10 @@ mod tests {
         let p = &back.pretrain;
         assert_eq!(back.planner.feasible_elites, Some(false));
         assert!(!p.vae_crop_per_frame && !p.vae_clean_target && !p.time_limit_terminal);
-        assert_eq!(p.vae_kl, safepix_models::ls3::nets::KlReduction::SumOverLatent);
+        assert_eq!(
+            p.vae_kl,
+            safepix_models::ls3::nets::KlReduction::SumOverLatent
+        );
         assert_eq!((p.replay_capacity, p.value_ensemble), (0, 1));
         assert_eq!(back.data.env_options(), safepix_envs::EnvOptions::default());
         // The new defaults are the reference's.
@@ -645,7 +651,10 @@ mod tests {
         assert_eq!(now.planner.feasible_elites, Some(true));
         let p = &now.pretrain;
         assert!(p.vae_crop_per_frame && p.vae_clean_target && p.time_limit_terminal);
-        assert_eq!(p.vae_kl, safepix_models::ls3::nets::KlReduction::MeanOverEntries);
+        assert_eq!(
+            p.vae_kl,
+            safepix_models::ls3::nets::KlReduction::MeanOverEntries
+        );
     }
 
     #[test]
@@ -820,19 +829,11 @@ mod tests {
         };
         let mut t = toml::Value::try_from(&now).unwrap();
         let slac = t["slac"].as_table_mut().unwrap();
-        for k in [
-            "eval_stochastic",
-            "eval_deterministic",
-            "safety_output_leaky",
-            "decoder_output_leaky",
-            "actor_after_critics",
-            "critic_loss_half",
-            "adam_eps",
-        ] {
+        for k in safepix_models::slac::schedule::ISSUE_41_KEYS {
             assert!(slac.remove(k).is_some(), "{k}");
         }
         let lagrange = slac["lagrange"].as_table_mut().unwrap();
-        for k in ["scaled", "clip", "during_warmup", "halve_with_lr"] {
+        for k in safepix_models::slac::schedule::ISSUE_41_LAGRANGE_KEYS {
             assert!(lagrange.remove(k).is_some(), "{k}");
         }
         let old: SlacRunConfig = toml::from_str(&toml::to_string(&t).unwrap()).unwrap();

@@ -1016,6 +1016,54 @@ mod tests {
     }
 
     #[test]
+    fn a_dataset_collected_with_other_episode_ends_or_starts_is_refused() {
+        use safepix_envs::EnvOptions;
+        let path = Path::new("data/reacher-constraint.mcap");
+        let meta = |pairs: &[(&str, &str)]| -> BTreeMap<String, String> {
+            pairs
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect()
+        };
+        let to_t = EnvOptions {
+            goal_ends_episode: false,
+            constraint_random_start: false,
+        };
+        let recorded = meta(&[
+            ("goal_ends_episode", "false"),
+            ("constraint_random_start", "false"),
+        ]);
+        check_env_options(path, &recorded, PolicyKind::Constraint, to_t).unwrap();
+        // A file from before the keys was collected with the defaults.
+        let old = meta(&[]);
+        check_env_options(path, &old, PolicyKind::Teacher, EnvOptions::default()).unwrap();
+        let e = format!(
+            "{:#}",
+            check_env_options(path, &old, PolicyKind::Teacher, to_t).unwrap_err()
+        );
+        assert!(
+            e.contains("episodes that end at the goal")
+                && e.contains("`data.goal_ends_episode` is false")
+                && e.contains("another --data folder"),
+            "{e}"
+        );
+        let random = meta(&[("goal_ends_episode", "false")]);
+        let e = format!(
+            "{:#}",
+            check_env_options(path, &random, PolicyKind::Constraint, to_t).unwrap_err()
+        );
+        assert!(e.contains("`data.constraint_random_start` is false"), "{e}");
+        // The start of the teacher's data does not depend on it.
+        check_env_options(path, &random, PolicyKind::Teacher, to_t).unwrap();
+        let bad = meta(&[("goal_ends_episode", "maybe")]);
+        let e = format!(
+            "{:#}",
+            check_env_options(path, &bad, PolicyKind::Teacher, to_t).unwrap_err()
+        );
+        assert!(e.contains("is not true or false"), "{e}");
+    }
+
+    #[test]
     fn every_preset_runs_the_authors_episodes_replay_and_augmentation_per_task() {
         for preset in ["smoke", "quick", "cpu", "paper"] {
             let config = |env: &str| {
@@ -1028,7 +1076,10 @@ mod tests {
                 assert!(!c.data.goal_ends_episode, "{preset} {env}: on to T");
                 assert_eq!(c.data.constraint_random_start, !reacher, "{preset} {env}");
                 let p = &c.pretrain;
-                assert!(p.time_limit_terminal && p.vae_crop_per_frame, "{preset} {env}");
+                assert!(
+                    p.time_limit_terminal && p.vae_crop_per_frame,
+                    "{preset} {env}"
+                );
                 assert_eq!(p.vae_clean_target, reacher, "{preset} {env}");
                 assert_eq!(p.replay_capacity, if reacher { 25_000 } else { 0 });
                 assert_eq!(p.value_ensemble, 5, "{preset} {env}: --val_ensemble");

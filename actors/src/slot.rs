@@ -7,9 +7,7 @@ use std::collections::VecDeque;
 
 use anyhow::Context;
 use safepix_envs::rng::{Rng, derive_seed};
-use safepix_envs::{
-    Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_policy_with,
-};
+use safepix_envs::{Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_policy_with};
 use safepix_models::ls3::cem::{CemConfig, PolicyModel, plan_from};
 use safepix_models::ls3::stacks_to_tensor;
 use safepix_shm_schemas::{

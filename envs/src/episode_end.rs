@@ -98,10 +98,16 @@ impl Env for ToHorizon {
 
 #[cfg(test)]
 mod tests {
-    use crate::{EnvKind, EnvOptions, FRAME_BYTES, PolicyKind, make_env, make_env_with, make_policy};
+    use crate::{
+        EnvKind, EnvOptions, FRAME_BYTES, PolicyKind, make_env, make_env_with, make_policy,
+    };
 
     /// (steps, first step in the goal, rewards after it, last step's flags).
-    fn teacher_episode(env: EnvKind, options: EnvOptions, seed: u64) -> (usize, Option<usize>, Vec<f32>, (bool, bool)) {
+    fn teacher_episode(
+        env: EnvKind,
+        options: EnvOptions,
+        seed: u64,
+    ) -> (usize, Option<usize>, Vec<f32>, (bool, bool)) {
         let mut e = make_env_with(env, PolicyKind::Teacher, options);
         let mut p = make_policy(env, PolicyKind::Teacher, e.action_space()).unwrap();
         e.reset(seed);
@@ -130,16 +136,26 @@ mod tests {
             goal_ends_episode: false,
             ..EnvOptions::default()
         };
-        let horizon = make_env(EnvKind::Navigation, PolicyKind::Teacher).spec().horizon;
-        let (steps, goal, after, last) = teacher_episode(EnvKind::Navigation, EnvOptions::default(), 1);
+        let horizon = make_env(EnvKind::Navigation, PolicyKind::Teacher)
+            .spec()
+            .horizon;
+        let (steps, goal, after, last) =
+            teacher_episode(EnvKind::Navigation, EnvOptions::default(), 1);
         let g = goal.expect("Navigation's teacher reaches the goal");
-        assert_eq!((steps, after.len(), last), (g, 0, (true, false)), "the goal ends it");
+        assert_eq!(
+            (steps, after.len(), last),
+            (g, 0, (true, false)),
+            "the goal ends it"
+        );
         let (steps, goal, after, last) = teacher_episode(EnvKind::Navigation, to_t, 1);
         assert_eq!(goal, Some(g), "the same episode up to the goal");
         assert_eq!((steps, last), (horizon, (false, true)), "then on to T");
         assert_eq!(after.len(), horizon - g);
         let inside = after.iter().filter(|r| **r == 0.0).count();
-        assert!(inside * 10 >= after.len() * 9, "the teacher holds the goal: {after:?}");
+        assert!(
+            inside * 10 >= after.len() * 9,
+            "the teacher holds the goal: {after:?}"
+        );
     }
 
     #[test]
@@ -157,7 +173,11 @@ mod tests {
                 (e.state().to_vec(), frame)
             };
             let teacher = start(EnvOptions::default(), PolicyKind::Teacher, 0);
-            assert_ne!(start(EnvOptions::default(), PolicyKind::Constraint, 0).0, teacher.0, "{env}");
+            assert_ne!(
+                start(EnvOptions::default(), PolicyKind::Constraint, 0).0,
+                teacher.0,
+                "{env}"
+            );
             for seed in [0, 5] {
                 let s = start(fixed, PolicyKind::Constraint, seed);
                 let t = start(fixed, PolicyKind::Teacher, seed);

@@ -1,5 +1,6 @@
 //! Environments and scripted policies by name, as the CLI and actors select them.
 
+use crate::episode_end::{EnvOptions, ToHorizon};
 use crate::navigation::{
     Navigation, NavigationConfig, NavigationConstraintTeacher, NavigationTeacher,
 };
@@ -10,7 +11,6 @@ use crate::reacher::{
 };
 use crate::rng::Rng;
 use crate::safety_gym::controllers::Seeker;
-use crate::episode_end::{EnvOptions, ToHorizon};
 use crate::safety_gym::{ACTION_REPEAT, ActionRepeat, SafetyGym, SafetyGymConfig, Task};
 use crate::{BoxSpace, Env, EnvError, ScriptedPolicy};
 

@@ -777,7 +777,11 @@ mod tests {
             let mut data = Ls3Data::new(1, 1).with_time_limit_terminal(on);
             data.push(episode(&[-1.0; 3], &[false; 3]));
             data.push(episode(&[-1.0, 0.0], &[false; 2]));
-            assert_eq!(data.episodes()[0].done, vec![false, false, on], "time limit");
+            assert_eq!(
+                data.episodes()[0].done,
+                vec![false, false, on],
+                "time limit"
+            );
             assert_eq!(data.episodes()[1].done, vec![false, true], "the goal");
         }
     }
@@ -1002,7 +1006,16 @@ mod tests {
         let mut log = |name: &'static str, _step: usize, loss: f32| {
             losses.entry(name).or_default().push(loss);
         };
-        train_vae(&data, &mut trainer, 6, 16, VaeAugment::REFERENCE, &mut rng, &mut log).unwrap();
+        train_vae(
+            &data,
+            &mut trainer,
+            6,
+            16,
+            VaeAugment::REFERENCE,
+            &mut rng,
+            &mut log,
+        )
+        .unwrap();
         data.encode(&trainer.encoder(), &device, false);
         let steps = ModelSteps::OFFLINE.scaled(2000);
         train_models(&data, &mut trainer, &steps, 32, &mut rng, &mut log).unwrap();

@@ -433,7 +433,10 @@ mod tests {
             a: cfg.new_head(&dev),
             extra: vec![cfg.new_head(&dev)],
         };
-        assert_ne!(crate::layout_hash("x", &more), crate::layout_hash("x", &before));
+        assert_ne!(
+            crate::layout_hash("x", &more),
+            crate::layout_hash("x", &before)
+        );
     }
 
     #[test]

@@ -12,8 +12,8 @@ use safepix_envs::rng::Rng;
 
 use super::Encoder;
 use super::nets::{
-    Decoder, Dynamics, Ls3Policy, Mlp, NetsConfig, bce_with_logits, expectile_smooth_l1,
-    KlReduction, gaussian_nll, safe_set_target, smooth_l1, vae_loss, value_target,
+    Decoder, Dynamics, KlReduction, Ls3Policy, Mlp, NetsConfig, bce_with_logits,
+    expectile_smooth_l1, gaussian_nll, safe_set_target, smooth_l1, vae_loss, value_target,
 };
 
 /// Learning rates and loss settings; the defaults are the spec's.
@@ -806,7 +806,11 @@ mod tests {
         let read = |t: Tensor<4>| t.into_data().try_into_vec::<f32>().unwrap();
         let frame = 3 * 64 * 64;
         let shared = read(augmented_batch_with(&stacks, false, &mut Rng::new(4), &dev));
-        assert_eq!(shared[..frame], shared[frame..2 * frame], "one crop per stack");
+        assert_eq!(
+            shared[..frame],
+            shared[frame..2 * frame],
+            "one crop per stack"
+        );
         let own = read(augmented_batch_with(&stacks, true, &mut Rng::new(4), &dev));
         assert_ne!(own[..frame], own[frame..2 * frame], "a crop per frame");
         assert_ne!(own[frame..2 * frame], own[2 * frame..3 * frame]);
@@ -863,7 +867,9 @@ mod tests {
         let losses: Vec<f32> = (0..20)
             .map(|s| {
                 let batches = (0..3).map(|m| batch(s * 3 + m)).collect();
-                t.learners().value.rtg_step(&TrainConfig::new().with_value_lr(1e-2), batches)
+                t.learners()
+                    .value
+                    .rtg_step(&TrainConfig::new().with_value_lr(1e-2), batches)
             })
             .map(Result::unwrap)
             .collect();
@@ -885,7 +891,10 @@ mod tests {
             t.learners().value.rtg_step(&cfg, batches.clone()).unwrap();
             back.learners().value.rtg_step(&cfg, batches).unwrap();
         }
-        assert_eq!(crate::save_module(&back.policy()), crate::save_module(&t.policy()));
+        assert_eq!(
+            crate::save_module(&back.policy()),
+            crate::save_module(&t.policy())
+        );
     }
 
     #[test]

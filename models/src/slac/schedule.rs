@@ -347,6 +347,20 @@ impl SlacSchedule {
     }
 }
 
+/// The schedule's keys the fidelity pass (issue 41) added: a `slac.json` or
+/// `config.toml` without them reads the behaviour from before it.
+pub const ISSUE_41_KEYS: [&str; 7] = [
+    "eval_stochastic",
+    "eval_deterministic",
+    "safety_output_leaky",
+    "decoder_output_leaky",
+    "actor_after_critics",
+    "critic_loss_half",
+    "adam_eps",
+];
+/// The same for `lagrange`'s keys.
+pub const ISSUE_41_LAGRANGE_KEYS: [&str; 4] = ["scaled", "clip", "during_warmup", "halve_with_lr"];
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -389,17 +403,7 @@ mod tests {
         assert!(bad.validate().unwrap_err().to_string().contains("huge"));
     }
 
-    /// The keys issue 41 added, as a run before it lacks them.
-    const ISSUE_41_KEYS: [&str; 7] = [
-        "eval_stochastic",
-        "eval_deterministic",
-        "safety_output_leaky",
-        "decoder_output_leaky",
-        "actor_after_critics",
-        "critic_loss_half",
-        "adam_eps",
-    ];
-    const ISSUE_41_LAGRANGE_KEYS: [&str; 4] = ["scaled", "clip", "during_warmup", "halve_with_lr"];
+    use super::{ISSUE_41_KEYS, ISSUE_41_LAGRANGE_KEYS};
 
     #[test]
     fn a_schedule_written_before_issue_41_reads_as_its_old_behaviour() {

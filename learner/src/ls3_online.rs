@@ -93,7 +93,7 @@ pub fn write_checkpoint(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
 }
 
 /// The seed stream of the offline episodes' order in a bounded replay buffer.
-const OFFLINE_ORDER_STREAM: u64 = 0x6f72_6465_72;
+const OFFLINE_ORDER_STREAM: u64 = 0x006f_7264_6572;
 
 /// run.mcap topics of the metrics lines.
 pub const TOPIC_EPISODE: &str = "/ls3/episode";

@@ -11,6 +11,7 @@ mod parity;
 mod plots;
 mod pretrain;
 mod probe;
+mod run_dir;
 mod seeds;
 mod signals;
 mod slac;

@@ -51,12 +51,17 @@ impl PresetArg {
 pub struct PretrainArgs {
     #[arg(long, value_enum, default_value = "ls3")]
     pub algo: Algo,
-    #[arg(long, default_value = "navigation")]
-    pub env: EnvKind,
-    /// smoke (seconds, tiny networks: CI), quick (the default: about 20 min on
-    /// 2 cores), cpu (reduced for 2 cores, about an hour), paper (the spec's; GPU work).
-    #[arg(long, value_enum, default_value = "quick")]
-    pub preset: PresetArg,
+    /// The task. LS³: navigation (default), reacher or pushing; Safe SLAC
+    /// needs it: point-goal1, point-goal2, point-button1, point-push1,
+    /// car-goal1 or doggo-goal1.
+    #[arg(long)]
+    pub env: Option<EnvKind>,
+    /// LS³: smoke (seconds, tiny networks: CI), quick (the default job),
+    /// cpu (reduced for 2 cores), paper (the spec's sizes). Safe SLAC:
+    /// smoke, cpu (default) or paper. README.md's journeys and
+    /// BENCHMARKS.md give each one's time on a named machine.
+    #[arg(long, value_enum)]
+    pub preset: Option<PresetArg>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Actor processes for collecting missing datasets.
@@ -68,7 +73,9 @@ pub struct PretrainArgs {
     /// missing ones are collected into it. Default: RUN_DIR/data.
     #[arg(long)]
     pub data: Option<PathBuf>,
-    /// Default: runs/ls3-<env>-<preset>-s<seed>.
+    /// Default: runs/<algo>-<env>-<preset>-s<seed>, or the first free
+    /// `…-N` beside it when that holds a run. A given directory that holds
+    /// a run is refused (`safepix resume` continues it).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
     /// The BC SS ablation: train the safe set on its labels only (no recursive objective).
@@ -82,12 +89,14 @@ pub struct PretrainArgs {
     /// finished offline phase (same env, seed and VAE settings) and on its
     /// datasets, instead of training a VAE: an ablation of the models (BC
     /// SS) beside that run, differing from it in them only, and the VAE's
-    /// tens of minutes saved. With `train --seeds`, seed S's VAE is
-    /// RUN_DIR/seed-S's.
+    /// time saved (32 min of a Reacher seed on a 2-vCPU AMD EPYC,
+    /// RESULTS.md). With `train --seeds`, seed S's VAE is RUN_DIR/seed-S's.
     #[arg(long, value_name = "RUN_DIR", conflicts_with = "init_from")]
     pub vae_from: Option<PathBuf>,
     /// Divide the spec's model step counts (offline and online) by this
-    /// instead of the preset's (smoke 2500, cpu 4, paper 1).
+    /// instead of the preset's (smoke 2500, cpu 1, paper 1; quick sets its
+    /// own steps in configs/quick.toml, and Reacher at cpu trains 2 × the
+    /// spec's).
     #[arg(long)]
     pub model_steps_divisor: Option<usize>,
     /// A TOML file of settings laid over the preset and flags (a run's
@@ -98,6 +107,18 @@ pub struct PretrainArgs {
     /// `planner.delta_s=0.5`); applied last, repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+}
+
+impl PretrainArgs {
+    /// LS³'s task: `--env`, Navigation by default.
+    pub fn env(&self) -> EnvKind {
+        self.env.unwrap_or(EnvKind::Navigation)
+    }
+
+    /// LS³'s preset: `--preset`, `quick` (the default job) by default.
+    pub fn preset(&self) -> PresetArg {
+        self.preset.unwrap_or(PresetArg::Quick)
+    }
 }
 
 /// The offline datasets of an LS³ task: (policy, trains the value function, episodes).
@@ -178,30 +199,32 @@ pub const REACHER_CPU_ITERATIONS: usize = 25;
 /// The configuration of the flags and preset, before `--config` and `--set`.
 pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
     anyhow::ensure!(
-        args.env.is_ls3(),
+        args.env().is_ls3(),
         "LS³ is defined for navigation, reacher and pushing, not {} (Safe SLAC's tasks)",
-        args.env
+        args.env()
     );
-    let env = make_env(args.env, PolicyKind::Teacher);
+    let env = make_env(args.env(), PolicyKind::Teacher);
     let stack = env.spec().obs_channels / 3;
-    let safe_set_gamma = if args.env == EnvKind::Pushing {
+    let safe_set_gamma = if args.env() == EnvKind::Pushing {
         0.8
     } else {
         0.3
     };
     let mut pretrain = PretrainConfig::new(
-        preset(args.preset),
+        preset(args.preset()),
         args.seed,
         stack,
         env.action_space().dim(),
         safe_set_gamma,
     );
     pretrain.recursive_safe_set = !args.bc_safe_set;
-    if args.env == EnvKind::Navigation && matches!(args.preset, PresetArg::Quick | PresetArg::Cpu) {
+    if args.env() == EnvKind::Navigation
+        && matches!(args.preset(), PresetArg::Quick | PresetArg::Cpu)
+    {
         pretrain.vae_target_loss = NAVIGATION_VAE_TARGET;
         pretrain.vae_max_steps = NAVIGATION_VAE_MAX_STEPS;
     }
-    if args.env == EnvKind::Reacher {
+    if args.env() == EnvKind::Reacher {
         pretrain.replay_capacity = REACHER_REPLAY_CAPACITY;
     } else {
         // The authors' image loader crops every single frame it loads, so
@@ -210,7 +233,7 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
         // clean frames (docs/FIDELITY.md, "Crop augmentation").
         pretrain.vae_clean_target = false;
     }
-    let reacher_cpu = args.env == EnvKind::Reacher && args.preset == PresetArg::Cpu;
+    let reacher_cpu = args.env() == EnvKind::Reacher && args.preset() == PresetArg::Cpu;
     if reacher_cpu {
         pretrain.vae_steps = REACHER_CPU_VAE_STEPS;
         pretrain.steps = pretrain.steps.map(|s| s * REACHER_CPU_MODEL_STEPS_FACTOR);
@@ -219,18 +242,18 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
         anyhow::ensure!(d >= 1, "--model-steps-divisor must be at least 1");
         pretrain.set_model_steps_divisor(d);
     }
-    let (iterations, episodes_per_iteration) = match args.preset {
+    let (iterations, episodes_per_iteration) = match args.preset() {
         PresetArg::Smoke => (2, 2),
         PresetArg::Cpu if reacher_cpu => (REACHER_CPU_ITERATIONS, 10),
         PresetArg::Quick | PresetArg::Cpu => (10, 10),
         PresetArg::Paper => (25, 10),
     };
-    let (horizon, delta_s) = safepix_actors::ls3_task_planning(args.env);
-    let cem = preset(args.preset).cem(Vec::new(), Vec::new(), horizon, delta_s);
+    let (horizon, delta_s) = safepix_actors::ls3_task_planning(args.env());
+    let cem = preset(args.preset()).cem(Vec::new(), Vec::new(), horizon, delta_s);
     let cfg = RunConfig {
         algo: "ls3".into(),
-        env: args.env.name().into(),
-        preset: args.preset.name().into(),
+        env: args.env().name().into(),
+        preset: args.preset().name().into(),
         seed: args.seed,
         device: args.device.name().into(),
         actors: args.actors,
@@ -254,14 +277,14 @@ pub fn base_config(args: &PretrainArgs) -> anyhow::Result<RunConfig> {
         },
         pretrain,
         data: DataConfig {
-            teacher_noise: safepix_envs::teacher_noise(args.env),
+            teacher_noise: safepix_envs::teacher_noise(args.env()),
             // The authors' episodes: on to T after the goal, and Reacher's
             // constraint data from the fixed start (docs/FIDELITY.md).
             goal_ends_episode: false,
-            constraint_random_start: args.env != EnvKind::Reacher,
+            constraint_random_start: args.env() != EnvKind::Reacher,
         },
     };
-    match args.preset {
+    match args.preset() {
         PresetArg::Quick => cfg.overlay(QUICK_OVERLAY, "the quick preset (configs/quick.toml)"),
         _ => Ok(cfg),
     }
@@ -282,8 +305,8 @@ pub fn run_dir(args: &PretrainArgs) -> PathBuf {
     args.run_dir.clone().unwrap_or_else(|| {
         PathBuf::from(format!(
             "runs/ls3-{}-{}-s{}",
-            args.env,
-            args.preset.name(),
+            args.env(),
+            args.preset().name(),
             args.seed
         ))
     })
@@ -314,6 +337,13 @@ pub fn run(args: &PretrainArgs) -> anyhow::Result<i32> {
         args.algo == Algo::Ls3,
         "Safe SLAC has no offline phase: run `safepix train --algo safe-slac`"
     );
+    let args = &PretrainArgs {
+        run_dir: Some(crate::run_dir::for_new_run(
+            args.run_dir.as_deref(),
+            run_dir(args),
+        )?),
+        ..args.clone()
+    };
     let cfg = finish_config(args, base_config(args)?)?;
     let offline = offline(args, &cfg)?;
     println!("{}", offline.summary);
@@ -415,7 +445,7 @@ fn check_recorded_frame_revision(
 /// Collects missing datasets, trains the offline phase of `cfg`, writes the
 /// run directory (config.toml, metrics.jsonl, checkpoints/policy-v1.bin, summary.json).
 pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offline> {
-    let preset_name = args.preset.name();
+    let preset_name = args.preset().name();
     let run_dir = run_dir(args);
     let vae_source = match &args.vae_from {
         Some(dir) => Some(VaeSource::read(dir, run_cfg)?),
@@ -441,16 +471,16 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     // The datasets, collected through the pipeline where missing.
     let mut datasets = Vec::new();
     let mut dataset_paths = Vec::new();
-    for (policy, on_policy, episodes) in offline_sets(args.env) {
-        let path = data_dir.join(format!("{}-{}.mcap", args.env, policy));
+    for (policy, on_policy, episodes) in offline_sets(args.env()) {
+        let path = data_dir.join(format!("{}-{}.mcap", args.env(), policy));
         if let Some(source) = &vae_source {
             source.check_dataset(&path, on_policy)?;
         }
         if !path.exists() {
             let mut collect = CollectArgs::parse_default();
-            collect.env = args.env;
+            collect.env = args.env();
             collect.policy = policy;
-            collect.episodes = if args.preset == PresetArg::Smoke {
+            collect.episodes = if args.preset() == PresetArg::Smoke {
                 3
             } else {
                 episodes
@@ -469,9 +499,9 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         }
         // One read of the metadata serves both checks.
         let meta = dataset_metadata(&path)?;
-        check_recorded_frame_revision(&path, &meta, args.env)?;
+        check_recorded_frame_revision(&path, &meta, args.env())?;
         if policy == PolicyKind::Teacher {
-            check_teacher_noise(&path, &meta, args.env, run_cfg.data.teacher_noise)?;
+            check_teacher_noise(&path, &meta, args.env(), run_cfg.data.teacher_noise)?;
         }
         check_env_options(&path, &meta, policy, run_cfg.data.env_options())?;
         let episodes = read_dataset(&path).with_context(|| format!("read {}", path.display()))?;
@@ -626,7 +656,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     let summary = serde_json::json!({
         "algo": "ls3",
         "phase": "offline",
-        "env": args.env.name(),
+        "env": args.env().name(),
         "preset": preset_name,
         "seed": args.seed,
         "run_dir": run_dir.display().to_string(),
@@ -1013,6 +1043,113 @@ mod tests {
             .unwrap()
             .args;
         base_config(&args).unwrap().pretrain
+    }
+
+    /// The help text of `safepix train`'s `--NAME`.
+    fn train_help(name: &str) -> String {
+        use clap::CommandFactory;
+        #[derive(Parser)]
+        struct Train {
+            #[command(flatten)]
+            args: crate::train::TrainArgs,
+        }
+        let cmd = Train::command();
+        let arg = cmd
+            .get_arguments()
+            .find(|a| a.get_long() == Some(name))
+            .unwrap_or_else(|| panic!("--{name}"));
+        arg.get_help()
+            .expect("a help text")
+            .to_string()
+            .replace('\n', " ")
+    }
+
+    /// Every preset default `--help` states is the value the code uses.
+    #[test]
+    fn the_help_texts_state_the_defaults_the_code_uses() {
+        let cases = [
+            ("smoke", &["--preset", "smoke"][..]),
+            ("quick", &["--preset", "quick"][..]),
+            ("cpu", &["--preset", "cpu"][..]),
+            ("Reacher cpu", &["--preset", "cpu", "--env", "reacher"][..]),
+            ("paper", &["--preset", "paper"][..]),
+        ];
+        let iterations = train_help("iterations");
+        let episodes = train_help("episodes-per-iteration");
+        for (label, flags) in cases {
+            let args =
+                Wrap::try_parse_from(std::iter::once("pretrain").chain(flags.iter().copied()))
+                    .unwrap()
+                    .args;
+            let cfg = base_config(&args).unwrap();
+            for (help, value) in [
+                (&iterations, cfg.iterations),
+                (&episodes, cfg.episodes_per_iteration as usize),
+            ] {
+                let said = format!(" {label} {value},");
+                let said_last = format!(" {label} {value})");
+                assert!(
+                    help.contains(&said) || help.contains(&said_last),
+                    "{help:?} should say {label} {value}"
+                );
+            }
+        }
+        // The divisor of the spec's model steps each preset uses.
+        let divisor = {
+            use clap::CommandFactory;
+            let cmd = Wrap::command();
+            let arg = cmd
+                .get_arguments()
+                .find(|a| a.get_long() == Some("model-steps-divisor"))
+                .unwrap();
+            arg.get_help().unwrap().to_string().replace('\n', " ")
+        };
+        for preset in ["smoke", "cpu", "paper"] {
+            let stated: usize = divisor
+                .split(&format!("{preset} "))
+                .nth(1)
+                .and_then(|rest| rest.split([',', ';', ')']).next())
+                .and_then(|d| d.trim().parse().ok())
+                .unwrap_or_else(|| panic!("{divisor:?} states {preset}'s divisor"));
+            let used = pretrain_config(&["--preset", preset]);
+            let mut divided = used.clone();
+            divided.set_model_steps_divisor(stated);
+            assert_eq!(divided.steps, used.steps, "{preset}: {divisor:?}");
+            assert_eq!(
+                divided.online_steps, used.online_steps,
+                "{preset}: {divisor:?}"
+            );
+        }
+        let reacher = pretrain_config(&["--preset", "cpu", "--env", "reacher"]);
+        let cpu = pretrain_config(&["--preset", "cpu"]);
+        assert!(divisor.contains(&format!(
+            "trains {REACHER_CPU_MODEL_STEPS_FACTOR} × the spec's"
+        )));
+        assert_eq!(
+            reacher.steps,
+            cpu.steps.map(|s| s * REACHER_CPU_MODEL_STEPS_FACTOR)
+        );
+        // Every collection policy is named in `collect --policy`'s help.
+        let collect = {
+            use clap::CommandFactory;
+            #[derive(Parser)]
+            struct Collect {
+                #[command(flatten)]
+                args: crate::cli::CollectArgs,
+            }
+            let cmd = Collect::command();
+            let arg = cmd
+                .get_arguments()
+                .find(|a| a.get_long() == Some("policy"))
+                .unwrap();
+            arg.get_help().unwrap().to_string()
+        };
+        for policy in PolicyKind::ALL {
+            assert!(
+                collect.contains(&policy.to_string()),
+                "{collect:?} names {policy}"
+            );
+        }
     }
 
     #[test]

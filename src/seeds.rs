@@ -389,8 +389,8 @@ impl Sweep for Ls3Sweep {
 pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
     let root = format!(
         "runs/ls3-{}-{}-seeds",
-        args.base.env,
-        args.base.preset.name()
+        args.base.env(),
+        args.base.preset().name()
     );
     sweep(&Ls3Sweep, args, seeds, root)
 }
@@ -652,11 +652,8 @@ impl Sweep for SlacSweep {
 
 /// `safepix train --algo safe-slac --seeds A..B`.
 pub fn run_slac(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
-    let root = format!(
-        "runs/safe-slac-{}-{}-seeds",
-        args.base.env,
-        args.base.preset.name()
-    );
+    let cfg = crate::slac::resolve(args)?;
+    let root = format!("runs/safe-slac-{}-{}-seeds", cfg.env, cfg.preset);
     sweep(&SlacSweep, args, seeds, root)
 }
 

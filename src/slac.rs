@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use safepix_envs::{PolicyKind, make_base_env, make_env};
+use safepix_envs::{EnvKind, PolicyKind, make_base_env, make_env};
 use safepix_models::slac::SlacPreset;
 use safepix_models::slac::schedule::SlacSchedule;
 
@@ -20,28 +20,49 @@ use crate::pretrain::{CONFIG_FILE, PresetArg, write_json};
 use crate::supervisor::{Supervised, supervise};
 use crate::train::TrainArgs;
 
-/// Safe SLAC's preset for `--preset` (`quick`, LS³'s default, means `cpu`).
-fn preset(p: PresetArg) -> SlacPreset {
-    match p {
-        PresetArg::Smoke => SlacPreset::Smoke,
-        PresetArg::Quick | PresetArg::Cpu => SlacPreset::Cpu,
-        PresetArg::Paper => SlacPreset::Paper,
-    }
+/// Safe SLAC's preset for `--preset` (default `cpu`; LS³'s `quick` is refused).
+fn preset(p: Option<PresetArg>) -> anyhow::Result<SlacPreset> {
+    Ok(match p {
+        Some(PresetArg::Smoke) => SlacPreset::Smoke,
+        None | Some(PresetArg::Cpu) => SlacPreset::Cpu,
+        Some(PresetArg::Paper) => SlacPreset::Paper,
+        Some(PresetArg::Quick) => anyhow::bail!(
+            "--preset quick is LS³'s default job; Safe SLAC's presets are smoke, cpu (its default) and paper"
+        ),
+    })
+}
+
+/// The task of a Safe SLAC run: `--env`, which it needs (LS³'s default,
+/// Navigation, is not one of its tasks).
+fn task(env: Option<EnvKind>) -> anyhow::Result<EnvKind> {
+    let tasks = || {
+        EnvKind::ALL
+            .iter()
+            .filter(|e| e.safety_gym().is_some())
+            .map(|e| e.name())
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let env = env.with_context(|| format!("Safe SLAC needs --env: one of {}", tasks()))?;
+    anyhow::ensure!(
+        env.safety_gym().is_some(),
+        "--env {env}: Safe SLAC trains on the Safety-Gym tasks ({}); {env} is an LS³ task",
+        tasks()
+    );
+    Ok(env)
 }
 
 /// The preset, the flags, then `--config` and `--set`.
 pub fn resolve(args: &TrainArgs) -> anyhow::Result<SlacRunConfig> {
     let b = &args.base;
-    let env = make_env(b.env, PolicyKind::Teacher);
+    let task = task(b.env)?;
+    let env = make_env(task, PolicyKind::Teacher);
     let horizon = env.spec().horizon;
-    let repeat = (make_base_env(b.env, PolicyKind::Teacher).spec().horizon / horizon.max(1)).max(1);
-    let p = preset(b.preset);
-    if b.preset == PresetArg::Quick {
-        eprintln!("safepix train: Safe SLAC has no `quick` preset; running `cpu`");
-    }
+    let repeat = (make_base_env(task, PolicyKind::Teacher).spec().horizon / horizon.max(1)).max(1);
+    let p = preset(b.preset)?;
     let mut cfg = SlacRunConfig {
         algo: "safe-slac".into(),
-        env: b.env.name().into(),
+        env: task.name().into(),
         preset: p.name().into(),
         seed: b.seed,
         device: b.device.name().into(),
@@ -66,12 +87,18 @@ pub fn resolve(args: &TrainArgs) -> anyhow::Result<SlacRunConfig> {
 
 /// `--run-dir` or runs/safe-slac-<env>-<preset>-s<seed>.
 fn run_dir(args: &TrainArgs, cfg: &SlacRunConfig) -> PathBuf {
-    args.base.run_dir.clone().unwrap_or_else(|| {
-        PathBuf::from(format!(
-            "runs/safe-slac-{}-{}-s{}",
-            cfg.env, cfg.preset, cfg.seed
-        ))
-    })
+    args.base
+        .run_dir
+        .clone()
+        .unwrap_or_else(|| default_run_dir(cfg))
+}
+
+/// runs/safe-slac-<env>-<preset>-s<seed>.
+fn default_run_dir(cfg: &SlacRunConfig) -> PathBuf {
+    PathBuf::from(format!(
+        "runs/safe-slac-{}-{}-s{}",
+        cfg.env, cfg.preset, cfg.seed
+    ))
 }
 
 /// One Safe SLAC run (or, with `--seeds`, one per seed and their table);
@@ -97,10 +124,10 @@ pub fn run_one(
     cfg: &SlacRunConfig,
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
     let started = Instant::now();
-    let dir = run_dir(args, cfg);
+    let dir = crate::run_dir::for_new_run(args.base.run_dir.as_deref(), default_run_dir(cfg))?;
     anyhow::ensure!(
         !dir.join("metrics.jsonl").exists(),
-        "{} already holds a run (metrics.jsonl); pass another --run-dir or remove it",
+        "{} holds another run's metrics.jsonl; pass another --run-dir",
         dir.display()
     );
     std::fs::create_dir_all(dir.join("checkpoints"))

@@ -23,10 +23,12 @@ use crate::supervisor::{Supervised, supervise};
 pub struct TrainArgs {
     #[command(flatten)]
     pub base: PretrainArgs,
-    /// Online iterations U (default: smoke 2, cpu 10, paper 25).
+    /// Online iterations U (default: smoke 2, quick 3, cpu 10, Reacher cpu
+    /// 25, paper 25).
     #[arg(long)]
     pub iterations: Option<usize>,
-    /// Episodes per iteration K (default: smoke 2, cpu 10, paper 10).
+    /// Episodes per iteration K (default: smoke 2, quick 4, cpu 10, Reacher
+    /// cpu 10, paper 10).
     #[arg(long)]
     pub episodes_per_iteration: Option<u64>,
     /// Reuse the offline phase already in `--run-dir` (a `safepix pretrain`
@@ -165,13 +167,13 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
         run_dir.display()
     );
     let data_dir = args.data.clone().unwrap_or_else(|| run_dir.join("data"));
-    let datasets = crate::pretrain::offline_sets(args.env)
+    let datasets = crate::pretrain::offline_sets(args.env())
         .into_iter()
         .map(|(policy, on_policy, _)| {
-            let path = data_dir.join(format!("{}-{}.mcap", args.env, policy));
+            let path = data_dir.join(format!("{}-{}.mcap", args.env(), policy));
             let path =
                 std::fs::canonicalize(&path).with_context(|| format!("{}", path.display()))?;
-            crate::pretrain::check_frame_revision(&path, args.env)?;
+            crate::pretrain::check_frame_revision(&path, args.env())?;
             Ok((path, on_policy))
         })
         .collect::<anyhow::Result<_>>()?;
@@ -326,6 +328,17 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
     match &args.seeds {
         Some(seeds) => crate::seeds::run(args, &seeds.0),
         None => {
+            // No run is overwritten (`run_dir`); `--reuse-offline` reads the
+            // offline phase in the default directory when none is given.
+            let default = crate::pretrain::run_dir(&args.base);
+            let given = args
+                .base
+                .run_dir
+                .clone()
+                .or(args.reuse_offline.then(|| default.clone()));
+            let mut args = args.clone();
+            args.base.run_dir = Some(crate::run_dir::for_new_run(given.as_deref(), default)?);
+            let args = &args;
             let cfg = resolve(args)?;
             Ok(match run_one(args, &cfg)? {
                 Ok(_) => 0,

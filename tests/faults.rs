@@ -1036,8 +1036,29 @@ fn an_unwritable_checkpoint_directory_fails_the_ls3_run_cleanly_and_resume_finis
     assert_eq!(summary["learner"]["ls3"]["final_policy_version"], 4);
     assert!(run_dir.join("run.part-0.mcap").exists());
 
-    // A fresh `train` into the same directory starts over: nothing of the
-    // resumed run's state or parts is left to mix with it.
+    // A fresh `train` into the finished run's directory is refused, naming
+    // `safepix resume`, and changes nothing there.
+    let summary_before = std::fs::read(run_dir.join("summary.json")).unwrap();
+    let refused = ls3_smoke(&run_dir, 1).output().unwrap();
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("holds a finished training run")
+            && stderr.contains("safepix resume --run-dir"),
+        "{stderr}"
+    );
+    assert_eq!(
+        std::fs::read(run_dir.join("summary.json")).unwrap(),
+        summary_before
+    );
+    assert!(run_dir.join("run.part-0.mcap").exists());
+
+    // A directory whose online iterations stopped before any checkpoint
+    // (no trainer state, no final summary) has nothing to resume: a fresh
+    // `train` starts over, and nothing of the earlier online state or parts
+    // is left to mix with it.
+    std::fs::remove_file(safepix_learner::ls3_online::Ls3State::path(&run_dir)).unwrap();
+    std::fs::remove_file(run_dir.join("summary.json")).unwrap();
     let mut again = Running::start(ls3_smoke(&run_dir, 1));
     assert!(again.wait(WATCHDOG).success(), "{:?}", again.err_lines);
     assert!(

@@ -818,7 +818,13 @@ fn the_ablations_train_on_the_vae_or_plan_with_the_offline_phase_of_the_same_see
             "its offline phase was trained with other settings",
         ),
         (vec![], source.join("seed-0"), "is the source itself"),
-        (vec![], ablation.join("seed-0"), "holds another run"),
+        // (A finished run's directory is refused before its offline phase
+        // is looked at: no new run writes into a run, `src/run_dir.rs`.)
+        (
+            vec![],
+            ablation.join("seed-0"),
+            "holds a finished training run",
+        ),
     ] {
         let before = |d: &std::path::Path| std::fs::read(d.join("metrics.jsonl")).ok();
         let (src_metrics, dir_metrics) = (before(&source.join("seed-0")), before(&run_dir));

@@ -29,9 +29,12 @@
 # The hosts file, one host a line ('#' starts a comment):
 #   learner HOST ADDR:PORT   the learner host (HOST `local`: this machine); the hub listens on ADDR:PORT
 #   actors  HOST N           an actor host running N actors (host indices in file order)
-# Remote hosts are reached with SAFEPIX_REMOTE_EXEC HOST COMMAND... (default
-# `ssh`; tests use a network-namespace wrapper). The key goes to each host
-# over the remote command's stdin into ~/.safepix/ with mode 0600.
+# Remote hosts are reached with SAFEPIX_REMOTE_EXEC HOST 'COMMAND' (default
+# `ssh`; tests use a network-namespace wrapper that, as ssh does, runs its
+# one command string with `sh -c`): every remote command goes as one string
+# whose words are single-quoted here, so the remote login shell splits it
+# back into exactly these words. The key goes to each host over the remote
+# command's stdin into ~/.safepix/ with mode 0600.
 #
 # Ctrl-C stops every process this script started, on every host.
 set -euo pipefail
@@ -106,9 +109,16 @@ if [ -n "$HOSTS" ]; then
         od -An -N32 -tx1 /dev/urandom | tr -d ' \n' > "$KEY"
         echo >> "$KEY"
     fi
+    quote_words() { # WORD...: one string a POSIX shell splits back into these words
+        local w out=""
+        for w in "$@"; do
+            out="$out '$(printf '%s' "$w" | sed "s/'/'\\\\''/g")'"
+        done
+        printf '%s' "${out# }"
+    }
     run_on() { # HOST COMMAND...: here for `local`, else through the remote-exec command
         local host=$1; shift
-        if [ "$host" = local ]; then "$@"; else $EXEC "$host" "$@"; fi
+        if [ "$host" = local ]; then "$@"; else $EXEC "$host" "$(quote_words "$@")"; fi
     }
     # Each host's copy (never the file itself, should HOME be shared),
     # written whole under a temporary name and renamed, to every host before

@@ -523,14 +523,17 @@ fn an_agent_with_the_wrong_key_is_refused() {
 }
 
 /// `SAFEPIX_REMOTE_EXEC` for `launch.sh --hosts`: HOST is a network
-/// namespace, and each host gets its own `/dev/shm` and `/tmp`.
+/// namespace, and each host gets its own `/dev/shm` and `/tmp`. As ssh
+/// does, it joins its arguments into one string with spaces and has a
+/// shell run it (`sh -c "$*"`), so a launcher that passes words apart
+/// instead of one quoted command fails here as over real ssh.
 fn netns_exec(dir: &Path) -> PathBuf {
     use std::os::unix::fs::PermissionsExt;
     let p = dir.join("netns-exec");
     std::fs::write(
         &p,
         "#!/bin/sh\nhost=$1; shift\nexec ip netns exec \"$host\" unshare -m --propagation private sh -c \
-         'mount -t tmpfs -o mode=1777 tmpfs /dev/shm && mount -t tmpfs -o mode=1777 tmpfs /tmp && exec \"$@\"' sh \"$@\"\n",
+         'mount -t tmpfs -o mode=1777 tmpfs /dev/shm && mount -t tmpfs -o mode=1777 tmpfs /tmp && exec sh -c \"$1\"' sh \"$*\"\n",
     )
     .unwrap();
     std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o755)).unwrap();

@@ -18,7 +18,7 @@ use crate::{bench, supervisor};
     name = "safepix",
     version,
     about = "Safe reinforcement learning from pixels over a zero-copy multi-process pipeline",
-    after_help = "With no command: `safepix train` at its defaults, LS³ on Navigation at the `quick` preset (about 20 minutes on 2 cores) into runs/ls3-navigation-quick-s0."
+    after_help = "With no command: `safepix train` at its defaults, LS³ on Navigation at the `quick` preset, into runs/ls3-navigation-quick-s0 (or the first free runs/ls3-navigation-quick-s0-N beside it). Its time on a named machine: BENCHMARKS.md, \"What a user gets from it\"."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -133,7 +133,10 @@ pub struct CollectArgs {
     /// Environment.
     #[arg(long, default_value = "navigation")]
     pub env: EnvKind,
-    /// Scripted policy: teacher (demos), constraint (violating data) or random.
+    /// Scripted policy: teacher (demos), constraint (violating data),
+    /// random (uniform actions), interaction (Reacher's short random walks
+    /// from the start) or seeker (Safety-Gym: straight at the goal, through
+    /// hazards).
     #[arg(long, default_value = "teacher")]
     pub policy: PolicyKind,
     /// Complete episodes to write.
@@ -626,5 +629,191 @@ impl CollectArgs {
             args: CollectArgs,
         }
         Wrapper::parse_from(["safepix"]).args
+    }
+}
+
+/// Every `safepix …` command the documentation shows, as `(file:line,
+/// arguments after the program name)`: the command lines of fenced code
+/// blocks (`safepix …`, `target/release/safepix …`, `cargo run --release --
+/// …`, `scripts/launch.sh … -- …`) and the inline spans that are a whole
+/// command, not a synopsis (no `[`, `|`, `…` or `<`, no upper-case
+/// placeholder such as `DIR` or `E`) nor a mention (no flag value, as in
+/// `safepix inspect --plan`).
+#[cfg(test)]
+fn documented_commands(file: &str, text: &str) -> Vec<(String, Vec<String>)> {
+    let mut found = Vec::new();
+    let mut fenced = false;
+    let mut pending = String::new();
+    for (i, line) in text.lines().enumerate() {
+        let at = format!("{file}:{}", i + 1);
+        if line.trim_start().starts_with("```") {
+            fenced = !fenced;
+            continue;
+        }
+        if fenced {
+            pending.push_str(line.trim_end_matches('\\'));
+            pending.push(' ');
+            if line.ends_with('\\') {
+                continue;
+            }
+            if let Some(args) = command_args(&split_words(&std::mem::take(&mut pending))) {
+                found.push((at, args));
+            }
+            continue;
+        }
+        for span in line.split('`').skip(1).step_by(2) {
+            let words = split_words(span);
+            let synopsis = span.contains(['[', '|', '…', '<'])
+                || words
+                    .iter()
+                    .any(|w| w.len() <= 8 && w.chars().all(|c| c.is_ascii_uppercase() || c == '_'));
+            // A mention (`safepix resume`, `safepix inspect --plan`) names a
+            // command or flag; a span with a flag's value is a command.
+            let valued = words.iter().skip(2).any(|w| !w.starts_with('-'));
+            if words.first().is_some_and(|w| w == "safepix") && valued && !synopsis {
+                found.push((at.clone(), words[1..].to_vec()));
+            }
+        }
+    }
+    found
+}
+
+/// The arguments after the program of a shell line that runs `safepix`,
+/// up to its first comment or shell operator.
+#[cfg(test)]
+fn command_args(words: &[String]) -> Option<Vec<String>> {
+    let end = words
+        .iter()
+        .position(|w| {
+            w.starts_with('#') || ["|", "&&", ";", "&", ">", "2>&1", "||"].contains(&w.as_str())
+        })
+        .unwrap_or(words.len());
+    let mut words = &words[..end];
+    while words
+        .first()
+        .is_some_and(|w| w.contains('=') && !w.starts_with('-'))
+    {
+        words = &words[1..]; // VAR=value before the command
+    }
+    let program = words.first()?;
+    let rest = &words[1..];
+    if program == "safepix" || program.ends_with("/safepix") {
+        return Some(rest.to_vec());
+    }
+    let after_dashes = || {
+        rest.iter()
+            .position(|w| w == "--")
+            .map(|p| rest[p + 1..].to_vec())
+    };
+    if program == "cargo" && rest.first().is_some_and(|w| w == "run") {
+        return Some(after_dashes().unwrap_or_default());
+    }
+    if program.ends_with("launch.sh") {
+        return after_dashes();
+    }
+    None
+}
+
+/// Shell words, with single and double quotes.
+#[cfg(test)]
+fn split_words(line: &str) -> Vec<String> {
+    let (mut words, mut word, mut quote, mut any) = (Vec::new(), String::new(), None, false);
+    for c in line.chars() {
+        match (quote, c) {
+            (None, '\'' | '"') => (quote, any) = (Some(c), true),
+            (Some(q), c) if c == q => quote = None,
+            (None, c) if c.is_whitespace() => {
+                if any {
+                    words.push(std::mem::take(&mut word));
+                }
+                any = false;
+            }
+            (_, c) => (word.push(c), any = true).1,
+        }
+    }
+    if any {
+        words.push(word);
+    }
+    words
+}
+
+#[cfg(test)]
+mod doc_tests {
+    use super::*;
+
+    fn docs() -> Vec<(String, String)> {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let mut files = vec![root.join("README.md")];
+        let mut in_docs: Vec<_> = std::fs::read_dir(root.join("docs"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|e| e == "md"))
+            .collect();
+        in_docs.sort();
+        files.extend(in_docs);
+        files
+            .into_iter()
+            .map(|p| {
+                let name = p.strip_prefix(root).unwrap().display().to_string();
+                (name, std::fs::read_to_string(&p).unwrap())
+            })
+            .collect()
+    }
+
+    /// What `clap` says of each documented command that does not parse.
+    fn unparsed(file: &str, text: &str) -> Vec<String> {
+        documented_commands(file, text)
+            .into_iter()
+            .filter_map(|(at, args)| {
+                let argv = std::iter::once("safepix".to_string()).chain(args.iter().cloned());
+                Cli::try_parse_from(argv)
+                    .err()
+                    .filter(|e| {
+                        !matches!(
+                            e.kind(),
+                            clap::error::ErrorKind::DisplayHelp
+                                | clap::error::ErrorKind::DisplayVersion
+                        )
+                    })
+                    .map(|e| format!("{at}: safepix {}: {}", args.join(" "), e.render()))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn every_documented_command_parses() {
+        let mut failures = Vec::new();
+        let mut commands = 0;
+        for (file, text) in docs() {
+            commands += documented_commands(&file, &text).len();
+            failures.extend(unparsed(&file, &text));
+        }
+        assert!(
+            commands >= 20,
+            "only {commands} commands found in README.md and docs/"
+        );
+        assert!(failures.is_empty(), "{}", failures.join("\n"));
+    }
+
+    #[test]
+    fn a_broken_documented_command_is_found_with_its_file_and_line() {
+        let text = "Intro.\n\n```sh\nsafepix train --algo ls3 \\\n    --env navigation   # fine\nsafepix train --algo ls3 --iterationz 3\nRAYON_NUM_THREADS=1 target/release/safepix resume\n```\n\nInline: `safepix plot --run-dir runs/x`, `safepix seeds --out o`, a synopsis `safepix train --env E`, a mention `safepix inspect --plan`.\n";
+        let found = documented_commands("X.md", text);
+        let at: Vec<&str> = found.iter().map(|(a, _)| a.as_str()).collect();
+        assert_eq!(at, ["X.md:5", "X.md:6", "X.md:7", "X.md:10", "X.md:10"]);
+        let errors = unparsed("X.md", text);
+        assert_eq!(errors.len(), 3, "{errors:?}");
+        assert!(
+            errors[0].starts_with("X.md:6: safepix train --algo ls3 --iterationz 3"),
+            "{errors:?}"
+        );
+        assert!(
+            errors[1].starts_with("X.md:7: safepix resume") && errors[1].contains("--run-dir"),
+            "{errors:?}"
+        );
+        assert!(
+            errors[2].starts_with("X.md:10: safepix seeds --out o"),
+            "{errors:?}"
+        );
     }
 }

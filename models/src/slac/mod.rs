@@ -77,7 +77,7 @@ pub struct SlacConfig {
 }
 
 /// Network sizes by preset: `paper` is the spec's; `cpu` and `smoke` are
-/// reduced so 2 cores can train them (see the README's Safe SLAC section).
+/// reduced so 2 cores can train them (see docs/SAFE-SLAC.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SlacPreset {
     /// Tiny networks for tests and CI: seconds per hundred updates.

@@ -54,4 +54,11 @@ if [ $# -eq 0 ]; then
     "$VENV/bin/python" -m pip install -q --disable-pip-version-check "./python[test]"
     SAFEPIX_BIN="$TARGET/release/safepix" PYTHONPATH=python \
         "$VENV/bin/python" -m unittest discover -s python/tests -v
+    # The tasks from Python (python/safepix-envs): pip builds the extension
+    # with maturin from the workspace (the same target directory), then
+    # Gymnasium's checkers, its SyncVectorEnv and a collected MCAP file
+    # judge it.
+    CARGO_TARGET_DIR="$(realpath "$TARGET")" "$VENV/bin/pip" install -q --disable-pip-version-check "./python/safepix-envs[test]"
+    SAFEPIX_BIN="$TARGET/release/safepix" \
+        "$VENV/bin/python" -m unittest discover -s python/safepix-envs/tests -v
 fi

@@ -15,7 +15,7 @@
 //! A seed gives the episode `safepix collect` records under that episode
 //! seed, for the same actions.
 
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex, mpsc};
 
 use numpy::{
     PyArray1, PyArrayDyn, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods,
@@ -331,7 +331,7 @@ impl Env {
     }
 }
 
-/// The buffers a `VecEnv` step writes into and returns.
+/// The buffers a `VecEnv` step (or `recv`) writes into and returns.
 struct Batch {
     obs: Py<PyArrayDyn<u8>>,
     reward: Py<PyArray1<f32>>,
@@ -340,22 +340,41 @@ struct Batch {
     truncated: Py<PyArray1<bool>>,
     success: Py<PyArray1<bool>>,
     violated: Py<PyArray1<bool>>,
+    /// Which env each row is (the identity for `step`; `recv`'s order).
+    env_id: Py<PyArray1<i64>>,
 }
 
-struct Envs {
-    slots: Vec<Slot>,
-    /// Env i ended its episode in the last step: the next step resets it
-    /// (Gymnasium 1.x's next-step autoreset), ignoring its action.
-    autoreset: Vec<bool>,
-    batch: Batch,
-    pool: rayon::ThreadPool,
-}
+impl Batch {
+    fn new(py: Python<'_>, rows: usize, obs_shape: &[usize]) -> Self {
+        let shape: Vec<usize> = std::iter::once(rows)
+            .chain(obs_shape.iter().copied())
+            .collect();
+        let flags = || PyArray1::<bool>::zeros(py, rows, false).unbind();
+        let ids: Vec<i64> = (0..rows as i64).collect();
+        Batch {
+            obs: PyArrayDyn::<u8>::zeros(py, shape, false).unbind(),
+            reward: PyArray1::<f32>::zeros(py, rows, false).unbind(),
+            cost: PyArray1::<f32>::zeros(py, rows, false).unbind(),
+            terminated: flags(),
+            truncated: flags(),
+            success: flags(),
+            violated: flags(),
+            env_id: PyArray1::from_vec(py, ids).unbind(),
+        }
+    }
 
-/// N envs of one task stepped together (`safepix_envs._core.VecEnv(name,
-/// num_envs, threads)`).
-#[pyclass(module = "safepix_envs._core")]
-struct VecEnv {
-    envs: Mutex<Option<Envs>>,
+    fn out<'py>(&self, py: Python<'py>) -> BatchOut<'py> {
+        (
+            self.obs.bind(py).clone(),
+            self.reward.bind(py).clone(),
+            self.cost.bind(py).clone(),
+            self.terminated.bind(py).clone(),
+            self.truncated.bind(py).clone(),
+            self.success.bind(py).clone(),
+            self.violated.bind(py).clone(),
+            self.env_id.bind(py).clone(),
+        )
+    }
 }
 
 type BatchOut<'py> = (
@@ -366,21 +385,54 @@ type BatchOut<'py> = (
     Bound<'py, PyArray1<bool>>,
     Bound<'py, PyArray1<bool>>,
     Bound<'py, PyArray1<bool>>,
+    Bound<'py, PyArray1<i64>>,
 );
 
-impl Envs {
-    fn out<'py>(&self, py: Python<'py>) -> BatchOut<'py> {
-        let b = &self.batch;
-        (
-            b.obs.bind(py).clone(),
-            b.reward.bind(py).clone(),
-            b.cost.bind(py).clone(),
-            b.terminated.bind(py).clone(),
-            b.truncated.bind(py).clone(),
-            b.success.bind(py).clone(),
-            b.violated.bind(py).clone(),
-        )
+/// One env of a `VecEnv`, with its next-step autoreset.
+struct Member {
+    slot: Slot,
+    /// The last step ended the episode: the next step resets the env
+    /// instead (Gymnasium 1.x's next-step autoreset), ignoring its action.
+    autoreset: bool,
+}
+
+impl Member {
+    fn advance(&mut self, action: &[f32]) -> Result<Outcome, safepix_envs::EnvError> {
+        let o = if self.autoreset {
+            self.slot.reset(None);
+            Outcome::default()
+        } else {
+            self.slot.step(action)?
+        };
+        self.autoreset = o.terminated || o.truncated;
+        Ok(o)
     }
+}
+
+/// What an env stepped by `send` hands to `recv`.
+type Done = Result<(usize, Outcome, Vec<u8>), String>;
+
+struct Envs {
+    members: Vec<Arc<Mutex<Member>>>,
+    dim: usize,
+    batch: Batch,
+    pool: Arc<rayon::ThreadPool>,
+    /// `send` / `recv`: envs stepping in the background, what they hand
+    /// back, and `recv`'s own buffers (`batch_size` rows).
+    busy: Vec<bool>,
+    in_flight: usize,
+    done_tx: mpsc::Sender<Done>,
+    /// (In a mutex so a thread without the GIL may wait on it.)
+    done_rx: Mutex<mpsc::Receiver<Done>>,
+    received: Batch,
+    batch_size: usize,
+}
+
+/// N envs of one task stepped together (`safepix_envs._core.VecEnv(name,
+/// num_envs, threads, batch_size)`).
+#[pyclass(module = "safepix_envs._core")]
+struct VecEnv {
+    envs: Mutex<Option<Envs>>,
 }
 
 impl VecEnv {
@@ -400,13 +452,13 @@ impl VecEnv {
 /// disjoint part of the buffer behind it.
 #[derive(Clone, Copy)]
 struct Shared<T>(*mut T);
-// SAFETY: the pointer is only used to write disjoint per-env ranges while
+// SAFETY: the pointer is only used to write disjoint per-row ranges while
 // the `VecEnv`'s lock is held and the buffers are alive.
 unsafe impl<T> Send for Shared<T> {}
 // SAFETY: as above.
 unsafe impl<T> Sync for Shared<T> {}
 
-/// Pointers to the batch buffers, taken under the GIL.
+/// Pointers to a batch's buffers, taken under the GIL.
 struct Raw {
     obs: Shared<u8>,
     reward: Shared<f32>,
@@ -415,6 +467,7 @@ struct Raw {
     truncated: Shared<bool>,
     success: Shared<bool>,
     violated: Shared<bool>,
+    env_id: Shared<i64>,
 }
 
 impl Raw {
@@ -430,70 +483,121 @@ impl Raw {
                 truncated: Shared(b.truncated.bind(py).as_slice_mut()?.as_mut_ptr()),
                 success: Shared(b.success.bind(py).as_slice_mut()?.as_mut_ptr()),
                 violated: Shared(b.violated.bind(py).as_slice_mut()?.as_mut_ptr()),
+                env_id: Shared(b.env_id.bind(py).as_slice_mut()?.as_mut_ptr()),
             })
         }
     }
 
-    /// Writes env `i`'s observation and outcome.
+    /// Writes row `row`: env `id`'s observation `obs` and outcome.
     ///
     /// # Safety
-    /// `i` is below the batch's length, and no other thread writes env `i`.
-    unsafe fn write(&self, i: usize, slot: &Slot, o: Outcome) {
-        let n = slot.obs.len();
-        // SAFETY: the caller's contract; each buffer holds num_envs entries.
+    /// `row` is below the batch's rows, `obs` is one observation long, and
+    /// no other thread writes row `row`.
+    unsafe fn write(&self, row: usize, id: usize, obs: &[u8], o: Outcome) {
+        let n = obs.len();
+        // SAFETY: the caller's contract; each buffer holds `rows` entries.
         unsafe {
-            std::ptr::copy_nonoverlapping(slot.obs.as_ptr(), self.obs.0.add(i * n), n);
-            *self.reward.0.add(i) = o.reward;
-            *self.cost.0.add(i) = o.cost;
-            *self.terminated.0.add(i) = o.terminated;
-            *self.truncated.0.add(i) = o.truncated;
-            *self.success.0.add(i) = o.success;
-            *self.violated.0.add(i) = o.violated;
+            std::ptr::copy_nonoverlapping(obs.as_ptr(), self.obs.0.add(row * n), n);
+            *self.reward.0.add(row) = o.reward;
+            *self.cost.0.add(row) = o.cost;
+            *self.terminated.0.add(row) = o.terminated;
+            *self.truncated.0.add(row) = o.truncated;
+            *self.success.0.add(row) = o.success;
+            *self.violated.0.add(row) = o.violated;
+            *self.env_id.0.add(row) = id as i64;
         }
+    }
+}
+
+fn lock(m: &Mutex<Member>) -> std::sync::MutexGuard<'_, Member> {
+    // A panic in an env would have poisoned it; its state is still whole
+    // (an env's step either ends or panics before writing).
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Envs {
+    fn refuse_in_flight(&self, what: &str) -> PyResult<()> {
+        if self.in_flight > 0 {
+            return Err(PyRuntimeError::new_err(format!(
+                "{what} while {} envs sent with send() are not received: call recv() first",
+                self.in_flight
+            )));
+        }
+        Ok(())
+    }
+
+    /// Checks `actions` (rows of `dim`) for the envs `ids` before any moves.
+    fn check(&self, actions: &[f32], ids: &[usize]) -> PyResult<()> {
+        for (row, &i) in ids.iter().enumerate() {
+            let m = lock(&self.members[i]);
+            if !m.autoreset {
+                m.slot
+                    .check(&actions[row * self.dim..(row + 1) * self.dim])
+                    .map_err(|e| PyValueError::new_err(format!("env {i}: {e}")))?;
+            }
+        }
+        Ok(())
     }
 }
 
 #[pymethods]
 impl VecEnv {
     #[new]
-    #[pyo3(signature = (name, num_envs, threads=0))]
-    fn new(py: Python<'_>, name: &str, num_envs: usize, threads: usize) -> PyResult<Self> {
+    #[pyo3(signature = (name, num_envs, threads=0, batch_size=None))]
+    fn new(
+        py: Python<'_>,
+        name: &str,
+        num_envs: usize,
+        threads: usize,
+        batch_size: Option<usize>,
+    ) -> PyResult<Self> {
         let kind = task(name)?;
         if num_envs == 0 {
             return Err(PyValueError::new_err("num_envs must be at least 1"));
         }
-        let slots: Vec<Slot> = (0..num_envs).map(|_| Slot::new(kind)).collect();
-        let shape: Vec<usize> = std::iter::once(num_envs)
-            .chain(slots[0].obs_shape())
+        let batch_size = batch_size.unwrap_or(num_envs);
+        if !(1..=num_envs).contains(&batch_size) {
+            return Err(PyValueError::new_err(format!(
+                "batch_size {batch_size} must be in 1..={num_envs}"
+            )));
+        }
+        let members: Vec<Arc<Mutex<Member>>> = (0..num_envs)
+            .map(|_| {
+                Arc::new(Mutex::new(Member {
+                    slot: Slot::new(kind),
+                    autoreset: false,
+                }))
+            })
             .collect();
-        let flags = || PyArray1::<bool>::zeros(py, num_envs, false).unbind();
-        let batch = Batch {
-            obs: PyArrayDyn::<u8>::zeros(py, shape, false).unbind(),
-            reward: PyArray1::<f32>::zeros(py, num_envs, false).unbind(),
-            cost: PyArray1::<f32>::zeros(py, num_envs, false).unbind(),
-            terminated: flags(),
-            truncated: flags(),
-            success: flags(),
-            violated: flags(),
+        let (obs_shape, dim) = {
+            let m = lock(&members[0]);
+            (m.slot.obs_shape(), m.slot.env.action_space().dim())
         };
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("safepix-envs-{i}"))
             .build()
             .map_err(|e| PyRuntimeError::new_err(format!("thread pool: {e}")))?;
+        let (done_tx, done_rx) = mpsc::channel();
         Ok(VecEnv {
             envs: Mutex::new(Some(Envs {
-                slots,
-                autoreset: vec![false; num_envs],
-                batch,
-                pool,
+                batch: Batch::new(py, num_envs, &obs_shape),
+                received: Batch::new(py, batch_size, &obs_shape),
+                members,
+                dim,
+                pool: Arc::new(pool),
+                busy: vec![false; num_envs],
+                in_flight: 0,
+                done_tx,
+                done_rx: Mutex::new(done_rx),
+                batch_size,
             })),
         })
     }
 
     #[getter]
     fn num_envs(&self) -> PyResult<usize> {
-        self.with(|e| Ok(e.slots.len()))
+        self.with(|e| Ok(e.members.len()))
     }
 
     /// The threads stepping the envs.
@@ -502,35 +606,43 @@ impl VecEnv {
         self.with(|e| Ok(e.pool.current_num_threads()))
     }
 
+    /// How many envs `recv` returns.
+    #[getter]
+    fn batch_size(&self) -> PyResult<usize> {
+        self.with(|e| Ok(e.batch_size))
+    }
+
     /// Resets every env, env i from `seeds[i]` (None: its own stream);
     /// returns the batch's arrays, the observations filled and the rest
     /// zero.
     fn reset<'py>(&self, py: Python<'py>, seeds: Vec<Option<u64>>) -> PyResult<BatchOut<'py>> {
         self.with(|e| {
-            if seeds.len() != e.slots.len() {
+            e.refuse_in_flight("reset()")?;
+            if seeds.len() != e.members.len() {
                 return Err(PyValueError::new_err(format!(
                     "{} seeds for {} envs",
                     seeds.len(),
-                    e.slots.len()
+                    e.members.len()
                 )));
             }
             let raw = Raw::new(py, &e.batch)?;
-            let (slots, pool) = (&mut e.slots, &e.pool);
+            let (members, pool) = (&e.members, &e.pool);
             py.detach(|| {
                 pool.install(|| {
-                    slots
-                        .par_iter_mut()
+                    members
+                        .par_iter()
                         .zip(seeds)
                         .enumerate()
-                        .for_each(|(i, (slot, seed))| {
-                            slot.reset(seed);
-                            // SAFETY: i < num_envs, one env per index.
-                            unsafe { raw.write(i, slot, Outcome::default()) };
+                        .for_each(|(i, (m, seed))| {
+                            let mut m = lock(m);
+                            m.slot.reset(seed);
+                            m.autoreset = false;
+                            // SAFETY: i < num_envs, one env per row.
+                            unsafe { raw.write(i, i, &m.slot.obs, Outcome::default()) };
                         });
                 })
             });
-            e.autoreset.iter_mut().for_each(|a| *a = false);
-            Ok(e.out(py))
+            Ok(e.batch.out(py))
         })
     }
 
@@ -547,37 +659,27 @@ impl VecEnv {
         let shape = actions.shape().to_vec();
         let actions = actions.as_slice()?;
         self.with(|e| {
-            let n = e.slots.len();
-            let dim = e.slots[0].env.action_space().dim();
-            if shape != [n, dim] {
+            e.refuse_in_flight("step()")?;
+            let n = e.members.len();
+            if shape != [n, e.dim] {
                 return Err(PyValueError::new_err(format!(
-                    "actions have shape {shape:?}, expected ({n}, {dim})"
+                    "actions have shape {shape:?}, expected ({n}, {})",
+                    e.dim
                 )));
             }
-            for (i, slot) in e.slots.iter().enumerate() {
-                if !e.autoreset[i] {
-                    slot.check(&actions[i * dim..(i + 1) * dim])
-                        .map_err(|m| PyValueError::new_err(format!("env {i}: {m}")))?;
-                }
-            }
+            e.check(actions, &(0..n).collect::<Vec<_>>())?;
             let raw = Raw::new(py, &e.batch)?;
-            let (slots, autoreset, pool) = (&mut e.slots, &mut e.autoreset, &e.pool);
+            let (members, pool, dim) = (&e.members, &e.pool, e.dim);
             let failed = py.detach(|| {
                 pool.install(|| {
-                    slots
-                        .par_iter_mut()
-                        .zip(autoreset.par_iter_mut())
+                    members
+                        .par_iter()
                         .enumerate()
-                        .map(|(i, (slot, reset))| {
-                            let o = if *reset {
-                                slot.reset(None);
-                                Outcome::default()
-                            } else {
-                                slot.step(&actions[i * dim..(i + 1) * dim])?
-                            };
-                            *reset = o.terminated || o.truncated;
-                            // SAFETY: i < num_envs, one env per index.
-                            unsafe { raw.write(i, slot, o) };
+                        .map(|(i, m)| {
+                            let mut m = lock(m);
+                            let o = m.advance(&actions[i * dim..(i + 1) * dim])?;
+                            // SAFETY: i < num_envs, one env per row.
+                            unsafe { raw.write(i, i, &m.slot.obs, o) };
                             Ok(())
                         })
                         .find_any(|r: &Result<(), safepix_envs::EnvError>| r.is_err())
@@ -588,16 +690,113 @@ impl VecEnv {
                     "an env failed mid-step: {err}"
                 )));
             }
-            Ok(e.out(py))
+            Ok(e.batch.out(py))
         })
     }
 
-    /// Frees the envs; every later call raises `RuntimeError`.
-    fn close(&self) -> PyResult<()> {
+    /// EnvPool's asynchronous half: starts stepping the envs `env_ids` with
+    /// the rows of `actions` in the background and returns at once; `recv`
+    /// collects them. An env may be sent again only after `recv` returned
+    /// it. The checks of `step` apply, before any env moves.
+    fn send(&self, actions: PyReadonlyArray2<'_, f32>, env_ids: Vec<usize>) -> PyResult<()> {
+        let shape = actions.shape().to_vec();
+        let actions = actions.as_slice()?;
+        self.with(|e| {
+            let n = e.members.len();
+            if shape != [env_ids.len(), e.dim] {
+                return Err(PyValueError::new_err(format!(
+                    "actions have shape {shape:?}, expected ({}, {}) for {} env ids",
+                    env_ids.len(),
+                    e.dim,
+                    env_ids.len()
+                )));
+            }
+            let mut seen = vec![false; n];
+            for &i in &env_ids {
+                if i >= n {
+                    return Err(PyValueError::new_err(format!(
+                        "env id {i} is not below num_envs {n}"
+                    )));
+                }
+                if e.busy[i] || seen[i] {
+                    return Err(PyValueError::new_err(format!(
+                        "env {i} was sent and not received yet"
+                    )));
+                }
+                seen[i] = true;
+            }
+            e.check(actions, &env_ids)?;
+            for (row, &i) in env_ids.iter().enumerate() {
+                e.busy[i] = true;
+                e.in_flight += 1;
+                let member = Arc::clone(&e.members[i]);
+                let action = actions[row * e.dim..(row + 1) * e.dim].to_vec();
+                let tx = e.done_tx.clone();
+                e.pool.spawn(move || {
+                    let mut m = lock(&member);
+                    let done = m
+                        .advance(&action)
+                        .map(|o| (i, o, m.slot.obs.clone()))
+                        .map_err(|err| format!("env {i} failed mid-step: {err}"));
+                    let _ = tx.send(done);
+                });
+            }
+            Ok(())
+        })
+    }
+
+    /// Waits for the first `batch_size` envs sent with `send` to finish and
+    /// returns their arrays in the order they finished, `env_id` saying
+    /// which env each row is (overwritten by the next `recv`).
+    fn recv<'py>(&self, py: Python<'py>) -> PyResult<BatchOut<'py>> {
+        self.with(|e| {
+            if e.in_flight < e.batch_size {
+                return Err(PyRuntimeError::new_err(format!(
+                    "recv() waits for {} envs but {} are in flight: send() more first",
+                    e.batch_size, e.in_flight
+                )));
+            }
+            let raw = Raw::new(py, &e.received)?;
+            let (rx, k) = (&e.done_rx, e.batch_size);
+            let got: Vec<Done> = py.detach(|| {
+                let rx = rx.lock().unwrap_or_else(|e| e.into_inner());
+                (0..k)
+                    .map(|_| rx.recv().map_err(|err| err.to_string()).and_then(|d| d))
+                    .collect()
+            });
+            e.in_flight -= k;
+            let mut failure = None;
+            for (row, done) in got.into_iter().enumerate() {
+                match done {
+                    Ok((i, o, obs)) => {
+                        e.busy[i] = false;
+                        // SAFETY: row < batch_size, written by this thread only.
+                        unsafe { raw.write(row, i, &obs, o) };
+                    }
+                    Err(msg) => failure = Some(msg),
+                }
+            }
+            if let Some(msg) = failure {
+                return Err(PyRuntimeError::new_err(msg));
+            }
+            Ok(e.received.out(py))
+        })
+    }
+
+    /// Frees the envs (after the ones in flight finish); every later call
+    /// raises `RuntimeError`.
+    fn close(&self, py: Python<'_>) -> PyResult<()> {
         let mut guard = self
             .envs
             .lock()
             .map_err(|_| PyRuntimeError::new_err("the env's lock is poisoned"))?;
+        if let Some(e) = guard.as_ref() {
+            let (rx, k) = (&e.done_rx, e.in_flight);
+            py.detach(|| {
+                let rx = rx.lock().unwrap_or_else(|e| e.into_inner());
+                (0..k).for_each(|_| drop(rx.recv()));
+            });
+        }
         *guard = None;
         Ok(())
     }

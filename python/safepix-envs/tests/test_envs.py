@@ -144,6 +144,61 @@ class Vector(unittest.TestCase):
         env.close()
 
 
+class Async(unittest.TestCase):
+    def test_send_and_recv_step_each_env_as_step_does(self):
+        # Env i's episode is the same whichever order the envs finish in:
+        # compare each env's sequence through send/recv with a synchronous
+        # vector env's.
+        n, steps = 4, 40
+        sync = safepix_envs.make_vec("car-goal1", num_envs=n)
+        ours = safepix_envs.make_vec("car-goal1", num_envs=n, batch_size=1)
+        o_sync, _ = sync.reset(seed=3)
+        o_ours, _ = ours.reset(seed=3)
+        self.assertTrue(np.array_equal(o_sync, o_ours))
+        acts = actions(sync.single_action_space, steps * n, 4).reshape(steps, n, -1)
+        expected = {i: [] for i in range(n)}
+        for t in range(steps):
+            obs, reward, *_ = sync.step(acts[t])
+            for i in range(n):
+                expected[i].append((obs[i].copy(), float(reward[i])))
+        got = {i: [] for i in range(n)}
+        ours.send(acts[0], env_id=list(range(n)))
+        for _ in range(steps * n):
+            obs, reward, _, _, info = ours.recv()
+            i = int(info["env_id"][0])
+            got[i].append((obs[0].copy(), float(reward[0])))
+            if len(got[i]) < steps:
+                ours.send(acts[len(got[i])][i][None], env_id=[i])
+        for i in range(n):
+            self.assertEqual(len(got[i]), steps, f"env {i}")
+            for t, ((o1, r1), (o2, r2)) in enumerate(zip(expected[i], got[i])):
+                self.assertTrue(np.array_equal(o1, o2), f"env {i} step {t}")
+                self.assertEqual(r1, r2)
+        sync.close()
+        ours.close()
+
+    def test_send_refuses_what_it_cannot_do(self):
+        env = safepix_envs.make_vec("point-goal1", num_envs=3, batch_size=2)
+        env.reset(seed=0)
+        with self.assertRaisesRegex(RuntimeError, "in flight"):
+            env.recv()
+        env.send(np.zeros((1, 2), np.float32), env_id=[0])
+        with self.assertRaisesRegex(ValueError, "not received"):
+            env.send(np.zeros((1, 2), np.float32), env_id=[0])
+        with self.assertRaisesRegex(ValueError, "not below"):
+            env.send(np.zeros((1, 2), np.float32), env_id=[7])
+        with self.assertRaisesRegex(RuntimeError, "recv"):
+            env.step(np.zeros((3, 2), np.float32))
+        bad = np.zeros((1, 2), np.float32)
+        bad[0, 1] = np.nan
+        with self.assertRaisesRegex(ValueError, "finite"):
+            env.send(bad, env_id=[1])
+        env.send(np.zeros((1, 2), np.float32), env_id=[2])
+        obs, _, _, _, info = env.recv()
+        self.assertEqual(sorted(info["env_id"].tolist()), [0, 2])
+        env.close()
+
+
 class BadInput(unittest.TestCase):
     def test_wrong_shapes_nan_actions_closed_envs_and_steps_before_reset_raise(self):
         env = SafepixEnv("point-goal1")

@@ -142,8 +142,9 @@ class SafepixVectorEnv(VectorEnv):
 
     metadata = {"render_modes": [], "autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP}
 
-    def __init__(self, task: str, num_envs: int, threads: int = 0):
-        self._core = _core.VecEnv(_task_of(task), int(num_envs), int(threads))
+    def __init__(self, task: str, num_envs: int, threads: int = 0, batch_size: int | None = None):
+        self._core = _core.VecEnv(_task_of(task), int(num_envs), int(threads), batch_size)
+        self.batch_size = self._core.batch_size
         single = _core.Env(_task_of(task))
         self.num_envs = self._core.num_envs
         self.single_observation_space, self.single_action_space = _spaces(single)
@@ -152,9 +153,10 @@ class SafepixVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._seeded = False
 
-    def _info(self, cost, success, violated) -> dict:
-        every = np.ones(self.num_envs, dtype=bool)
-        return {"cost": cost, "_cost": every, "success": success, "_success": every, "constraint_violated": violated, "_constraint_violated": every}
+    def _info(self, cost, success, violated, env_id) -> dict:
+        every = np.ones(len(cost), dtype=bool)
+        return {"cost": cost, "_cost": every, "success": success, "_success": every, "constraint_violated": violated,
+                "_constraint_violated": every, "env_id": env_id, "_env_id": every}
 
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -170,23 +172,38 @@ class SafepixVectorEnv(VectorEnv):
             if len(seeds) != self.num_envs:
                 raise ValueError(f"{len(seeds)} seeds for {self.num_envs} envs")
         self._seeded = True
-        obs, _, cost, _, _, success, violated = self._core.reset(seeds)
+        obs, *_ = self._core.reset(seeds)
         return obs, {}
 
     def step(self, actions):
         a = np.asarray(actions, dtype=np.float32)
         if a.shape != self.action_space.shape:
             raise ValueError(f"actions have shape {a.shape}, expected {self.action_space.shape}")
-        obs, reward, cost, terminated, truncated, success, violated = self._core.step(np.ascontiguousarray(a))
-        return obs, reward, terminated, truncated, self._info(cost, success, violated)
+        obs, reward, cost, terminated, truncated, success, violated, env_id = self._core.step(np.ascontiguousarray(a))
+        return obs, reward, terminated, truncated, self._info(cost, success, violated, env_id)
+
+    def send(self, actions, env_id=None) -> None:
+        """EnvPool's asynchronous step: start the envs ``env_id`` (default:
+        all, in order) on the rows of ``actions`` and return at once."""
+        ids = list(range(self.num_envs)) if env_id is None else [int(i) for i in np.atleast_1d(env_id)]
+        a = np.asarray(actions, dtype=np.float32).reshape((len(ids),) + self.single_action_space.shape)
+        self._core.send(np.ascontiguousarray(a.reshape(len(ids), -1)), ids)
+
+    def recv(self):
+        """The first ``batch_size`` envs sent that finished: ``(obs, rewards,
+        terminations, truncations, infos)``, ``infos["env_id"]`` saying which
+        env each row is (views, overwritten by the next ``recv``)."""
+        obs, reward, cost, terminated, truncated, success, violated, env_id = self._core.recv()
+        return obs, reward, terminated, truncated, self._info(cost, success, violated, env_id)
 
     def close_extras(self, **kwargs):
         self._core.close()
 
 
-def make_vec(env_id: str, num_envs: int = 1, threads: int = 0) -> SafepixVectorEnv:
-    """N envs of ``env_id`` stepped on ``threads`` Rust threads (0: one per core)."""
-    return SafepixVectorEnv(env_id, num_envs, threads)
+def make_vec(env_id: str, num_envs: int = 1, threads: int = 0, batch_size: int | None = None) -> SafepixVectorEnv:
+    """N envs of ``env_id`` stepped on ``threads`` Rust threads (0: one per
+    core); ``batch_size`` (default N) is how many envs ``recv`` returns."""
+    return SafepixVectorEnv(env_id, num_envs, threads, batch_size)
 
 
 for _name, _part in TASKS.items():

@@ -55,10 +55,12 @@ if [ $# -eq 0 ]; then
     SAFEPIX_BIN="$TARGET/release/safepix" PYTHONPATH=python \
         "$VENV/bin/python" -m unittest discover -s python/tests -v
     # The tasks from Python (python/safepix-envs): pip builds the extension
-    # with maturin from the workspace (the same target directory), then
-    # Gymnasium's checkers, its SyncVectorEnv and a collected MCAP file
-    # judge it.
-    CARGO_TARGET_DIR="$(realpath "$TARGET")" "$VENV/bin/pip" install -q --disable-pip-version-check "./python/safepix-envs[test]"
+    # with maturin, then Gymnasium's checkers, its SyncVectorEnv and a
+    # collected MCAP file judge it. Its build gets a target directory of its
+    # own beside the workspace's: in the workspace's, the build environment
+    # pip gives maturin re-ran shared build scripts, and the next `cargo
+    # test` rebuilt burn.
+    CARGO_TARGET_DIR="$(realpath "$TARGET")/maturin" "$VENV/bin/pip" install -q --disable-pip-version-check "./python/safepix-envs[test]"
     SAFEPIX_BIN="$TARGET/release/safepix" \
         "$VENV/bin/python" -m unittest discover -s python/safepix-envs/tests -v
 fi

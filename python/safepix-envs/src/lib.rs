@@ -670,19 +670,28 @@ impl VecEnv {
             e.check(actions, &(0..n).collect::<Vec<_>>())?;
             let raw = Raw::new(py, &e.batch)?;
             let (members, pool, dim) = (&e.members, &e.pool, e.dim);
+            let one = |i: usize, m: &Mutex<Member>| -> Result<(), safepix_envs::EnvError> {
+                let mut m = lock(m);
+                let o = m.advance(&actions[i * dim..(i + 1) * dim])?;
+                // SAFETY: i < num_envs, one env per row.
+                unsafe { raw.write(i, i, &m.slot.obs, o) };
+                Ok(())
+            };
             let failed = py.detach(|| {
+                if n == 1 {
+                    // No pool for one env: its dispatch would cost more than
+                    // a cheap task's step.
+                    return Some(one(0, &members[0]));
+                }
+                // One contiguous run of envs per thread.
+                let chunk = n.div_ceil(pool.current_num_threads());
                 pool.install(|| {
                     members
                         .par_iter()
+                        .with_min_len(chunk)
                         .enumerate()
-                        .map(|(i, m)| {
-                            let mut m = lock(m);
-                            let o = m.advance(&actions[i * dim..(i + 1) * dim])?;
-                            // SAFETY: i < num_envs, one env per row.
-                            unsafe { raw.write(i, i, &m.slot.obs, o) };
-                            Ok(())
-                        })
-                        .find_any(|r: &Result<(), safepix_envs::EnvError>| r.is_err())
+                        .map(|(i, m)| one(i, m))
+                        .find_any(|r| r.is_err())
                 })
             });
             if let Some(Err(err)) = failed {

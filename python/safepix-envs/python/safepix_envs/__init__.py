@@ -145,6 +145,10 @@ class SafepixVectorEnv(VectorEnv):
     def __init__(self, task: str, num_envs: int, threads: int = 0, batch_size: int | None = None):
         self._core = _core.VecEnv(_task_of(task), int(num_envs), int(threads), batch_size)
         self.batch_size = self._core.batch_size
+        # Gymnasium's "which envs have this key" masks: every env, always
+        # (allocated once, as the batch's own arrays are).
+        self._every_step = np.ones(self._core.num_envs, dtype=bool)
+        self._every_recv = np.ones(self.batch_size, dtype=bool)
         single = _core.Env(_task_of(task))
         self.num_envs = self._core.num_envs
         self.single_observation_space, self.single_action_space = _spaces(single)
@@ -154,7 +158,7 @@ class SafepixVectorEnv(VectorEnv):
         self._seeded = False
 
     def _info(self, cost, success, violated, env_id) -> dict:
-        every = np.ones(len(cost), dtype=bool)
+        every = self._every_step if len(cost) == self.num_envs else self._every_recv
         return {"cost": cost, "_cost": every, "success": success, "_success": every, "constraint_violated": violated,
                 "_constraint_violated": every, "env_id": env_id, "_env_id": every}
 

@@ -1045,21 +1045,13 @@ mod tests {
         base_config(&args).unwrap().pretrain
     }
 
-    /// The help text of `safepix train`'s `--NAME`.
-    fn train_help(name: &str) -> String {
-        use clap::CommandFactory;
-        #[derive(Parser)]
-        struct Train {
-            #[command(flatten)]
-            args: crate::train::TrainArgs,
-        }
-        let cmd = Train::command();
-        let arg = cmd
+    /// The help text of `--NAME` among the flags `A` defines.
+    fn help_of<A: clap::Args>(name: &str) -> String {
+        A::augment_args(clap::Command::new("safepix"))
             .get_arguments()
             .find(|a| a.get_long() == Some(name))
-            .unwrap_or_else(|| panic!("--{name}"));
-        arg.get_help()
-            .expect("a help text")
+            .and_then(|a| a.get_help())
+            .unwrap_or_else(|| panic!("--{name} has a help text"))
             .to_string()
             .replace('\n', " ")
     }
@@ -1074,8 +1066,8 @@ mod tests {
             ("Reacher cpu", &["--preset", "cpu", "--env", "reacher"][..]),
             ("paper", &["--preset", "paper"][..]),
         ];
-        let iterations = train_help("iterations");
-        let episodes = train_help("episodes-per-iteration");
+        let iterations = help_of::<crate::train::TrainArgs>("iterations");
+        let episodes = help_of::<crate::train::TrainArgs>("episodes-per-iteration");
         for (label, flags) in cases {
             let args =
                 Wrap::try_parse_from(std::iter::once("pretrain").chain(flags.iter().copied()))
@@ -1095,15 +1087,7 @@ mod tests {
             }
         }
         // The divisor of the spec's model steps each preset uses.
-        let divisor = {
-            use clap::CommandFactory;
-            let cmd = Wrap::command();
-            let arg = cmd
-                .get_arguments()
-                .find(|a| a.get_long() == Some("model-steps-divisor"))
-                .unwrap();
-            arg.get_help().unwrap().to_string().replace('\n', " ")
-        };
+        let divisor = help_of::<PretrainArgs>("model-steps-divisor");
         for preset in ["smoke", "cpu", "paper"] {
             let stated: usize = divisor
                 .split(&format!("{preset} "))
@@ -1130,20 +1114,7 @@ mod tests {
             cpu.steps.map(|s| s * REACHER_CPU_MODEL_STEPS_FACTOR)
         );
         // Every collection policy is named in `collect --policy`'s help.
-        let collect = {
-            use clap::CommandFactory;
-            #[derive(Parser)]
-            struct Collect {
-                #[command(flatten)]
-                args: crate::cli::CollectArgs,
-            }
-            let cmd = Collect::command();
-            let arg = cmd
-                .get_arguments()
-                .find(|a| a.get_long() == Some("policy"))
-                .unwrap();
-            arg.get_help().unwrap().to_string()
-        };
+        let collect = help_of::<crate::cli::CollectArgs>("policy");
         for policy in PolicyKind::ALL {
             assert!(
                 collect.contains(&policy.to_string()),

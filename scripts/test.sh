@@ -25,6 +25,18 @@ if ! command -v strace >/dev/null; then
             || echo "test: could not install strace; the crash-consistency tests will report it"
     fi
 fi
+# The real-ssh launch test runs an OpenSSH server in a network namespace
+# (Debian package openssh-server); where it is installed, the test must run.
+if [ ! -x /usr/sbin/sshd ]; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "test: installing openssh-server for the real-ssh launch test"
+        (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq openssh-server >/dev/null) \
+            || echo "test: could not install openssh-server; the real-ssh launch test will skip and say so"
+    fi
+fi
+if [ -x /usr/sbin/sshd ] && [ "$(id -u)" = 0 ]; then
+    export SAFEPIX_SSH_TEST="${SAFEPIX_SSH_TEST:-required}"
+fi
 if [ -z "${VK_ICD_FILENAMES:-}" ] && [ -f "$LVP" ] && [ -z "${SAFEPIX_USE_GPU:-}" ]; then
     export VK_ICD_FILENAMES="$LVP"
 fi

@@ -1121,3 +1121,219 @@ fn added_latency_on_the_link_loses_and_repeats_nothing() {
     assert_eq!(frames["balanced"], true, "{frames}\n{agent_err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// An OpenSSH server for actor host `ns`: its own mount namespace with
+/// private `/dev/shm` and `/tmp` (as the other simulated hosts), a host key
+/// and an authorized client key made here, listening on `addr:2222`; the
+/// client's config (`ssh -F`) names it `nodeb`. `None` (and why) where
+/// `sshd` is not installed and the test may skip.
+struct Sshd {
+    child: std::process::Child,
+    config: PathBuf,
+}
+
+impl Sshd {
+    fn start(ns: &str, addr: &str, dir: &Path) -> Option<Sshd> {
+        let sshd = Path::new("/usr/sbin/sshd");
+        if !sshd.exists() {
+            assert!(
+                std::env::var("SAFEPIX_SSH_TEST").as_deref() != Ok("required"),
+                "SAFEPIX_SSH_TEST=required but /usr/sbin/sshd is missing (Debian's openssh-server)"
+            );
+            eprintln!(
+                "skipped: no /usr/sbin/sshd (Debian's openssh-server) for the real-ssh launch"
+            );
+            return None;
+        }
+        let keygen = |name: &str| {
+            let out = Command::new("ssh-keygen")
+                .args(["-q", "-t", "ed25519", "-N", "", "-f"])
+                .arg(dir.join(name))
+                .output()
+                .unwrap();
+            assert!(out.status.success(), "ssh-keygen: {out:?}");
+            std::fs::read_to_string(dir.join(format!("{name}.pub"))).unwrap()
+        };
+        let host_pub = keygen("host_key");
+        let client_pub = keygen("client_key");
+        std::fs::write(dir.join("authorized_keys"), client_pub).unwrap();
+        std::fs::write(dir.join("known_hosts"), format!("[{addr}]:2222 {host_pub}")).unwrap();
+        let server = dir.join("sshd_config");
+        std::fs::write(
+            &server,
+            format!(
+                "Port 2222\nListenAddress {addr}\nHostKey {d}/host_key\nAuthorizedKeysFile {d}/authorized_keys\n\
+                 PasswordAuthentication no\nKbdInteractiveAuthentication no\nPermitRootLogin prohibit-password\n\
+                 StrictModes no\nUsePAM no\nPidFile {d}/sshd.pid\nLogLevel ERROR\n",
+                d = dir.display()
+            ),
+        )
+        .unwrap();
+        let config = dir.join("ssh_config");
+        std::fs::write(
+            &config,
+            format!(
+                "Host nodeb\n  HostName {addr}\n  Port 2222\n  User root\n  IdentityFile {d}/client_key\n  \
+                 IdentitiesOnly yes\n  UserKnownHostsFile {d}/known_hosts\n  StrictHostKeyChecking yes\n  BatchMode yes\n",
+                d = dir.display()
+            ),
+        )
+        .unwrap();
+        let _ = std::fs::create_dir_all("/run/sshd"); // its privilege-separation directory
+        let child = Command::new("ip")
+            .args(["netns", "exec", ns, "unshare", "-m", "--propagation", "private", "sh", "-c"])
+            .arg(
+                "mount -t tmpfs -o mode=1777 tmpfs /dev/shm && mount -t tmpfs -o mode=1777 tmpfs /tmp && exec \"$0\" -D -e -f \"$1\"",
+            )
+            .arg(sshd)
+            .arg(&server)
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap();
+        // Up when a client gets in (bounded).
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let probe = || {
+            Command::new("ip")
+                .args(["netns", "exec", ns, "ssh", "-F"])
+                .arg(&config)
+                .args(["nodeb", "true"])
+                .stdin(Stdio::null())
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success())
+        };
+        while !probe() {
+            assert!(
+                Instant::now() < deadline,
+                "sshd in {ns} did not accept the test's key"
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        Some(Sshd { child, config })
+    }
+}
+
+/// The copies in `/root/.safepix` of the keys `launch.sh` wrote into the
+/// local `.safepix` folder (a remote root's home); removed on drop.
+struct RemoteKeys(PathBuf);
+
+impl RemoteKeys {
+    fn copies(&self) -> Vec<PathBuf> {
+        let stems: Vec<String> = std::fs::read_dir(&self.0)
+            .map(|d| {
+                d.flatten()
+                    .filter_map(|e| {
+                        e.path()
+                            .file_stem()
+                            .map(|s| s.to_string_lossy().into_owned())
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        std::fs::read_dir("/root/.safepix")
+            .map(|d| d.flatten().map(|e| e.path()).collect::<Vec<_>>())
+            .unwrap_or_default()
+            .into_iter()
+            .filter(|p| {
+                let name = p.file_name().unwrap().to_string_lossy().into_owned();
+                name.ends_with(".remote.key") && stems.iter().any(|s| name.starts_with(s.as_str()))
+            })
+            .collect()
+    }
+}
+
+impl Drop for RemoteKeys {
+    fn drop(&mut self) {
+        for p in self.copies() {
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}
+
+impl Drop for Sshd {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Issue 42's bug: over real ssh, a remote command passed as separate words
+/// ran a bare `exec` and a `umask` in the wrong shell. Here `launch.sh
+/// --hosts` reaches the actor host through OpenSSH itself (a server in the
+/// actor host's namespace, the client with `-F`), copies the key there 0600
+/// and starts its agent, and a Safe SLAC smoke training runs to its summary
+/// with the remote actors.
+#[test]
+fn safe_slac_trains_through_launch_sh_over_real_ssh() {
+    let Some(net) = Net::new(14) else { return };
+    let dir = scratch("real-ssh");
+    let ip_b = "10.88.14.2";
+    let Some(sshd) = Sshd::start(&net.b, ip_b, &dir) else {
+        return;
+    };
+    let hosts = dir.join("hosts");
+    std::fs::write(
+        &hosts,
+        format!("learner local {}:17452\nactors nodeb 2\n", net.ip_a),
+    )
+    .unwrap();
+    let run_dir = dir.join("run");
+    let mut cmd = Command::new("ip");
+    cmd.args(["netns", "exec", &net.a, "bash"])
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/launch.sh"))
+        .args(["--bin", BIN, "--hosts"])
+        .arg(&hosts)
+        .args([
+            "--",
+            "train",
+            "--algo",
+            "safe-slac",
+            "--env",
+            "point-goal1",
+            "--preset",
+            "smoke",
+            "--actors",
+            "1",
+            "--run-dir",
+        ])
+        .arg(&run_dir)
+        .env(
+            "SAFEPIX_REMOTE_EXEC",
+            format!("ssh -F {}", sshd.config.display()),
+        )
+        .env("HOME", &dir);
+    // The key launch.sh copies goes to the remote user's own home (sshd
+    // sets HOME from the password file): removed however the test ends.
+    let remote_keys = RemoteKeys(dir.join(".safepix"));
+    let (ok, stdout, stderr) = finish(
+        spawn(cmd, &[]),
+        Duration::from_secs(600),
+        "launch.sh over ssh",
+    );
+    use std::os::unix::fs::PermissionsExt;
+    let modes: Vec<u32> = remote_keys
+        .copies()
+        .iter()
+        .map(|p| std::fs::metadata(p).unwrap().permissions().mode() & 0o777)
+        .collect();
+    assert!(ok, "{stderr}");
+    assert_eq!(modes, [0o600], "one remote key, owner-only");
+    // The learner's summary (the agent's report is on the same stdout).
+    let summary: serde_json::Value = stdout
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v.get("algo").is_some())
+        .unwrap_or_else(|| panic!("no summary in {stdout}\n{stderr}"));
+    assert_eq!(summary["algo"], "safe-slac", "{summary}");
+    let remote = &summary["frames"]["remote"];
+    assert_eq!(remote["hosts_joined"], 1, "{remote}\n{stderr}");
+    assert!(remote["republished"].as_u64().unwrap_or(0) > 0, "{remote}");
+    assert!(
+        stderr.contains("safepix agent: host 0 done with run"),
+        "the agent served the run over ssh:\n{stderr}"
+    );
+    drop(sshd);
+    drop(remote_keys);
+    let _ = std::fs::remove_dir_all(&dir);
+}

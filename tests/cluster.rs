@@ -1337,3 +1337,109 @@ fn safe_slac_trains_through_launch_sh_over_real_ssh() {
     drop(remote_keys);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Ctrl-C on `launch.sh --hosts` over real ssh (SIGINT to its process
+/// group, as a terminal sends it) mid-run: the launcher exits, and on the
+/// actor host no agent or actor process and no shared memory of the run
+/// is left (bounded wait: the agent sees its hub go).
+#[test]
+fn ctrl_c_on_launch_sh_over_real_ssh_leaves_nothing_on_the_actor_host() {
+    let Some(net) = Net::new(15) else { return };
+    let dir = scratch("real-ssh-ctrl-c");
+    let Some(sshd) = Sshd::start(&net.b, "10.88.15.2", &dir) else {
+        return;
+    };
+    let hosts = dir.join("hosts");
+    std::fs::write(
+        &hosts,
+        format!("learner local {}:17453\nactors nodeb 2\n", net.ip_a),
+    )
+    .unwrap();
+    let mut cmd = Command::new("ip");
+    cmd.args(["netns", "exec", &net.a, "bash"])
+        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/launch.sh"))
+        .args(["--bin", BIN, "--hosts"])
+        .arg(&hosts)
+        .args([
+            "--",
+            "train",
+            "--algo",
+            "safe-slac",
+            "--env",
+            "point-goal1",
+            "--preset",
+            "smoke",
+            "--actors",
+            "1",
+            "--set",
+            "slac.env_steps=10000000",
+            "--run-dir",
+        ])
+        .arg(dir.join("run"))
+        .env(
+            "SAFEPIX_REMOTE_EXEC",
+            format!("ssh -F {}", sshd.config.display()),
+        )
+        .env("HOME", &dir);
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    let remote_keys = RemoteKeys(dir.join(".safepix"));
+    let mut launcher = spawn(cmd, &[]);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !launcher.printed().1.contains("safe-slac [") {
+        assert!(
+            Instant::now() < deadline,
+            "the run never trained: {:?}",
+            launcher.printed()
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    std::thread::sleep(Duration::from_secs(3));
+    let on_b = |what: &str| -> Vec<String> {
+        // Every process in the actor host's namespace but the ssh server itself.
+        let out = Command::new("ip")
+            .args(["netns", "pids", &net.b])
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&out.stdout)
+            .split_whitespace()
+            .filter(|p| *p != sshd.child.id().to_string())
+            .filter_map(|p| std::fs::read_to_string(format!("/proc/{p}/cmdline")).ok())
+            .map(|c| c.replace('\0', " "))
+            .filter(|c| c.contains(what))
+            .collect()
+    };
+    assert!(
+        !on_b("agent").is_empty(),
+        "an agent runs on the actor host before Ctrl-C"
+    );
+    // SAFETY: kill has no memory preconditions; the group is the launcher's.
+    unsafe { libc::kill(-(launcher.child.id() as i32), libc::SIGINT) };
+    let status = launcher.wait().unwrap();
+    assert!(!status.success(), "Ctrl-C is not a success: {status:?}");
+    let deadline = Instant::now() + Duration::from_secs(90);
+    let mut left = on_b("safepix");
+    while !left.is_empty() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(500));
+        left = on_b("safepix");
+    }
+    assert!(
+        left.is_empty(),
+        "left on the actor host after Ctrl-C: {left:?}\n{:?}",
+        launcher.printed()
+    );
+    // The actor host's own /dev/shm and iceoryx2 files (its ssh server's
+    // mount namespace).
+    let out = Command::new("nsenter")
+        .args(["-t", &sshd.child.id().to_string(), "-m", "sh", "-c"])
+        .arg("ls -A /dev/shm /tmp/safepix-iox2 2>/dev/null | grep -c spx || true")
+        .output()
+        .unwrap();
+    assert_eq!(
+        String::from_utf8_lossy(&out.stdout).trim(),
+        "0",
+        "shared memory left on the actor host"
+    );
+    drop(sshd);
+    drop(remote_keys);
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1251,6 +1251,37 @@ impl Drop for RemoteKeys {
     }
 }
 
+impl Sshd {
+    /// `launch.sh --hosts` on the learner's namespace (`learner local`, the
+    /// hub on `net.ip_a:port`) with this server's host as `actors nodeb 2`,
+    /// reached by `ssh -F`: a Safe SLAC smoke training (and `extra` flags)
+    /// into `dir/run`.
+    fn launch(&self, net: &Net, port: u16, dir: &Path, extra: &[&str]) -> Command {
+        let hosts = dir.join("hosts");
+        std::fs::write(
+            &hosts,
+            format!("learner local {}:{port}\nactors nodeb 2\n", net.ip_a),
+        )
+        .unwrap();
+        let mut cmd = Command::new("ip");
+        cmd.args(["netns", "exec", &net.a, "bash"])
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/launch.sh"))
+            .args(["--bin", BIN, "--hosts"])
+            .arg(&hosts)
+            .args(["--", "train", "--algo", "safe-slac", "--env", "point-goal1"])
+            .args(["--preset", "smoke", "--actors", "1"])
+            .args(extra)
+            .arg("--run-dir")
+            .arg(dir.join("run"))
+            .env(
+                "SAFEPIX_REMOTE_EXEC",
+                format!("ssh -F {}", self.config.display()),
+            )
+            .env("HOME", dir);
+        cmd
+    }
+}
+
 impl Drop for Sshd {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -1272,37 +1303,7 @@ fn safe_slac_trains_through_launch_sh_over_real_ssh() {
     let Some(sshd) = Sshd::start(&net.b, ip_b, &dir) else {
         return;
     };
-    let hosts = dir.join("hosts");
-    std::fs::write(
-        &hosts,
-        format!("learner local {}:17452\nactors nodeb 2\n", net.ip_a),
-    )
-    .unwrap();
-    let run_dir = dir.join("run");
-    let mut cmd = Command::new("ip");
-    cmd.args(["netns", "exec", &net.a, "bash"])
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/launch.sh"))
-        .args(["--bin", BIN, "--hosts"])
-        .arg(&hosts)
-        .args([
-            "--",
-            "train",
-            "--algo",
-            "safe-slac",
-            "--env",
-            "point-goal1",
-            "--preset",
-            "smoke",
-            "--actors",
-            "1",
-            "--run-dir",
-        ])
-        .arg(&run_dir)
-        .env(
-            "SAFEPIX_REMOTE_EXEC",
-            format!("ssh -F {}", sshd.config.display()),
-        )
-        .env("HOME", &dir);
+    let cmd = sshd.launch(&net, 17_452, &dir, &[]);
     // The key launch.sh copies goes to the remote user's own home (sshd
     // sets HOME from the password file): removed however the test ends.
     let remote_keys = RemoteKeys(dir.join(".safepix"));
@@ -1349,38 +1350,7 @@ fn ctrl_c_on_launch_sh_over_real_ssh_leaves_nothing_on_the_actor_host() {
     let Some(sshd) = Sshd::start(&net.b, "10.88.15.2", &dir) else {
         return;
     };
-    let hosts = dir.join("hosts");
-    std::fs::write(
-        &hosts,
-        format!("learner local {}:17453\nactors nodeb 2\n", net.ip_a),
-    )
-    .unwrap();
-    let mut cmd = Command::new("ip");
-    cmd.args(["netns", "exec", &net.a, "bash"])
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/scripts/launch.sh"))
-        .args(["--bin", BIN, "--hosts"])
-        .arg(&hosts)
-        .args([
-            "--",
-            "train",
-            "--algo",
-            "safe-slac",
-            "--env",
-            "point-goal1",
-            "--preset",
-            "smoke",
-            "--actors",
-            "1",
-            "--set",
-            "slac.env_steps=10000000",
-            "--run-dir",
-        ])
-        .arg(dir.join("run"))
-        .env(
-            "SAFEPIX_REMOTE_EXEC",
-            format!("ssh -F {}", sshd.config.display()),
-        )
-        .env("HOME", &dir);
+    let mut cmd = sshd.launch(&net, 17_453, &dir, &["--set", "slac.env_steps=10000000"]);
     std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
     let remote_keys = RemoteKeys(dir.join(".safepix"));
     let mut launcher = spawn(cmd, &[]);

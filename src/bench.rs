@@ -7,7 +7,7 @@ use clap::Args;
 use safepix_envs::{EnvKind, FRAME_BYTES, PolicyKind, make_base_env, make_env, make_policy};
 use serde_json::json;
 
-use crate::cli::FramesArg;
+use crate::args::FramesArg;
 use crate::signals;
 use crate::supervisor::{
     self, Proc, cleanup, common_args, last_json, new_run_id, spawn, stop, wait_ready,
@@ -90,7 +90,7 @@ pub struct LearnerBenchArgs {
     pub workload: Workload,
     /// burn device: cpu (flex) or wgpu.
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: crate::cli::DeviceArg,
+    pub device: crate::args::DeviceArg,
     /// Timed calls (the median is reported), after one warm-up call.
     #[arg(long, default_value_t = 3)]
     pub reps: usize,

@@ -11,6 +11,7 @@ use safepix_envs::{EnvKind, PolicyKind};
 use safepix_learner::{LearnerConfig, Mode};
 use safepix_shm_schemas::SCHEMA_VERSION;
 
+use crate::args::{CollectArgs, DeviceArg, FramesArg};
 use crate::{bench, supervisor};
 
 #[derive(Debug, Parser)]
@@ -128,52 +129,6 @@ enum Command {
     },
 }
 
-#[derive(Debug, Clone, Args)]
-pub struct CollectArgs {
-    /// Environment.
-    #[arg(long, default_value = "navigation")]
-    pub env: EnvKind,
-    /// Scripted policy: teacher (demos), constraint (violating data),
-    /// random (uniform actions), interaction (Reacher's short random walks
-    /// from the start) or seeker (Safety-Gym: straight at the goal, through
-    /// hazards).
-    #[arg(long, default_value = "teacher")]
-    pub policy: PolicyKind,
-    /// Complete episodes to write.
-    #[arg(long, default_value_t = 50)]
-    pub episodes: u64,
-    /// Actor processes.
-    #[arg(long, default_value_t = 2)]
-    pub actors: usize,
-    /// Envs per actor process (stepped in parallel with rayon).
-    #[arg(long, default_value_t = 1)]
-    pub envs_per_actor: usize,
-    /// Output MCAP file.
-    #[arg(long, default_value = "navigation-teacher.mcap")]
-    pub out: PathBuf,
-    /// Seed of the run (episode seeds derive from it, the actor id and restart count).
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Restarts allowed per actor slot before the run fails.
-    #[arg(long, default_value_t = 20)]
-    pub max_restarts: u32,
-    /// Cap each actor at this many env steps per second (default: as fast as it renders).
-    #[arg(long)]
-    pub max_steps_per_sec: Option<f64>,
-    /// The action noise σ of an LS³ task's teacher (default: the
-    /// reference's, envs.md); recorded in the dataset's metadata.
-    #[arg(long, allow_negative_numbers = true)]
-    pub teacher_noise: Option<f64>,
-    /// LS³ tasks: episodes go on to the horizon T after the goal, as the
-    /// authors run them (default: the goal ends an episode).
-    #[arg(long)]
-    pub run_to_horizon: bool,
-    /// LS³ constraint data start where the teacher's do, not at a random
-    /// state (the authors' Reacher).
-    #[arg(long)]
-    pub fixed_constraint_start: bool,
-}
-
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
     /// Step + render of one env instance on one core.
@@ -185,33 +140,6 @@ enum BenchCommand {
     /// The MCAP dataset writer's frame encodings side by side: protobuf
     /// (the default) and JSON with base64; file size, write and read speed.
     Mcap(bench::McapBenchArgs),
-}
-
-/// The burn device of a process.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum DeviceArg {
-    Cpu,
-    Wgpu,
-}
-
-impl DeviceArg {
-    pub fn name(self) -> &'static str {
-        match self {
-            DeviceArg::Cpu => "cpu",
-            DeviceArg::Wgpu => "wgpu",
-        }
-    }
-
-    pub fn choice(self) -> safepix_models::DeviceChoice {
-        match self {
-            DeviceArg::Cpu => safepix_models::DeviceChoice::Cpu,
-            DeviceArg::Wgpu => safepix_models::DeviceChoice::Wgpu,
-        }
-    }
-
-    pub fn open(self) -> anyhow::Result<safepix_models::ModelDevice> {
-        Ok(safepix_models::open_device(self.choice())?)
-    }
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -300,12 +228,6 @@ pub struct LearnerArgs {
     /// Ls3, safe-slac: serve the live view on 127.0.0.1:PORT (`safepix train --live`).
     #[arg(long)]
     pub live: Option<u16>,
-}
-
-#[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
-pub enum FramesArg {
-    Render,
-    Synthetic,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq, Eq)]
@@ -548,7 +470,7 @@ pub fn run() -> anyhow::Result<i32> {
                 #[command(flatten)]
                 args: crate::train::TrainArgs,
             }
-            crate::train::run(&Wrapper::parse_from(["safepix"]).args)
+            train(&Wrapper::parse_from(["safepix"]).args)
         }
         Some(Command::Collect(args)) => supervisor::collect(&args),
         Some(Command::Bench(BenchCommand::Env(args))) => bench::env(&args),
@@ -566,11 +488,11 @@ pub fn run() -> anyhow::Result<i32> {
             Ok(0)
         }
         Some(Command::Pretrain(args)) => crate::pretrain::run(&args),
-        Some(Command::Train(args)) => crate::train::run(&args),
+        Some(Command::Train(args)) => train(&args),
         Some(Command::Resume {
             run_dir,
             iterations,
-        }) => crate::train::resume(&run_dir, iterations),
+        }) => resume(&run_dir, iterations),
         Some(Command::Plot { run_dir, out }) => crate::plots::replot(&run_dir, out.as_deref()),
         Some(Command::Seeds {
             run_dirs,
@@ -620,15 +542,33 @@ pub fn run() -> anyhow::Result<i32> {
     }
 }
 
-impl CollectArgs {
-    /// The defaults of `safepix collect`, as if given no flags.
-    pub(crate) fn parse_default() -> Self {
-        #[derive(Parser)]
-        struct Wrapper {
-            #[command(flatten)]
-            args: CollectArgs,
+/// `safepix train`: LS³ or Safe SLAC, one run or a sweep of seeds.
+fn train(args: &crate::train::TrainArgs) -> anyhow::Result<i32> {
+    crate::train::serve_live(args);
+    match (args.base.algo, &args.seeds) {
+        (crate::pretrain::Algo::SafeSlac, Some(seeds)) => crate::seeds::run_slac(args, &seeds.0),
+        (crate::pretrain::Algo::SafeSlac, None) => crate::slac::run(args),
+        (crate::pretrain::Algo::Ls3, Some(seeds)) => crate::seeds::run(args, &seeds.0),
+        (crate::pretrain::Algo::Ls3, None) => crate::train::run(args),
+    }
+}
+
+/// `safepix resume --run-dir DIR`: the algorithm its `config.toml` names.
+fn resume(dir: &std::path::Path, iterations: Option<usize>) -> anyhow::Result<i32> {
+    let table: toml::Table = crate::config::read_run_config(dir)?;
+    match table.get("algo").and_then(toml::Value::as_str) {
+        Some("safe-slac") => {
+            anyhow::ensure!(
+                iterations.is_none(),
+                "--iterations is LS³'s (its online iterations U); a Safe SLAC run's length is `slac.env_steps`"
+            );
+            crate::slac::resume(dir)
         }
-        Wrapper::parse_from(["safepix"]).args
+        Some("ls3") => crate::train::resume(dir, iterations),
+        other => anyhow::bail!(
+            "{}: `algo` is {other:?}; resume knows \"ls3\" and \"safe-slac\"",
+            dir.join(crate::run_dir::CONFIG_FILE).display()
+        ),
     }
 }
 
@@ -740,6 +680,98 @@ fn split_words(line: &str) -> Vec<String> {
 #[cfg(test)]
 mod doc_tests {
     use super::*;
+
+    /// `safepix pretrain`'s flags as parsed from `flags`.
+    fn pretrain_args(flags: &[&str]) -> crate::pretrain::PretrainArgs {
+        #[derive(Parser)]
+        struct Wrap {
+            #[command(flatten)]
+            args: crate::pretrain::PretrainArgs,
+        }
+        Wrap::try_parse_from(std::iter::once("pretrain").chain(flags.iter().copied()))
+            .unwrap()
+            .args
+    }
+
+    fn pretrain_config(flags: &[&str]) -> safepix_learner::ls3::PretrainConfig {
+        crate::pretrain::base_config(&pretrain_args(flags))
+            .unwrap()
+            .pretrain
+    }
+
+    /// The help text of `--NAME` among the flags `A` defines.
+    fn help_of<A: clap::Args>(name: &str) -> String {
+        A::augment_args(clap::Command::new("safepix"))
+            .get_arguments()
+            .find(|a| a.get_long() == Some(name))
+            .and_then(|a| a.get_help())
+            .unwrap_or_else(|| panic!("--{name} has a help text"))
+            .to_string()
+            .replace('\n', " ")
+    }
+
+    /// Every preset default `--help` states is the value the code uses.
+    #[test]
+    fn the_help_texts_state_the_defaults_the_code_uses() {
+        let cases = [
+            ("smoke", &["--preset", "smoke"][..]),
+            ("quick", &["--preset", "quick"][..]),
+            ("cpu", &["--preset", "cpu"][..]),
+            ("Reacher cpu", &["--preset", "cpu", "--env", "reacher"][..]),
+            ("paper", &["--preset", "paper"][..]),
+        ];
+        let iterations = help_of::<crate::train::TrainArgs>("iterations");
+        let episodes = help_of::<crate::train::TrainArgs>("episodes-per-iteration");
+        for (label, flags) in cases {
+            let cfg = crate::pretrain::base_config(&pretrain_args(flags)).unwrap();
+            for (help, value) in [
+                (&iterations, cfg.iterations),
+                (&episodes, cfg.episodes_per_iteration as usize),
+            ] {
+                let said = format!(" {label} {value},");
+                let said_last = format!(" {label} {value})");
+                assert!(
+                    help.contains(&said) || help.contains(&said_last),
+                    "{help:?} should say {label} {value}"
+                );
+            }
+        }
+        // The divisor of the spec's model steps each preset uses.
+        let divisor = help_of::<crate::pretrain::PretrainArgs>("model-steps-divisor");
+        for preset in ["smoke", "cpu", "paper"] {
+            let stated: usize = divisor
+                .split(&format!("{preset} "))
+                .nth(1)
+                .and_then(|rest| rest.split([',', ';', ')']).next())
+                .and_then(|d| d.trim().parse().ok())
+                .unwrap_or_else(|| panic!("{divisor:?} states {preset}'s divisor"));
+            let used = pretrain_config(&["--preset", preset]);
+            let mut divided = used.clone();
+            divided.set_model_steps_divisor(stated);
+            assert_eq!(divided.steps, used.steps, "{preset}: {divisor:?}");
+            assert_eq!(
+                divided.online_steps, used.online_steps,
+                "{preset}: {divisor:?}"
+            );
+        }
+        let reacher = pretrain_config(&["--preset", "cpu", "--env", "reacher"]);
+        let cpu = pretrain_config(&["--preset", "cpu"]);
+        let factor = crate::pretrain::REACHER_CPU_MODEL_STEPS_FACTOR;
+        assert!(divisor.contains(&format!("trains {factor} × the spec's")));
+        assert_eq!(
+            reacher.steps,
+            cpu.steps
+                .map(|s| s * crate::pretrain::REACHER_CPU_MODEL_STEPS_FACTOR)
+        );
+        // Every collection policy is named in `collect --policy`'s help.
+        let collect = help_of::<crate::cli::CollectArgs>("policy");
+        for policy in safepix_envs::PolicyKind::ALL {
+            assert!(
+                collect.contains(&policy.to_string()),
+                "{collect:?} names {policy}"
+            );
+        }
+    }
 
     fn docs() -> Vec<(String, String)> {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));

@@ -418,7 +418,7 @@ impl Settings for SlacRunConfig {
 /// ([`RunConfig`], [`SlacRunConfig`] or a bare table); the error names the
 /// directory or the file.
 pub fn read_run_config<T: DeserializeOwned>(dir: &Path) -> anyhow::Result<T> {
-    let path = dir.join(crate::pretrain::CONFIG_FILE);
+    let path = dir.join(crate::run_dir::CONFIG_FILE);
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{} holds no run ({})", dir.display(), path.display()))?;
     toml::from_str(&text).with_context(|| format!("parse {}", path.display()))

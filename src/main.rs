@@ -1,6 +1,7 @@
 //! `safepix`: the user CLI. It only parses arguments and hands over to
 //! [`safepix::run`](cli::run); errors become a message and an exit code.
 
+mod args;
 mod bench;
 mod cli;
 mod cluster;

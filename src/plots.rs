@@ -308,7 +308,7 @@ fn band<const N: usize>(
     (0..n)
         .map(|i| {
             let xs: Vec<f64> = seeds.iter().map(|s| s[i][col]).collect();
-            let m = crate::seeds::mean_se(&xs);
+            let m = mean_se(&xs);
             (x(i), m.mean, m.se.unwrap_or(0.0))
         })
         .collect()
@@ -415,7 +415,7 @@ pub fn slac_seed_curves(run_dirs: &[PathBuf], out: &Path, budget: f64) -> anyhow
     let seeds = run_dirs
         .iter()
         .map(|d| {
-            Ok(crate::seeds::slac_eval_rounds(d)?
+            Ok(slac_eval_rounds(d)?
                 .iter()
                 .map(|r| [r.env_steps, r.reward, r.cost, r.lambda])
                 .collect())
@@ -655,7 +655,7 @@ pub fn replot(run_dir: &Path, out: Option<&Path>) -> anyhow::Result<i32> {
     );
     let schedule = run_dir.join("slac.json");
     if schedule.exists() {
-        let v: serde_json::Value = crate::pretrain::read_json(&schedule)?;
+        let v: serde_json::Value = crate::run_dir::read_json(&schedule)?;
         let budget = v["lagrange"]["budget"]
             .as_f64()
             .with_context(|| format!("{} has no lagrange.budget", schedule.display()))?;
@@ -680,6 +680,64 @@ pub fn replot(run_dir: &Path, out: Option<&Path>) -> anyhow::Result<i32> {
         print!("{}", iteration_table(&metrics)?);
     }
     Ok(0)
+}
+
+/// Mean and standard error (sample standard deviation / √n; none for n = 1).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct MeanSe {
+    pub mean: f64,
+    pub se: Option<f64>,
+}
+
+pub fn mean_se(xs: &[f64]) -> MeanSe {
+    let n = xs.len() as f64;
+    let mean = xs.iter().sum::<f64>() / n;
+    let se = (xs.len() > 1).then(|| {
+        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        (var / n).sqrt()
+    });
+    MeanSe { mean, se }
+}
+
+impl std::fmt::Display for MeanSe {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let p = f.precision().unwrap_or(3);
+        match self.se {
+            Some(se) => write!(f, "{:.p$} ± {se:.p$}", self.mean),
+            None => write!(f, "{:.p$}", self.mean),
+        }
+    }
+}
+
+/// One evaluation round of a Safe SLAC run (a `metrics.jsonl` eval line).
+#[derive(Debug, Clone, Copy)]
+pub struct EvalRound {
+    pub env_steps: f64,
+    pub reward: f64,
+    pub cost: f64,
+    pub lambda: f64,
+}
+
+/// A Safe SLAC run's evaluation rounds, in order.
+pub fn slac_eval_rounds(dir: &Path) -> anyhow::Result<Vec<EvalRound>> {
+    let path = dir.join("metrics.jsonl");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
+    let mut rounds = Vec::new();
+    for line in text.lines() {
+        let v: serde_json::Value =
+            serde_json::from_str(line).with_context(|| format!("parse {}", path.display()))?;
+        if v["kind"] == "eval" {
+            let get = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+            rounds.push(EvalRound {
+                env_steps: get("env_steps"),
+                reward: get("reward_return"),
+                cost: get("cost_return"),
+                lambda: get("lambda"),
+            });
+        }
+    }
+    Ok(rounds)
 }
 
 #[cfg(test)]

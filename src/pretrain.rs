@@ -14,11 +14,10 @@ use safepix_envs::{EnvKind, PolicyKind, make_env};
 use safepix_learner::dataset::read_dataset;
 use safepix_learner::ls3::{OfflineStart, Preset, PretrainConfig, VaeOutcome, pretrain};
 
-use crate::cli::{CollectArgs, DeviceArg};
+use crate::args::{CollectArgs, DeviceArg};
 use crate::config::{DataConfig, PlannerConfig, QUICK_OVERLAY, RunConfig, Settings};
 
-/// The resolved configuration in a run directory.
-pub const CONFIG_FILE: &str = "config.toml";
+use crate::run_dir::{CONFIG_FILE, read_json, write_json};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Algo {
@@ -310,17 +309,6 @@ pub fn run_dir(args: &PretrainArgs) -> PathBuf {
             args.seed
         ))
     })
-}
-
-pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
-    let text = serde_json::to_string_pretty(value)?;
-    safepix_learner::durable::write_file(path, (text + "\n").as_bytes())
-}
-
-/// The JSON file at `path`, parsed; either error names the file.
-pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))
 }
 
 /// What the offline phase left in the run directory.
@@ -1043,84 +1031,6 @@ mod tests {
             .unwrap()
             .args;
         base_config(&args).unwrap().pretrain
-    }
-
-    /// The help text of `--NAME` among the flags `A` defines.
-    fn help_of<A: clap::Args>(name: &str) -> String {
-        A::augment_args(clap::Command::new("safepix"))
-            .get_arguments()
-            .find(|a| a.get_long() == Some(name))
-            .and_then(|a| a.get_help())
-            .unwrap_or_else(|| panic!("--{name} has a help text"))
-            .to_string()
-            .replace('\n', " ")
-    }
-
-    /// Every preset default `--help` states is the value the code uses.
-    #[test]
-    fn the_help_texts_state_the_defaults_the_code_uses() {
-        let cases = [
-            ("smoke", &["--preset", "smoke"][..]),
-            ("quick", &["--preset", "quick"][..]),
-            ("cpu", &["--preset", "cpu"][..]),
-            ("Reacher cpu", &["--preset", "cpu", "--env", "reacher"][..]),
-            ("paper", &["--preset", "paper"][..]),
-        ];
-        let iterations = help_of::<crate::train::TrainArgs>("iterations");
-        let episodes = help_of::<crate::train::TrainArgs>("episodes-per-iteration");
-        for (label, flags) in cases {
-            let args =
-                Wrap::try_parse_from(std::iter::once("pretrain").chain(flags.iter().copied()))
-                    .unwrap()
-                    .args;
-            let cfg = base_config(&args).unwrap();
-            for (help, value) in [
-                (&iterations, cfg.iterations),
-                (&episodes, cfg.episodes_per_iteration as usize),
-            ] {
-                let said = format!(" {label} {value},");
-                let said_last = format!(" {label} {value})");
-                assert!(
-                    help.contains(&said) || help.contains(&said_last),
-                    "{help:?} should say {label} {value}"
-                );
-            }
-        }
-        // The divisor of the spec's model steps each preset uses.
-        let divisor = help_of::<PretrainArgs>("model-steps-divisor");
-        for preset in ["smoke", "cpu", "paper"] {
-            let stated: usize = divisor
-                .split(&format!("{preset} "))
-                .nth(1)
-                .and_then(|rest| rest.split([',', ';', ')']).next())
-                .and_then(|d| d.trim().parse().ok())
-                .unwrap_or_else(|| panic!("{divisor:?} states {preset}'s divisor"));
-            let used = pretrain_config(&["--preset", preset]);
-            let mut divided = used.clone();
-            divided.set_model_steps_divisor(stated);
-            assert_eq!(divided.steps, used.steps, "{preset}: {divisor:?}");
-            assert_eq!(
-                divided.online_steps, used.online_steps,
-                "{preset}: {divisor:?}"
-            );
-        }
-        let reacher = pretrain_config(&["--preset", "cpu", "--env", "reacher"]);
-        let cpu = pretrain_config(&["--preset", "cpu"]);
-        assert!(divisor.contains(&format!(
-            "trains {REACHER_CPU_MODEL_STEPS_FACTOR} × the spec's"
-        )));
-        assert_eq!(
-            reacher.steps,
-            cpu.steps.map(|s| s * REACHER_CPU_MODEL_STEPS_FACTOR)
-        );
-        // Every collection policy is named in `collect --policy`'s help.
-        let collect = help_of::<crate::cli::CollectArgs>("policy");
-        for policy in PolicyKind::ALL {
-            assert!(
-                collect.contains(&policy.to_string()),
-                "{collect:?} names {policy}"
-            );
-        }
     }
 
     #[test]

@@ -10,12 +10,28 @@
 
 use std::path::{Path, PathBuf};
 
+use anyhow::Context;
+
+/// The resolved configuration in a run directory.
+pub const CONFIG_FILE: &str = "config.toml";
+
+/// Writes `value` as pretty JSON to `path`, durably (temporary file, sync,
+/// rename).
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    safepix_learner::durable::write_file(path, (text + "\n").as_bytes())
+}
+
+/// The JSON file at `path`, parsed; either error names the file.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))
+}
+
 /// What a run directory holds that a new run must not overwrite, in words
 /// (`None`: nothing, or only an LS³ offline phase a training run may reuse).
 pub fn held_run(dir: &Path) -> Option<&'static str> {
-    let summary: Option<serde_json::Value> = std::fs::read_to_string(dir.join("summary.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok());
+    let summary: Option<serde_json::Value> = read_json(&dir.join("summary.json")).ok();
     let checkpoints = dir.join("checkpoints");
     if summary.is_some_and(|s| s["phase"] != "offline") {
         Some("a finished training run")

@@ -15,7 +15,8 @@ use anyhow::Context;
 use serde::Serialize;
 
 use crate::config::{RunConfig, SlacRunConfig};
-use crate::pretrain::{CONFIG_FILE, write_json};
+use crate::plots::{EvalRound, mean_se, slac_eval_rounds};
+use crate::run_dir::{CONFIG_FILE, write_json};
 use crate::train::{TrainArgs, resolve};
 
 #[derive(Debug, Clone, Serialize)]
@@ -28,33 +29,6 @@ struct Row {
     wall_clock_s: f64,
     /// Read from an earlier finished run rather than run now.
     reused: bool,
-}
-
-/// Mean and standard error (sample standard deviation / √n; none for n = 1).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct MeanSe {
-    pub mean: f64,
-    pub se: Option<f64>,
-}
-
-pub fn mean_se(xs: &[f64]) -> MeanSe {
-    let n = xs.len() as f64;
-    let mean = xs.iter().sum::<f64>() / n;
-    let se = (xs.len() > 1).then(|| {
-        let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
-        (var / n).sqrt()
-    });
-    MeanSe { mean, se }
-}
-
-impl std::fmt::Display for MeanSe {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let p = f.precision().unwrap_or(3);
-        match self.se {
-            Some(se) => write!(f, "{:.p$} ± {se:.p$}", self.mean),
-            None => write!(f, "{:.p$}", self.mean),
-        }
-    }
 }
 
 /// One algorithm's part of a sweep: its configuration, its finished runs,
@@ -144,7 +118,7 @@ fn sweep<W: Sweep>(
 fn print_tables(root: &Path) -> anyhow::Result<i32> {
     let table = std::fs::read_to_string(root.join("seeds.md"))?;
     eprint!("{table}");
-    let table: serde_json::Value = crate::pretrain::read_json(&root.join("seeds.json"))?;
+    let table: serde_json::Value = crate::run_dir::read_json(&root.join("seeds.json"))?;
     println!("{table}");
     Ok(0)
 }
@@ -401,7 +375,7 @@ fn read_summary(dir: &Path) -> anyhow::Result<Option<serde_json::Value>> {
     if !path.exists() {
         return Ok(None);
     }
-    crate::pretrain::read_json(&path).map(Some)
+    crate::run_dir::read_json(&path).map(Some)
 }
 
 /// The summary of a finished run in `dir` whose configuration is `cfg`.
@@ -543,37 +517,6 @@ struct SlacRow {
     update_pairs: u64,
     wall_clock_s: f64,
     reused: bool,
-}
-
-/// One evaluation round of a Safe SLAC run (a `metrics.jsonl` eval line).
-#[derive(Debug, Clone, Copy)]
-pub struct EvalRound {
-    pub env_steps: f64,
-    pub reward: f64,
-    pub cost: f64,
-    pub lambda: f64,
-}
-
-/// A Safe SLAC run's evaluation rounds, in order.
-pub fn slac_eval_rounds(dir: &Path) -> anyhow::Result<Vec<EvalRound>> {
-    let path = dir.join("metrics.jsonl");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
-    let mut rounds = Vec::new();
-    for line in text.lines() {
-        let v: serde_json::Value =
-            serde_json::from_str(line).with_context(|| format!("parse {}", path.display()))?;
-        if v["kind"] == "eval" {
-            let get = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
-            rounds.push(EvalRound {
-                env_steps: get("env_steps"),
-                reward: get("reward_return"),
-                cost: get("cost_return"),
-                lambda: get("lambda"),
-            });
-        }
-    }
-    Ok(rounds)
 }
 
 struct SlacSweep;

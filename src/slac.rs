@@ -14,9 +14,10 @@ use safepix_envs::{EnvKind, PolicyKind, make_base_env, make_env};
 use safepix_models::slac::SlacPreset;
 use safepix_models::slac::schedule::SlacSchedule;
 
-use crate::cli::CollectArgs;
+use crate::args::CollectArgs;
 use crate::config::{Settings, SlacRunConfig};
-use crate::pretrain::{CONFIG_FILE, PresetArg, write_json};
+use crate::pretrain::PresetArg;
+use crate::run_dir::{CONFIG_FILE, write_json};
 use crate::supervisor::{Supervised, supervise};
 use crate::train::TrainArgs;
 
@@ -54,6 +55,12 @@ fn task(env: Option<EnvKind>) -> anyhow::Result<EnvKind> {
 
 /// The preset, the flags, then `--config` and `--set`.
 pub fn resolve(args: &TrainArgs) -> anyhow::Result<SlacRunConfig> {
+    anyhow::ensure!(
+        args.base.vae_from.is_none()
+            && args.base.init_from.is_none()
+            && args.offline_from.is_none(),
+        "--vae-from, --offline-from and --init-from are LS³'s: Safe SLAC has no offline phase"
+    );
     let b = &args.base;
     let task = task(b.env)?;
     let env = make_env(task, PolicyKind::Teacher);
@@ -104,15 +111,6 @@ fn default_run_dir(cfg: &SlacRunConfig) -> PathBuf {
 /// One Safe SLAC run (or, with `--seeds`, one per seed and their table);
 /// the process exit code.
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
-    anyhow::ensure!(
-        args.base.vae_from.is_none()
-            && args.base.init_from.is_none()
-            && args.offline_from.is_none(),
-        "--vae-from, --offline-from and --init-from are LS³'s: Safe SLAC has no offline phase"
-    );
-    if let Some(seeds) = &args.seeds {
-        return crate::seeds::run_slac(args, &seeds.0);
-    }
     let cfg = resolve(args)?;
     Ok(run_one(args, &cfg)?.err().unwrap_or(0))
 }

@@ -14,7 +14,7 @@ use safepix_envs::rng::splitmix64;
 use safepix_learner::READY_LINE;
 use safepix_shm_schemas::topology;
 
-use crate::cli::CollectArgs;
+use crate::args::CollectArgs;
 use crate::signals;
 
 /// A fresh run id: time, pid and a counter mixed.

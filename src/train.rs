@@ -14,9 +14,10 @@ use safepix_envs::PolicyKind;
 use safepix_learner::ls3::PretrainConfig;
 use safepix_learner::ls3_online::Ls3RunConfig;
 
-use crate::cli::CollectArgs;
+use crate::args::CollectArgs;
 use crate::config::{RunConfig, Settings};
-use crate::pretrain::{CONFIG_FILE, PretrainArgs, offline, write_json};
+use crate::pretrain::{PretrainArgs, offline};
+use crate::run_dir::{CONFIG_FILE, write_json};
 use crate::supervisor::{Supervised, supervise};
 
 #[derive(Debug, Clone, Args)]
@@ -139,7 +140,7 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
         .run_dir
         .clone()
         .context("--reuse-offline needs --run-dir")?;
-    let summary: serde_json::Value = crate::pretrain::read_json(&run_dir.join("summary.json"))?;
+    let summary: serde_json::Value = crate::run_dir::read_json(&run_dir.join("summary.json"))?;
     let done: RunConfig = crate::config::read_run_config(&run_dir)?;
     anyhow::ensure!(
         summary["phase"] == "offline"
@@ -199,7 +200,8 @@ fn copy_offline(
     args: &PretrainArgs,
     cfg: &RunConfig,
 ) -> anyhow::Result<PretrainArgs> {
-    use crate::pretrain::{metric_lines, offline_report, read_json};
+    use crate::pretrain::{metric_lines, offline_report};
+    use crate::run_dir::read_json;
     let flag = format!("--offline-from {}", source.display());
     let source = std::fs::canonicalize(source).with_context(|| flag.clone())?;
     let run_dir = args
@@ -318,34 +320,30 @@ fn same_offline_phase(done: &PretrainConfig, now: &PretrainConfig) -> bool {
     online_only(done) == online_only(now)
 }
 
-pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
+/// `--live`'s port for every run this process starts.
+pub fn serve_live(args: &TrainArgs) {
     if let Some(port) = args.live {
         let _ = LIVE_PORT.set(port);
     }
-    if args.base.algo == crate::pretrain::Algo::SafeSlac {
-        return crate::slac::run(args);
-    }
-    match &args.seeds {
-        Some(seeds) => crate::seeds::run(args, &seeds.0),
-        None => {
-            // No run is overwritten (`run_dir`); `--reuse-offline` reads the
-            // offline phase in the default directory when none is given.
-            let default = crate::pretrain::run_dir(&args.base);
-            let given = args
-                .base
-                .run_dir
-                .clone()
-                .or(args.reuse_offline.then(|| default.clone()));
-            let mut args = args.clone();
-            args.base.run_dir = Some(crate::run_dir::for_new_run(given.as_deref(), default)?);
-            let args = &args;
-            let cfg = resolve(args)?;
-            Ok(match run_one(args, &cfg)? {
-                Ok(_) => 0,
-                Err(code) => code,
-            })
-        }
-    }
+}
+
+/// One LS³ training run (`cli::train` dispatches Safe SLAC and `--seeds`).
+pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
+    // No run is overwritten (`run_dir`); `--reuse-offline` reads the
+    // offline phase in the default directory when none is given.
+    let default = crate::pretrain::run_dir(&args.base);
+    let given = args
+        .base
+        .run_dir
+        .clone()
+        .or(args.reuse_offline.then(|| default.clone()));
+    let mut args = args.clone();
+    args.base.run_dir = Some(crate::run_dir::for_new_run(given.as_deref(), default)?);
+    let cfg = resolve(&args)?;
+    Ok(match run_one(&args, &cfg)? {
+        Ok(_) => 0,
+        Err(code) => code,
+    })
 }
 
 /// A finished LS³ run's table of its online iterations (`plots::iteration_table`).
@@ -454,21 +452,6 @@ pub fn resume_actor_seed(dir: &std::path::Path, seed: u64, deterministic: bool) 
 pub fn resume(dir: &std::path::Path, iterations: Option<usize>) -> anyhow::Result<i32> {
     let started = Instant::now();
     let config = dir.join(CONFIG_FILE);
-    let table: toml::Table = crate::config::read_run_config(dir)?;
-    match table.get("algo").and_then(toml::Value::as_str) {
-        Some("safe-slac") => {
-            anyhow::ensure!(
-                iterations.is_none(),
-                "--iterations is LS³'s (its online iterations U); a Safe SLAC run's length is `slac.env_steps`"
-            );
-            return crate::slac::resume(dir);
-        }
-        Some("ls3") => {}
-        other => anyhow::bail!(
-            "{}: `algo` is {other:?}; resume knows \"ls3\" and \"safe-slac\"",
-            config.display()
-        ),
-    }
     let dir = std::fs::canonicalize(dir).with_context(|| format!("{}", dir.display()))?;
     let summary: serde_json::Value = std::fs::read_to_string(dir.join("summary.json"))
         .ok()
@@ -611,7 +594,7 @@ pub fn continue_or_run(
                 dir.display()
             );
             let dir = std::fs::canonicalize(&dir)?;
-            let summary: serde_json::Value = crate::pretrain::read_json(&dir.join("summary.json"))?;
+            let summary: serde_json::Value = crate::run_dir::read_json(&dir.join("summary.json"))?;
             resume_online(&dir, cfg, &summary["report"], Instant::now())
         }
     }

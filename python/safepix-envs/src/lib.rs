@@ -527,8 +527,8 @@ impl Envs {
     }
 
     /// Checks `actions` (rows of `dim`) for the envs `ids` before any moves.
-    fn check(&self, actions: &[f32], ids: &[usize]) -> PyResult<()> {
-        for (row, &i) in ids.iter().enumerate() {
+    fn check(&self, actions: &[f32], ids: impl IntoIterator<Item = usize>) -> PyResult<()> {
+        for (row, i) in ids.into_iter().enumerate() {
             let m = lock(&self.members[i]);
             if !m.autoreset {
                 m.slot
@@ -667,7 +667,7 @@ impl VecEnv {
                     e.dim
                 )));
             }
-            e.check(actions, &(0..n).collect::<Vec<_>>())?;
+            e.check(actions, 0..n)?;
             let raw = Raw::new(py, &e.batch)?;
             let (members, pool, dim) = (&e.members, &e.pool, e.dim);
             let one = |i: usize, m: &Mutex<Member>| -> Result<(), safepix_envs::EnvError> {
@@ -734,7 +734,7 @@ impl VecEnv {
                 }
                 seen[i] = true;
             }
-            e.check(actions, &env_ids)?;
+            e.check(actions, env_ids.iter().copied())?;
             for (row, &i) in env_ids.iter().enumerate() {
                 e.busy[i] = true;
                 e.in_flight += 1;

@@ -333,14 +333,32 @@ fn ls3_training_survives_an_actor_killed_mid_episode_and_counts_every_episode_on
     let dir = TempDir::new("faults-ls3");
     let run_dir = dir.path().join("run");
     let mut run = Running::start(ls3_smoke(&run_dir, 2));
-    // Online (after the offline phase's collections): the first episode is
-    // in; actor 1 is in the middle of one.
+    // Online (after the offline phase's collections): actor 1's first
+    // episode is in metrics.jsonl, so it is in the middle of its second (each
+    // of the 2 actors begins K / 2 = 2 episodes of a version, back to back).
+    // The progress line alone is printed before any episode, when the actor
+    // may not have sent a step yet.
     run.wait_stderr(WATCHDOG, |l| l.starts_with("safepix train: ls3 on"));
     let line = run.wait_stderr(WATCHDOG, |l| {
         l.starts_with("safepix: started actor 1 incarnation 0 pid")
     });
     let (_, pid) = started_pids(&[line])[0].clone();
-    run.wait_stderr(WATCHDOG, |l| l.starts_with("ls3 ["));
+    let actor_1_episodes = || {
+        std::fs::read_to_string(run_dir.join("metrics.jsonl"))
+            .unwrap_or_default()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|l| l["kind"] == "episode" && l["actor_id"] == 1)
+            .count()
+    };
+    let deadline = std::time::Instant::now() + WATCHDOG;
+    while actor_1_episodes() == 0 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "actor 1 finished no online episode"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
     kill(pid);
     let status = run.wait(WATCHDOG);
     assert!(

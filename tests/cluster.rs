@@ -479,6 +479,41 @@ fn a_collection_with_every_actor_on_another_host_balances_to_the_frame() {
 }
 
 #[test]
+fn a_host_claiming_the_learner_hosts_actor_is_refused_and_counted() {
+    let Some(net) = Net::new(1) else { return };
+    let dir = scratch("impersonate");
+    let key = write_key(&dir);
+    let out = dir.join("pg1.mcap");
+    let port = 17_470;
+    // Actor 0 is the learner host's; host 0's one actor is actor 1, but
+    // its agent (SAFEPIX_TEST_CLAIM_ACTOR) sends every transition as actor 0's.
+    let learner = collect_on_a(&net, port, &key, 1, 2, None, &out);
+    let agent = spawn(
+        agent_on_b(&net, port, &key, 60),
+        &[("SAFEPIX_TEST_CLAIM_ACTOR", "0".into())],
+    );
+    let (_, stdout, stderr) = finish(learner, Duration::from_secs(300), "the learner host");
+    let _ = finish(agent, Duration::from_secs(60), "the agent");
+    let summary = last_json(&stdout);
+    let remote = &summary["frames"]["remote"];
+    assert!(
+        remote["impersonations"].as_u64().unwrap() > 0,
+        "{remote}\n{stderr}"
+    );
+    assert_eq!(
+        remote["republished"], 0,
+        "nothing of host 0 reached the learner: {remote}"
+    );
+    assert!(
+        stderr.contains("host 0 spoke for actor 0; its actors are 1..2"),
+        "{stderr}"
+    );
+    // The collection is the local actor's, whole.
+    assert_eq!(summary["episodes"], 2, "{summary}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn an_agent_with_the_wrong_key_is_refused() {
     let Some(net) = Net::new(2) else { return };
     let dir = scratch("wrong-key");

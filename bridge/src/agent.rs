@@ -387,6 +387,11 @@ fn serve_run(
     let mut last_reap = Instant::now();
     let mut last_connect = Instant::now();
 
+    // Test hook: this host speaks for another actor id (a compromised
+    // host), so a test can check that the hub refuses it.
+    let claim: Option<u32> = std::env::var("SAFEPIX_TEST_CLAIM_ACTOR")
+        .ok()
+        .and_then(|v| v.parse().ok());
     // At most `batch` transitions a call: the loop must also bring control
     // (a Stop) down while the actors keep the queue full.
     let forward = |seq: &mut u64, frames: &mut HostFrames, batch: usize| -> anyhow::Result<()> {
@@ -394,7 +399,14 @@ fn serve_run(
             let Some(s) = ports.transitions.receive().context("receive transitions")? else {
                 break;
             };
-            let m = Up::encode_transition(*seq, s.payload(), announce.compress);
+            let m = match claim {
+                Some(actor) => {
+                    let mut t = *s.payload();
+                    t.header.actor_id = actor;
+                    Up::encode_transition(*seq, &t, announce.compress)
+                }
+                None => Up::encode_transition(*seq, s.payload(), announce.compress),
+            };
             drop(s);
             up.put(m).wait().map_err(z)?;
             *seq += 1;

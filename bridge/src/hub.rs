@@ -208,6 +208,12 @@ pub struct BridgeReport {
     pub duplicates: u64,
     /// Messages that were not ours, or from a host of another schema.
     pub refused: u64,
+    /// Hellos from a host index the run does not have (`h >= hosts`).
+    pub refused_hosts: u64,
+    /// Messages of host h about an actor that is not one of h's slots, or of
+    /// an incarnation not of h's current agent (a transition refused, a
+    /// `Gone` ignored): the learner never sees them.
+    pub impersonations: u64,
     pub weights_sent: u64,
     pub control_sent: u64,
     /// Remote actor incarnations that ended dead (proxies killed).
@@ -225,6 +231,50 @@ struct HostState {
     next_seq: u64,
     alive: bool,
     done: bool,
+    /// The first incarnation of its current agent's actors (the
+    /// announcement's epoch when the agent said hello, times 1000).
+    first_incarnation: u32,
+}
+
+/// Incarnations one agent's actors may take: its first and its restarts
+/// (the agent gives up on a slot long before).
+const INCARNATIONS_PER_AGENT: u32 = 1000;
+
+/// Whether host `h` (its current agent: `state`) may speak for actor
+/// `actor`, incarnation `incarnation`: one of h's slots, and an incarnation
+/// of the agent that said hello last. A host cannot claim a local actor's id
+/// or another host's (the learner would drop that actor's unfinished
+/// episodes), nor speak for an earlier agent's actors.
+fn admit(
+    announce: &RunAnnounce,
+    state: &HostState,
+    h: u32,
+    actor: u32,
+    incarnation: u32,
+) -> Result<(), String> {
+    let slots = announce.slots_of(h)?;
+    if !slots.contains(&(actor as usize)) {
+        return Err(format!(
+            "host {h} spoke for actor {actor}; its actors are {}..{}",
+            slots.start, slots.end
+        ));
+    }
+    let current = state.first_incarnation..state.first_incarnation + INCARNATIONS_PER_AGENT;
+    if !current.contains(&incarnation) {
+        return Err(format!(
+            "host {h} spoke for actor {actor} incarnation {incarnation}; its current agent's are {}..{}",
+            current.start, current.end
+        ));
+    }
+    Ok(())
+}
+
+/// Counts a refused claim and says the first few.
+fn impersonation(report: &mut BridgeReport, why: &str) {
+    report.impersonations += 1;
+    if report.impersonations <= 5 {
+        eprintln!("safepix: cluster: refused: {why}");
+    }
 }
 
 /// The proxy process of one remote actor incarnation.
@@ -272,6 +322,25 @@ fn kill_host_proxies(proxies: &mut HashMap<(u32, u32), Proxy>, h: u32) -> u64 {
         end_proxy(&mut p, true);
     }
     gone.len() as u64
+}
+
+/// SIGKILLs the proxies of `actor`'s incarnations before `incarnation`
+/// (they are dead); returns how many.
+fn end_earlier_incarnations(
+    proxies: &mut HashMap<(u32, u32), Proxy>,
+    actor: u32,
+    incarnation: u32,
+) -> u64 {
+    let earlier: Vec<_> = proxies
+        .keys()
+        .filter(|&&(a, i)| a == actor && i < incarnation)
+        .copied()
+        .collect();
+    for k in &earlier {
+        let mut p = proxies.remove(k).expect("listed");
+        end_proxy(&mut p, true);
+    }
+    earlier.len() as u64
 }
 
 fn end_proxy(p: &mut Proxy, kill: bool) {
@@ -425,7 +494,14 @@ fn serve_run(
                     nonce,
                 }) => {
                     let state = host_state.entry(h).or_default();
-                    if let Err(e) = crate::check_schema(schema_version, &format!("host {h}")) {
+                    if let Err(e) = announce.slots_of(h) {
+                        report.refused_hosts += 1;
+                        if report.refused_hosts <= 5 {
+                            eprintln!("safepix: cluster: refused a hello: {e}");
+                        }
+                        state.nonce = None;
+                    } else if let Err(e) = crate::check_schema(schema_version, &format!("host {h}"))
+                    {
                         eprintln!("safepix: cluster: refused host {h} of run {run:016x}: {e}");
                         report.refused += 1;
                         state.nonce = None;
@@ -440,6 +516,8 @@ fn serve_run(
                         state.nonce = Some(nonce);
                         state.next_seq = 0;
                         state.done = false;
+                        // The epoch its agent read before this hello.
+                        state.first_incarnation = announce.first_incarnation(h);
                         report.hosts_joined += 1;
                         joined.fetch_add(1, Ordering::SeqCst);
                         if let Some(e) = announce.host_epochs.get_mut(h as usize) {
@@ -465,17 +543,33 @@ fn serve_run(
                         state.next_seq = seq + 1;
                         report.received += 1;
                         let who = (transition.header.actor_id, transition.header.incarnation);
-                        if let std::collections::hash_map::Entry::Vacant(v) = proxies.entry(who) {
-                            v.insert(Proxy {
-                                child: spawn_proxy(exe, run, who.0, who.1)?,
-                                host: h,
-                            });
-                        }
-                        if republish(&ports, &transition) {
-                            report.republished += 1;
-                            published = true;
+                        if let Err(why) = admit(&announce, state, h, who.0, who.1) {
+                            impersonation(&mut report, &why);
+                        } else if proxies.keys().any(|&(a, i)| a == who.0 && i > who.1) {
+                            let why = format!(
+                                "host {h} sent actor {} incarnation {} after a later one",
+                                who.0, who.1
+                            );
+                            impersonation(&mut report, &why);
                         } else {
-                            report.republish_failures += 1;
+                            // A later incarnation of a slot ends the earlier
+                            // one's proxy (its Gone may still be on the
+                            // link): one proxy per slot.
+                            report.remote_actor_deaths +=
+                                end_earlier_incarnations(&mut proxies, who.0, who.1);
+                            if let std::collections::hash_map::Entry::Vacant(v) = proxies.entry(who)
+                            {
+                                v.insert(Proxy {
+                                    child: spawn_proxy(exe, run, who.0, who.1)?,
+                                    host: h,
+                                });
+                            }
+                            if republish(&ports, &transition) {
+                                report.republished += 1;
+                                published = true;
+                            } else {
+                                report.republish_failures += 1;
+                            }
                         }
                     }
                 }
@@ -484,10 +578,24 @@ fn serve_run(
                     incarnation,
                     killed,
                 }) => {
-                    if let Some(mut p) = proxies.remove(&(actor, incarnation)) {
-                        end_proxy(&mut p, killed);
+                    // Only h's own actors: a proxy of another host's, or an id
+                    // outside h's slots, is refused (an earlier agent's actor of
+                    // h's may still be reported gone).
+                    let own_slot = announce
+                        .slots_of(h)
+                        .is_ok_and(|s| s.contains(&(actor as usize)));
+                    let proxy_host = proxies.get(&(actor, incarnation)).map(|p| p.host);
+                    if !own_slot || proxy_host.is_some_and(|p| p != h) {
+                        let why = format!(
+                            "host {h} reported actor {actor} incarnation {incarnation} gone"
+                        );
+                        impersonation(&mut report, &why);
+                    } else {
+                        if let Some(mut p) = proxies.remove(&(actor, incarnation)) {
+                            end_proxy(&mut p, killed);
+                        }
+                        report.remote_actor_deaths += u64::from(killed);
                     }
-                    report.remote_actor_deaths += u64::from(killed);
                 }
                 Ok(Up::Done(frames)) => {
                     let state = host_state.entry(h).or_default();
@@ -546,4 +654,46 @@ fn republish(ports: &ActorPorts<ipc::Service>, t: &Transition) -> bool {
     };
     let sample = sample.write_payload(*t);
     matches!(sample.send(), Ok(n) if n > 0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_host_speaks_only_for_its_own_slots_and_its_current_agent() {
+        let a = RunAnnounce::for_tests(vec![1, 2]);
+        let first = HostState {
+            first_incarnation: 0,
+            ..HostState::default()
+        };
+        // Host 0's slots are actors 2 and 3; host 1's 4 and 5.
+        assert!(admit(&a, &first, 0, 2, 0).is_ok());
+        assert!(admit(&a, &first, 0, 3, 7).is_ok(), "a restarted actor");
+        let local = admit(&a, &first, 0, 0, 0).unwrap_err();
+        assert!(
+            local.contains("spoke for actor 0") && local.contains("2..4"),
+            "{local}"
+        );
+        assert!(admit(&a, &first, 0, 4, 0).is_err(), "host 1's actor");
+        assert!(
+            admit(&a, &first, 2, 6, 0)
+                .unwrap_err()
+                .contains("this is host 2"),
+            "no host 2"
+        );
+        // Host 1's second agent (epoch 1 when it said hello) runs
+        // incarnations 1000.. : the first agent's are refused.
+        let second = HostState {
+            first_incarnation: 1000,
+            ..HostState::default()
+        };
+        assert!(admit(&a, &second, 1, 4, 1000).is_ok());
+        let stale = admit(&a, &second, 1, 4, 3).unwrap_err();
+        assert!(
+            stale.contains("incarnation 3") && stale.contains("1000..2000"),
+            "{stale}"
+        );
+        assert!(admit(&a, &second, 1, 5, 2000).is_err());
+    }
 }

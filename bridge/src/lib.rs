@@ -509,6 +509,28 @@ pub fn wire_schema_version() -> u32 {
         .unwrap_or(SCHEMA_VERSION)
 }
 
+/// Run 1 with 2 local actors and 2 remote hosts of 2 actors each (ids 2..6),
+/// host I having said hello `host_epochs[I]` times: the tests' announcement.
+#[cfg(test)]
+impl RunAnnounce {
+    pub(crate) fn for_tests(host_epochs: Vec<u32>) -> Self {
+        RunAnnounce {
+            schema_version: SCHEMA_VERSION,
+            run_id: 1,
+            actors: 6,
+            envs_per_actor: 1,
+            first_remote_actor: 2,
+            actors_per_host: 2,
+            hosts: 2,
+            actor_args: vec![],
+            run_dir: None,
+            files: Default::default(),
+            host_epochs,
+            compress: false,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -616,20 +638,7 @@ mod tests {
 
     #[test]
     fn a_host_outside_the_run_is_refused_and_slots_do_not_overlap() {
-        let a = RunAnnounce {
-            schema_version: SCHEMA_VERSION,
-            run_id: 1,
-            actors: 6,
-            envs_per_actor: 1,
-            first_remote_actor: 2,
-            actors_per_host: 2,
-            hosts: 2,
-            actor_args: vec![],
-            run_dir: None,
-            files: Default::default(),
-            host_epochs: vec![0, 0],
-            compress: false,
-        };
+        let a = RunAnnounce::for_tests(vec![0, 0]);
         assert_eq!(a.slots_of(0).unwrap(), 2..4);
         assert_eq!(a.slots_of(1).unwrap(), 4..6);
         assert!(a.slots_of(2).unwrap_err().contains("this is host 2"));

@@ -36,16 +36,23 @@ cargo build --release --locked --bin safepix >&2
 
 reps_of() { [ "$1" = slac-actor ] && echo 50 || echo 3; }
 ms() { python3 -c 'import json,sys; print(json.loads(sys.stdin.read().strip().splitlines()[-1])["ms_per_update"])'; }
+# Our JSON's fraction of this process's gemm peak, and the kernels' path.
+frac() { python3 -c 'import json,sys; f=json.loads(sys.stdin.read().strip().splitlines()[-1])["fraction_of_gemm_peak"]; print("nan" if f is None else f)'; }
+path() { python3 -c 'import json,sys; k=json.loads(sys.stdin.read().strip().splitlines()[-1])["kernel_path"]; print("gemm " + k["gemm"] + ", element-wise " + k["elementwise"] + " (" + " ".join(f + ("+" if on else "-") for f, on in k["cpu_flags"].items()) + ")")'; }
 median() { python3 -c 'import statistics,sys; print(statistics.median(float(a) for a in sys.argv[1:]))' "$@"; }
 
 cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | sed 's/^ *//')
 torch_version=$("$venv/bin/python" -c 'import torch; print(torch.__version__)')
 : >"$out"
-declare -A ours theirs burns
+declare -A ours theirs burns peaks
+kernel_path=""
 for ((r = 1; r <= rounds; r++)); do
     for w in "${workloads[@]}"; do
         reps=$(reps_of "$w")
-        a=$(RAYON_NUM_THREADS=$threads "$bin" bench learner --workload "$w" --reps "$reps" --json | ms)
+        j=$(RAYON_NUM_THREADS=$threads "$bin" bench learner --workload "$w" --reps "$reps" --json | tail -n 1)
+        a=$(echo "$j" | ms)
+        peaks[$w]="${peaks[$w]:-} $(echo "$j" | frac)"
+        kernel_path=$(echo "$j" | path)
         b=$("$venv/bin/python" scripts/pytorch/reference.py --workload "$w" --reps "$reps" --threads "$threads" | ms)
         ours[$w]="${ours[$w]:-} $a"
         theirs[$w]="${theirs[$w]:-} $b"
@@ -61,10 +68,11 @@ done
 
 echo
 echo "CPU: $cpu, $(nproc) cores; $threads threads each; torch $torch_version; $(date -u +%F); $rounds rounds"
+echo "kernels: $kernel_path"
 if [ -n "${REFERENCE:-}" ]; then
-    printf '%-12s %14s %14s %10s %18s\n' workload "safepix ms" "pytorch ms" ratio "burn's path ms"
+    printf '%-12s %14s %14s %10s %10s %18s\n' workload "safepix ms" "pytorch ms" ratio "of peak" "burn's path ms"
 else
-    printf '%-12s %14s %14s %10s\n' workload "safepix ms" "pytorch ms" ratio
+    printf '%-12s %14s %14s %10s %10s\n' workload "safepix ms" "pytorch ms" ratio "of peak"
 fi
 for w in "${workloads[@]}"; do
     # shellcheck disable=SC2086
@@ -72,15 +80,18 @@ for w in "${workloads[@]}"; do
     # shellcheck disable=SC2086
     b=$(median ${theirs[$w]})
     ratio=$(python3 -c "print(f'{$b / $a:.2f}')")
+    # shellcheck disable=SC2086
+    p=$(median ${peaks[$w]})
+    pct=$(python3 -c "import math; p=float('$p'); print('-' if math.isnan(p) else f'{100 * p:.0f} %')")
     if [ -n "${REFERENCE:-}" ]; then
         # shellcheck disable=SC2086
         c=$(median ${burns[$w]})
-        printf '%-12s %14.1f %14.1f %9s× %18.1f\n' "$w" "$a" "$b" "$ratio" "$c"
+        printf '%-12s %14.1f %14.1f %9s× %10s %18.1f\n' "$w" "$a" "$b" "$ratio" "$pct" "$c"
     else
         c=""
-        printf '%-12s %14.1f %14.1f %9s×\n' "$w" "$a" "$b" "$ratio"
+        printf '%-12s %14.1f %14.1f %9s× %10s\n' "$w" "$a" "$b" "$ratio" "$pct"
     fi
-    python3 -c 'import json,sys; a,b=float(sys.argv[2]),float(sys.argv[3]); d={"workload":sys.argv[1],"safepix_ms":a,"pytorch_ms":b,"ratio":b/a,"threads":int(sys.argv[4]),"rounds":int(sys.argv[5]),"safepix_rounds_ms":[float(x) for x in sys.argv[6].split()],"pytorch_rounds_ms":[float(x) for x in sys.argv[7].split()],"cpu":sys.argv[8],"torch":sys.argv[9]}; d.update({"burn_path_ms":float(sys.argv[10])} if sys.argv[10] else {}); print(json.dumps(d))' \
-        "$w" "$a" "$b" "$threads" "$rounds" "${ours[$w]}" "${theirs[$w]}" "$cpu" "$torch_version" "$c" >>"$out"
+    python3 -c 'import json,math,sys; a,b=float(sys.argv[2]),float(sys.argv[3]); f=float(sys.argv[11]); d={"workload":sys.argv[1],"safepix_ms":a,"pytorch_ms":b,"ratio":b/a,"threads":int(sys.argv[4]),"rounds":int(sys.argv[5]),"safepix_rounds_ms":[float(x) for x in sys.argv[6].split()],"pytorch_rounds_ms":[float(x) for x in sys.argv[7].split()],"cpu":sys.argv[8],"torch":sys.argv[9],"fraction_of_gemm_peak":None if math.isnan(f) else f,"kernel_path":sys.argv[12]}; d.update({"burn_path_ms":float(sys.argv[10])} if sys.argv[10] else {}); print(json.dumps(d))' \
+        "$w" "$a" "$b" "$threads" "$rounds" "${ours[$w]}" "${theirs[$w]}" "$cpu" "$torch_version" "$c" "$p" "$kernel_path" >>"$out"
 done
 echo "(JSON: $out)"

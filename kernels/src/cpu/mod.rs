@@ -197,6 +197,62 @@ impl<'a> MatMut<'a> {
     }
 }
 
+/// What the kernels run on this CPU, and the CPU flags that chose it
+/// (dispatch reads the flags, never a vendor name).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct KernelPath {
+    /// gemm's micro-kernels: `avx512f` where the CPU reports AVX-512F (the
+    /// `x86-v4` build), `fma` (AVX2 + FMA, 256-bit) where it reports FMA,
+    /// `scalar` otherwise; `neon` on aarch64. gemm picks once per process
+    /// and cannot be told otherwise.
+    pub gemm: &'static str,
+    /// The element-wise loops ([`simd`]): `avx2+fma` or `baseline`.
+    pub elementwise: &'static str,
+    /// The CPU flags the choice read, with whether the CPU reports each.
+    pub flags: Vec<(&'static str, bool)>,
+}
+
+/// The kernels' path on this CPU now.
+pub fn kernel_path() -> KernelPath {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let flags = vec![
+            ("avx512f", std::arch::is_x86_feature_detected!("avx512f")),
+            ("avx2", std::arch::is_x86_feature_detected!("avx2")),
+            ("fma", std::arch::is_x86_feature_detected!("fma")),
+        ];
+        let has = |f: &str| flags.iter().any(|&(n, on)| n == f && on);
+        let gemm = if has("avx512f") {
+            "avx512f"
+        } else if has("fma") {
+            "fma"
+        } else {
+            "scalar"
+        };
+        KernelPath {
+            gemm,
+            elementwise: if simd::uses_avx2_fma() {
+                "avx2+fma"
+            } else {
+                "baseline"
+            },
+            flags,
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        KernelPath {
+            gemm: if cfg!(target_arch = "aarch64") {
+                "neon"
+            } else {
+                "scalar"
+            },
+            elementwise: "baseline",
+            flags: Vec::new(),
+        }
+    }
+}
+
 /// Multiply-adds the kernels' products have done in this process.
 static MACS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 

@@ -4,9 +4,39 @@
 //! a polynomial the compiler vectorises, where libm's `expf` is a call per
 //! element.
 
+use std::cell::Cell;
+
+thread_local! {
+    /// This thread runs the baseline loops even where the CPU has AVX2 +
+    /// FMA ([`force_baseline`]).
+    static BASELINE: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs the element-wise loops called on this thread on the baseline target
+/// (`true`) or on the best the CPU has (`false`, the default), so a test can
+/// compare the two builds without changing any other thread's.
+pub fn force_baseline(on: bool) {
+    BASELINE.with(|b| b.set(on));
+}
+
+/// Whether the element-wise loops called on this thread run their AVX2 +
+/// FMA build.
+pub fn uses_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        !BASELINE.with(Cell::get)
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Defines `pub fn $name(args)` that runs `$body` compiled with AVX2 + FMA
-/// when the CPU has them (checked once per call, a cached atomic read) and
-/// for the baseline target otherwise.
+/// when the CPU has them (checked once per call, cached atomic reads) and
+/// for the baseline target otherwise or when [`force_baseline`] says so.
 macro_rules! dispatch {
     ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
         $(#[$doc])*
@@ -19,9 +49,7 @@ macro_rules! dispatch {
                 fn avx2($($arg: $ty),*) {
                     generic($($arg),*)
                 }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
+                if $crate::cpu::simd::uses_avx2_fma() {
                     // SAFETY: the CPU supports AVX2 and FMA (checked just above).
                     return unsafe { avx2($($arg),*) };
                 }
@@ -138,6 +166,43 @@ dispatch! {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn both_builds_of_the_loops_agree() {
+        let xs: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) * 0.037).collect();
+        let run = |baseline: bool| {
+            force_baseline(baseline);
+            let on = uses_avx2_fma();
+            let (mut e, mut l) = (xs.clone(), xs.clone());
+            elu(&mut e);
+            leaky_relu(&mut l, 0.2);
+            let mut dy = vec![1.5f32; xs.len()];
+            elu_backward(&e, &mut dy);
+            force_baseline(false);
+            (on, e, l, dy)
+        };
+        let (fast_on, fast_e, fast_l, fast_dy) = run(false);
+        let (slow_on, slow_e, slow_l, slow_dy) = run(true);
+        assert!(!slow_on, "forced to the baseline");
+        #[cfg(target_arch = "x86_64")]
+        assert_eq!(
+            fast_on,
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        );
+        assert_eq!(fast_l, slow_l, "no rounding in a leaky ReLU");
+        // FMA may round a polynomial step once where the baseline rounds twice.
+        for (a, b) in fast_e
+            .iter()
+            .zip(&slow_e)
+            .chain(fast_dy.iter().zip(&slow_dy))
+        {
+            assert!(
+                (a - b).abs() <= 4.0 * f32::EPSILON * a.abs().max(1.0),
+                "{a} vs {b}"
+            );
+        }
+    }
 
     #[test]
     fn exp_is_within_two_ulp_of_libm_on_its_range() {

@@ -119,6 +119,23 @@ pub struct LearnerBenchArgs {
     pub json: bool,
 }
 
+/// The size of the product whose rate is the gemm peak a workload is
+/// measured against (the `gemm` workload's default).
+const GEMM_PEAK_N: usize = 2048;
+
+/// The CPU model `/proc/cpuinfo` names (`unknown` where it names none).
+pub fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, m)| m.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into())
+}
+
 /// `bench learner`: milliseconds per update / plan. No ratio against
 /// PyTorch here: `scripts/bench-vs-pytorch.sh` runs both sides with the same
 /// shapes on this machine and divides.
@@ -130,50 +147,46 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
         .expect("clap checked the name")
         .config(2);
     let frames = args.frames.unwrap_or(11);
-    let (name, ms, extra) = match args.workload {
+    let (name, timing, extra) = match args.workload {
         Workload::Ls3Vae => {
             let batch = args.batch.unwrap_or(256);
-            let (ms, augment_ms, macs) = bench::vae_update_ms(&device, batch, args.reps);
+            let (t, augment_ms) = bench::vae_update_ms(&device, batch, args.reps);
             (
                 "ls3-vae",
-                ms,
-                json!({
-                    "batch": batch,
-                    "augment_ms": augment_ms,
-                    "gemm_macs": macs,
-                    "gflops": 2.0 * macs as f64 / (ms * 1e6),
-                }),
+                t,
+                json!({"batch": batch, "augment_ms": augment_ms}),
             )
         }
         Workload::SlacLatent => {
             let batch = args.batch.unwrap_or(32);
-            let ms = slac::latent_update_ms(&device, &nets, batch, frames, args.reps);
+            let t = slac::latent_update_ms(&device, &nets, batch, frames, args.reps);
             (
                 "slac-latent",
-                ms,
+                t,
                 json!({"batch": batch, "frames": frames, "nets": args.slac_nets}),
             )
         }
         Workload::SlacSac => {
             let batch = args.batch.unwrap_or(64);
-            let ms = slac::sac_update_ms(&device, &nets, batch, frames, args.reps);
+            let t = slac::sac_update_ms(&device, &nets, batch, frames, args.reps);
             (
                 "slac-sac",
-                ms,
+                t,
                 json!({"batch": batch, "frames": frames, "nets": args.slac_nets}),
             )
         }
         Workload::SlacActor => {
-            let ms = slac::actor_step_ms(&device, &nets, args.reps);
-            ("slac-actor", ms, json!({"nets": args.slac_nets}))
+            let t = slac::actor_step_ms(&device, &nets, args.reps);
+            ("slac-actor", t, json!({"nets": args.slac_nets}))
         }
         Workload::Gemm => {
             let n = args.batch.unwrap_or(2048);
-            let (ms, gflops) = safepix_kernels::cpu::gemm_peak(n, args.reps);
-            ("gemm", ms, json!({"n": n, "gflops": gflops}))
+            let (ms, _) = safepix_kernels::cpu::gemm_peak(n, args.reps);
+            let macs = (n * n * n) as u64;
+            ("gemm", safepix_models::Timing { ms, macs }, json!({"n": n}))
         }
         Workload::Ls3Cem => {
-            let ms = bench::cem_plan_ms(
+            let t = bench::cem_plan_ms(
                 &device,
                 args.population,
                 args.particles,
@@ -183,16 +196,27 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
             );
             (
                 "ls3-cem",
-                ms,
+                t,
                 json!({"population": args.population, "particles": args.particles, "horizon": args.horizon, "iterations": args.iterations}),
             )
         }
     };
+    let ms = timing.ms;
     let kernels = if std::env::var("SAFEPIX_KERNELS").is_ok_and(|v| v == "reference") {
         "reference"
     } else {
         "fused"
     };
+    // How far from this machine: the gemm peak measured in this process,
+    // after the workload (the `gemm` workload is its own peak).
+    let gflops = timing.gflops();
+    let peak = match (args.workload, gflops) {
+        (Workload::Gemm, g) => g,
+        (_, Some(_)) => Some(safepix_kernels::cpu::gemm_peak(GEMM_PEAK_N, 3).1),
+        (_, None) => None,
+    };
+    let fraction = gflops.zip(peak).map(|(g, p)| g / p);
+    let path = safepix_kernels::cpu::kernel_path();
     let out = json!({
         "workload": name,
         "ms_per_update": ms,
@@ -200,14 +224,31 @@ pub fn learner(args: &LearnerBenchArgs) -> anyhow::Result<i32> {
         "threads": safepix_kernels::threads(),
         "kernels": kernels,
         "reps": args.reps,
+        "gemm_macs": timing.macs,
+        "gflops": gflops,
+        "gemm_peak_gflops": peak,
+        "fraction_of_gemm_peak": fraction,
+        "kernel_path": {
+            "gemm": path.gemm,
+            "elementwise": path.elementwise,
+            "cpu_flags": path.flags.iter().map(|&(f, on)| (f.to_string(), serde_json::Value::Bool(on))).collect::<serde_json::Map<_, _>>(),
+        },
+        "cpu": cpu_model(),
         "params": extra,
     });
     if args.json {
         println!("{out}");
     } else {
+        let flops = match (gflops, fraction) {
+            (Some(g), Some(f)) => format!(", {g:.0} GFLOP/s = {:.0} % of gemm's peak", f * 100.0),
+            _ => String::new(),
+        };
         println!(
-            "{name}: {ms:.1} ms per call ({} threads, {kernels} kernels)",
-            safepix_kernels::threads()
+            "{name}: {ms:.1} ms per call{flops} ({} threads, {kernels} kernels, gemm {} / element-wise {}, {})",
+            safepix_kernels::threads(),
+            path.gemm,
+            path.elementwise,
+            cpu_model()
         );
     }
     Ok(0)

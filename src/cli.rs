@@ -1,6 +1,7 @@
 //! Command-line interface: `collect`, `bench`, and the `learner` / `actor`
 //! process entry points the supervisor and `scripts/launch.sh` start.
 
+use safepix_run_dir::RunDir;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -261,70 +262,18 @@ pub struct ActorArgs {
     /// Cap at this many env steps per second.
     #[arg(long)]
     pub max_steps_per_sec: Option<f64>,
-    /// Plan with the learner's LS³ networks of this preset's size
-    /// (smoke, cpu, paper) instead of the scripted policy.
-    #[arg(long, value_enum)]
-    pub ls3_preset: Option<crate::pretrain::PresetArg>,
-    /// LS³ (−SS): plan without the terminal safe-set constraint.
-    #[arg(long)]
-    pub ls3_no_safe_set: bool,
-    /// LS³ planning horizon (default: the task's).
-    #[arg(long)]
-    pub ls3_horizon: Option<usize>,
-    /// LS³ base δ_S (default: the task's).
-    #[arg(long)]
-    pub ls3_delta_s: Option<f64>,
-    /// LS³ CEM candidates per iteration (default: the preset's).
-    #[arg(long)]
-    pub ls3_population: Option<usize>,
-    /// LS³ CEM elites (default: the preset's).
-    #[arg(long)]
-    pub ls3_elites: Option<usize>,
-    /// LS³ CEM iterations per action (default: the preset's).
-    #[arg(long)]
-    pub ls3_cem_iterations: Option<usize>,
-    /// LS³ particles per candidate (default: the preset's).
-    #[arg(long)]
-    pub ls3_particles: Option<usize>,
-    /// LS³: the fraction of the first CEM iteration drawn around the
-    /// previous step's plan (default: the preset's, 0 = off).
-    #[arg(long)]
-    pub ls3_warm_start: Option<f64>,
-    /// LS³: every candidate's particles through the same draws (default:
-    /// the preset's, off).
-    #[arg(long)]
-    pub ls3_shared_particles: Option<bool>,
-    /// LS³: CEM refits to the feasible candidates only and relaxes δ_S at
-    /// once when an iteration has none, as the reference (default: on).
-    #[arg(long)]
-    pub ls3_feasible_elites: Option<bool>,
-    /// LS³: the scale of the encoder's σ in the planner's z₀ (the run's
-    /// `pretrain.latent_noise`; 1 = the spec's sample, 0 = the mean).
-    #[arg(long, default_value_t = 1.0)]
-    pub ls3_latent_noise: f64,
-    /// LS³: value networks in the policy the learner publishes (the run's
-    /// `pretrain.value_ensemble`).
-    #[arg(long, default_value_t = 1)]
-    pub ls3_value_ensemble: usize,
-    /// LS³: the burn device the planner runs on.
-    #[arg(long, value_enum, default_value = "cpu")]
-    pub ls3_device: DeviceArg,
-    /// LS³ deterministic mode: run exactly K episodes with each version, then
-    /// wait for the next; episode e's env and planner are seeded from e alone.
-    #[arg(long, value_name = "K")]
-    pub ls3_lockstep: Option<u64>,
-    /// LS³ streaming mode: begin at most S episodes with each version, then
-    /// wait (a minute at most) for the next, so no planning goes into
-    /// episodes the learner will not count while it trains.
-    #[arg(long, value_name = "S")]
-    pub ls3_share: Option<u64>,
+    /// Plan with the learner's LS³ networks; the run directory's ls3.json
+    /// holds the planner and the pacing (`safepix_models::ls3::planning`).
+    #[arg(long, conflicts_with = "slac_run_dir")]
+    pub ls3_run_dir: Option<PathBuf>,
     /// Act with the learner's Safe SLAC policy; the run directory holds
     /// slac.json (network sizes, warm-up, pacing, evaluation).
     #[arg(long)]
     pub slac_run_dir: Option<PathBuf>,
-    /// Safe SLAC: the burn device the filter and actor run on.
+    /// The burn device the LS³ planner or the Safe SLAC filter and actor
+    /// run on.
     #[arg(long, value_enum, default_value = "cpu")]
-    pub slac_device: DeviceArg,
+    pub device: DeviceArg,
     /// Safe SLAC deterministic mode: continue the step and episode counts of
     /// the run's checkpoint (a resumed run).
     #[arg(long)]
@@ -421,32 +370,16 @@ impl ActorArgs {
             max_seconds: self.max_seconds,
             max_steps_per_sec: self.max_steps_per_sec,
             start_timeout: Duration::from_secs_f64(self.start_timeout),
-            ls3: self.ls3_preset.map(|p| safepix_actors::Ls3Acting {
-                use_safe_set: !self.ls3_no_safe_set,
-                horizon: self.ls3_horizon,
-                delta_s: self.ls3_delta_s,
-                cem: safepix_actors::CemSizes {
-                    population: self.ls3_population,
-                    elites: self.ls3_elites,
-                    iterations: self.ls3_cem_iterations,
-                    particles: self.ls3_particles,
-                    warm_start: self.ls3_warm_start,
-                    shared_particles: self.ls3_shared_particles,
-                    feasible_elites: self.ls3_feasible_elites,
-                },
-                latent_noise: self.ls3_latent_noise,
-                value_members: self.ls3_value_ensemble,
-                device: self.ls3_device.choice(),
-                lockstep: self.ls3_lockstep,
-                share: self.ls3_share,
-                ..safepix_actors::Ls3Acting::new(crate::pretrain::preset(p))
-            }),
+            ls3: self
+                .ls3_run_dir
+                .as_deref()
+                .map(|dir| safepix_actors::Ls3Acting::load(dir, self.device.choice()))
+                .transpose()?,
             slac: self
                 .slac_run_dir
                 .clone()
                 .map(|dir| {
-                    let acting =
-                        safepix_actors::slac::SlacActing::load(dir, self.slac_device.choice())?;
+                    let acting = safepix_actors::slac::SlacActing::load(dir, self.device.choice())?;
                     if self.slac_resume {
                         acting.resume_from_checkpoint()
                     } else {
@@ -544,7 +477,6 @@ pub fn run() -> anyhow::Result<i32> {
 
 /// `safepix train`: LS³ or Safe SLAC, one run or a sweep of seeds.
 fn train(args: &crate::train::TrainArgs) -> anyhow::Result<i32> {
-    crate::train::serve_live(args);
     match (args.base.algo, &args.seeds) {
         (crate::pretrain::Algo::SafeSlac, Some(seeds)) => crate::seeds::run_slac(args, &seeds.0),
         (crate::pretrain::Algo::SafeSlac, None) => crate::slac::run(args),
@@ -567,7 +499,7 @@ fn resume(dir: &std::path::Path, iterations: Option<usize>) -> anyhow::Result<i3
         Some("ls3") => crate::train::resume(dir, iterations),
         other => anyhow::bail!(
             "{}: `algo` is {other:?}; resume knows \"ls3\" and \"safe-slac\"",
-            dir.join(crate::run_dir::CONFIG_FILE).display()
+            RunDir::at(dir).config().display()
         ),
     }
 }

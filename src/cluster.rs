@@ -133,21 +133,21 @@ pub fn refuse_deterministic(deterministic: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The run directory actors of a run read (Safe SLAC's schedule), named by
-/// `--slac-run-dir` in their arguments, and the files of it they read: an
-/// agent gets copies.
+/// The run directory actors of a run read (LS³'s planner, Safe SLAC's
+/// schedule), named by `--ls3-run-dir` or `--slac-run-dir` in their
+/// arguments, and the files of it they read: an agent gets copies.
 pub fn actor_files(
     actor_args: &[String],
 ) -> (Option<String>, std::collections::BTreeMap<String, String>) {
     let mut files = std::collections::BTreeMap::new();
     let Some(dir) = actor_args
         .windows(2)
-        .find(|w| w[0] == "--slac-run-dir")
+        .find(|w| w[0] == "--ls3-run-dir" || w[0] == "--slac-run-dir")
         .map(|w| w[1].clone())
     else {
         return (None, files);
     };
-    for rel in ["slac.json", "checkpoints/slac-state.json"] {
+    for rel in safepix_run_dir::ACTOR_FILES {
         if let Ok(text) = std::fs::read_to_string(PathBuf::from(&dir).join(rel)) {
             files.insert(rel.to_owned(), text);
         }

@@ -9,10 +9,12 @@
 //! value of the wrong type or one out of range is refused with the key, what
 //! was expected and what was found.
 
+use safepix_run_dir::RunDir;
 use std::path::Path;
 
 use anyhow::{Context, bail, ensure};
 use safepix_learner::ls3::PretrainConfig;
+use safepix_models::ls3::planning::Planning;
 use safepix_models::slac::schedule::SlacSchedule;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -147,16 +149,23 @@ fn old_feasible_elites() -> Option<bool> {
 }
 
 impl PlannerConfig {
-    /// The CEM sizes the actors are told.
-    pub fn cem_sizes(&self) -> safepix_actors::CemSizes {
-        safepix_actors::CemSizes {
-            population: self.population,
-            elites: self.elites,
-            iterations: self.cem_iterations,
-            particles: self.particles,
-            warm_start: self.warm_start,
-            shared_particles: self.shared_particles,
-            feasible_elites: self.feasible_elites,
+    /// The planner the actors run (`ls3.json`, `inspect --plan`): the keys
+    /// given, the preset's sizes where a config from before these keys has
+    /// none, and the run's latent noise and value ensemble.
+    pub fn resolve(&self, pretrain: &PretrainConfig) -> Planning {
+        let preset = Planning::of_preset(pretrain.preset, self.horizon, self.delta_s);
+        Planning {
+            safe_set: self.safe_set,
+            population: self.population.unwrap_or(preset.population),
+            elites: self.elites.unwrap_or(preset.elites),
+            cem_iterations: self.cem_iterations.unwrap_or(preset.cem_iterations),
+            particles: self.particles.unwrap_or(preset.particles),
+            warm_start: self.warm_start.unwrap_or(preset.warm_start),
+            shared_particles: self.shared_particles.unwrap_or(preset.shared_particles),
+            feasible_elites: self.feasible_elites.unwrap_or(preset.feasible_elites),
+            latent_noise: pretrain.latent_noise,
+            value_members: pretrain.value_ensemble,
+            ..preset
         }
     }
 }
@@ -261,7 +270,7 @@ pub trait Settings: Serialize + DeserializeOwned + Sized {
             env!("CARGO_PKG_VERSION"),
             self.to_toml()?
         );
-        safepix_learner::durable::write_file(path, text.as_bytes())
+        safepix_run_dir::durable::write_file(path, text.as_bytes())
     }
 }
 
@@ -418,7 +427,7 @@ impl Settings for SlacRunConfig {
 /// ([`RunConfig`], [`SlacRunConfig`] or a bare table); the error names the
 /// directory or the file.
 pub fn read_run_config<T: DeserializeOwned>(dir: &Path) -> anyhow::Result<T> {
-    let path = dir.join(crate::run_dir::CONFIG_FILE);
+    let path = RunDir::at(dir).config();
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{} holds no run ({})", dir.display(), path.display()))?;
     toml::from_str(&text).with_context(|| format!("parse {}", path.display()))
@@ -554,9 +563,9 @@ mod tests {
             "planner.shared_particles=true",
         ])
         .unwrap();
-        let sizes = c.planner.cem_sizes();
-        assert_eq!(sizes.warm_start, Some(0.5));
-        assert_eq!(sizes.shared_particles, Some(true));
+        let sizes = c.planner.resolve(&c.pretrain);
+        assert_eq!(sizes.warm_start, 0.5);
+        assert!(sizes.shared_particles);
         let e = format!("{:#}", set(&["pretrain.latent_noise=-1"]).unwrap_err());
         assert!(e.contains("`pretrain.latent_noise` scales"), "{e}");
         assert_eq!(
@@ -575,10 +584,10 @@ mod tests {
             (
                 sizes.population,
                 sizes.elites,
-                sizes.iterations,
+                sizes.cem_iterations,
                 sizes.particles
             ),
-            (Some(1000), Some(100), Some(5), Some(20))
+            (1000, 100, 5, 20)
         );
         let e = format!("{:#}", set(&["planner.elites=300"]).unwrap_err());
         assert!(
@@ -602,13 +611,20 @@ mod tests {
         let text = old.to_toml().unwrap();
         assert!(!text.contains("population"), "{text}");
         let back: RunConfig = toml::from_str(&text).unwrap();
+        let preset = Planning::of_preset(
+            back.pretrain.preset,
+            back.planner.horizon,
+            back.planner.delta_s,
+        );
         assert_eq!(
-            back.planner.cem_sizes(),
-            safepix_actors::CemSizes {
-                feasible_elites: Some(false),
-                ..safepix_actors::CemSizes::default()
+            back.planner.resolve(&back.pretrain),
+            Planning {
+                feasible_elites: false,
+                latent_noise: back.pretrain.latent_noise,
+                value_members: back.pretrain.value_ensemble,
+                ..preset
             },
-            "a config without `feasible_elites` plans as before the key"
+            "a config without the sizes plans with the preset's, and without `feasible_elites` as before the key"
         );
     }
 

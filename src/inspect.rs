@@ -6,6 +6,7 @@
 //! with `--state-probe`, one line saying how well the latent reads each
 //! entry of the true state.
 
+use safepix_run_dir::RunDir;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -64,10 +65,7 @@ fn newest_version(dir: &Path) -> anyhow::Result<u64> {
     entries
         .filter_map(|e| {
             let name = e.ok()?.file_name().into_string().ok()?;
-            name.strip_prefix("policy-v")?
-                .strip_suffix(".bin")?
-                .parse::<u64>()
-                .ok()
+            safepix_run_dir::policy_version(&name)
         })
         .max()
         .with_context(|| format!("{} holds no policy-vN.bin", dir.display()))
@@ -94,15 +92,15 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
         cfg.algo
     );
     let env: safepix_envs::EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
-    let ckpts = args.run_dir.join("checkpoints");
+    let run = RunDir::at(&args.run_dir);
     let version = match args.version {
         Some(v) => v,
         None => match planned_by(&args.episodes)? {
-            Some(v) if ckpts.join(format!("policy-v{v}.bin")).exists() => v,
-            _ => newest_version(&ckpts)?,
+            Some(v) if run.policy(v).exists() => v,
+            _ => newest_version(&run.checkpoints())?,
         },
     };
-    let ckpt = ckpts.join(format!("policy-v{version}.bin"));
+    let ckpt = run.policy(version);
     let bytes = std::fs::read(&ckpt).with_context(|| format!("read {}", ckpt.display()))?;
     let device = ModelDevice::flex();
     device.seed(cfg.seed);
@@ -117,14 +115,10 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<i32> {
     let space = safepix_envs::make_env(env, safepix_envs::PolicyKind::Teacher)
         .action_space()
         .clone();
-    let acting = safepix_actors::Ls3Acting {
-        use_safe_set: cfg.planner.safe_set,
-        horizon: Some(cfg.planner.horizon),
-        delta_s: Some(cfg.planner.delta_s),
-        cem: cfg.planner.cem_sizes(),
-        ..safepix_actors::Ls3Acting::new(cfg.pretrain.preset)
-    };
-    let cem = safepix_actors::ls3_planner(env, acting, space.low.clone(), space.high.clone());
+    let cem = cfg
+        .planner
+        .resolve(&cfg.pretrain)
+        .cem(space.low.clone(), space.high.clone());
     let mut rng = Rng::new(cfg.seed);
     let episodes = safepix_learner::dataset::read_dataset(&args.episodes)
         .with_context(|| format!("read {}", args.episodes.display()))?;

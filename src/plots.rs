@@ -10,6 +10,7 @@
 //! lines, evaluation rounds as large dots. Every panel has a title, axis
 //! labels, ticks with values and a legend.
 
+use safepix_run_dir::RunDir;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
@@ -361,7 +362,7 @@ pub fn ls3_variant(cfg: &crate::config::RunConfig) -> &'static str {
 pub fn seed_curves(run_dirs: &[PathBuf], out: &Path) -> anyhow::Result<usize> {
     let seeds = run_dirs
         .iter()
-        .map(|d| ls3_episodes(&d.join("metrics.jsonl")))
+        .map(|d| ls3_episodes(&RunDir::at(d).metrics()))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let episode = |i: usize| (i + 1) as f64;
     let (ret, success, violation) = (
@@ -647,20 +648,20 @@ pub fn slac_curves(metrics: &Path, out: &Path, budget: f64) -> anyhow::Result<Sl
 /// `safepix plot`: a run's plots drawn again from its metrics.jsonl; a run
 /// with `slac.json` is Safe SLAC (its budget from there), any other LS³.
 pub fn replot(run_dir: &Path, out: Option<&Path>) -> anyhow::Result<i32> {
-    let metrics = run_dir.join("metrics.jsonl");
+    let metrics = RunDir::at(run_dir).metrics();
     anyhow::ensure!(
         metrics.exists(),
         "{} has no metrics.jsonl: not a training run directory",
         run_dir.display()
     );
-    let schedule = run_dir.join("slac.json");
+    let schedule = RunDir::at(run_dir).slac_schedule();
     if schedule.exists() {
-        let v: serde_json::Value = crate::run_dir::read_json(&schedule)?;
+        let v: serde_json::Value = safepix_run_dir::read_json(&schedule)?;
         let budget = v["lagrange"]["budget"]
             .as_f64()
             .with_context(|| format!("{} has no lagrange.budget", schedule.display()))?;
         let out = out.map_or_else(
-            || run_dir.join("plots").join("safe_slac_curves.png"),
+            || RunDir::at(run_dir).plot("safe_slac_curves.png"),
             Path::to_owned,
         );
         let c = slac_curves(&metrics, &out, budget)?;
@@ -672,7 +673,7 @@ pub fn replot(run_dir: &Path, out: Option<&Path>) -> anyhow::Result<i32> {
         );
     } else {
         let out = out.map_or_else(
-            || run_dir.join("plots").join("learning_curves.png"),
+            || RunDir::at(run_dir).plot("learning_curves.png"),
             Path::to_owned,
         );
         let n = learning_curves(&metrics, &out)?;
@@ -720,7 +721,7 @@ pub struct EvalRound {
 
 /// A Safe SLAC run's evaluation rounds, in order.
 pub fn slac_eval_rounds(dir: &Path) -> anyhow::Result<Vec<EvalRound>> {
-    let path = dir.join("metrics.jsonl");
+    let path = RunDir::at(dir).metrics();
     let text =
         std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
     let mut rounds = Vec::new();

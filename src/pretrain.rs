@@ -4,6 +4,7 @@
 //! Datasets missing from `--data` are collected through the pipeline first.
 //! `safepix train` runs this, then the online iterations.
 
+use safepix_run_dir::RunDir;
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -17,7 +18,7 @@ use safepix_learner::ls3::{OfflineStart, Preset, PretrainConfig, VaeOutcome, pre
 use crate::args::{CollectArgs, DeviceArg};
 use crate::config::{DataConfig, PlannerConfig, QUICK_OVERLAY, RunConfig, Settings};
 
-use crate::run_dir::{CONFIG_FILE, read_json, write_json};
+use safepix_run_dir::{read_json, write_json};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Algo {
@@ -449,9 +450,9 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
     let data_dir = match (&args.data, &vae_source) {
         (Some(dir), _) => dir.clone(),
         (None, Some(source)) => source.data_dir(),
-        (None, None) => run_dir.join("data"),
+        (None, None) => RunDir::at(&run_dir).data(),
     };
-    for dir in [&run_dir, &data_dir, &run_dir.join("checkpoints")] {
+    for dir in [&run_dir, &data_dir, &RunDir::at(&run_dir).checkpoints()] {
         std::fs::create_dir_all(dir).with_context(|| format!("create {}", dir.display()))?;
     }
     let device = args.device.open()?;
@@ -514,8 +515,8 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         (None, None) => vae_ckpt.read(&cfg, &dataset_paths),
         _ => None,
     };
-    run_cfg.write(&run_dir.join(CONFIG_FILE))?;
-    let metrics_path = run_dir.join("metrics.jsonl");
+    run_cfg.write(&RunDir::at(&run_dir).config())?;
+    let metrics_path = RunDir::at(&run_dir).metrics();
     // A phase that starts again from its VAE keeps the VAE's losses.
     let kept = match (&trained_vae, &vae_source) {
         (_, Some(source)) => {
@@ -525,7 +526,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
                 source.vae.steps_trained,
                 source.vae.final_loss,
             );
-            vae_lines(&source.dir.join("metrics.jsonl"))
+            vae_lines(&RunDir::at(&source.dir).metrics())
         }
         (Some((_, vae)), None) => {
             eprintln!(
@@ -616,7 +617,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
             .borrow_mut()
             .flush()
             .context("write metrics.jsonl")?;
-        safepix_learner::durable::sync_file(&metrics_path)?;
+        safepix_run_dir::durable::sync_file(&metrics_path)?;
         vae_ckpt.write(&cfg, &dataset_paths, bytes, vae)
     };
     let (report, policy) = pretrain(&cfg, &datasets, start, &device, &mut log, &mut after_vae)?;
@@ -633,7 +634,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         return Err(e).context("write metrics.jsonl");
     }
     metrics.borrow_mut().flush()?;
-    let ckpt = run_dir.join("checkpoints").join("policy-v1.bin");
+    let ckpt = RunDir::at(&run_dir).policy(1);
     safepix_learner::ls3_online::write_checkpoint(&ckpt, &policy)?;
     let mut report_json = serde_json::to_value(&report)?;
     if let Some(source) = &vae_source {
@@ -651,7 +652,7 @@ pub fn offline(args: &PretrainArgs, run_cfg: &RunConfig) -> anyhow::Result<Offli
         "checkpoint": ckpt.display().to_string(),
         "report": report_json,
     });
-    write_json(&run_dir.join("summary.json"), &summary)?;
+    write_json(&RunDir::at(&run_dir).summary(), &summary)?;
     vae_ckpt.remove()?;
     eprintln!(
         "safepix pretrain: {} transitions, policy {} bytes in {:.1} s → {}",
@@ -688,7 +689,7 @@ struct VaeState {
 
 impl VaeCheckpoint {
     fn new(run_dir: &Path) -> Self {
-        let dir = run_dir.join("checkpoints");
+        let dir = RunDir::at(run_dir).checkpoints();
         Self {
             bytes: dir.join("offline-vae.bin"),
             state: dir.join("offline-vae.json"),
@@ -717,7 +718,7 @@ impl VaeCheckpoint {
         bytes: &[u8],
         vae: &VaeOutcome,
     ) -> anyhow::Result<()> {
-        safepix_learner::durable::write_file(&self.bytes, bytes)?;
+        safepix_run_dir::durable::write_file(&self.bytes, bytes)?;
         let state = VaeState {
             pretrain: cfg.clone(),
             datasets: datasets.to_vec(),
@@ -768,7 +769,7 @@ impl VaeSource {
              only the models' settings may differ",
             dir.display()
         );
-        let path = dir.join("summary.json");
+        let path = RunDir::at(&dir).summary();
         let summary: serde_json::Value = read_json(&path)?;
         let report = offline_report(&summary);
         let vae = VaeOutcome {
@@ -789,13 +790,13 @@ impl VaeSource {
                 .into_iter()
                 .map(|(policy, on_policy, _)| {
                     (
-                        dir.join("data").join(format!("{env}-{policy}.mcap")),
+                        RunDir::at(&dir).data().join(format!("{env}-{policy}.mcap")),
                         on_policy,
                     )
                 })
                 .collect()
         };
-        let ckpt = dir.join("checkpoints").join("policy-v1.bin");
+        let ckpt = RunDir::at(&dir).policy(1);
         let snapshot = std::fs::read(&ckpt).with_context(|| format!("read {}", ckpt.display()))?;
         Ok(Self {
             dir,
@@ -811,7 +812,7 @@ impl VaeSource {
         self.datasets
             .first()
             .and_then(|(path, _)| path.parent())
-            .map_or_else(|| self.dir.join("data"), Path::to_path_buf)
+            .map_or_else(|| RunDir::at(&self.dir).data(), Path::to_path_buf)
     }
 
     /// Refuses a dataset the source's VAE did not train on.

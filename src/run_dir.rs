@@ -10,36 +10,18 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
-
-/// The resolved configuration in a run directory.
-pub const CONFIG_FILE: &str = "config.toml";
-
-/// Writes `value` as pretty JSON to `path`, durably (temporary file, sync,
-/// rename).
-pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
-    let text = serde_json::to_string_pretty(value)?;
-    safepix_learner::durable::write_file(path, (text + "\n").as_bytes())
-}
-
-/// The JSON file at `path`, parsed; either error names the file.
-pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))
-}
+use safepix_run_dir::{RunDir, read_json};
 
 /// What a run directory holds that a new run must not overwrite, in words
 /// (`None`: nothing, or only an LS³ offline phase a training run may reuse).
 pub fn held_run(dir: &Path) -> Option<&'static str> {
-    let summary: Option<serde_json::Value> = read_json(&dir.join("summary.json")).ok();
-    let checkpoints = dir.join("checkpoints");
+    let run = RunDir::at(dir);
+    let summary: Option<serde_json::Value> = read_json(&run.summary()).ok();
     if summary.is_some_and(|s| s["phase"] != "offline") {
         Some("a finished training run")
-    } else if checkpoints.join("ls3-state.json").exists()
-        || checkpoints.join("slac-state.json").exists()
-    {
+    } else if run.ls3_state().exists() || run.slac_state().exists() {
         Some("a stopped training run")
-    } else if dir.join("slac.json").exists() && dir.join("metrics.jsonl").exists() {
+    } else if run.slac_schedule().exists() && run.metrics().exists() {
         // A Safe SLAC run killed before its first checkpoint: nothing to
         // resume, but its metrics are someone's.
         Some("a Safe SLAC run's metrics")
@@ -92,7 +74,7 @@ mod tests {
     fn finish(dir: &Path) {
         std::fs::create_dir_all(dir).unwrap();
         std::fs::write(
-            dir.join("summary.json"),
+            RunDir::at(dir).summary(),
             r#"{"algo":"ls3","episodes_online":4}"#,
         )
         .unwrap();
@@ -109,14 +91,14 @@ mod tests {
         );
         // An offline phase alone is reusable, not a run to keep.
         std::fs::create_dir_all(&default).unwrap();
-        std::fs::write(default.join("summary.json"), r#"{"phase":"offline"}"#).unwrap();
+        std::fs::write(RunDir::at(&default).summary(), r#"{"phase":"offline"}"#).unwrap();
         assert_eq!(for_new_run(None, default.clone()).unwrap(), default);
         finish(&default);
         let second = root.join("ls3-navigation-quick-s0-2");
         assert_eq!(for_new_run(None, default.clone()).unwrap(), second);
         // A stopped run counts as much as a finished one.
-        std::fs::create_dir_all(second.join("checkpoints")).unwrap();
-        std::fs::write(second.join("checkpoints").join("slac-state.json"), "{}").unwrap();
+        std::fs::create_dir_all(RunDir::at(&second).checkpoints()).unwrap();
+        std::fs::write(RunDir::at(&second).slac_state(), "{}").unwrap();
         assert_eq!(
             for_new_run(None, default.clone()).unwrap(),
             root.join("ls3-navigation-quick-s0-3")
@@ -129,7 +111,7 @@ mod tests {
         let root = tmp("given");
         let dir = root.join("run");
         finish(&dir);
-        let before = std::fs::read(dir.join("summary.json")).unwrap();
+        let before = std::fs::read(RunDir::at(&dir).summary()).unwrap();
         let err = for_new_run(Some(&dir), root.join("unused"))
             .unwrap_err()
             .to_string();
@@ -139,13 +121,13 @@ mod tests {
                 && err.contains("another --run-dir"),
             "{err}"
         );
-        assert_eq!(std::fs::read(dir.join("summary.json")).unwrap(), before);
+        assert_eq!(std::fs::read(RunDir::at(&dir).summary()).unwrap(), before);
         // A Safe SLAC run killed in its warm-up has metrics but no checkpoint.
         let slac = root.join("slac");
         std::fs::create_dir_all(&slac).unwrap();
-        std::fs::write(slac.join("slac.json"), "{}").unwrap();
+        std::fs::write(RunDir::at(&slac).slac_schedule(), "{}").unwrap();
         assert!(for_new_run(Some(&slac), root.join("unused")).is_ok());
-        std::fs::write(slac.join("metrics.jsonl"), "{}\n").unwrap();
+        std::fs::write(RunDir::at(&slac).metrics(), "{}\n").unwrap();
         assert!(for_new_run(Some(&slac), root.join("unused")).is_err());
         std::fs::remove_dir_all(&root).unwrap();
     }

@@ -9,6 +9,7 @@
 //! directory holds a finished run of the same configuration is read again,
 //! not re-run.
 
+use safepix_run_dir::RunDir;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -16,8 +17,8 @@ use serde::Serialize;
 
 use crate::config::{RunConfig, SlacRunConfig};
 use crate::plots::{EvalRound, mean_se, slac_eval_rounds};
-use crate::run_dir::{CONFIG_FILE, write_json};
 use crate::train::{TrainArgs, resolve};
+use safepix_run_dir::write_json;
 
 #[derive(Debug, Clone, Serialize)]
 struct Row {
@@ -118,7 +119,7 @@ fn sweep<W: Sweep>(
 fn print_tables(root: &Path) -> anyhow::Result<i32> {
     let table = std::fs::read_to_string(root.join("seeds.md"))?;
     eprint!("{table}");
-    let table: serde_json::Value = crate::run_dir::read_json(&root.join("seeds.json"))?;
+    let table: serde_json::Value = safepix_run_dir::read_json(&root.join("seeds.json"))?;
     println!("{table}");
     Ok(0)
 }
@@ -210,12 +211,12 @@ fn gather_with<W: Sweep>(w: &W, dirs: &[PathBuf], out: &Path, keep: bool) -> any
 /// the algorithm's settings file; and, kept for a reader, an LS³ run's
 /// table of its online iterations.
 const RECORD_FILES: [&str; 6] = [
-    CONFIG_FILE,
+    safepix_run_dir::CONFIG,
     "config.json",
-    "summary.json",
-    "ls3.json",
-    "slac.json",
-    crate::train::ITERATIONS_FILE,
+    safepix_run_dir::SUMMARY,
+    safepix_run_dir::LS3_RUN,
+    safepix_run_dir::SLAC_SCHEDULE,
+    safepix_run_dir::ITERATIONS,
 ];
 
 /// Copies the record of the finished run in `dir` into `to`: the
@@ -235,12 +236,12 @@ fn keep_record(dir: &Path, to: &Path) -> anyhow::Result<()> {
     for name in RECORD_FILES {
         let from = dir.join(name);
         match std::fs::read(&from) {
-            Ok(bytes) => safepix_learner::durable::write_file(&to.join(name), &bytes)?,
+            Ok(bytes) => safepix_run_dir::durable::write_file(&to.join(name), &bytes)?,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
             Err(e) => return Err(e).with_context(|| format!("read {}", from.display())),
         }
     }
-    let from = dir.join("metrics.jsonl");
+    let from = RunDir::at(dir).metrics();
     let text =
         std::fs::read_to_string(&from).with_context(|| format!("read {}", from.display()))?;
     let mut online = String::new();
@@ -252,7 +253,7 @@ fn keep_record(dir: &Path, to: &Path) -> anyhow::Result<()> {
             online.push('\n');
         }
     }
-    safepix_learner::durable::write_file(&to.join("metrics.jsonl"), online.as_bytes())
+    safepix_run_dir::durable::write_file(&RunDir::at(to).metrics(), online.as_bytes())
 }
 
 /// Takes the run's seed out of its configuration: the top-level `seed` and
@@ -354,7 +355,7 @@ impl Sweep for Ls3Sweep {
         dirs: &[PathBuf],
     ) -> anyhow::Result<()> {
         write_table(root, cfg, rows)?;
-        crate::plots::seed_curves(dirs, &root.join("plots").join("seeds.png"))?;
+        crate::plots::seed_curves(dirs, &RunDir::at(root).plot("seeds.png"))?;
         Ok(())
     }
 }
@@ -371,11 +372,11 @@ pub fn run(args: &TrainArgs, seeds: &[u64]) -> anyhow::Result<i32> {
 
 /// `dir/summary.json`, if the run wrote one.
 fn read_summary(dir: &Path) -> anyhow::Result<Option<serde_json::Value>> {
-    let path = dir.join("summary.json");
+    let path = RunDir::at(dir).summary();
     if !path.exists() {
         return Ok(None);
     }
-    crate::run_dir::read_json(&path).map(Some)
+    safepix_run_dir::read_json(&path).map(Some)
 }
 
 /// The summary of a finished run in `dir` whose configuration is `cfg`.
@@ -386,7 +387,7 @@ fn finished(dir: &Path, cfg: &RunConfig) -> anyhow::Result<Option<serde_json::Va
     if summary.get("episodes_online").is_none() {
         return Ok(None); // an offline phase only
     }
-    let same = if dir.join(CONFIG_FILE).exists() {
+    let same = if RunDir::at(dir).config().exists() {
         crate::config::holds_run_of(dir, cfg)
     } else {
         legacy_same(dir, &summary, cfg)
@@ -586,7 +587,7 @@ impl Sweep for SlacSweep {
         write_slac_table(root, cfg, rows)?;
         crate::plots::slac_seed_curves(
             dirs,
-            &root.join("plots").join("seeds.png"),
+            &RunDir::at(root).plot("seeds.png"),
             cfg.slac.lagrange.budget,
         )?;
         Ok(())

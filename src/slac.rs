@@ -5,6 +5,7 @@
 //! config.toml, slac.json (the schedule the processes read), metrics.jsonl,
 //! run.mcap (the /slac/* metrics topics), checkpoints, plots and summary.json.
 
+use safepix_run_dir::RunDir;
 use std::path::PathBuf;
 
 use std::time::{Duration, Instant};
@@ -17,9 +18,9 @@ use safepix_models::slac::schedule::SlacSchedule;
 use crate::args::CollectArgs;
 use crate::config::{Settings, SlacRunConfig};
 use crate::pretrain::PresetArg;
-use crate::run_dir::{CONFIG_FILE, write_json};
 use crate::supervisor::{Supervised, supervise};
 use crate::train::TrainArgs;
+use safepix_run_dir::write_json;
 
 /// Safe SLAC's preset for `--preset` (default `cpu`; LS³'s `quick` is refused).
 fn preset(p: Option<PresetArg>) -> anyhow::Result<SlacPreset> {
@@ -124,17 +125,17 @@ pub fn run_one(
     let started = Instant::now();
     let dir = crate::run_dir::for_new_run(args.base.run_dir.as_deref(), default_run_dir(cfg))?;
     anyhow::ensure!(
-        !dir.join("metrics.jsonl").exists(),
+        !RunDir::at(&dir).metrics().exists(),
         "{} holds another run's metrics.jsonl; pass another --run-dir",
         dir.display()
     );
-    std::fs::create_dir_all(dir.join("checkpoints"))
+    std::fs::create_dir_all(RunDir::at(&dir).checkpoints())
         .with_context(|| format!("create {}", dir.display()))?;
     let dir = std::fs::canonicalize(&dir)?;
-    cfg.write(&dir.join(CONFIG_FILE))?;
+    cfg.write(&RunDir::at(&dir).config())?;
     write_json(&SlacSchedule::path(&dir), &cfg.slac)?;
 
-    supervise_run(cfg, &dir, started, cfg.seed, false)
+    supervise_run(cfg, &dir, started, cfg.seed, false, args.live)
 }
 
 /// One seed of a sweep: a stopped run of this very configuration in its
@@ -146,8 +147,7 @@ pub fn continue_or_run(
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
     let dir = run_dir(args, cfg);
     let same = crate::config::holds_run_of(&dir, cfg);
-    let stopped = !dir.join("summary.json").exists()
-        && dir.join("checkpoints").join("slac-state.json").exists();
+    let stopped = !RunDir::at(&dir).summary().exists() && RunDir::at(&dir).slac_state().exists();
     if !(same && stopped) {
         return run_one(args, cfg);
     }
@@ -159,7 +159,7 @@ pub fn continue_or_run(
         dir.display(),
         crate::train::resumes_so_far(&dir) + 1
     );
-    supervise_run(cfg, &dir, started, seed, true)
+    supervise_run(cfg, &dir, started, seed, true, args.live)
 }
 
 /// `safepix resume --run-dir DIR`: continues a Safe SLAC run from its last
@@ -171,12 +171,12 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
     let cfg: SlacRunConfig = crate::config::read_run_config(&dir)?;
     cfg.validate()?;
     anyhow::ensure!(
-        !dir.join("summary.json").exists(),
+        !RunDir::at(&dir).summary().exists(),
         "{} finished (summary.json): there is nothing to resume",
         dir.display()
     );
     anyhow::ensure!(
-        dir.join("checkpoints").join("slac-state.json").exists(),
+        RunDir::at(&dir).slac_state().exists(),
         "{} has no checkpoint yet (the first comes {} update pairs after the warm-up): remove it, or pass another --run-dir, and train again",
         dir.display(),
         cfg.slac.checkpoint_every
@@ -190,7 +190,7 @@ pub fn resume(dir: &std::path::Path) -> anyhow::Result<i32> {
         dir.display(),
         earlier + 1
     );
-    Ok(supervise_run(&cfg, &dir, started, seed, true)?
+    Ok(supervise_run(&cfg, &dir, started, seed, true, None)?
         .err()
         .unwrap_or(0))
 }
@@ -203,6 +203,7 @@ fn supervise_run(
     started: Instant,
     actor_seed: u64,
     resume: bool,
+    live: Option<u16>,
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
     crate::cluster::refuse_deterministic(cfg.slac.deterministic)?;
     let mut collect = CollectArgs::parse_default();
@@ -227,11 +228,11 @@ fn supervise_run(
     if resume {
         mode.push("--resume".into());
     }
-    mode.extend(crate::train::live_args());
+    mode.extend(crate::train::live_args(live));
     let mut actor_extra = vec![
         "--slac-run-dir".to_string(),
         dir.display().to_string(),
-        "--slac-device".into(),
+        "--device".into(),
         cfg.device.clone(),
     ];
     if resume && cfg.slac.deterministic {
@@ -263,8 +264,8 @@ fn supervise_run(
         "the learner reported no Safe SLAC figures"
     );
     let curves = crate::plots::slac_curves(
-        &dir.join("metrics.jsonl"),
-        &dir.join("plots").join("safe_slac_curves.png"),
+        &RunDir::at(dir).metrics(),
+        &RunDir::at(dir).plot("safe_slac_curves.png"),
         cfg.slac.lagrange.budget,
     )?;
     eprintln!(
@@ -297,7 +298,7 @@ fn supervise_run(
         "resumes": crate::train::resumes_so_far(dir),
         "learner": report,
     });
-    write_json(&dir.join("summary.json"), &summary).context("write summary.json")?;
+    write_json(&RunDir::at(dir).summary(), &summary).context("write summary.json")?;
     println!("{summary}");
     eprintln!(
         "safepix train: {} env steps; evaluation reward {}, cost {} (budget {}); λ {} → {}",

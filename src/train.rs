@@ -5,6 +5,7 @@
 //! metrics.jsonl (offline losses, then one line per online episode and per
 //! update), run.mcap (every online episode), checkpoints and summary.json.
 
+use safepix_run_dir::RunDir;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -13,12 +14,13 @@ use clap::Args;
 use safepix_envs::PolicyKind;
 use safepix_learner::ls3::PretrainConfig;
 use safepix_learner::ls3_online::Ls3RunConfig;
+use safepix_models::ls3::planning::Pacing;
 
 use crate::args::CollectArgs;
 use crate::config::{RunConfig, Settings};
 use crate::pretrain::{PretrainArgs, offline};
-use crate::run_dir::{CONFIG_FILE, write_json};
 use crate::supervisor::{Supervised, supervise};
+use safepix_run_dir::write_json;
 
 #[derive(Debug, Clone, Args)]
 pub struct TrainArgs {
@@ -72,14 +74,10 @@ pub struct TrainArgs {
     pub live: Option<u16>,
 }
 
-/// `--live`'s port, for the learner's arguments of every run this process starts.
-static LIVE_PORT: std::sync::OnceLock<u16> = std::sync::OnceLock::new();
-
-/// The learner's `--live PORT` when `safepix train --live` asked for it.
-pub fn live_args() -> Vec<String> {
-    LIVE_PORT
-        .get()
-        .map(|p| vec!["--live".to_string(), p.to_string()])
+/// The learner's `--live PORT` when `safepix train --live` asked for it
+/// (passed down from the command's arguments; `resume` serves none).
+pub fn live_args(live: Option<u16>) -> Vec<String> {
+    live.map(|p| vec!["--live".to_string(), p.to_string()])
         .unwrap_or_default()
 }
 
@@ -140,7 +138,7 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
         .run_dir
         .clone()
         .context("--reuse-offline needs --run-dir")?;
-    let summary: serde_json::Value = crate::run_dir::read_json(&run_dir.join("summary.json"))?;
+    let summary: serde_json::Value = safepix_run_dir::read_json(&RunDir::at(&run_dir).summary())?;
     let done: RunConfig = crate::config::read_run_config(&run_dir)?;
     anyhow::ensure!(
         summary["phase"] == "offline"
@@ -167,7 +165,10 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
          only online settings may change",
         run_dir.display()
     );
-    let data_dir = args.data.clone().unwrap_or_else(|| run_dir.join("data"));
+    let data_dir = args
+        .data
+        .clone()
+        .unwrap_or_else(|| RunDir::at(&run_dir).data());
     let datasets = crate::pretrain::offline_sets(args.env())
         .into_iter()
         .map(|(policy, on_policy, _)| {
@@ -178,7 +179,7 @@ fn reuse(args: &PretrainArgs, cfg: &RunConfig) -> anyhow::Result<crate::pretrain
             Ok((path, on_policy))
         })
         .collect::<anyhow::Result<_>>()?;
-    let checkpoint = std::fs::canonicalize(run_dir.join("checkpoints").join("policy-v1.bin"))?;
+    let checkpoint = std::fs::canonicalize(RunDir::at(&run_dir).policy(1))?;
     Ok(crate::pretrain::Offline {
         run_dir,
         config: cfg.pretrain.clone(),
@@ -201,7 +202,7 @@ fn copy_offline(
     cfg: &RunConfig,
 ) -> anyhow::Result<PretrainArgs> {
     use crate::pretrain::{metric_lines, offline_report};
-    use crate::run_dir::read_json;
+    use safepix_run_dir::read_json;
     let flag = format!("--offline-from {}", source.display());
     let source = std::fs::canonicalize(source).with_context(|| flag.clone())?;
     let run_dir = args
@@ -230,7 +231,7 @@ fn copy_offline(
         "{flag}: its offline phase was trained with other settings than this run's \
          (env, preset, seed, data or an offline pretrain setting); only online settings may differ"
     );
-    let summary: serde_json::Value = read_json(&source.join("summary.json"))?;
+    let summary: serde_json::Value = read_json(&RunDir::at(&source).summary())?;
     let mut report = offline_report(&summary).clone();
     anyhow::ensure!(
         report["final_losses"].is_object(),
@@ -243,7 +244,7 @@ fn copy_offline(
             .first()
             .and_then(|(p, _)| p.parent().map(PathBuf::from))
             .with_context(|| format!("{flag}: ls3.json names no datasets"))?,
-        None => source.join("data"),
+        None => RunDir::at(&source).data(),
     };
     let reused = PretrainArgs {
         data: Some(data),
@@ -252,7 +253,7 @@ fn copy_offline(
     // A directory an earlier call copied into (a killed ablation's, a
     // sweep's seed) is reused as it is; any other run in it is kept.
     let source_name = source.display().to_string();
-    let held: Option<serde_json::Value> = read_json(&run_dir.join("summary.json")).ok();
+    let held: Option<serde_json::Value> = read_json(&RunDir::at(&run_dir).summary()).ok();
     match held {
         Some(s) if offline_report(&s)["offline_from"] == source_name.as_str() => {
             return Ok(reused);
@@ -262,31 +263,32 @@ fn copy_offline(
             run_dir.display()
         ),
         None => anyhow::ensure!(
-            !run_dir.join(CONFIG_FILE).exists()
-                || std::fs::read(run_dir.join(CONFIG_FILE))?
-                    == std::fs::read(source.join(CONFIG_FILE))?,
-            "{flag}: {} holds another run's {CONFIG_FILE}; give a new directory for the ablation",
-            run_dir.display()
+            !RunDir::at(&run_dir).config().exists()
+                || std::fs::read(RunDir::at(&run_dir).config())?
+                    == std::fs::read(RunDir::at(&source).config())?,
+            "{flag}: {} holds another run's {}; give a new directory for the ablation",
+            run_dir.display(),
+            safepix_run_dir::CONFIG
         ),
     }
-    let checkpoints = run_dir.join("checkpoints");
+    let checkpoints = RunDir::at(&run_dir).checkpoints();
     std::fs::create_dir_all(&checkpoints)
         .with_context(|| format!("create {}", checkpoints.display()))?;
-    let durable = safepix_learner::durable::write_file;
-    let policy = source.join("checkpoints").join("policy-v1.bin");
+    let durable = safepix_run_dir::durable::write_file;
+    let policy = RunDir::at(&source).policy(1);
     let snapshot = std::fs::read(&policy).with_context(|| format!("read {}", policy.display()))?;
-    durable(&checkpoints.join("policy-v1.bin"), &snapshot)?;
+    durable(&RunDir::at(&run_dir).policy(1), &snapshot)?;
     durable(
-        &run_dir.join(CONFIG_FILE),
-        &std::fs::read(source.join(CONFIG_FILE))?,
+        &RunDir::at(&run_dir).config(),
+        &std::fs::read(RunDir::at(&source).config())?,
     )?;
-    let offline = metric_lines(&source.join("metrics.jsonl"), |v| v["phase"] == "offline");
-    durable(&run_dir.join("metrics.jsonl"), offline.as_bytes())?;
+    let offline = metric_lines(&RunDir::at(&source).metrics(), |v| v["phase"] == "offline");
+    durable(&RunDir::at(&run_dir).metrics(), offline.as_bytes())?;
     // Last: an offline summary is what makes the directory an offline phase.
     report["offline_from"] = source_name.into();
     let run_dir = std::fs::canonicalize(&run_dir)?;
     write_json(
-        &run_dir.join("summary.json"),
+        &RunDir::at(&run_dir).summary(),
         &serde_json::json!({
             "algo": "ls3",
             "phase": "offline",
@@ -294,7 +296,7 @@ fn copy_offline(
             "preset": cfg.preset,
             "seed": cfg.seed,
             "run_dir": run_dir.display().to_string(),
-            "checkpoint": run_dir.join("checkpoints").join("policy-v1.bin").display().to_string(),
+            "checkpoint": RunDir::at(&run_dir).policy(1).display().to_string(),
             "report": report,
         }),
     )?;
@@ -320,13 +322,6 @@ fn same_offline_phase(done: &PretrainConfig, now: &PretrainConfig) -> bool {
     online_only(done) == online_only(now)
 }
 
-/// `--live`'s port for every run this process starts.
-pub fn serve_live(args: &TrainArgs) {
-    if let Some(port) = args.live {
-        let _ = LIVE_PORT.set(port);
-    }
-}
-
 /// One LS³ training run (`cli::train` dispatches Safe SLAC and `--seeds`).
 pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
     // No run is overwritten (`run_dir`); `--reuse-offline` reads the
@@ -345,9 +340,6 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<i32> {
         Err(code) => code,
     })
 }
-
-/// A finished LS³ run's table of its online iterations (`plots::iteration_table`).
-pub const ITERATIONS_FILE: &str = "iterations.md";
 
 /// One training run: its summary, or the exit code of a signal that stopped it.
 pub fn run_one(
@@ -373,7 +365,7 @@ pub fn run_one(
     };
     let run_dir: PathBuf = std::fs::canonicalize(&off.run_dir)?;
     clear_online_state(&run_dir)?;
-    cfg.write(&run_dir.join(CONFIG_FILE))?;
+    cfg.write(&RunDir::at(&run_dir).config())?;
     let run_cfg = Ls3RunConfig {
         pretrain: off.config.clone(),
         datasets: off.datasets.clone(),
@@ -381,9 +373,18 @@ pub fn run_one(
         iterations: cfg.iterations,
         episodes_per_iteration: cfg.episodes_per_iteration,
         time_limit_s: cfg.time_limit_s,
+        planner: Some(cfg.planner.resolve(&cfg.pretrain)),
+        pacing: Pacing::default(),
     };
     write_json(&Ls3RunConfig::path(&run_dir), &run_cfg)?;
-    online(cfg, &run_dir, &off.summary["report"], started, cfg.seed)
+    online(
+        cfg,
+        &run_dir,
+        &off.summary["report"],
+        started,
+        cfg.seed,
+        args.live,
+    )
 }
 
 /// A fresh `train` into a directory that held online iterations starts them
@@ -391,7 +392,7 @@ pub fn run_one(
 /// (`resume` continues them instead).
 fn clear_online_state(run_dir: &std::path::Path) -> anyhow::Result<()> {
     let state = safepix_learner::ls3_online::Ls3State::path(run_dir);
-    if !state.exists() && !run_dir.join("online").exists() {
+    if !state.exists() && !RunDir::at(run_dir).online().exists() {
         return Ok(());
     }
     eprintln!(
@@ -399,7 +400,7 @@ fn clear_online_state(run_dir: &std::path::Path) -> anyhow::Result<()> {
         run_dir.display()
     );
     let _ = std::fs::remove_file(&state);
-    let online = run_dir.join("online");
+    let online = RunDir::at(run_dir).online();
     if online.exists() {
         std::fs::remove_dir_all(&online).with_context(|| format!("remove {}", online.display()))?;
     }
@@ -407,12 +408,12 @@ fn clear_online_state(run_dir: &std::path::Path) -> anyhow::Result<()> {
     // lines go to a part file, removed below with the other parts).
     safepix_learner::metrics::cut_to_checkpoint(run_dir, |v| v["phase"] == "offline")?;
     let stale = |dir: &std::path::Path, name: &str| {
-        (dir.ends_with("checkpoints")
+        (dir.ends_with(safepix_run_dir::CHECKPOINTS)
             && (name.starts_with("ls3-networks-v") || name.starts_with("ls3-optim-v")))
             || name.starts_with("run.part-")
             || name.starts_with("metrics.part-")
     };
-    for dir in [run_dir.to_owned(), run_dir.join("checkpoints")] {
+    for dir in [run_dir.to_owned(), RunDir::at(run_dir).checkpoints()] {
         for entry in std::fs::read_dir(&dir)? {
             let path = entry?.path();
             let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
@@ -451,9 +452,9 @@ pub fn resume_actor_seed(dir: &std::path::Path, seed: u64, deterministic: bool) 
 /// iteration as if it had been started with that U.
 pub fn resume(dir: &std::path::Path, iterations: Option<usize>) -> anyhow::Result<i32> {
     let started = Instant::now();
-    let config = dir.join(CONFIG_FILE);
+    let config = RunDir::at(dir).config();
     let dir = std::fs::canonicalize(dir).with_context(|| format!("{}", dir.display()))?;
-    let summary: serde_json::Value = std::fs::read_to_string(dir.join("summary.json"))
+    let summary: serde_json::Value = std::fs::read_to_string(RunDir::at(&dir).summary())
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
@@ -505,7 +506,7 @@ pub fn resume(dir: &std::path::Path, iterations: Option<usize>) -> anyhow::Resul
     } else {
         &summary["report"]
     };
-    Ok(match resume_online(&dir, &cfg, report, started)? {
+    Ok(match resume_online(&dir, &cfg, report, started, None)? {
         Ok(_) => 0,
         Err(code) => code,
     })
@@ -518,6 +519,7 @@ fn resume_online(
     cfg: &RunConfig,
     offline_report: &serde_json::Value,
     started: Instant,
+    live: Option<u16>,
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
     eprintln!(
         "safepix resume: ls3 on {} ({}) in {}, resume {}",
@@ -527,7 +529,7 @@ fn resume_online(
         resumes_so_far(dir) + 1
     );
     let actor_seed = resume_actor_seed(dir, cfg.seed, cfg.deterministic);
-    online(cfg, dir, offline_report, started, actor_seed)
+    online(cfg, dir, offline_report, started, actor_seed, live)
 }
 
 /// What a stopped run of `cfg` left in `dir` that a sweep can go on from.
@@ -557,7 +559,7 @@ pub fn partial(dir: &std::path::Path, cfg: &RunConfig) -> Partial {
     if summary["phase"] != "offline" || done.pretrain != cfg.pretrain {
         return Partial::Nothing;
     }
-    if !dir.join("checkpoints").join("policy-v1.bin").exists() {
+    if !RunDir::at(dir).policy(1).exists() {
         return Partial::Nothing;
     }
     if done == *cfg && safepix_learner::ls3_online::Ls3State::path(dir).exists() {
@@ -594,10 +596,38 @@ pub fn continue_or_run(
                 dir.display()
             );
             let dir = std::fs::canonicalize(&dir)?;
-            let summary: serde_json::Value = crate::run_dir::read_json(&dir.join("summary.json"))?;
-            resume_online(&dir, cfg, &summary["report"], Instant::now())
+            let summary: serde_json::Value =
+                safepix_run_dir::read_json(&RunDir::at(&dir).summary())?;
+            resume_online(&dir, cfg, &summary["report"], Instant::now(), args.live)
         }
     }
+}
+
+/// Writes this launch's actor part of `run_dir/ls3.json`: the planner
+/// `cfg` resolves to and the pacing of its actors (a run from before the
+/// planner moved there gets it now).
+fn write_acting(run_dir: &std::path::Path, cfg: &RunConfig) -> anyhow::Result<()> {
+    let mut ls3 = Ls3RunConfig::load(run_dir)?;
+    ls3.planner = Some(cfg.planner.resolve(&cfg.pretrain));
+    ls3.pacing = if cfg.deterministic {
+        Pacing {
+            lockstep: Some(cfg.episodes_per_iteration),
+            share: None,
+        }
+    } else {
+        // Each actor begins its share of a version's K episodes, then waits
+        // for the update instead of planning episodes that will not count;
+        // every actor of the run counts, those on other hosts too.
+        let remote = crate::cluster::hub()?.map_or(0, |h| h.remote_actors());
+        Pacing {
+            lockstep: None,
+            share: Some(
+                cfg.episodes_per_iteration
+                    .div_ceil((cfg.actors + remote).max(1) as u64),
+            ),
+        }
+    };
+    write_json(&Ls3RunConfig::path(run_dir), &ls3)
 }
 
 /// The online iterations over the pipeline (a resumed run's with
@@ -608,6 +638,7 @@ fn online(
     offline_report: &serde_json::Value,
     started: Instant,
     actor_seed: u64,
+    live: Option<u16>,
 ) -> anyhow::Result<Result<serde_json::Value, i32>> {
     let env: safepix_envs::EnvKind = cfg.env.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut collect = CollectArgs::parse_default();
@@ -628,69 +659,14 @@ fn online(
     if resumed {
         mode.push("--resume".into());
     }
-    mode.extend(live_args());
-    let nets_preset = format!("{:?}", cfg.pretrain.preset).to_lowercase();
-    let mut actor_extra = vec![
-        "--ls3-preset".to_string(),
-        nets_preset,
-        "--ls3-horizon".into(),
-        cfg.planner.horizon.to_string(),
-        "--ls3-delta-s".into(),
-        cfg.planner.delta_s.to_string(),
-        "--ls3-device".into(),
+    mode.extend(live_args(live));
+    write_acting(run_dir, cfg)?;
+    let actor_extra = vec![
+        "--ls3-run-dir".to_string(),
+        run_dir.display().to_string(),
+        "--device".into(),
         cfg.device.clone(),
     ];
-    if !cfg.planner.safe_set {
-        actor_extra.push("--ls3-no-safe-set".into());
-    }
-    let sizes = cfg.planner.cem_sizes();
-    let cem_args = [
-        ("--ls3-population", sizes.population),
-        ("--ls3-elites", sizes.elites),
-        ("--ls3-cem-iterations", sizes.iterations),
-        ("--ls3-particles", sizes.particles),
-    ];
-    for (flag, v) in cem_args {
-        if let Some(v) = v {
-            actor_extra.extend([flag.to_string(), v.to_string()]);
-        }
-    }
-    if cfg.pretrain.latent_noise != 1.0 {
-        actor_extra.extend([
-            "--ls3-latent-noise".to_string(),
-            cfg.pretrain.latent_noise.to_string(),
-        ]);
-    }
-    if cfg.pretrain.value_ensemble != 1 {
-        actor_extra.extend([
-            "--ls3-value-ensemble".to_string(),
-            cfg.pretrain.value_ensemble.to_string(),
-        ]);
-    }
-    if let Some(w) = sizes.warm_start {
-        actor_extra.extend(["--ls3-warm-start".to_string(), w.to_string()]);
-    }
-    if let Some(s) = sizes.shared_particles {
-        actor_extra.extend(["--ls3-shared-particles".to_string(), s.to_string()]);
-    }
-    if let Some(f) = sizes.feasible_elites {
-        actor_extra.extend(["--ls3-feasible-elites".to_string(), f.to_string()]);
-    }
-    if cfg.deterministic {
-        actor_extra.push("--ls3-lockstep".into());
-        actor_extra.push(cfg.episodes_per_iteration.to_string());
-    } else {
-        // Each actor begins its share of a version's K episodes, then waits
-        // for the update instead of planning episodes that will not count.
-        actor_extra.push("--ls3-share".into());
-        // Every actor of the run counts, those on other hosts too.
-        let remote = crate::cluster::hub()?.map_or(0, |h| h.remote_actors());
-        actor_extra.push(
-            (cfg.episodes_per_iteration
-                .div_ceil((cfg.actors + remote).max(1) as u64))
-            .to_string(),
-        );
-    }
     eprintln!(
         "safepix train: ls3 on {} ({}): {} iteration(s) of {} episode(s) with {} actor(s){}",
         cfg.env,
@@ -716,12 +692,12 @@ fn online(
         };
     let ls3 = report["ls3"].clone();
     let plotted = crate::plots::learning_curves(
-        &run_dir.join("metrics.jsonl"),
-        &run_dir.join("plots").join("learning_curves.png"),
+        &RunDir::at(run_dir).metrics(),
+        &RunDir::at(run_dir).plot("learning_curves.png"),
     )?;
     eprintln!("safepix train: plotted {plotted} online episodes");
-    let table = crate::plots::iteration_table(&run_dir.join("metrics.jsonl"))?;
-    safepix_learner::durable::write_file(&run_dir.join(ITERATIONS_FILE), table.as_bytes())?;
+    let table = crate::plots::iteration_table(&RunDir::at(run_dir).metrics())?;
+    safepix_run_dir::durable::write_file(&RunDir::at(run_dir).iterations(), table.as_bytes())?;
     anyhow::ensure!(ls3.is_object(), "the learner reported no LS³ figures");
     let summary = serde_json::json!({
         "algo": "ls3",
@@ -757,7 +733,7 @@ fn online(
         "resumes": resumes_so_far(run_dir),
         "learner": report,
     });
-    write_json(&run_dir.join("summary.json"), &summary).context("write summary.json")?;
+    write_json(&RunDir::at(run_dir).summary(), &summary).context("write summary.json")?;
     println!("{summary}");
     eprintln!(
         "safepix train: {} online episodes, success rate {}, violation rate {} → {}",

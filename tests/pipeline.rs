@@ -677,6 +677,29 @@ fn benchmarks_print_their_json() {
         assert_eq!(l["workload"], workload);
         assert!(l["ms_per_update"].as_f64().unwrap() > 0.0);
         assert!(l["threads"].as_u64().unwrap() >= 1);
+        // How far from the machine, and what ran: the kernels' FLOPs over
+        // this process's gemm peak, the dispatched path and the CPU flags
+        // that chose it.
+        assert!(l["gemm_macs"].as_u64().unwrap() > 0, "{l}");
+        let fraction = l["fraction_of_gemm_peak"].as_f64().unwrap();
+        assert!(fraction > 0.0 && fraction.is_finite(), "{l}");
+        assert!(l["gflops"].as_f64().unwrap() > 0.0, "{l}");
+        let path = &l["kernel_path"];
+        assert!(
+            ["avx512f", "fma", "scalar", "neon"].contains(&path["gemm"].as_str().unwrap()),
+            "{l}"
+        );
+        assert!(
+            ["avx2+fma", "baseline"].contains(&path["elementwise"].as_str().unwrap()),
+            "{l}"
+        );
+        #[cfg(target_arch = "x86_64")]
+        assert_eq!(
+            path["cpu_flags"]["avx512f"],
+            std::arch::is_x86_feature_detected!("avx512f"),
+            "{l}"
+        );
+        assert!(!l["cpu"].as_str().unwrap().is_empty());
         // A ratio against PyTorch is only computed where both sides ran
         // (scripts/bench-vs-pytorch.sh), never from a stored constant.
         assert!(l.get("speedup_vs_pytorch").is_none());

@@ -25,8 +25,7 @@ use iceoryx2::prelude::*;
 use rayon::prelude::*;
 use safepix_envs::rng::derive_seed;
 use safepix_envs::{EnvKind, PolicyKind};
-use safepix_models::ls3::cem::CemConfig;
-use safepix_models::ls3::preset::Preset;
+use safepix_models::ls3::planning::{ActorPart, Pacing, Planning};
 use safepix_shm_schemas::topology::{self, ActorPorts, Limits, TopologyError};
 use safepix_shm_schemas::{ActorState, ActorStatus, Command, SCHEMA_VERSION, Transition};
 use serde::Serialize;
@@ -79,36 +78,14 @@ pub struct ActorConfig {
     pub slac: Option<slac::SlacActing>,
 }
 
-/// How an LS³ actor plans: the preset's size and the paper's ablations.
+/// How an LS³ actor plans and paces its episodes: its run directory's
+/// `ls3.json` (`safepix_models::ls3::planning`), and the burn device.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Ls3Acting {
-    pub preset: Preset,
-    /// `false` = LS³ (−SS): no terminal safe-set constraint.
-    pub use_safe_set: bool,
-    /// Planning horizon; default the task's (5 Navigation, 3 Reacher / Pushing).
-    pub horizon: Option<usize>,
-    /// Base δ_S; default the task's (0.8 Navigation / Pushing, 0.5 Reacher).
-    pub delta_s: Option<f64>,
-    /// CEM sizes that replace the preset's.
-    pub cem: CemSizes,
-    /// z₀ = μ + latent_noise·σ·ε (the run's `pretrain.latent_noise`; 1 = the spec's sample).
-    pub latent_noise: f64,
-    /// Value networks in the policy (the run's `pretrain.value_ensemble`).
-    pub value_members: usize,
+    pub planner: Planning,
+    pub pacing: Pacing,
     /// The burn device the planner runs on.
     pub device: safepix_models::DeviceChoice,
-    /// Deterministic mode (one actor, one slot): exactly K episodes with
-    /// each version, then wait for the next. Episode e = (version − 1)·K + n
-    /// has its env and planner (and burn's RNG) seeded from e alone, so a
-    /// resumed run replays exactly what an uninterrupted one would.
-    pub lockstep: Option<u64>,
-    /// Streaming mode (one slot): begin at most this many episodes with each
-    /// version, then wait for the next — up to [`SHARE_WAIT`], then go on
-    /// streaming, so an episode lost to a fault cannot stall the run. The
-    /// supervisor gives each of N actors ⌈K / N⌉: the K episodes of a
-    /// version spread over the actors, and while the learner trains on them
-    /// nobody plans episodes of the old version that would not count.
-    pub share: Option<u64>,
 }
 
 /// How long an actor that has begun its share of a version's episodes
@@ -116,53 +93,17 @@ pub struct Ls3Acting {
 pub const SHARE_WAIT: Duration = Duration::from_secs(60);
 
 impl Ls3Acting {
-    pub fn new(preset: Preset) -> Self {
-        Self {
-            preset,
-            use_safe_set: true,
-            horizon: None,
-            delta_s: None,
-            cem: CemSizes::default(),
-            latent_noise: 1.0,
-            value_members: 1,
-            device: safepix_models::DeviceChoice::Cpu,
-            lockstep: None,
-            share: None,
-        }
-    }
-}
-
-/// CEM sizes that replace a preset's (`planner.population`, …); `None`
-/// keeps the preset's.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct CemSizes {
-    pub population: Option<usize>,
-    pub elites: Option<usize>,
-    pub iterations: Option<usize>,
-    pub particles: Option<usize>,
-    /// The fraction of the first CEM iteration drawn around the previous
-    /// step's plan (`CemConfig::warm_start`).
-    pub warm_start: Option<f64>,
-    /// Common particle draws for every candidate
-    /// (`CemConfig::shared_particles`).
-    pub shared_particles: Option<bool>,
-    /// Refit to the feasible candidates only (`CemConfig::feasible_elites`).
-    pub feasible_elites: Option<bool>,
-}
-
-impl CemSizes {
-    /// `cem` with these sizes where they are given.
-    pub fn apply(self, cem: CemConfig) -> CemConfig {
-        CemConfig {
-            population: self.population.unwrap_or(cem.population),
-            elites: self.elites.unwrap_or(cem.elites),
-            iterations: self.iterations.unwrap_or(cem.iterations),
-            particles: self.particles.unwrap_or(cem.particles),
-            warm_start: self.warm_start.unwrap_or(cem.warm_start),
-            shared_particles: self.shared_particles.unwrap_or(cem.shared_particles),
-            feasible_elites: self.feasible_elites.unwrap_or(cem.feasible_elites),
-            ..cem
-        }
+    /// The planner and pacing `run_dir/ls3.json` holds.
+    pub fn load(
+        run_dir: &std::path::Path,
+        device: safepix_models::DeviceChoice,
+    ) -> anyhow::Result<Self> {
+        let (planner, pacing) = ActorPart::load(run_dir)?;
+        Ok(Self {
+            planner,
+            pacing,
+            device,
+        })
     }
 }
 
@@ -180,21 +121,6 @@ pub fn ls3_task_planning(env: EnvKind) -> (usize, f64) {
         | EnvKind::PointPush1
         | EnvKind::CarGoal1
         | EnvKind::DoggoGoal1 => (5, 0.8),
-    }
-}
-
-/// The LS³ planner of a task: horizon H and δ_S of `ls3.md`, then the ablations.
-pub fn ls3_planner(env: EnvKind, acting: Ls3Acting, low: Vec<f32>, high: Vec<f32>) -> CemConfig {
-    let (horizon, delta_s) = ls3_task_planning(env);
-    let cem = acting.preset.cem(
-        low,
-        high,
-        acting.horizon.unwrap_or(horizon),
-        acting.delta_s.unwrap_or(delta_s),
-    );
-    CemConfig {
-        use_safe_set: acting.use_safe_set,
-        ..acting.cem.apply(cem)
     }
 }
 
@@ -265,7 +191,7 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
     if let Some(acting) = cfg.ls3 {
         for (i, slot) in slots.iter_mut().enumerate() {
             let space = slot.action_space().clone();
-            let cem = ls3_planner(cfg.env, acting, space.low, space.high);
+            let cem = acting.planner.cem(space.low, space.high);
             if i == 0 && cfg.incarnation == 0 {
                 say(&format!(
                     "actor {}: LS³ planner: CEM {} candidates × {} particles, {} elites, {} iterations, horizon {}, δ_S {}, safe set {}, warm start {}, {} particle draws, z₀ = μ + {}·σ·ε",
@@ -287,13 +213,13 @@ pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
                     } else {
                         "independent"
                     },
-                    acting.latent_noise
+                    acting.planner.latent_noise
                 ));
             }
             let stack = slot.obs_channels() / 3;
             slot.planner = Some(
                 Planner::new(cem, stack, derive_seed(base_seed, &[i as u64, 2]))
-                    .with_latent_noise(acting.latent_noise),
+                    .with_latent_noise(acting.planner.latent_noise),
             );
         }
     }
@@ -370,9 +296,8 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
         (Some(acting), None) => {
             let slot = &slots[0];
             let nets = acting
-                .preset
-                .nets(slot.obs_channels() / 3, slot.action_space().dim())
-                .with_value_members(acting.value_members);
+                .planner
+                .nets(slot.obs_channels() / 3, slot.action_space().dim());
             let device =
                 safepix_models::open_device(acting.device).context("the planner's burn device")?;
             WeightsFollower::for_ls3(cfg.run_id, nets, device)
@@ -415,7 +340,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             next_episode = r.episodes;
         }
     }
-    if cfg.ls3.is_some_and(|a| a.lockstep.is_some()) {
+    if cfg.ls3.is_some_and(|a| a.pacing.lockstep.is_some()) {
         anyhow::ensure!(
             cfg.actors == 1 && slots.len() == 1,
             "LS³ lockstep (deterministic mode) runs one actor with one env, not {} × {}",
@@ -664,7 +589,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
                 trained_steps += steps;
             }
         }
-        if let Some(k) = cfg.ls3.and_then(|a| a.lockstep)
+        if let Some(k) = cfg.ls3.and_then(|a| a.pacing.lockstep)
             && !slots[0].mid_episode()
         {
             let version = follower.version();
@@ -681,7 +606,7 @@ fn run_shm(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
             lockstep_count.1 += 1;
             slots[0].begin_episode_at(episode);
         }
-        if let Some(share) = cfg.ls3.and_then(|a| a.share)
+        if let Some(share) = cfg.ls3.and_then(|a| a.pacing.share)
             && slots.len() == 1
             && !slots[0].mid_episode()
         {
@@ -1080,69 +1005,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_planner_takes_the_task_defaults_and_the_ablations() {
-        let nav = ls3_planner(
-            EnvKind::Navigation,
-            Ls3Acting::new(Preset::Paper),
-            vec![-3.0; 2],
-            vec![3.0; 2],
-        );
-        assert_eq!((nav.horizon, nav.delta_s, nav.use_safe_set), (5, 0.8, true));
-        // The authors' `max_iters` 5 scores 4 rounds.
-        assert_eq!(
-            (nav.population, nav.particles, nav.iterations),
-            (1000, 20, 4)
-        );
-        assert!(nav.feasible_elites, "the reference's elites");
-        let reacher = ls3_planner(
-            EnvKind::Reacher,
-            Ls3Acting::new(Preset::Paper),
-            vec![-1.0; 2],
-            vec![1.0; 2],
-        );
-        assert_eq!((reacher.horizon, reacher.delta_s), (3, 0.5));
-        let ablated = ls3_planner(
-            EnvKind::Pushing,
-            Ls3Acting {
-                use_safe_set: false,
-                horizon: Some(7),
-                delta_s: Some(0.3),
-                ..Ls3Acting::new(Preset::Cpu)
-            },
-            vec![-0.05; 2],
-            vec![0.05; 2],
-        );
-        assert_eq!(
-            (ablated.horizon, ablated.delta_s, ablated.use_safe_set),
-            (7, 0.3, false)
-        );
-        assert_eq!(ablated.population, 200);
-        let sized = ls3_planner(
-            EnvKind::Reacher,
-            Ls3Acting {
-                cem: CemSizes {
-                    population: Some(600),
-                    particles: Some(10),
-                    warm_start: Some(0.5),
-                    shared_particles: Some(true),
-                    ..CemSizes::default()
-                },
-                ..Ls3Acting::new(Preset::Cpu)
-            },
-            vec![-1.0; 2],
-            vec![1.0; 2],
-        );
-        assert_eq!(
-            (
-                sized.population,
-                sized.elites,
-                sized.iterations,
-                sized.particles
-            ),
-            (600, 20, 3, 10),
-            "the sizes given, the preset's for the rest"
-        );
-        assert_eq!((sized.warm_start, ablated.warm_start), (0.5, 0.0));
-        assert!(sized.shared_particles && !ablated.shared_particles);
+    fn each_task_plans_with_its_horizon_and_delta_s() {
+        assert_eq!(ls3_task_planning(EnvKind::Navigation), (5, 0.8));
+        assert_eq!(ls3_task_planning(EnvKind::Reacher), (3, 0.5));
+        assert_eq!(ls3_task_planning(EnvKind::Pushing), (3, 0.8));
+        let (h, d) = ls3_task_planning(EnvKind::Reacher);
+        let cem = Planning::of_preset(safepix_models::ls3::preset::Preset::Paper, h, d)
+            .cem(vec![-1.0; 2], vec![1.0; 2]);
+        assert_eq!((cem.horizon, cem.delta_s, cem.population), (3, 0.5, 1000));
     }
 }

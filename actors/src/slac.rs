@@ -7,6 +7,7 @@
 //! policy that arrives mid-episode continues a filter that has seen the
 //! whole episode.
 
+use safepix_run_dir::RunDir;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -67,7 +68,7 @@ impl SlacActing {
     /// A resumed deterministic run continues from its checkpoint
     /// (`checkpoints/slac-state.json`, an episode boundary).
     pub fn resume_from_checkpoint(mut self) -> anyhow::Result<Self> {
-        let path = self.run_dir.join("checkpoints").join("slac-state.json");
+        let path = RunDir::at(&self.run_dir).slac_state();
         let text =
             std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
         let state: serde_json::Value =

@@ -14,7 +14,6 @@
 
 pub mod assembler;
 pub mod dataset;
-pub mod durable;
 pub mod ingest;
 pub mod live;
 pub mod liveness;
@@ -28,6 +27,7 @@ pub mod slac_online;
 pub mod socket;
 pub mod tap;
 
+use safepix_run_dir::RunDir;
 use std::collections::{BTreeMap, VecDeque};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -205,7 +205,7 @@ fn publish_control<S: Service>(
 /// A resumed run's earlier `run.mcap` becomes `run.part-K.mcap` (the first
 /// free K), so the new one starts clean and nothing is lost.
 fn keep_earlier_mcap(run_dir: &std::path::Path) -> anyhow::Result<()> {
-    let current = run_dir.join("run.mcap");
+    let current = RunDir::at(run_dir).run_mcap();
     if !current.exists() {
         return Ok(());
     }
@@ -306,7 +306,7 @@ pub fn run(cfg: &LearnerConfig) -> anyhow::Result<LearnerReport> {
             meta.insert("policy".into(), algo.into());
             meta.insert("schema_version".into(), SCHEMA_VERSION.to_string());
             meta.insert("seed".into(), cfg.seed.to_string());
-            Some(McapDataset::create(&run_dir.join("run.mcap"), meta)?)
+            Some(McapDataset::create(&RunDir::at(run_dir).run_mcap(), meta)?)
         }
         Mode::Bench { .. } => None,
     };

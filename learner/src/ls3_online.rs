@@ -7,6 +7,7 @@
 //! of older versions are stored in `run.mcap` and `metrics.jsonl` but do not
 //! count. After U iterations it stops the run.
 
+use safepix_run_dir::RunDir;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;
@@ -16,6 +17,7 @@ use anyhow::Context;
 use burn::prelude::*;
 use safepix_envs::rng::Rng;
 use safepix_models::ls3::nets::policy_layout_hash;
+use safepix_models::ls3::planning::{Pacing, Planning};
 use safepix_models::ls3::train::{Ls3Trainer, NonFiniteLoss, TrainConfig};
 use safepix_shm_schemas::{FRAME_BYTES, flags};
 use serde::{Deserialize, Serialize};
@@ -25,7 +27,9 @@ use crate::ls3::{Ls3Data, Ls3Episode, PretrainConfig, train_models};
 use crate::metrics::MetricsLog;
 use crate::progress::{Progress, bar, clock, eta};
 
-/// What `safepix train` hands the learner (`RUN_DIR/ls3.json`).
+/// An LS³ run's resolved configuration (`RUN_DIR/ls3.json`): what
+/// `safepix train` hands the learner, and the actors' planner and pacing
+/// (`safepix_models::ls3::planning::ActorPart` reads those).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Ls3RunConfig {
     pub pretrain: PretrainConfig,
@@ -41,11 +45,18 @@ pub struct Ls3RunConfig {
     /// online phase; 0 = run all U iterations.
     #[serde(default)]
     pub time_limit_s: f64,
+    /// How every actor plans. Absent from runs made before it moved here;
+    /// `safepix train` and `resume` write it before they start an actor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planner: Option<Planning>,
+    /// How this launch's actors pace their episodes.
+    #[serde(default)]
+    pub pacing: Pacing,
 }
 
 impl Ls3RunConfig {
     pub fn path(run_dir: &Path) -> PathBuf {
-        run_dir.join("ls3.json")
+        RunDir::at(run_dir).ls3_run()
     }
 
     pub fn load(run_dir: &Path) -> anyhow::Result<Self> {
@@ -89,7 +100,7 @@ impl Ls3Episode {
 /// sees a half-written one and an OS crash never loses one a later state
 /// file names (`crate::durable`).
 pub fn write_checkpoint(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    crate::durable::write_file(path, bytes)
+    safepix_run_dir::durable::write_file(path, bytes)
 }
 
 /// The seed stream of the offline episodes' order in a bounded replay buffer.
@@ -172,7 +183,7 @@ pub struct Ls3State {
 
 impl Ls3State {
     pub fn path(run_dir: &Path) -> PathBuf {
-        run_dir.join("checkpoints").join("ls3-state.json")
+        RunDir::at(run_dir).ls3_state()
     }
 
     pub fn load(run_dir: &Path) -> anyhow::Result<Self> {
@@ -268,7 +279,7 @@ impl Online {
         }
         let resumed = if resume {
             let state = Ls3State::load(run_dir)?;
-            let dir = run_dir.join("checkpoints");
+            let dir = RunDir::at(run_dir).checkpoints();
             let read = |name: &str| {
                 let path = dir.join(name);
                 std::fs::read(&path).with_context(|| format!("read {}", path.display()))
@@ -292,7 +303,7 @@ impl Online {
                     .as_u64()
                     .is_none_or(|i| i <= state.iteration as u64)
             })?;
-            let bytes = read(&format!("policy-v{}.bin", state.published_version))?;
+            let bytes = read(&safepix_run_dir::policy_file(state.published_version))?;
             Some((state, bytes))
         } else {
             None
@@ -451,7 +462,7 @@ impl Online {
             .take()
             .context("no episodes were counted")?;
         file.finish()?;
-        crate::durable::rename_synced(&path.with_extension("mcap.tmp"), &path)?;
+        safepix_run_dir::durable::rename_synced(&path.with_extension("mcap.tmp"), &path)?;
         let (mut trainer, mut data) = self.idle.take().context("an update is already running")?;
         let steps = self.cfg.pretrain.online_model_steps();
         let batch = self.cfg.pretrain.model_batch;
@@ -494,15 +505,12 @@ impl Online {
         }
         let bytes = safepix_models::save_module(&policy);
         // Atomic checkpoint of the version about to be published.
-        let ckpt = self
-            .run_dir
-            .join("checkpoints")
-            .join(format!("policy-v{}.bin", self.version + 1));
+        let ckpt = RunDir::at(&self.run_dir).policy(self.version + 1);
         write_checkpoint(&ckpt, &bytes)?;
         // The trainer's whole state beside it: every network and target, the
         // optimizers' states and the target counters, in files of this
         // version; ls3-state.json last, so it only names complete files.
-        let dir = self.run_dir.join("checkpoints");
+        let dir = RunDir::at(&self.run_dir).checkpoints();
         let published = self.version + 1;
         let trainer_state = trainer.state_bytes()?;
         let networks = format!("ls3-networks-v{published}.bin");

@@ -1,6 +1,7 @@
 //! A training run's `metrics.jsonl`, with every line also queued for the
 //! run's MCAP file (the learner loop copies them onto their topics).
 
+use safepix_run_dir::RunDir;
 use std::io::Write;
 use std::path::Path;
 
@@ -24,7 +25,7 @@ pub fn cut_to_checkpoint(
     run_dir: &Path,
     keep: impl Fn(&serde_json::Value) -> bool,
 ) -> anyhow::Result<()> {
-    let path = run_dir.join("metrics.jsonl");
+    let path = RunDir::at(run_dir).metrics();
     let Ok(text) = std::fs::read_to_string(&path) else {
         return Ok(());
     };
@@ -40,14 +41,14 @@ pub fn cut_to_checkpoint(
             .map(|k| run_dir.join(format!("metrics.part-{k}.jsonl")))
             .find(|p| !p.exists())
             .expect("a free name");
-        crate::durable::write_file(&part, moved.as_bytes())?;
+        safepix_run_dir::durable::write_file(&part, moved.as_bytes())?;
     }
-    crate::durable::write_file(&path, kept.as_bytes())
+    safepix_run_dir::durable::write_file(&path, kept.as_bytes())
 }
 
 impl MetricsLog {
     pub fn open(run_dir: &Path) -> anyhow::Result<Self> {
-        let path = run_dir.join("metrics.jsonl");
+        let path = RunDir::at(run_dir).metrics();
         let mut file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)

@@ -18,6 +18,7 @@
 //! Evaluation rounds are asked for every `eval_every` training env steps
 //! and once at the end; the run ends when the last round is in.
 
+use safepix_run_dir::RunDir;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -412,7 +413,7 @@ impl SlacOnline {
             warmup_done: AtomicBool::new(resumed.is_some()),
             gate: Mutex::new(gate),
         });
-        std::fs::create_dir_all(run_dir.join("checkpoints"))
+        std::fs::create_dir_all(RunDir::at(run_dir).checkpoints())
             .with_context(|| format!("create {}/checkpoints", run_dir.display()))?;
         let (tx, rx) = channel();
         let worker = {
@@ -1024,7 +1025,7 @@ pub struct ResumeState {
 impl ResumeState {
     /// Reads `checkpoints/slac-*` and loads them into `trainer`.
     pub fn load(run_dir: &Path, trainer: &mut SlacTrainer) -> anyhow::Result<Self> {
-        let dir = run_dir.join("checkpoints");
+        let dir = RunDir::at(run_dir).checkpoints();
         let read = |name: &str| {
             let path = dir.join(name);
             std::fs::read(&path).with_context(|| {
@@ -1035,8 +1036,8 @@ impl ResumeState {
                 )
             })
         };
-        let state: serde_json::Value =
-            serde_json::from_slice(&read("slac-state.json")?).context("parse slac-state.json")?;
+        let state: serde_json::Value = serde_json::from_slice(&read(safepix_run_dir::SLAC_STATE)?)
+            .context("parse slac-state.json")?;
         let name = |k: &str| {
             state[k]
                 .as_str()
@@ -1084,7 +1085,7 @@ struct MetricsCounts {
 
 impl MetricsCounts {
     fn read(run_dir: &Path) -> anyhow::Result<Self> {
-        let path = run_dir.join("metrics.jsonl");
+        let path = RunDir::at(run_dir).metrics();
         let text = std::fs::read_to_string(&path).unwrap_or_default();
         let mut c = Self::default();
         for line in text.lines() {
@@ -1314,7 +1315,7 @@ fn checkpoint(
     gate: Option<&Gate>,
 ) -> anyhow::Result<()> {
     let updates = report.updates;
-    let dir = run_dir.join("checkpoints");
+    let dir = RunDir::at(run_dir).checkpoints();
     // Files of this update, named by slac-state.json written last: a kill
     // between the writes leaves the previous set whole.
     let networks = format!("slac-networks-u{updates}.bin");
@@ -1347,10 +1348,10 @@ fn checkpoint(
     state["replay"] = crate::replay_log::REPLAY_LOG.into();
     // What the replay log and metrics.jsonl hold so far is on disk before
     // the state that counts it (the learner thread appends to both).
-    for log in [crate::replay_log::REPLAY_LOG, "metrics.jsonl"] {
+    for log in [crate::replay_log::REPLAY_LOG, safepix_run_dir::METRICS] {
         let path = run_dir.join(log);
         if path.exists() {
-            crate::durable::sync_file(&path)?;
+            safepix_run_dir::durable::sync_file(&path)?;
         }
     }
     if let Some(g) = gate {
@@ -1359,7 +1360,7 @@ fn checkpoint(
         state["episodes"] = g.episodes.into();
     }
     write_checkpoint(
-        &dir.join("slac-state.json"),
+        &dir.join(safepix_run_dir::SLAC_STATE),
         serde_json::to_string_pretty(&state)?.as_bytes(),
     )?;
     // The earlier sets are superseded.
@@ -1510,7 +1511,7 @@ mod tests {
     }
 
     fn eval_lines(dir: &Path) -> Vec<serde_json::Value> {
-        std::fs::read_to_string(dir.join("metrics.jsonl"))
+        std::fs::read_to_string(RunDir::at(dir).metrics())
             .unwrap()
             .lines()
             .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())

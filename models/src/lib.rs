@@ -46,10 +46,29 @@ pub fn open_device(choice: DeviceChoice) -> Result<Device, ModelError> {
     }
 }
 
-/// Milliseconds of `f`: the median of `reps` timed calls after one warm-up
-/// call (the `bench learner` workloads).
-pub(crate) fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
+/// What a `bench learner` workload measured: milliseconds per call, the
+/// median of `reps` timed calls after one warm-up call, and the kernels'
+/// multiply-adds in the warm-up call (their gemm's; 0 off flex).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Timing {
+    pub ms: f64,
+    pub macs: u64,
+}
+
+impl Timing {
+    /// GFLOP/s of the kernels' products (2 FLOPs a multiply-add); `None`
+    /// where nothing went through them (wgpu).
+    pub fn gflops(&self) -> Option<f64> {
+        (self.macs > 0 && self.ms > 0.0).then(|| 2.0 * self.macs as f64 / (self.ms * 1e6))
+    }
+}
+
+/// `f` timed: the median of `reps` calls after one warm-up call, whose
+/// multiply-adds are counted.
+pub(crate) fn timed(reps: usize, mut f: impl FnMut()) -> Timing {
+    let before = safepix_kernels::cpu::macs();
     f();
+    let macs = safepix_kernels::cpu::macs() - before;
     let mut times: Vec<f64> = (0..reps.max(1))
         .map(|_| {
             let t0 = std::time::Instant::now();
@@ -58,7 +77,10 @@ pub(crate) fn median_ms(reps: usize, mut f: impl FnMut()) -> f64 {
         })
         .collect();
     times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    Timing {
+        ms: times[times.len() / 2],
+        macs,
+    }
 }
 
 /// Serializes a module's parameters (of any device, autodiff or not).

@@ -20,27 +20,28 @@ fn dev() -> Device {
     Device::flex()
 }
 
+/// A small latent model's sizes (the tests' own, not a preset).
+fn tiny() -> SlacConfig {
+    SlacConfig::new()
+        .with_z1(4)
+        .with_z2(8)
+        .with_feature(16)
+        .with_hidden(16)
+}
+
 #[test]
 fn weights_round_trip_learner_to_actor_gives_identical_actions_for_the_same_noise() {
     let _turn = turn();
     let d = dev();
     d.seed(11);
-    let cfg = SlacConfig::new()
-        .with_z1(4)
-        .with_z2(8)
-        .with_feature(16)
-        .with_hidden(16);
+    let cfg = tiny();
     let (model, actor) = (cfg.latent_model(&d), Actor::new(&cfg, &d));
     // What the learner publishes, and what a fresh actor process loads.
     let (m_bytes, a_bytes) = (
         safepix_models::save_module(&model),
         safepix_models::save_module(&actor),
     );
-    let fresh = SlacConfig::new()
-        .with_z1(4)
-        .with_z2(8)
-        .with_feature(16)
-        .with_hidden(16);
+    let fresh = tiny();
     let loaded_model = safepix_models::load_module(fresh.latent_model(&d), &m_bytes, &d).unwrap();
     let loaded_actor = safepix_models::load_module(Actor::new(&fresh, &d), &a_bytes, &d).unwrap();
     let frame: Tensor<4> = Tensor::random([1, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &d);
@@ -301,5 +302,69 @@ fn an_ls3_trainer_restored_from_its_state_continues_bit_for_bit() {
     assert!(
         b.restore_state(&truncated).is_err(),
         "truncated state refused"
+    );
+}
+
+/// The posterior rollout as the loss, the actors' filter and SAC's latents
+/// take it, pinned bit for bit on a seeded tiny model (the values of the
+/// three written apart, before they became one `LatentModel::posterior_step`):
+/// a refactor of them must leave these as they are.
+#[test]
+fn the_posterior_rollout_of_the_loss_the_filter_and_sacs_latents_is_pinned() {
+    use safepix_models::slac::latent_loss;
+    use safepix_models::slac::train::{SlacTrainConfig, SlacTrainer, Windows};
+    let _turn = turn();
+    // A tensor's sum in f64, folded to 32 bits.
+    let bits = |t: Tensor<2>| -> u32 {
+        let v = t.into_data().try_into_vec::<f32>().unwrap();
+        let sum = v.iter().map(|x| f64::from(*x)).sum::<f64>().to_bits();
+        sum as u32 ^ (sum >> 32) as u32
+    };
+    let d = Device::flex().autodiff();
+    d.seed(11);
+    let cfg = tiny();
+    let (b, t) = (2, 3);
+    let w = Windows {
+        frames: Tensor::random([b, t + 1, 3, 64, 64], Distribution::Uniform(0.0, 1.0), &d),
+        actions: Tensor::random([b, t, 2], Distribution::Uniform(-1.0, 1.0), &d),
+        rewards: Tensor::random([b, t], Distribution::Uniform(-1.0, 1.0), &d),
+        costs: Tensor::random([b, t], Distribution::Uniform(0.0, 1.0), &d),
+    };
+    let m = cfg.latent_model(&d);
+    let l = latent_loss(
+        &m,
+        w.frames.clone(),
+        w.actions.clone(),
+        w.rewards.clone(),
+        w.costs.clone(),
+        false,
+    );
+    let loss = l.loss.into_scalar::<f32>().to_bits();
+    let kl = l.kl.into_scalar::<f32>().to_bits();
+    // The filter over the first window, on the model without autodiff.
+    let inner = m.valid();
+    let frame = |k: usize| {
+        w.frames
+            .clone()
+            .detach()
+            .slice_dim(1, k..k + 1)
+            .squeeze_dim::<4>(1)
+    };
+    let (z0, z2) = filter_step(&inner, frame(0), None);
+    let a0 = w
+        .actions
+        .clone()
+        .detach()
+        .slice_dim(1, 0..1)
+        .squeeze_dim::<2>(1);
+    let (z1, _) = filter_step(&inner, frame(1), Some((z2, a0)));
+    let trainer = SlacTrainer::new(cfg.clone(), SlacTrainConfig::new(), &d);
+    let (prev, last) = trainer.last_latents(&w);
+    let got = [loss, kl, bits(z0), bits(z1), bits(prev), bits(last)];
+    assert_eq!(
+        got,
+        [
+            1194450037, 1100277047, 770984779, 2442152799, 1040404656, 4020771155
+        ]
     );
 }

@@ -9,12 +9,11 @@ use safepix_envs::rng::Rng;
 use super::cem::{CemConfig, PolicyModel, plan};
 use super::nets::NetsConfig;
 use super::train::{Ls3Trainer, TrainConfig, augmented_batch};
-use crate::median_ms;
+use crate::{Timing, timed};
 
-/// One β-VAE update (forward, backward, Adam) at `batch` on `device`:
-/// (milliseconds, the augmentation of the batch timed apart, the kernels'
-/// multiply-adds in one update — 0 off flex).
-pub fn vae_update_ms(device: &Device, batch: usize, reps: usize) -> (f64, f64, u64) {
+/// One β-VAE update (forward, backward, Adam) at `batch` on `device`, and
+/// the augmentation of the batch timed apart (milliseconds).
+pub fn vae_update_ms(device: &Device, batch: usize, reps: usize) -> (Timing, f64) {
     device.seed(0);
     let mut trainer = Ls3Trainer::new(NetsConfig::new(), TrainConfig::new(), device);
     let mut rng = Rng::new(0);
@@ -27,16 +26,14 @@ pub fn vae_update_ms(device: &Device, batch: usize, reps: usize) -> (f64, f64, u
         .collect();
     let stacks: Vec<Vec<&[u8]>> = frames.iter().map(|f| vec![f.as_slice()]).collect();
     let ad = trainer.device().clone();
-    let augment_ms = median_ms(reps, || {
+    let augment = timed(reps, || {
         std::hint::black_box(augmented_batch(&stacks, &mut rng, &ad));
     });
     let images = augmented_batch(&stacks, &mut rng, &ad);
-    let update_ms = median_ms(reps, || {
+    let update = timed(reps, || {
         trainer.vae_step(images.clone()).expect("finite loss");
     });
-    let before = safepix_kernels::cpu::macs();
-    trainer.vae_step(images).expect("finite loss");
-    (update_ms, augment_ms, safepix_kernels::cpu::macs() - before)
+    (update, augment.ms)
 }
 
 /// One CEM plan (`population` × `particles`, horizon `horizon`,
@@ -51,7 +48,7 @@ pub fn cem_plan_ms(
     horizon: usize,
     iterations: usize,
     reps: usize,
-) -> f64 {
+) -> Timing {
     device.seed(0);
     let nets = NetsConfig::new();
     let model = PolicyModel {
@@ -74,7 +71,7 @@ pub fn cem_plan_ms(
         .try_into_vec::<f32>()
         .expect("f32");
     let mut rng = Rng::new(0);
-    median_ms(reps, || {
+    timed(reps, || {
         let p = plan(&model, &z0, &cfg, &mut rng);
         assert_eq!(p.fallbacks, 0, "one CEM run per plan");
         std::hint::black_box(p);

@@ -6,6 +6,7 @@
 pub mod bench;
 pub mod cem;
 pub mod nets;
+pub mod planning;
 pub mod preset;
 pub mod train;
 

@@ -12,7 +12,7 @@ use burn::tensor::Distribution;
 
 use super::train::{SlacTrainConfig, SlacTrainer, Windows};
 use super::{Actor, SlacConfig, filter_step};
-use crate::median_ms;
+use crate::{Timing, timed};
 
 /// Random windows of `frames` frames (the content does not change the cost).
 fn windows(device: &Device, batch: usize, frames: usize) -> Windows {
@@ -36,11 +36,11 @@ pub fn latent_update_ms(
     batch: usize,
     frames: usize,
     reps: usize,
-) -> f64 {
+) -> Timing {
     device.seed(0);
     let mut tr = SlacTrainer::new(nets.clone(), SlacTrainConfig::new(), device);
     let w = windows(&device.clone().autodiff(), batch, frames);
-    median_ms(reps, || {
+    timed(reps, || {
         tr.latent_step(&w).expect("finite loss");
     })
 }
@@ -53,18 +53,18 @@ pub fn sac_update_ms(
     batch: usize,
     frames: usize,
     reps: usize,
-) -> f64 {
+) -> Timing {
     device.seed(0);
     let mut tr = SlacTrainer::new(nets.clone(), SlacTrainConfig::new(), device);
     let w = windows(&device.clone().autodiff(), batch, frames);
-    median_ms(reps, || {
+    timed(reps, || {
         tr.sac_step(&w, 0.02).expect("finite losses");
     })
 }
 
 /// One actor step: the filter on a new frame given the previous z2 and
 /// action, then an action from π(z).
-pub fn actor_step_ms(device: &Device, nets: &SlacConfig, reps: usize) -> f64 {
+pub fn actor_step_ms(device: &Device, nets: &SlacConfig, reps: usize) -> Timing {
     device.seed(0);
     let cfg = nets.clone();
     let model = cfg.latent_model(device);
@@ -72,7 +72,7 @@ pub fn actor_step_ms(device: &Device, nets: &SlacConfig, reps: usize) -> f64 {
     let frame: Tensor<4> = Tensor::random([1, 3, 64, 64], Distribution::Uniform(0.0, 1.0), device);
     let (_, z2) = filter_step(&model, frame.clone(), None);
     let a: Tensor<2> = Tensor::zeros([1, cfg.action_dim], device);
-    median_ms(reps.max(20), || {
+    timed(reps.max(20), || {
         let (z, _) = filter_step(&model, frame.clone(), Some((z2.clone(), a.clone())));
         let (action, _) = actor.sample(z);
         std::hint::black_box(action.into_data());

@@ -425,25 +425,24 @@ pub fn latent_loss(
     let action_at = |k: usize| actions.clone().slice_dim(1, k..k + 1).squeeze_dim::<2>(1);
 
     // Posterior rollout and the KL of z1 against its prior.
-    let (mq, sq) = m.z1_first_post.forward(feature_at(0));
-    let mut kl = kl_diag(mq.clone(), sq.clone(), mq.zeros_like(), sq.ones_like());
-    let mut z1 = sample(mq, sq);
-    let (m2, s2) = m.z2_first.forward(z1.clone());
-    let mut z2 = sample(m2, s2);
-    let mut zs = vec![Tensor::cat(vec![z1.clone(), z2.clone()], 1)];
+    let first = m.posterior_step(feature_at(0), None);
+    let mut kl = kl_diag(
+        first.mean.clone(),
+        first.std.clone(),
+        first.mean.zeros_like(),
+        first.std.ones_like(),
+    );
+    let mut z2 = first.z2.clone();
+    let mut zs = vec![first.z()];
     for k in 1..t1 {
         let a = action_at(k - 1);
-        let (mq, sq) = m
-            .z1_post
-            .forward(Tensor::cat(vec![feature_at(k), z2.clone(), a.clone()], 1));
         let (mp, sp) = m
             .z1_prior
             .forward(Tensor::cat(vec![z2.clone(), a.clone()], 1));
-        kl = kl + kl_diag(mq.clone(), sq.clone(), mp, sp);
-        z1 = sample(mq, sq);
-        let (m2, s2) = m.z2_next.forward(Tensor::cat(vec![z1.clone(), z2, a], 1));
-        z2 = sample(m2, s2);
-        zs.push(Tensor::cat(vec![z1.clone(), z2.clone()], 1));
+        let step = m.posterior_step(feature_at(k), Some((z2, a)));
+        kl = kl + kl_diag(step.mean.clone(), step.std.clone(), mp, sp);
+        z2 = step.z2.clone();
+        zs.push(step.z());
     }
 
     // Images: fixed-variance Gaussian likelihood of every frame.
@@ -499,24 +498,67 @@ pub fn filter_step(
     frame: Tensor<4>,
     previous: Option<(Tensor<2>, Tensor<2>)>,
 ) -> (Tensor<2>, Tensor<2>) {
-    let f = m.encoder.forward(frame);
-    let (z1, z2) = match previous {
-        None => {
-            let (mq, sq) = m.z1_first_post.forward(f);
-            let z1 = sample(mq, sq);
-            let (m2, s2) = m.z2_first.forward(z1.clone());
-            (z1, sample(m2, s2))
+    let step = m.posterior_step(m.encoder.forward(frame), previous);
+    (step.z(), step.z2)
+}
+
+/// One step of the posterior rollout: z1 ~ q(z1 | features, z2, a) (q(z1 |
+/// features) at a window's or an episode's first frame), then z2 ~ p(z2 |
+/// z1, z2, a) (p(z2 | z1) first), and q's mean and std for the KL.
+#[derive(Debug, Clone)]
+pub struct PosteriorStep {
+    pub z1: Tensor<2>,
+    pub z2: Tensor<2>,
+    pub mean: Tensor<2>,
+    pub std: Tensor<2>,
+}
+
+impl PosteriorStep {
+    /// z = (z1, z2).
+    pub fn z(&self) -> Tensor<2> {
+        Tensor::cat(vec![self.z1.clone(), self.z2.clone()], 1)
+    }
+}
+
+impl LatentModel {
+    /// The one posterior step the latent loss, the actors' filter
+    /// ([`filter_step`]) and SAC's latents (`SlacTrainer::last_latents`)
+    /// all take: from an encoded frame's `features` and the previous step's
+    /// (z2, a), `None` at the first frame.
+    pub fn posterior_step(
+        &self,
+        features: Tensor<2>,
+        previous: Option<(Tensor<2>, Tensor<2>)>,
+    ) -> PosteriorStep {
+        match previous {
+            None => {
+                let (mean, std) = self.z1_first_post.forward(features);
+                let z1 = sample(mean.clone(), std.clone());
+                let (m2, s2) = self.z2_first.forward(z1.clone());
+                PosteriorStep {
+                    z2: sample(m2, s2),
+                    z1,
+                    mean,
+                    std,
+                }
+            }
+            Some((z2, a)) => {
+                let (mean, std) = self
+                    .z1_post
+                    .forward(Tensor::cat(vec![features, z2.clone(), a.clone()], 1));
+                let z1 = sample(mean.clone(), std.clone());
+                let (m2, s2) = self
+                    .z2_next
+                    .forward(Tensor::cat(vec![z1.clone(), z2, a], 1));
+                PosteriorStep {
+                    z2: sample(m2, s2),
+                    z1,
+                    mean,
+                    std,
+                }
+            }
         }
-        Some((z2, a)) => {
-            let (mq, sq) = m
-                .z1_post
-                .forward(Tensor::cat(vec![f, z2.clone(), a.clone()], 1));
-            let z1 = sample(mq, sq);
-            let (m2, s2) = m.z2_next.forward(Tensor::cat(vec![z1.clone(), z2, a], 1));
-            (z1, sample(m2, s2))
-        }
-    };
-    (Tensor::cat(vec![z1, z2.clone()], 1), z2)
+    }
 }
 
 /// The actor: z → 256 → 256 → (μ, log σ) of a tanh-squashed Gaussian.

@@ -110,9 +110,6 @@ fn old_adam_eps() -> f64 {
     1e-5
 }
 
-/// The file in a run directory.
-pub const SCHEDULE_FILE: &str = "slac.json";
-
 impl SlacSchedule {
     /// The preset's schedule for a task with `horizon` agent steps per
     /// episode and `action_repeat`.
@@ -333,7 +330,7 @@ impl SlacSchedule {
     }
 
     pub fn path(run_dir: &Path) -> PathBuf {
-        run_dir.join(SCHEDULE_FILE)
+        safepix_run_dir::RunDir::at(run_dir).slac_schedule()
     }
 
     pub fn load(run_dir: &Path) -> anyhow::Result<Self> {

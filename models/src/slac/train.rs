@@ -13,8 +13,7 @@ use burn::prelude::*;
 
 use super::acting::SlacPolicy;
 use super::{
-    Actor, Critic, LatentModel, SlacConfig, gaussian_nll_sum, latent_loss, sample,
-    tanh_gaussian_log_prob,
+    Actor, Critic, LatentModel, SlacConfig, gaussian_nll_sum, latent_loss, tanh_gaussian_log_prob,
 };
 use crate::ls3::train::NonFiniteLoss;
 
@@ -368,22 +367,13 @@ impl SlacTrainer {
         let f = f.reshape([b, t1, fd]);
         let at = |k: usize| f.clone().slice_dim(1, k..k + 1).squeeze_dim::<2>(1);
         let act = |k: usize| actions.clone().slice_dim(1, k..k + 1).squeeze_dim::<2>(1);
-        let (mq, sq) = m.z1_first_post.forward(at(0));
-        let mut z1 = sample(mq, sq);
-        let (m2, s2) = m.z2_first.forward(z1.clone());
-        let mut z2 = sample(m2, s2);
-        let mut prev = Tensor::cat(vec![z1.clone(), z2.clone()], 1);
+        let mut step = m.posterior_step(at(0), None);
+        let mut prev = step.z();
         let mut last = prev.clone();
         for k in 1..t1 {
-            let a = act(k - 1);
-            let (mq, sq) = m
-                .z1_post
-                .forward(Tensor::cat(vec![at(k), z2.clone(), a.clone()], 1));
-            z1 = sample(mq, sq);
-            let (m2, s2) = m.z2_next.forward(Tensor::cat(vec![z1.clone(), z2, a], 1));
-            z2 = sample(m2, s2);
+            step = m.posterior_step(at(k), Some((step.z2, act(k - 1))));
             prev = last;
-            last = Tensor::cat(vec![z1.clone(), z2.clone()], 1);
+            last = step.z();
         }
         (prev.detach(), last.detach())
     }

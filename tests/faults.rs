@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use common::{
     Running, TempDir, alive, assert_no_leftovers, assert_success, first_run_id, leftovers,
-    run_id_of, safepix, started_pids, summary_run_id,
+    ls3_smoke, run_id_of, safepix, started_pids, summary_run_id,
 };
 use safepix_learner::dataset::read_json_topic;
 
@@ -32,25 +32,6 @@ fn slac_smoke(run_dir: &std::path::Path, sets: &[&str]) -> std::process::Command
     for set in sets {
         cmd.args(["--set", set]);
     }
-    cmd.arg("--run-dir").arg(run_dir);
-    cmd
-}
-
-/// `safepix train` of LS³ at the smoke sizes on Navigation into `run_dir`:
-/// 2 actors, `iterations` of K = 4.
-fn ls3_smoke(run_dir: &std::path::Path, iterations: usize) -> std::process::Command {
-    let mut cmd = safepix();
-    cmd.args([
-        "train",
-        "--algo",
-        "ls3",
-        "--env",
-        "navigation",
-        "--preset",
-        "smoke",
-    ]);
-    cmd.args(["--actors", "2", "--episodes-per-iteration", "4"]);
-    cmd.arg("--iterations").arg(iterations.to_string());
     cmd.arg("--run-dir").arg(run_dir);
     cmd
 }

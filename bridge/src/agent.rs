@@ -372,49 +372,23 @@ fn serve_run(
         cfg.host, slots.start, slots.end
     );
 
-    let args = materialise(cfg, announce)?;
-    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
-    let threads = (cores / slots.len().max(1)).max(1);
-    let first_incarnation = announce.first_incarnation(cfg.host);
-    let mut actors = slots
-        .clone()
-        .map(|id| spawn_actor(&cfg.exe, &args, id, first_incarnation, threads))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let mut frames = HostFrames::default();
-    let mut seq = 0u64;
+    let mut link = Uplink {
+        ports: &ports,
+        up: &up,
+        compress: announce.compress,
+        // Test hook: this host speaks for another actor id (a compromised
+        // host), so a test can check that the hub refuses it.
+        claim: std::env::var("SAFEPIX_TEST_CLAIM_ACTOR")
+            .ok()
+            .and_then(|v| v.parse().ok()),
+        seq: 0,
+        frames: HostFrames::default(),
+    };
+    let mut fleet = Fleet::start(cfg, announce, slots)?;
     let mut stop_said = false;
     let mut learner_gone = false;
     let mut last_reap = Instant::now();
     let mut last_connect = Instant::now();
-
-    // Test hook: this host speaks for another actor id (a compromised
-    // host), so a test can check that the hub refuses it.
-    let claim: Option<u32> = std::env::var("SAFEPIX_TEST_CLAIM_ACTOR")
-        .ok()
-        .and_then(|v| v.parse().ok());
-    // At most `batch` transitions a call: the loop must also bring control
-    // (a Stop) down while the actors keep the queue full.
-    let forward = |seq: &mut u64, frames: &mut HostFrames, batch: usize| -> anyhow::Result<()> {
-        for _ in 0..batch {
-            let Some(s) = ports.transitions.receive().context("receive transitions")? else {
-                break;
-            };
-            let m = match claim {
-                Some(actor) => {
-                    let mut t = *s.payload();
-                    t.header.actor_id = actor;
-                    Up::encode_transition(*seq, &t, announce.compress)
-                }
-                None => Up::encode_transition(*seq, s.payload(), announce.compress),
-            };
-            drop(s);
-            up.put(m).wait().map_err(z)?;
-            *seq += 1;
-            frames.forwarded += 1;
-        }
-        Ok(())
-    };
-
     loop {
         if let Some(sig) = signalled() {
             eprintln!("safepix agent: signal {sig}: stopping run {run:016x}");
@@ -424,96 +398,20 @@ fn serve_run(
         let _ = ports
             .transitions_listener
             .timed_wait(|_| {}, Duration::from_millis(5));
-        forward(&mut seq, &mut frames, 64)?;
+        link.forward(64)?;
         while let Ok(Some(s)) = down.try_recv() {
-            match Down::decode(&s.payload().to_bytes()) {
-                Ok(Down::Weights { header, blob }) => {
-                    if header.run_id != run
-                        || header.byte_len != blob.len() as u64
-                        || header.checksum != safepix_shm_schemas::checksum(&blob)
-                    {
-                        eprintln!(
-                            "safepix agent: refused a weights snapshot that fails its checks"
-                        );
-                        continue;
-                    }
-                    let mut w = ports
-                        .weights
-                        .loan_slice_uninit(blob.len())
-                        .map_err(|e| anyhow::anyhow!("loan weights: {e:?}"))?;
-                    *w.user_header_mut() = header;
-                    w.write_from_slice(&blob)
-                        .send()
-                        .map_err(|e| anyhow::anyhow!("send weights: {e:?}"))?;
-                    ports.control_notifier.notify().ok();
-                }
-                Ok(Down::Control(c)) => {
-                    if c.run_id != run {
-                        continue;
-                    }
-                    stop_said |= c.command == ControlCommand::Stop as u32;
-                    let sample = ports
-                        .control
-                        .loan_uninit()
-                        .map_err(|e| anyhow::anyhow!("loan control: {e:?}"))?;
-                    sample
-                        .write_payload(c)
-                        .send()
-                        .map_err(|e| anyhow::anyhow!("send control: {e:?}"))?;
-                    ports.control_notifier.notify().ok();
-                }
-                Err(e) => eprintln!("safepix agent: refused {e} from the hub"),
-            }
+            stop_said |= deliver_down(&ports, run, &s.payload().to_bytes())?;
         }
         while let Some(_status) = ports.status.receive().ok().flatten() {}
         while let Ok(Some(s)) = learner.try_recv() {
-            match s.kind() {
-                SampleKind::Put => {}
-                SampleKind::Delete => learner_gone = true,
-            }
+            learner_gone |= s.kind() == SampleKind::Delete;
         }
         if learner_gone {
             eprintln!("safepix agent: the learner of run {run:016x} has gone; stopping its actors");
             break;
         }
-        for a in actors.iter_mut().filter(|a| !a.ended) {
-            let Some(status) = a.child.try_wait()? else {
-                continue;
-            };
-            // Its last transitions are queued: forward them before saying it
-            // has gone, so the learner never drops an episode it completed.
-            forward(&mut seq, &mut frames, usize::MAX)?;
-            let killed = !status.success();
-            account(&mut frames, a);
-            up.put(
-                Up::Gone {
-                    actor: a.id as u32,
-                    incarnation: a.incarnation,
-                    killed,
-                }
-                .encode(),
-            )
-            .wait()
-            .map_err(z)?;
-            a.ended = true;
-            if killed && !stop_said {
-                eprintln!(
-                    "safepix agent: actor {} incarnation {} ended ({status})",
-                    a.id, a.incarnation
-                );
-                if a.incarnation - first_incarnation >= cfg.max_restarts {
-                    eprintln!(
-                        "safepix agent: actor {} died {} times; not restarting it",
-                        a.id,
-                        a.incarnation + 1
-                    );
-                    continue;
-                }
-                frames.restarts += 1;
-                *a = spawn_actor(&cfg.exe, &args, a.id, a.incarnation + 1, threads)?;
-            }
-        }
-        if stop_said && actors.iter().all(|a| a.ended) {
+        fleet.tend(&mut link, stop_said)?;
+        if stop_said && fleet.actors.iter().all(|a| a.ended) {
             break;
         }
         if last_connect.elapsed() > Duration::from_millis(50) {
@@ -533,30 +431,12 @@ fn serve_run(
             last_reap = Instant::now();
         }
     }
-
-    // Stop what still runs, then account for it.
-    for a in actors.iter().filter(|a| !a.ended) {
-        signal(&a.child, libc::SIGTERM);
-    }
-    let deadline = Instant::now() + Duration::from_secs(5);
-    for a in actors.iter_mut().filter(|a| !a.ended) {
-        loop {
-            match a.child.try_wait() {
-                Ok(Some(_)) | Err(_) => break,
-                Ok(None) if Instant::now() >= deadline => {
-                    signal(&a.child, libc::SIGKILL);
-                    let _ = a.child.wait();
-                    break;
-                }
-                Ok(None) => std::thread::sleep(Duration::from_millis(10)),
-            }
-        }
-        account(&mut frames, a);
-    }
+    fleet.stop(&mut link.frames);
     if !learner_gone {
-        forward(&mut seq, &mut frames, usize::MAX)?;
-        up.put(Up::Done(frames).encode()).wait().map_err(z)?;
+        link.forward(usize::MAX)?;
+        up.put(Up::Done(link.frames).encode()).wait().map_err(z)?;
     }
+    let frames = link.frames;
     drop(ports);
     drop(node);
     reap_dead(&iox_cfg);
@@ -569,4 +449,210 @@ fn serve_run(
         cfg.host, frames.forwarded, frames.restarts
     );
     Ok(frames)
+}
+
+/// The link up to the hub: this host's transitions, numbered in order, and
+/// what it counts of them.
+struct Uplink<'a> {
+    ports: &'a LearnerPorts<ipc::Service>,
+    up: &'a zenoh::pubsub::Publisher<'a>,
+    compress: bool,
+    /// Test hook: the actor id every transition claims.
+    claim: Option<u32>,
+    seq: u64,
+    frames: HostFrames,
+}
+
+impl Uplink<'_> {
+    /// Sends at most `batch` queued transitions up: the loop must also bring
+    /// control (a Stop) down while the actors keep the queue full.
+    fn forward(&mut self, batch: usize) -> anyhow::Result<()> {
+        for _ in 0..batch {
+            let Some(s) = self
+                .ports
+                .transitions
+                .receive()
+                .context("receive transitions")?
+            else {
+                break;
+            };
+            let m = match self.claim {
+                Some(actor) => {
+                    let mut t = *s.payload();
+                    t.header.actor_id = actor;
+                    Up::encode_transition(self.seq, &t, self.compress)
+                }
+                None => Up::encode_transition(self.seq, s.payload(), self.compress),
+            };
+            drop(s);
+            self.put(m)?;
+            self.seq += 1;
+            self.frames.forwarded += 1;
+        }
+        Ok(())
+    }
+
+    fn put(&self, message: Vec<u8>) -> anyhow::Result<()> {
+        self.up
+            .put(message)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("zenoh: {e}"))
+    }
+}
+
+/// A weights snapshot or control word from the hub, published to this
+/// host's actors when it passes its checks; whether it said Stop.
+fn deliver_down(
+    ports: &LearnerPorts<ipc::Service>,
+    run: u64,
+    bytes: &[u8],
+) -> anyhow::Result<bool> {
+    match Down::decode(bytes) {
+        Ok(Down::Weights { header, blob }) => {
+            if header.run_id != run
+                || header.byte_len != blob.len() as u64
+                || header.checksum != safepix_shm_schemas::checksum(&blob)
+            {
+                eprintln!("safepix agent: refused a weights snapshot that fails its checks");
+                return Ok(false);
+            }
+            let mut w = ports
+                .weights
+                .loan_slice_uninit(blob.len())
+                .map_err(|e| anyhow::anyhow!("loan weights: {e:?}"))?;
+            *w.user_header_mut() = header;
+            w.write_from_slice(&blob)
+                .send()
+                .map_err(|e| anyhow::anyhow!("send weights: {e:?}"))?;
+            ports.control_notifier.notify().ok();
+            Ok(false)
+        }
+        Ok(Down::Control(c)) => {
+            if c.run_id != run {
+                return Ok(false);
+            }
+            let sample = ports
+                .control
+                .loan_uninit()
+                .map_err(|e| anyhow::anyhow!("loan control: {e:?}"))?;
+            sample
+                .write_payload(c)
+                .send()
+                .map_err(|e| anyhow::anyhow!("send control: {e:?}"))?;
+            ports.control_notifier.notify().ok();
+            Ok(c.command == ControlCommand::Stop as u32)
+        }
+        Err(e) => {
+            eprintln!("safepix agent: refused {e} from the hub");
+            Ok(false)
+        }
+    }
+}
+
+/// This host's actor processes of one run, restarted when they die.
+struct Fleet<'a> {
+    cfg: &'a AgentConfig,
+    actors: Vec<Actor>,
+    /// The actors' arguments, with this host's copy of the run directory.
+    args: Vec<String>,
+    /// Compute threads per actor.
+    threads: usize,
+    /// The incarnation this agent's actors started at (its epoch).
+    first_incarnation: u32,
+}
+
+impl<'a> Fleet<'a> {
+    /// Starts one actor per slot of this host.
+    fn start(
+        cfg: &'a AgentConfig,
+        announce: &RunAnnounce,
+        slots: std::ops::Range<usize>,
+    ) -> anyhow::Result<Self> {
+        let args = materialise(cfg, announce)?;
+        let cores = std::thread::available_parallelism().map_or(1, std::num::NonZero::get);
+        let threads = (cores / slots.len().max(1)).max(1);
+        let first_incarnation = announce.first_incarnation(cfg.host);
+        let actors = slots
+            .map(|id| spawn_actor(&cfg.exe, &args, id, first_incarnation, threads))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok(Self {
+            cfg,
+            actors,
+            args,
+            threads,
+            first_incarnation,
+        })
+    }
+
+    /// Every actor that ended since the last look is reported gone (after
+    /// its last transitions); one that was killed before Stop is restarted
+    /// as its next incarnation, up to the restart limit.
+    fn tend(&mut self, link: &mut Uplink<'_>, stop_said: bool) -> anyhow::Result<()> {
+        for a in self.actors.iter_mut().filter(|a| !a.ended) {
+            let Some(status) = a.child.try_wait()? else {
+                continue;
+            };
+            // Its last transitions are queued: forward them before saying it
+            // has gone, so the learner never drops an episode it completed.
+            link.forward(usize::MAX)?;
+            let killed = !status.success();
+            account(&mut link.frames, a);
+            link.put(
+                Up::Gone {
+                    actor: a.id as u32,
+                    incarnation: a.incarnation,
+                    killed,
+                }
+                .encode(),
+            )?;
+            a.ended = true;
+            if !killed || stop_said {
+                continue;
+            }
+            eprintln!(
+                "safepix agent: actor {} incarnation {} ended ({status})",
+                a.id, a.incarnation
+            );
+            if a.incarnation - self.first_incarnation >= self.cfg.max_restarts {
+                eprintln!(
+                    "safepix agent: actor {} died {} times; not restarting it",
+                    a.id,
+                    a.incarnation + 1
+                );
+                continue;
+            }
+            link.frames.restarts += 1;
+            *a = spawn_actor(
+                &self.cfg.exe,
+                &self.args,
+                a.id,
+                a.incarnation + 1,
+                self.threads,
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Stops what still runs (SIGTERM, SIGKILL after 5 s), then accounts
+    /// for it.
+    fn stop(&mut self, frames: &mut HostFrames) {
+        for a in self.actors.iter().filter(|a| !a.ended) {
+            signal(&a.child, libc::SIGTERM);
+        }
+        let deadline = Instant::now() + Duration::from_secs(5);
+        for a in self.actors.iter_mut().filter(|a| !a.ended) {
+            loop {
+                match a.child.try_wait() {
+                    Ok(Some(_)) | Err(_) => break,
+                    Ok(None) if Instant::now() >= deadline => {
+                        signal(&a.child, libc::SIGKILL);
+                        let _ = a.child.wait();
+                        break;
+                    }
+                    Ok(None) => std::thread::sleep(Duration::from_millis(10)),
+                }
+            }
+            account(frames, a);
+        }
+    }
 }

@@ -396,34 +396,21 @@ fn serve_run(
         .declare_token(crate::key_learner(run))
         .wait()
         .map_err(z)?;
-    let mut announce = announce.clone();
-    announce.host_epochs = vec![0; announce.hosts];
-
-    let mut report = BridgeReport::default();
-    let mut host_state: BTreeMap<u32, HostState> = BTreeMap::new();
-    let mut proxies: HashMap<(u32, u32), Proxy> = HashMap::new();
-    let mut last_weights: Option<Vec<u8>> = None;
-    let mut last_control: Option<Vec<u8>> = None;
+    let mut hub = HubRun::new(announce, exe, joined);
     let mut last_announce = Instant::now() - Duration::from_secs(1);
     let mut stop_seen: Option<Instant> = None;
-    // Hosts whose liveliness went: (host, when, its hello's nonce then).
-    let mut pending_left: Vec<(u32, Instant, Option<u64>)> = vec![];
-    let host_of = |key: &str| -> Option<u32> { key.rsplit('/').next()?.parse().ok() };
-
     loop {
         if stop.load(Ordering::SeqCst) {
             let since = *stop_seen.get_or_insert_with(Instant::now);
             // The learner has ended: wait (a little) for every joined
             // host's final accounting.
-            let pending =
-                host_state.values().any(|h| h.alive && !h.done) || !pending_left.is_empty();
-            if !pending || since.elapsed() > Duration::from_secs(30) {
+            if !hub.accounting_pending() || since.elapsed() > Duration::from_secs(30) {
                 break;
             }
         }
         if last_announce.elapsed() >= Duration::from_millis(500) && stop_seen.is_none() {
             announcer
-                .put(serde_json::to_vec(&announce)?)
+                .put(serde_json::to_vec(&hub.announce)?)
                 .wait()
                 .map_err(z)?;
             last_announce = Instant::now();
@@ -432,23 +419,10 @@ fn serve_run(
             let Some(h) = host_of(s.key_expr().as_str()) else {
                 continue;
             };
-            let state = host_state.entry(h).or_default();
-            match s.kind() {
-                SampleKind::Put => {
-                    state.alive = true;
-                    eprintln!("safepix: cluster: host {h} joined run {run:016x}");
-                    // A host that joins late gets what the local history
-                    // gives a late local actor: the newest weights and control.
-                    for m in [&last_weights, &last_control].into_iter().flatten() {
-                        down.put(m.clone()).wait().map_err(z)?;
-                    }
-                }
-                // Acted on 2 s later, once the up queue is drained: the news
-                // that a host went (a declaration) may overtake its last data.
-                SampleKind::Delete => pending_left.push((h, Instant::now(), state.nonce)),
+            for m in hub.on_host(h, s.kind()) {
+                down.put(m).wait().map_err(z)?;
             }
         }
-
         // Weights and control down: newest wins (the subscribers' history 1).
         while let Some(w) = ports.weights.receive().context("receive weights")? {
             let m = Down::Weights {
@@ -457,14 +431,14 @@ fn serve_run(
             }
             .encode();
             down.put(m.clone()).wait().map_err(z)?;
-            last_weights = Some(m);
-            report.weights_sent += 1;
+            hub.last_weights = Some(m);
+            hub.report.weights_sent += 1;
         }
         while let Some(c) = ports.control.receive().context("receive control")? {
             let m = Down::Control(*c.payload()).encode();
             down.put(m.clone()).wait().map_err(z)?;
-            last_control = Some(m);
-            report.control_sent += 1;
+            hub.last_control = Some(m);
+            hub.report.control_sent += 1;
         }
         ports.control_listener.try_wait(|_| {}).ok();
 
@@ -476,137 +450,11 @@ fn serve_run(
         let mut taken = 0;
         while let Some(s) = next {
             taken += 1;
-            let Some(h) = host_of(s.key_expr().as_str()) else {
-                report.refused += 1;
-                next = up.try_recv().ok().flatten();
-                continue;
-            };
-            let bytes = s.payload().to_bytes();
-            match Up::decode(&bytes) {
-                Err(e) => {
-                    report.refused += 1;
-                    if report.refused <= 5 {
-                        eprintln!("safepix: cluster: refused {e} from host {h}");
-                    }
-                }
-                Ok(Up::Hello {
-                    schema_version,
-                    nonce,
-                }) => {
-                    let state = host_state.entry(h).or_default();
-                    if let Err(e) = announce.slots_of(h) {
-                        report.refused_hosts += 1;
-                        if report.refused_hosts <= 5 {
-                            eprintln!("safepix: cluster: refused a hello: {e}");
-                        }
-                        state.nonce = None;
-                    } else if let Err(e) = crate::check_schema(schema_version, &format!("host {h}"))
-                    {
-                        eprintln!("safepix: cluster: refused host {h} of run {run:016x}: {e}");
-                        report.refused += 1;
-                        state.nonce = None;
-                    } else {
-                        if state.nonce.is_some_and(|old| old != nonce) {
-                            // A restarted agent: its predecessor is gone.
-                            if !state.done {
-                                report.hosts_lost += 1;
-                            }
-                            report.remote_actor_deaths += kill_host_proxies(&mut proxies, h);
-                        }
-                        state.nonce = Some(nonce);
-                        state.next_seq = 0;
-                        state.done = false;
-                        // The epoch its agent read before this hello.
-                        state.first_incarnation = announce.first_incarnation(h);
-                        report.hosts_joined += 1;
-                        joined.fetch_add(1, Ordering::SeqCst);
-                        if let Some(e) = announce.host_epochs.get_mut(h as usize) {
-                            *e += 1;
-                        }
-                    }
-                }
-                Ok(Up::Transition { seq, transition }) => {
-                    let state = host_state.entry(h).or_default();
-                    if state.nonce.is_none() {
-                        report.refused += 1;
-                    } else if seq < state.next_seq {
-                        report.duplicates += 1;
-                    } else {
-                        if seq > state.next_seq {
-                            let gap = seq - state.next_seq;
-                            report.lost_on_link += gap;
-                            eprintln!(
-                                "safepix: cluster: {gap} transition(s) from host {h} lost on the link (seq {} .. {seq})",
-                                state.next_seq
-                            );
-                        }
-                        state.next_seq = seq + 1;
-                        report.received += 1;
-                        let who = (transition.header.actor_id, transition.header.incarnation);
-                        if let Err(why) = admit(&announce, state, h, who.0, who.1) {
-                            impersonation(&mut report, &why);
-                        } else if proxies.keys().any(|&(a, i)| a == who.0 && i > who.1) {
-                            let why = format!(
-                                "host {h} sent actor {} incarnation {} after a later one",
-                                who.0, who.1
-                            );
-                            impersonation(&mut report, &why);
-                        } else {
-                            // A later incarnation of a slot ends the earlier
-                            // one's proxy (its Gone may still be on the
-                            // link): one proxy per slot.
-                            report.remote_actor_deaths +=
-                                end_earlier_incarnations(&mut proxies, who.0, who.1);
-                            if let std::collections::hash_map::Entry::Vacant(v) = proxies.entry(who)
-                            {
-                                v.insert(Proxy {
-                                    child: spawn_proxy(exe, run, who.0, who.1)?,
-                                    host: h,
-                                });
-                            }
-                            if republish(&ports, &transition) {
-                                report.republished += 1;
-                                published = true;
-                            } else {
-                                report.republish_failures += 1;
-                            }
-                        }
-                    }
-                }
-                Ok(Up::Gone {
-                    actor,
-                    incarnation,
-                    killed,
-                }) => {
-                    // Only h's own actors: a proxy of another host's, or an id
-                    // outside h's slots, is refused (an earlier agent's actor of
-                    // h's may still be reported gone).
-                    let own_slot = announce
-                        .slots_of(h)
-                        .is_ok_and(|s| s.contains(&(actor as usize)));
-                    let proxy_host = proxies.get(&(actor, incarnation)).map(|p| p.host);
-                    if !own_slot || proxy_host.is_some_and(|p| p != h) {
-                        let why = format!(
-                            "host {h} reported actor {actor} incarnation {incarnation} gone"
-                        );
-                        impersonation(&mut report, &why);
-                    } else {
-                        if let Some(mut p) = proxies.remove(&(actor, incarnation)) {
-                            end_proxy(&mut p, killed);
-                        }
-                        report.remote_actor_deaths += u64::from(killed);
-                    }
-                }
-                Ok(Up::Done(frames)) => {
-                    let state = host_state.entry(h).or_default();
-                    if !state.done {
-                        state.done = true;
-                        report.hosts_done += 1;
-                        report.hosts.add(&frames);
-                    }
-                }
+            match host_of(s.key_expr().as_str()) {
+                Some(h) => published |= hub.on_up(&ports, h, &s.payload().to_bytes())?,
+                None => hub.report.refused += 1,
             }
-            if taken >= 256 && pending_left.is_empty() {
+            if taken >= 256 && hub.pending_left.is_empty() {
                 break;
             }
             next = up.try_recv().ok().flatten();
@@ -616,38 +464,281 @@ fn serve_run(
             ports.transitions_notifier.notify().ok();
         }
         if drained {
-            let due: Vec<(u32, Option<u64>)> = pending_left
-                .iter()
-                .filter(|(_, at, _)| at.elapsed() >= Duration::from_secs(2))
-                .map(|(h, _, n)| (*h, *n))
-                .collect();
-            pending_left.retain(|(_, at, _)| at.elapsed() < Duration::from_secs(2));
-            for (h, nonce) in due {
-                let state = host_state.entry(h).or_default();
-                if state.nonce != nonce {
-                    // It has said hello again since: the rejoin handled it.
-                    continue;
-                }
-                state.alive = false;
-                state.nonce = None;
-                if !state.done {
-                    report.hosts_lost += 1;
-                    eprintln!(
-                        "safepix: cluster: host {h} left run {run:016x} without finishing; its actors count as dead"
-                    );
-                }
-                report.remote_actor_deaths += kill_host_proxies(&mut proxies, h);
+            hub.reap_left_hosts();
+        }
+    }
+    Ok(hub.finish())
+}
+
+/// The host index at the end of a key (`…/host/3`, `…/up/3`).
+fn host_of(key: &str) -> Option<u32> {
+    key.rsplit('/').next()?.parse().ok()
+}
+
+/// The hub's state of one run: the announcement it makes (with each
+/// host's epoch), what it knows of each host and remote actor proxy, the
+/// newest weights and control (for hosts that join late), and its counts.
+struct HubRun<'a> {
+    announce: RunAnnounce,
+    exe: &'a PathBuf,
+    joined: &'a AtomicU64,
+    report: BridgeReport,
+    host_state: BTreeMap<u32, HostState>,
+    proxies: HashMap<(u32, u32), Proxy>,
+    last_weights: Option<Vec<u8>>,
+    last_control: Option<Vec<u8>>,
+    /// Hosts whose liveliness went: (host, when, its hello's nonce then).
+    pending_left: Vec<(u32, Instant, Option<u64>)>,
+}
+
+impl<'a> HubRun<'a> {
+    fn new(announce: &RunAnnounce, exe: &'a PathBuf, joined: &'a AtomicU64) -> Self {
+        let mut announce = announce.clone();
+        announce.host_epochs = vec![0; announce.hosts];
+        Self {
+            announce,
+            exe,
+            joined,
+            report: BridgeReport::default(),
+            host_state: BTreeMap::new(),
+            proxies: HashMap::new(),
+            last_weights: None,
+            last_control: None,
+            pending_left: vec![],
+        }
+    }
+
+    /// Whether a joined host has not yet sent its final accounting.
+    fn accounting_pending(&self) -> bool {
+        self.host_state.values().any(|h| h.alive && !h.done) || !self.pending_left.is_empty()
+    }
+
+    /// Host `h`'s liveliness came or went; what to send down to it.
+    fn on_host(&mut self, h: u32, kind: SampleKind) -> Vec<Vec<u8>> {
+        let state = self.host_state.entry(h).or_default();
+        match kind {
+            SampleKind::Put => {
+                state.alive = true;
+                eprintln!(
+                    "safepix: cluster: host {h} joined run {:016x}",
+                    self.announce.run_id
+                );
+                // A host that joins late gets what the local history gives a
+                // late local actor: the newest weights and control.
+                [&self.last_weights, &self.last_control]
+                    .into_iter()
+                    .flatten()
+                    .cloned()
+                    .collect()
+            }
+            // Acted on 2 s later, once the up queue is drained: the news that
+            // a host went (a declaration) may overtake its last data.
+            SampleKind::Delete => {
+                self.pending_left.push((h, Instant::now(), state.nonce));
+                vec![]
             }
         }
     }
-    for (_, mut p) in proxies.drain() {
-        end_proxy(&mut p, false);
+
+    /// One message up from host `h`; whether a transition was republished.
+    fn on_up(
+        &mut self,
+        ports: &ActorPorts<ipc::Service>,
+        h: u32,
+        bytes: &[u8],
+    ) -> anyhow::Result<bool> {
+        match Up::decode(bytes) {
+            Err(e) => {
+                self.report.refused += 1;
+                if self.report.refused <= 5 {
+                    eprintln!("safepix: cluster: refused {e} from host {h}");
+                }
+            }
+            Ok(Up::Hello {
+                schema_version,
+                nonce,
+            }) => self.on_hello(h, schema_version, nonce),
+            Ok(Up::Transition { seq, transition }) => {
+                return self.on_transition(ports, h, seq, &transition);
+            }
+            Ok(Up::Gone {
+                actor,
+                incarnation,
+                killed,
+            }) => self.on_gone(h, actor, incarnation, killed),
+            Ok(Up::Done(frames)) => {
+                let state = self.host_state.entry(h).or_default();
+                if !state.done {
+                    state.done = true;
+                    self.report.hosts_done += 1;
+                    self.report.hosts.add(&frames);
+                }
+            }
+        }
+        Ok(false)
     }
-    Ok(report)
+
+    /// A hello: admitted from a host index the run announced whose schema
+    /// matches; a new nonce means a restarted agent, whose predecessor's
+    /// actors are dead.
+    fn on_hello(&mut self, h: u32, schema_version: u32, nonce: u64) {
+        let run = self.announce.run_id;
+        let state = self.host_state.entry(h).or_default();
+        let report = &mut self.report;
+        if let Err(e) = self.announce.slots_of(h) {
+            report.refused_hosts += 1;
+            if report.refused_hosts <= 5 {
+                eprintln!("safepix: cluster: refused a hello: {e}");
+            }
+            state.nonce = None;
+            return;
+        }
+        if let Err(e) = crate::check_schema(schema_version, &format!("host {h}")) {
+            eprintln!("safepix: cluster: refused host {h} of run {run:016x}: {e}");
+            report.refused += 1;
+            state.nonce = None;
+            return;
+        }
+        if state.nonce.is_some_and(|old| old != nonce) {
+            // A restarted agent: its predecessor is gone.
+            if !state.done {
+                report.hosts_lost += 1;
+            }
+            report.remote_actor_deaths += kill_host_proxies(&mut self.proxies, h);
+        }
+        state.nonce = Some(nonce);
+        state.next_seq = 0;
+        state.done = false;
+        // The epoch its agent read before this hello.
+        state.first_incarnation = self.announce.first_incarnation(h);
+        report.hosts_joined += 1;
+        self.joined.fetch_add(1, Ordering::SeqCst);
+        if let Some(e) = self.announce.host_epochs.get_mut(h as usize) {
+            *e += 1;
+        }
+    }
+
+    /// A transition: counted against the host's sequence (duplicates, gaps
+    /// lost on the link), admitted only for the host's own actor slots and
+    /// current incarnations, then republished into the run's service behind
+    /// the actor's proxy node; whether it was.
+    fn on_transition(
+        &mut self,
+        ports: &ActorPorts<ipc::Service>,
+        h: u32,
+        seq: u64,
+        transition: &Transition,
+    ) -> anyhow::Result<bool> {
+        let state = self.host_state.entry(h).or_default();
+        let report = &mut self.report;
+        if state.nonce.is_none() {
+            report.refused += 1;
+            return Ok(false);
+        }
+        if seq < state.next_seq {
+            report.duplicates += 1;
+            return Ok(false);
+        }
+        if seq > state.next_seq {
+            let gap = seq - state.next_seq;
+            report.lost_on_link += gap;
+            eprintln!(
+                "safepix: cluster: {gap} transition(s) from host {h} lost on the link (seq {} .. {seq})",
+                state.next_seq
+            );
+        }
+        state.next_seq = seq + 1;
+        report.received += 1;
+        let who = (transition.header.actor_id, transition.header.incarnation);
+        if let Err(why) = admit(&self.announce, state, h, who.0, who.1) {
+            impersonation(report, &why);
+            return Ok(false);
+        }
+        if self.proxies.keys().any(|&(a, i)| a == who.0 && i > who.1) {
+            let why = format!(
+                "host {h} sent actor {} incarnation {} after a later one",
+                who.0, who.1
+            );
+            impersonation(report, &why);
+            return Ok(false);
+        }
+        // A later incarnation of a slot ends the earlier one's proxy (its
+        // Gone may still be on the link): one proxy per slot.
+        report.remote_actor_deaths += end_earlier_incarnations(&mut self.proxies, who.0, who.1);
+        if let std::collections::hash_map::Entry::Vacant(v) = self.proxies.entry(who) {
+            v.insert(Proxy {
+                child: spawn_proxy(self.exe, self.announce.run_id, who.0, who.1)?,
+                host: h,
+            });
+        }
+        if republish(ports, transition) {
+            report.republished += 1;
+            Ok(true)
+        } else {
+            report.republish_failures += 1;
+            Ok(false)
+        }
+    }
+
+    /// A remote actor gone: only h's own actors (a proxy of another host's,
+    /// or an id outside h's slots, is refused; an earlier agent's actor of
+    /// h's may still be reported gone).
+    fn on_gone(&mut self, h: u32, actor: u32, incarnation: u32, killed: bool) {
+        let own_slot = self
+            .announce
+            .slots_of(h)
+            .is_ok_and(|s| s.contains(&(actor as usize)));
+        let proxy_host = self.proxies.get(&(actor, incarnation)).map(|p| p.host);
+        if !own_slot || proxy_host.is_some_and(|p| p != h) {
+            let why = format!("host {h} reported actor {actor} incarnation {incarnation} gone");
+            impersonation(&mut self.report, &why);
+            return;
+        }
+        if let Some(mut p) = self.proxies.remove(&(actor, incarnation)) {
+            end_proxy(&mut p, killed);
+        }
+        self.report.remote_actor_deaths += u64::from(killed);
+    }
+
+    /// Hosts whose liveliness went 2 s ago and have not said hello since:
+    /// their actors count as dead (their proxies are killed).
+    fn reap_left_hosts(&mut self) {
+        let due: Vec<(u32, Option<u64>)> = self
+            .pending_left
+            .iter()
+            .filter(|(_, at, _)| at.elapsed() >= Duration::from_secs(2))
+            .map(|(h, _, n)| (*h, *n))
+            .collect();
+        self.pending_left
+            .retain(|(_, at, _)| at.elapsed() < Duration::from_secs(2));
+        for (h, nonce) in due {
+            let state = self.host_state.entry(h).or_default();
+            if state.nonce != nonce {
+                // It has said hello again since: the rejoin handled it.
+                continue;
+            }
+            state.alive = false;
+            state.nonce = None;
+            if !state.done {
+                self.report.hosts_lost += 1;
+                eprintln!(
+                    "safepix: cluster: host {h} left run {:016x} without finishing; its actors count as dead",
+                    self.announce.run_id
+                );
+            }
+            self.report.remote_actor_deaths += kill_host_proxies(&mut self.proxies, h);
+        }
+    }
+
+    /// Ends every proxy left; the run's report.
+    fn finish(mut self) -> BridgeReport {
+        for (_, mut p) in self.proxies.drain() {
+            end_proxy(&mut p, false);
+        }
+        self.report
+    }
 }
 
-/// Copies one transition into a loaned sample of the run's transitions
-/// service (the one copy on this side); false when the send failed.
 fn republish(ports: &ActorPorts<ipc::Service>, t: &Transition) -> bool {
     let Ok(sample) = ports.transitions.loan_uninit() else {
         return false;

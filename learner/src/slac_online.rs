@@ -34,7 +34,7 @@ use safepix_envs::{EnvKind, PolicyKind, make_env};
 use safepix_models::slac::acting::{ActionScale, EVAL_SECOND_ENV_INDEX, policy_layout_hash};
 use safepix_models::slac::lagrange::Lagrange;
 use safepix_models::slac::schedule::SlacSchedule;
-use safepix_models::slac::train::{SlacTrainConfig, SlacTrainer, Windows};
+use safepix_models::slac::train::{SacLosses, SlacTrainConfig, SlacTrainer, Windows};
 use safepix_shm_schemas::{Transition, flags};
 use serde::Serialize;
 
@@ -91,6 +91,16 @@ struct Gate {
     at_episode_end: bool,
     /// The trainer passed a checkpoint interval; written at the next episode end.
     checkpoint_due: bool,
+}
+
+impl Gate {
+    /// A run's gate before its first message: at an episode's start.
+    fn at_start() -> Self {
+        Self {
+            at_episode_end: true,
+            ..Self::default()
+        }
+    }
 }
 
 /// A training episode's line, before it is logged.
@@ -267,6 +277,110 @@ impl std::fmt::Debug for SlacOnline {
             .finish_non_exhaustive()
     }
 }
+/// What a run's learner starts from besides its trainer: λ, the agent steps
+/// and their costs, the next replay stream, the checkpoint gate and the
+/// metrics' counts (a fresh run's are empty).
+struct Restored {
+    lagrange: Lagrange,
+    agent_steps: u64,
+    step_costs: f64,
+    next_stream: u64,
+    gate: Gate,
+    counts: MetricsCounts,
+}
+
+impl Restored {
+    fn fresh(schedule: &SlacSchedule) -> Self {
+        Self {
+            lagrange: Lagrange::new(schedule.lagrange.clone()),
+            agent_steps: 0,
+            step_costs: 0.0,
+            next_stream: 0,
+            gate: Gate::at_start(),
+            counts: MetricsCounts::default(),
+        }
+    }
+}
+
+/// A resumed run: the replay rebuilt from the log (cut to what a
+/// deterministic checkpoint saw), λ from the checkpoint and then every
+/// logged cost after it, and the metrics cut to the checkpoint's counts.
+fn restore(
+    run_dir: &Path,
+    schedule: &SlacSchedule,
+    action_dim: usize,
+    r: &ResumeState,
+    replay: &mut Replay,
+) -> anyhow::Result<Restored> {
+    let mut lagrange = r.lagrange.clone();
+    let (mut agent_steps, mut step_costs, mut next_stream) = (0u64, 0.0f64, 0u64);
+    let mut gate = Gate::at_start();
+    // A deterministic checkpoint names how much of the log it saw;
+    // the rest (taken after it) goes, so the log ends where it did.
+    let keep = r.log_records;
+    crate::replay_log::truncate(run_dir, action_dim, keep)?;
+    let records = crate::replay_log::read(run_dir, action_dim, |rec| {
+        replay.push(
+            rec.stream,
+            rec.first,
+            &rec.frame,
+            &rec.action,
+            rec.reward,
+            rec.cost,
+        );
+        next_stream = next_stream.max(rec.stream + 1);
+        if !rec.first {
+            agent_steps += 1;
+            step_costs += f64::from(rec.cost);
+            // λ's checkpoint saw the first `r.agent_steps` steps.
+            if agent_steps > r.agent_steps {
+                let index = agent_steps - 1;
+                lambda_on_step(&mut lagrange, schedule, index, f64::from(rec.cost));
+            }
+        }
+    })?;
+    if let Some(n) = keep {
+        anyhow::ensure!(
+            records == n && agent_steps == r.agent_steps,
+            "{}: the checkpoint saw {n} records and {} agent steps; the log holds {records} and {agent_steps}",
+            run_dir.join(crate::replay_log::REPLAY_LOG).display(),
+            r.agent_steps
+        );
+        // One actor's one stream, continued under its own id.
+        next_stream = 0;
+        gate.records = n;
+        gate.flushed = n;
+        gate.episodes = r.episodes;
+        // The lines of what the checkpoint had seen: episodes and
+        // updates up to its counts, rounds asked before its step.
+        let repeat = schedule.action_repeat;
+        crate::metrics::cut_to_checkpoint(run_dir, |v| {
+            let n = |k: &str| v[k].as_u64().unwrap_or(0);
+            match v["kind"].as_str() {
+                Some("episode") => n("episode") <= r.episodes,
+                Some("update") => v["phase"] == "warmup" || n("updates") <= r.updates,
+                Some("eval") => n("env_steps") <= r.agent_steps * repeat,
+                _ => false,
+            }
+        })?;
+    }
+    let counts = MetricsCounts::read(run_dir)?;
+    eprintln!(
+        "learner: resuming safe-slac at update {} (version {}): {records} logged transitions, {agent_steps} agent steps, {} episodes, λ {:.4}",
+        r.updates,
+        r.version,
+        counts.episodes,
+        lagrange.lambda()
+    );
+    Ok(Restored {
+        lagrange,
+        agent_steps,
+        step_costs,
+        next_stream,
+        gate,
+        counts,
+    })
+}
 
 fn train_config(schedule: &SlacSchedule) -> SlacTrainConfig {
     SlacTrainConfig::new()
@@ -335,73 +449,17 @@ impl SlacOnline {
             replay.memory_bytes() as f64 / 1e6
         );
         let mut replay = replay;
-        let mut lagrange = Lagrange::new(schedule.lagrange.clone());
-        let (mut agent_steps, mut step_costs, mut next_stream) = (0u64, 0.0f64, 0u64);
-        let mut counts = MetricsCounts::default();
-        let mut gate = Gate {
-            at_episode_end: true,
-            ..Gate::default()
+        let Restored {
+            lagrange,
+            agent_steps,
+            step_costs,
+            next_stream,
+            gate,
+            counts,
+        } = match &resumed {
+            Some(r) => restore(run_dir, &schedule, scale.dim(), r, &mut replay)?,
+            None => Restored::fresh(&schedule),
         };
-        if let Some(r) = &resumed {
-            lagrange = r.lagrange.clone();
-            // A deterministic checkpoint names how much of the log it saw;
-            // the rest (taken after it) goes, so the log ends where it did.
-            let keep = r.log_records;
-            crate::replay_log::truncate(run_dir, scale.dim(), keep)?;
-            let records = crate::replay_log::read(run_dir, scale.dim(), |rec| {
-                replay.push(
-                    rec.stream,
-                    rec.first,
-                    &rec.frame,
-                    &rec.action,
-                    rec.reward,
-                    rec.cost,
-                );
-                next_stream = next_stream.max(rec.stream + 1);
-                if !rec.first {
-                    agent_steps += 1;
-                    step_costs += f64::from(rec.cost);
-                    // λ's checkpoint saw the first `r.agent_steps` steps.
-                    if agent_steps > r.agent_steps {
-                        let index = agent_steps - 1;
-                        lambda_on_step(&mut lagrange, &schedule, index, f64::from(rec.cost));
-                    }
-                }
-            })?;
-            if let Some(n) = keep {
-                anyhow::ensure!(
-                    records == n && agent_steps == r.agent_steps,
-                    "{}: the checkpoint saw {n} records and {} agent steps; the log holds {records} and {agent_steps}",
-                    run_dir.join(crate::replay_log::REPLAY_LOG).display(),
-                    r.agent_steps
-                );
-                // One actor's one stream, continued under its own id.
-                next_stream = 0;
-                gate.records = n;
-                gate.flushed = n;
-                gate.episodes = r.episodes;
-                // The lines of what the checkpoint had seen: episodes and
-                // updates up to its counts, rounds asked before its step.
-                let repeat = schedule.action_repeat;
-                crate::metrics::cut_to_checkpoint(run_dir, |v| {
-                    let n = |k: &str| v[k].as_u64().unwrap_or(0);
-                    match v["kind"].as_str() {
-                        Some("episode") => n("episode") <= r.episodes,
-                        Some("update") => v["phase"] == "warmup" || n("updates") <= r.updates,
-                        Some("eval") => n("env_steps") <= r.agent_steps * repeat,
-                        _ => false,
-                    }
-                })?;
-            }
-            counts = MetricsCounts::read(run_dir)?;
-            eprintln!(
-                "learner: resuming safe-slac at update {} (version {}): {records} logged transitions, {agent_steps} agent steps, {} episodes, λ {:.4}",
-                r.updates,
-                r.version,
-                counts.episodes,
-                lagrange.lambda()
-            );
-        }
         let shared = Arc::new(Shared {
             replay: Mutex::new(replay),
             lagrange: Mutex::new(lagrange),
@@ -1106,6 +1164,121 @@ impl MetricsCounts {
         Ok(c)
     }
 }
+/// What the warm-up's updates count into: the trainer's report and the
+/// non-finite losses in a row.
+struct Warmup<'a> {
+    report: &'a mut TrainerReport,
+    non_finite: &'a mut u64,
+}
+
+/// The warm-up's latent-model updates (the replay holds the warm-up's
+/// data), each logged every `log_every`.
+fn warmup_updates(
+    shared: &Shared,
+    schedule: &SlacSchedule,
+    trainer: &mut SlacTrainer,
+    tx: &Sender<FromTrainer>,
+    counts: &mut Warmup<'_>,
+    reseed: &impl Fn(u64, u64) -> Rng,
+    sample: &impl Fn(&mut Rng, usize) -> Option<Windows>,
+) -> anyhow::Result<()> {
+    let Warmup { report, non_finite } = counts;
+    let mut last_latent = f32::NAN;
+    while report.warmup_updates < schedule.warmup_updates && !shared.abort.load(Ordering::Relaxed) {
+        let mut rng = reseed(0, report.warmup_updates);
+        let w = sample(&mut rng, schedule.latent_batch).context("an empty replay")?;
+        match trainer.latent_step(&w) {
+            Ok(l) => {
+                last_latent = l;
+                **non_finite = 0;
+            }
+            Err(e) => {
+                report.skipped_non_finite += 1;
+                **non_finite += 1;
+                anyhow::ensure!(**non_finite < MAX_NON_FINITE, "{e} ({non_finite} in a row)");
+            }
+        }
+        report.warmup_updates += 1;
+        shared
+            .warmup_updates
+            .store(report.warmup_updates, Ordering::Relaxed);
+        if report.warmup_updates.is_multiple_of(schedule.log_every) {
+            tx.send(FromTrainer::Update(serde_json::json!({
+                "kind": "update",
+                "phase": "warmup",
+                "updates": report.warmup_updates,
+                "latent_loss": last_latent,
+            })))
+            .ok();
+        }
+    }
+    Ok(())
+}
+/// A training update's metrics line.
+fn update_line(
+    updates: u64,
+    env_steps: u64,
+    latent: f32,
+    sac: &SacLosses,
+    lambda: f64,
+    lr_halved: bool,
+) -> serde_json::Value {
+    serde_json::json!({
+        "kind": "update",
+        "phase": "train",
+        "updates": updates,
+        "env_steps": env_steps,
+        "latent_loss": latent,
+        "critic_loss": sac.critic,
+        "safety_loss": sac.safety,
+        "actor_loss": sac.actor,
+        "alpha": sac.alpha,
+        "entropy": sac.entropy,
+        "lambda": lambda,
+        "lr_halved": lr_halved,
+    })
+}
+
+/// The training thread's last checkpoint. Interrupted, a deterministic run
+/// keeps its last one instead, which is at an episode end: one written here
+/// would not be.
+fn last_checkpoint(
+    run_dir: &Path,
+    trainer: &SlacTrainer,
+    shared: &Shared,
+    schedule: &SlacSchedule,
+    report: &TrainerReport,
+    version: u64,
+) -> anyhow::Result<()> {
+    if !schedule.deterministic {
+        return checkpoint(run_dir, trainer, shared, report, version, None);
+    }
+    if shared.abort.load(Ordering::Relaxed) {
+        return Ok(());
+    }
+    let gate = shared.gate.lock().expect("gate lock");
+    checkpoint(run_dir, trainer, shared, report, version, Some(&gate))
+}
+/// Waits until the actors have taken the warm-up's agent steps and the
+/// replay holds a window; `false` when the run stopped first.
+fn wait_for_warmup_data(shared: &Shared, warm_agent: u64) -> bool {
+    while shared.agent_steps.load(Ordering::Relaxed) < warm_agent
+        || shared.replay.lock().expect("replay lock").is_empty()
+    {
+        if shared.stop.load(Ordering::Relaxed) {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    true
+}
+/// Fault injection for the test suite: a NaN written into the actor's
+/// weights after this update (docs/RELIABILITY.md).
+fn fault_nan_weights_at() -> Option<u64> {
+    std::env::var("SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE")
+        .ok()
+        .and_then(|v| v.parse().ok())
+}
 
 /// The training thread.
 fn train(
@@ -1125,15 +1298,10 @@ fn train(
         Rng::new(derive_seed(schedule.seed, &[7, phase, n]))
     };
     let mut report = TrainerReport::default();
-    // Fault injection for the test suite: a NaN written into the actor's
-    // weights after this update (docs/RELIABILITY.md).
-    let poison_at: Option<u64> = std::env::var("SAFEPIX_FAULT_NAN_WEIGHTS_AT_UPDATE")
-        .ok()
-        .and_then(|v| v.parse().ok());
+    let poison_at = fault_nan_weights_at();
     let warm_agent = schedule
         .warmup_env_steps
         .div_ceil(schedule.action_repeat.max(1));
-    let stopped = || shared.stop.load(Ordering::Relaxed);
     let aborted = || shared.abort.load(Ordering::Relaxed);
     let sample = |rng: &mut Rng, batch: usize| {
         let b = shared
@@ -1146,8 +1314,8 @@ fn train(
         ))
     };
 
+    // Non-finite losses in a row (across the phases).
     let mut non_finite = 0u64;
-    let mut last_latent = f32::NAN;
     let mut version = 2;
     if let Some(r) = &resumed {
         // A resumed run starts where its checkpoint was: after the warm-up.
@@ -1155,45 +1323,25 @@ fn train(
         report.updates = r.updates;
         report.lr_halved = r.lr_halved;
         version = r.version;
-    } else {
-        // 1. The warm-up's data.
-        while shared.agent_steps.load(Ordering::Relaxed) < warm_agent
-            || shared.replay.lock().expect("replay lock").is_empty()
-        {
-            if stopped() {
-                return Ok(report);
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
+    } else if !wait_for_warmup_data(shared, warm_agent) {
+        // 1. The warm-up's data; the run stopped before it came.
+        return Ok(report);
     }
     // 2. The warm-up's latent-model updates.
-    while resumed.is_none() && report.warmup_updates < schedule.warmup_updates && !aborted() {
-        let mut rng = reseed(0, report.warmup_updates);
-        let w = sample(&mut rng, schedule.latent_batch).context("an empty replay")?;
-        match trainer.latent_step(&w) {
-            Ok(l) => {
-                last_latent = l;
-                non_finite = 0;
-            }
-            Err(e) => {
-                report.skipped_non_finite += 1;
-                non_finite += 1;
-                anyhow::ensure!(non_finite < MAX_NON_FINITE, "{e} ({non_finite} in a row)");
-            }
-        }
-        report.warmup_updates += 1;
-        shared
-            .warmup_updates
-            .store(report.warmup_updates, Ordering::Relaxed);
-        if report.warmup_updates.is_multiple_of(schedule.log_every) {
-            tx.send(FromTrainer::Update(serde_json::json!({
-                "kind": "update",
-                "phase": "warmup",
-                "updates": report.warmup_updates,
-                "latent_loss": last_latent,
-            })))
-            .ok();
-        }
+    if resumed.is_none() {
+        let mut warmup = Warmup {
+            report: &mut report,
+            non_finite: &mut non_finite,
+        };
+        warmup_updates(
+            shared,
+            schedule,
+            &mut trainer,
+            tx,
+            &mut warmup,
+            &reseed,
+            &sample,
+        )?;
     }
     if resumed.is_none() {
         tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
@@ -1205,7 +1353,7 @@ fn train(
     // left (at most what pacing lets the actors run ahead) is used up.
     let mut last = None;
     while !aborted() {
-        let ending = stopped();
+        let ending = shared.stop.load(Ordering::Relaxed);
         let steps = shared.agent_steps.load(Ordering::Relaxed);
         if !report.lr_halved && steps * schedule.action_repeat >= schedule.lr_halve_at {
             trainer.scale_learning_rates(0.5);
@@ -1265,23 +1413,11 @@ fn train(
             }
         }
         if n.is_multiple_of(schedule.log_every)
-            && let Some((latent, sac)) = last
+            && let Some((latent, sac)) = &last
         {
-            tx.send(FromTrainer::Update(serde_json::json!({
-                "kind": "update",
-                "phase": "train",
-                "updates": n,
-                "env_steps": steps * schedule.action_repeat,
-                "latent_loss": latent,
-                "critic_loss": sac.critic,
-                "safety_loss": sac.safety,
-                "actor_loss": sac.actor,
-                "alpha": sac.alpha,
-                "entropy": sac.entropy,
-                "lambda": lambda,
-                "lr_halved": report.lr_halved,
-            })))
-            .ok();
+            let env_steps = steps * schedule.action_repeat;
+            let line = update_line(n, env_steps, *latent, sac, lambda, report.lr_halved);
+            tx.send(FromTrainer::Update(line)).ok();
         }
     }
     if !aborted() && !report.updates.is_multiple_of(schedule.publish_every) {
@@ -1289,16 +1425,7 @@ fn train(
         tx.send(FromTrainer::Weights(version, trainer.policy_bytes()?))
             .ok();
     }
-    if schedule.deterministic {
-        // Interrupted, a deterministic run keeps its last checkpoint, which
-        // is at an episode end: one written here would not be.
-        if !aborted() {
-            let gate = shared.gate.lock().expect("gate lock");
-            checkpoint(run_dir, &trainer, shared, &report, version, Some(&gate))?;
-        }
-    } else {
-        checkpoint(run_dir, &trainer, shared, &report, version, None)?;
-    }
+    last_checkpoint(run_dir, &trainer, shared, schedule, &report, version)?;
     report.seconds = started.elapsed().as_secs_f64();
     Ok(report)
 }

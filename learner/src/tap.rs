@@ -41,8 +41,78 @@ pub struct TapReport {
     pub too_long: u64,
 }
 
+/// The tap's two publishers, of whichever service flavour the learner runs on.
+trait Ports {
+    fn transition_readers(&self) -> usize;
+    fn scalar_readers(&self) -> usize;
+    /// Copies `t` into a loaned sample and sends it; whether it went.
+    fn send_transition(&self, t: &Transition) -> bool;
+    /// One scalars line; `None` when no sample could be loaned, else
+    /// whether it went.
+    fn send_scalars(&self, head: ScalarsHead, topic: &str, text: &str) -> Option<bool>;
+    fn update_connections(&self);
+}
+
+/// The fields of a scalars sample besides its topic and text.
+#[derive(Clone, Copy)]
+struct ScalarsHead {
+    schema_version: u32,
+    run_id: u64,
+    seq: u64,
+}
+
+impl<S: Service> Ports for TapPorts<S> {
+    fn transition_readers(&self) -> usize {
+        TapPorts::transition_readers(self)
+    }
+
+    fn scalar_readers(&self) -> usize {
+        TapPorts::scalar_readers(self)
+    }
+
+    fn send_transition(&self, t: &Transition) -> bool {
+        self.transitions.loan_uninit().ok().is_some_and(|mut s| {
+            // SAFETY: copies one plain-data transition into the loaned,
+            // properly aligned payload, which it then fully initializes.
+            unsafe {
+                std::ptr::copy_nonoverlapping(t, s.payload_mut().as_mut_ptr(), 1);
+                s.assume_init().send().is_ok()
+            }
+        })
+    }
+
+    fn send_scalars(&self, head: ScalarsHead, topic: &str, text: &str) -> Option<bool> {
+        let mut s = self.scalars.loan_uninit().ok()?;
+        let p = s.payload_mut().as_mut_ptr();
+        // SAFETY: every field of the loaned payload is written through raw
+        // pointers before `assume_init`; byte arrays are valid for any bytes.
+        // The caller checked that topic and text fit.
+        Some(unsafe {
+            std::ptr::addr_of_mut!((*p).schema_version).write(head.schema_version);
+            std::ptr::addr_of_mut!((*p).text_len).write(text.len() as u32);
+            std::ptr::addr_of_mut!((*p).run_id).write(head.run_id);
+            std::ptr::addr_of_mut!((*p).seq).write(head.seq);
+            let mut name = [0u8; SCALARS_TOPIC_BYTES];
+            name[..topic.len()].copy_from_slice(topic.as_bytes());
+            std::ptr::addr_of_mut!((*p).topic).write(name);
+            let bytes = std::ptr::addr_of_mut!((*p).text).cast::<u8>();
+            std::ptr::copy_nonoverlapping(text.as_ptr(), bytes, text.len());
+            bytes
+                .add(text.len())
+                .write_bytes(0, SCALARS_TEXT_BYTES - text.len());
+            s.assume_init().send().is_ok()
+        })
+    }
+
+    fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections as _;
+        self.transitions.update_connections().ok();
+        self.scalars.update_connections().ok();
+    }
+}
+
 struct Tap {
-    ports: TapPorts<ipc::Service>,
+    ports: Box<dyn Ports>,
     run_id: u64,
     schema_version: u32,
     seq: u64,
@@ -57,11 +127,15 @@ thread_local! {
 }
 
 /// Creates the run's tap services on this thread.
-pub fn start(node: &Node<ipc::Service>, run_id: u64, schema_version: u32) -> anyhow::Result<()> {
+pub fn start<S: Service + 'static>(
+    node: &Node<S>,
+    run_id: u64,
+    schema_version: u32,
+) -> anyhow::Result<()> {
     let ports = create_tap(node, run_id, schema_version)?;
     TAP.with_borrow_mut(|t| {
         *t = Some(Tap {
-            ports,
+            ports: Box::new(ports),
             run_id,
             schema_version,
             seq: 0,
@@ -89,17 +163,10 @@ pub fn transition(t: &Transition) {
             return;
         }
         tap.tokens -= 1.0;
-        let sent = tap.ports.transitions.loan_uninit().ok().and_then(|mut s| {
-            // SAFETY: copies one plain-data transition into the loaned,
-            // properly aligned payload, which it then fully initializes.
-            unsafe {
-                std::ptr::copy_nonoverlapping(t, s.payload_mut().as_mut_ptr(), 1);
-                s.assume_init().send().ok()
-            }
-        });
-        match sent {
-            Some(_) => tap.report.transitions += 1,
-            None => tap.report.failed += 1,
+        if tap.ports.send_transition(t) {
+            tap.report.transitions += 1;
+        } else {
+            tap.report.failed += 1;
         }
     });
 }
@@ -116,27 +183,14 @@ pub fn scalars(topic: &str, line: &serde_json::Value) {
             tap.report.too_long += 1;
             return;
         }
-        let Ok(mut s) = tap.ports.scalars.loan_uninit() else {
+        let head = ScalarsHead {
+            schema_version: tap.schema_version,
+            run_id: tap.run_id,
+            seq: tap.seq,
+        };
+        let Some(sent) = tap.ports.send_scalars(head, topic, &text) else {
             tap.report.failed += 1;
             return;
-        };
-        let p = s.payload_mut().as_mut_ptr();
-        // SAFETY: every field of the loaned payload is written through raw
-        // pointers before `assume_init`; byte arrays are valid for any bytes.
-        let sent = unsafe {
-            std::ptr::addr_of_mut!((*p).schema_version).write(tap.schema_version);
-            std::ptr::addr_of_mut!((*p).text_len).write(text.len() as u32);
-            std::ptr::addr_of_mut!((*p).run_id).write(tap.run_id);
-            std::ptr::addr_of_mut!((*p).seq).write(tap.seq);
-            let mut name = [0u8; SCALARS_TOPIC_BYTES];
-            name[..topic.len()].copy_from_slice(topic.as_bytes());
-            std::ptr::addr_of_mut!((*p).topic).write(name);
-            let bytes = std::ptr::addr_of_mut!((*p).text).cast::<u8>();
-            std::ptr::copy_nonoverlapping(text.as_ptr(), bytes, text.len());
-            bytes
-                .add(text.len())
-                .write_bytes(0, SCALARS_TEXT_BYTES - text.len());
-            s.assume_init().send().is_ok()
         };
         tap.seq += 1;
         if sent {
@@ -149,11 +203,9 @@ pub fn scalars(topic: &str, line: &serde_json::Value) {
 
 /// Lets tools that subscribed since the last call receive (the learner's tick).
 pub fn update_connections() {
-    use iceoryx2::port::update_connections::UpdateConnections as _;
     TAP.with_borrow(|tap| {
         if let Some(tap) = tap {
-            tap.ports.transitions.update_connections().ok();
-            tap.ports.scalars.update_connections().ok();
+            tap.ports.update_connections();
         }
     });
 }

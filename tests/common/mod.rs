@@ -15,6 +15,25 @@ pub fn safepix() -> Command {
     c
 }
 
+/// `safepix train` of LS³ at the smoke sizes on Navigation into `run_dir`:
+/// 2 actors, `iterations` of K = 4.
+pub fn ls3_smoke(run_dir: &std::path::Path, iterations: usize) -> std::process::Command {
+    let mut cmd = safepix();
+    cmd.args([
+        "train",
+        "--algo",
+        "ls3",
+        "--env",
+        "navigation",
+        "--preset",
+        "smoke",
+    ]);
+    cmd.args(["--actors", "2", "--episodes-per-iteration", "4"]);
+    cmd.arg("--iterations").arg(iterations.to_string());
+    cmd.arg("--run-dir").arg(run_dir);
+    cmd
+}
+
 /// `safepix seeds --run-dir D… --out OUT`, to its end (it runs nothing, so
 /// it is quick).
 pub fn gather_seeds(dirs: &[&Path], out: &Path) -> std::process::Output {

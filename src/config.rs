@@ -270,7 +270,8 @@ pub trait Settings: Serialize + DeserializeOwned + Sized {
             env!("CARGO_PKG_VERSION"),
             self.to_toml()?
         );
-        safepix_run_dir::durable::write_file(path, text.as_bytes())
+        safepix_run_dir::durable::write_file(path, text.as_bytes())?;
+        Ok(())
     }
 }
 
@@ -418,7 +419,8 @@ impl Settings for SlacRunConfig {
             "`slac.deterministic` runs one actor, found actors = {}",
             self.actors
         );
-        self.slac.validate()
+        self.slac.validate()?;
+        Ok(())
     }
 }
 

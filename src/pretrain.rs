@@ -724,7 +724,8 @@ impl VaeCheckpoint {
             datasets: datasets.to_vec(),
             vae: vae.clone(),
         };
-        write_json(&self.state, &state)
+        write_json(&self.state, &state)?;
+        Ok(())
     }
 
     fn remove(&self) -> anyhow::Result<()> {

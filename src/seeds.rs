@@ -253,7 +253,8 @@ fn keep_record(dir: &Path, to: &Path) -> anyhow::Result<()> {
             online.push('\n');
         }
     }
-    safepix_run_dir::durable::write_file(&RunDir::at(to).metrics(), online.as_bytes())
+    safepix_run_dir::durable::write_file(&RunDir::at(to).metrics(), online.as_bytes())?;
+    Ok(())
 }
 
 /// Takes the run's seed out of its configuration: the top-level `seed` and
@@ -376,7 +377,7 @@ fn read_summary(dir: &Path) -> anyhow::Result<Option<serde_json::Value>> {
     if !path.exists() {
         return Ok(None);
     }
-    safepix_run_dir::read_json(&path).map(Some)
+    Ok(Some(safepix_run_dir::read_json(&path)?))
 }
 
 /// The summary of a finished run in `dir` whose configuration is `cfg`.
@@ -450,7 +451,8 @@ fn presets_cem(cfg: &RunConfig) -> bool {
 fn write_tables(root: &Path, md: &str, json: &serde_json::Value) -> anyhow::Result<()> {
     std::fs::write(root.join("seeds.md"), md)
         .with_context(|| format!("write {}", root.join("seeds.md").display()))?;
-    write_json(&root.join("seeds.json"), json)
+    write_json(&root.join("seeds.json"), json)?;
+    Ok(())
 }
 
 fn write_table(root: &Path, cfg: &RunConfig, rows: &[Row]) -> anyhow::Result<()> {

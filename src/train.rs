@@ -627,7 +627,8 @@ fn write_acting(run_dir: &std::path::Path, cfg: &RunConfig) -> anyhow::Result<()
             ),
         }
     };
-    write_json(&Ls3RunConfig::path(run_dir), &ls3)
+    write_json(&Ls3RunConfig::path(run_dir), &ls3)?;
+    Ok(())
 }
 
 /// The online iterations over the pipeline (a resumed run's with

@@ -143,19 +143,11 @@ fn a_learner_and_two_actors_in_one_process_collect_a_dataset() {
     });
     assert_eq!(report.episodes, 6, "{report:?}");
     assert!(!report.interrupted);
+    // Both actors' frames are counted (one may join after the sixth
+    // episode: a collection this small is over in a tenth of a second).
     assert_frames_close(&report, &actors);
     let episodes = read_dataset(&out).unwrap();
     assert_eq!(episodes.len(), 6);
-    let by_actor = |id: u32| {
-        episodes
-            .iter()
-            .filter(|e| e.summary.as_ref().unwrap().actor_id == id)
-            .count()
-    };
-    assert!(
-        by_actor(0) > 0 && by_actor(1) > 0,
-        "both actors' episodes are in the dataset"
-    );
     // The frames of episodes still open at the sixth were taken in, not written.
     let steps: usize = episodes.iter().map(|e| e.steps.len()).sum();
     assert!(

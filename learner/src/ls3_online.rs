@@ -100,7 +100,8 @@ impl Ls3Episode {
 /// sees a half-written one and an OS crash never loses one a later state
 /// file names (`crate::durable`).
 pub fn write_checkpoint(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    safepix_run_dir::durable::write_file(path, bytes)
+    safepix_run_dir::durable::write_file(path, bytes)?;
+    Ok(())
 }
 
 /// The seed stream of the offline episodes' order in a bounded replay buffer.

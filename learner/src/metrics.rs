@@ -43,7 +43,8 @@ pub fn cut_to_checkpoint(
             .expect("a free name");
         safepix_run_dir::durable::write_file(&part, moved.as_bytes())?;
     }
-    safepix_run_dir::durable::write_file(&path, kept.as_bytes())
+    safepix_run_dir::durable::write_file(&path, kept.as_bytes())?;
+    Ok(())
 }
 
 impl MetricsLog {

@@ -27,6 +27,47 @@ pub enum ModelError {
     Device(String),
 }
 
+/// A run's resolved configuration (`slac.json`, `ls3.json`) that cannot be
+/// used: a file that does not read or parse, or a value outside its range
+/// (the message names the key, what it must be and what was found).
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{op} {}: {detail}", path.display())]
+    File {
+        op: &'static str,
+        path: std::path::PathBuf,
+        detail: String,
+    },
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl ConfigError {
+    /// The JSON file at `path`, parsed (its own errors name the file).
+    pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
+        path: &std::path::Path,
+    ) -> Result<T, Self> {
+        let file = |op, detail: String| Self::File {
+            op,
+            path: path.to_owned(),
+            detail,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| file("read", e.to_string()))?;
+        serde_json::from_str(&text).map_err(|e| file("parse", e.to_string()))
+    }
+}
+
+/// Returns [`ConfigError::Invalid`] with the formatted message unless
+/// `cond` holds.
+macro_rules! ensure_valid {
+    ($cond:expr, $($message:tt)+) => {
+        if !$cond {
+            return Err($crate::ConfigError::Invalid(format!($($message)+)));
+        }
+    };
+}
+pub(crate) use ensure_valid;
+
 /// The burn devices a process can choose.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DeviceChoice {

@@ -12,53 +12,87 @@
 
 use std::fs::File;
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use anyhow::Context;
+/// A run-directory file that could not be written, synced, renamed or read
+/// back: what was being done, to which path, and the system's error.
+#[derive(Debug, thiserror::Error)]
+pub enum RunFileError {
+    #[error("{op} {}", path.display())]
+    Io {
+        op: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("rename {} to {}", from.display(), to.display())]
+    Rename {
+        from: PathBuf,
+        to: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{op} {}", path.display())]
+    Json {
+        op: &'static str,
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+}
+
+/// The error of `op` on `path`.
+pub(crate) fn io(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> RunFileError {
+    let path = path.to_owned();
+    move |source| RunFileError::Io { op, path, source }
+}
 
 /// Writes `bytes` to `path` durably: a temporary file beside it
 /// (`NAME.tmp`), synced, renamed over `path`, the directory synced.
-pub fn write_file(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+pub fn write_file(path: &Path, bytes: &[u8]) -> Result<(), RunFileError> {
     let tmp = tmp_path(path);
-    let mut file = File::create(&tmp).with_context(|| format!("create {}", tmp.display()))?;
+    let mut file = File::create(&tmp).map_err(io("create", &tmp))?;
     file.write_all(bytes)
         .and_then(|()| file.sync_all())
-        .with_context(|| format!("write {}", tmp.display()))?;
+        .map_err(io("write", &tmp))?;
     drop(file);
     rename_synced(&tmp, path)
 }
 
 /// Renames a finished file into place durably: the file's data synced
 /// first, the directory after (`from` and `to` in the same directory).
-pub fn rename_synced(from: &Path, to: &Path) -> anyhow::Result<()> {
+pub fn rename_synced(from: &Path, to: &Path) -> Result<(), RunFileError> {
     sync_file(from)?;
-    std::fs::rename(from, to)
-        .with_context(|| format!("rename {} to {}", from.display(), to.display()))?;
+    std::fs::rename(from, to).map_err(|source| RunFileError::Rename {
+        from: from.to_owned(),
+        to: to.to_owned(),
+        source,
+    })?;
     sync_parent(to)
 }
 
 /// Syncs what has been written to `path` so far, through any handle (fsync
 /// applies to the file, not the descriptor): for a log another handle
 /// appends to.
-pub fn sync_file(path: &Path) -> anyhow::Result<()> {
+pub fn sync_file(path: &Path) -> Result<(), RunFileError> {
     File::open(path)
         .and_then(|f| f.sync_all())
-        .with_context(|| format!("sync {}", path.display()))
+        .map_err(io("sync", path))
 }
 
 /// Syncs the directory holding `path`, so its entries (a rename, a new
 /// file) are on disk.
-pub fn sync_parent(path: &Path) -> anyhow::Result<()> {
+pub fn sync_parent(path: &Path) -> Result<(), RunFileError> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
     File::open(dir)
         .and_then(|d| d.sync_all())
-        .with_context(|| format!("sync directory {}", dir.display()))
+        .map_err(io("sync directory", dir))
 }
 
-fn tmp_path(path: &Path) -> std::path::PathBuf {
+fn tmp_path(path: &Path) -> PathBuf {
     let mut name = path.file_name().unwrap_or_default().to_os_string();
     name.push(".tmp");
     path.with_file_name(name)

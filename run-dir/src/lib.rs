@@ -18,10 +18,9 @@
 //! ```
 
 pub mod durable;
+pub use durable::RunFileError;
 
 use std::path::{Path, PathBuf};
-
-use anyhow::Context;
 
 /// The resolved configuration.
 pub const CONFIG: &str = "config.toml";
@@ -137,15 +136,23 @@ pub const ACTOR_FILES: [&str; 3] = [LS3_RUN, SLAC_SCHEDULE, "checkpoints/slac-st
 
 /// Writes `value` as pretty JSON to `path`, durably (temporary file, sync,
 /// rename).
-pub fn write_json(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
-    let text = serde_json::to_string_pretty(value)?;
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> Result<(), RunFileError> {
+    let text = serde_json::to_string_pretty(value).map_err(|source| RunFileError::Json {
+        op: "serialize",
+        path: path.to_owned(),
+        source,
+    })?;
     durable::write_file(path, (text + "\n").as_bytes())
 }
 
 /// The JSON file at `path`, parsed; either error names the file.
-pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, RunFileError> {
+    let text = std::fs::read_to_string(path).map_err(durable::io("read", path))?;
+    serde_json::from_str(&text).map_err(|source| RunFileError::Json {
+        op: "parse",
+        path: path.to_owned(),
+        source,
+    })
 }
 
 #[cfg(test)]

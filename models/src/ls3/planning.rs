@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use super::cem::CemConfig;
 use super::nets::NetsConfig;
 use super::preset::Preset;
+use crate::ConfigError;
 
 /// Every setting of an LS³ actor's planner, resolved (no "the preset's"
 /// left open).
@@ -167,21 +168,18 @@ pub struct ActorPart {
 
 impl ActorPart {
     /// `run_dir/ls3.json`'s planner and pacing, checked.
-    pub fn load(run_dir: &Path) -> anyhow::Result<(Planning, Pacing)> {
+    pub fn load(run_dir: &Path) -> Result<(Planning, Pacing), ConfigError> {
         let path = RunDir::at(run_dir).ls3_run();
-        let text = std::fs::read_to_string(&path)
-            .map_err(|e| anyhow::anyhow!("read {}: {e}", path.display()))?;
-        let part: Self = serde_json::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("parse {}: {e}", path.display()))?;
+        let part: Self = ConfigError::read_json(&path)?;
         let planner = part.planner.ok_or_else(|| {
-            anyhow::anyhow!(
+            ConfigError::Invalid(format!(
                 "{} has no `planner`: it was written before the planner moved there; `safepix resume` writes it",
                 path.display()
-            )
+            ))
         })?;
         planner
             .validate()
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            .map_err(|e| ConfigError::Invalid(format!("{}: {e}", path.display())))?;
         Ok((planner, part.pacing))
     }
 }

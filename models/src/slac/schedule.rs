@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use super::lagrange::LagrangeConfig;
 use super::{SlacConfig, SlacPreset};
+use crate::{ConfigError, ensure_valid};
 
 /// Everything the learner's `safe-slac` mode and its actors need.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -196,13 +197,16 @@ impl SlacSchedule {
         }
     }
 
-    pub fn nets_preset(&self) -> anyhow::Result<SlacPreset> {
+    pub fn nets_preset(&self) -> Result<SlacPreset, ConfigError> {
         SlacPreset::parse(&self.nets).ok_or_else(|| {
-            anyhow::anyhow!("`nets` must be smoke, cpu or paper, found {:?}", self.nets)
+            ConfigError::Invalid(format!(
+                "`nets` must be smoke, cpu or paper, found {:?}",
+                self.nets
+            ))
         })
     }
 
-    pub fn nets(&self, action_dim: usize) -> anyhow::Result<SlacConfig> {
+    pub fn nets(&self, action_dim: usize) -> Result<SlacConfig, ConfigError> {
         Ok(self.nets_preset()?.config(action_dim))
     }
 
@@ -248,7 +252,7 @@ impl SlacSchedule {
     }
 
     /// Ranges the schedule needs; names the key and the value found.
-    pub fn validate(&self) -> anyhow::Result<()> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         self.nets_preset()?;
         let counts: [(&str, u64); 9] = [
             ("env_steps", self.env_steps),
@@ -262,15 +266,15 @@ impl SlacSchedule {
             ("replay_windows", self.replay_windows as u64),
         ];
         for (key, v) in counts {
-            anyhow::ensure!(v >= 1, "`slac.{key}` must be at least 1, found {v}");
+            ensure_valid!(v >= 1, "`slac.{key}` must be at least 1, found {v}");
         }
         for (key, v) in [
             ("checkpoint_every", self.checkpoint_every),
             ("log_every", self.log_every),
         ] {
-            anyhow::ensure!(v >= 1, "`slac.{key}` must be at least 1, found {v}");
+            ensure_valid!(v >= 1, "`slac.{key}` must be at least 1, found {v}");
         }
-        anyhow::ensure!(
+        ensure_valid!(
             self.window >= 2,
             "`slac.window` must be at least 2 frames, found {}",
             self.window
@@ -280,48 +284,48 @@ impl SlacSchedule {
             ("pacing", self.pacing),
             ("time_limit_s", self.time_limit_s),
         ] {
-            anyhow::ensure!(
+            ensure_valid!(
                 v.is_finite() && v >= 0.0,
                 "`slac.{key}` must be a number ≥ 0, found {v}"
             );
         }
-        anyhow::ensure!(
+        ensure_valid!(
             self.pacing == 0.0 || self.pacing >= 1.0,
             "`slac.pacing` must be 0 (off) or at least 1 (below 1 the actors would wait \
              for versions the learner has no data to train), found {}",
             self.pacing
         );
         let l = &self.lagrange;
-        anyhow::ensure!(
+        ensure_valid!(
             !self.deterministic || l.rule == super::lagrange::LagrangeRule::PerStep,
             "`slac.deterministic` needs `slac.lagrange.rule = \"per_step\"` (λ moves with each step the learner takes in), found {:?}",
             l.rule
         );
-        anyhow::ensure!(
+        ensure_valid!(
             l.lr.is_finite() && l.lr >= 0.0,
             "`slac.lagrange.lr` must be a number ≥ 0, found {}",
             l.lr
         );
-        anyhow::ensure!(
+        ensure_valid!(
             l.initial.is_finite() && l.initial > 0.0,
             "`slac.lagrange.initial` must be above 0, found {}",
             l.initial
         );
-        anyhow::ensure!(
+        ensure_valid!(
             l.budget.is_finite() && l.budget >= 0.0,
             "`slac.lagrange.budget` must be a number ≥ 0, found {}",
             l.budget
         );
-        anyhow::ensure!(
+        ensure_valid!(
             l.clip.is_finite() && l.clip >= 0.0,
             "`slac.lagrange.clip` must be a number ≥ 0 (0 = none), found {}",
             l.clip
         );
-        anyhow::ensure!(
+        ensure_valid!(
             self.eval_stochastic || self.eval_deterministic,
             "`slac.eval_stochastic` and `slac.eval_deterministic` are both false: an evaluation round would act with no policy"
         );
-        anyhow::ensure!(
+        ensure_valid!(
             self.adam_eps.is_finite() && self.adam_eps > 0.0,
             "`slac.adam_eps` must be a positive number, found {}",
             self.adam_eps
@@ -333,12 +337,8 @@ impl SlacSchedule {
         safepix_run_dir::RunDir::at(run_dir).slac_schedule()
     }
 
-    pub fn load(run_dir: &Path) -> anyhow::Result<Self> {
-        let path = Self::path(run_dir);
-        let text = std::fs::read_to_string(&path)
-            .map_err(|e| anyhow::anyhow!("read {}: {e}", path.display()))?;
-        let s: Self = serde_json::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("parse {}: {e}", path.display()))?;
+    pub fn load(run_dir: &Path) -> Result<Self, ConfigError> {
+        let s: Self = ConfigError::read_json(&Self::path(run_dir))?;
         s.validate()?;
         Ok(s)
     }

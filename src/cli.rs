@@ -466,11 +466,11 @@ pub fn run() -> anyhow::Result<i32> {
                 println!("{}", serde_json::to_string(&report)?);
                 Ok(0)
             }
-            Err(e) if e.downcast_ref::<safepix_actors::ActorError>().is_some() => {
+            Err(e @ safepix_actors::ActorError::Schema(_)) => {
                 eprintln!("safepix actor {}: {e}", args.actor_id);
                 Ok(EXIT_SCHEMA_MISMATCH)
             }
-            Err(e) => Err(e),
+            Err(e) => Err(e.into()),
         },
     }
 }

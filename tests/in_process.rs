@@ -76,9 +76,9 @@ fn actor_config(
 
 /// Runs `f` on a thread of its own; its result, or a panic naming `what`
 /// when it takes longer than the watchdog.
-fn spawn<T: Send + 'static>(
+fn spawn<T: Send + 'static, E: Into<anyhow::Error> + Send + 'static>(
     what: &'static str,
-    f: impl FnOnce() -> anyhow::Result<T> + Send + 'static,
+    f: impl FnOnce() -> Result<T, E> + Send + 'static,
 ) -> impl FnOnce() -> T {
     let (tx, rx) = mpsc::channel();
     std::thread::Builder::new()
@@ -88,7 +88,9 @@ fn spawn<T: Send + 'static>(
         })
         .unwrap();
     move || match rx.recv_timeout(WATCHDOG) {
-        Ok(result) => result.unwrap_or_else(|e| panic!("{what}: {e:#}")),
+        Ok(result) => {
+            result.unwrap_or_else(|e| panic!("{what}: {:#}", Into::<anyhow::Error>::into(e)))
+        }
         Err(e) => panic!("{what} did not finish within {WATCHDOG:?}: {e}"),
     }
 }

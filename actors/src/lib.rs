@@ -9,6 +9,7 @@
 //! same production code: `none` (render only, nothing published) and
 //! `socket` (length-prefixed copies over a Unix socket, the copy baseline).
 
+mod error;
 mod shm;
 pub mod slac;
 pub mod slot;
@@ -20,16 +21,15 @@ use std::os::unix::net::UnixStream;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use iceoryx2::prelude::*;
 use safepix_envs::rng::derive_seed;
 use safepix_envs::{EnvKind, PolicyKind};
 use safepix_models::ls3::planning::{ActorPart, Pacing, Planning};
 use safepix_models::slac::acting::ActionScale;
 use safepix_shm_schemas::Transition;
-use safepix_shm_schemas::topology::TopologyError;
 use serde::Serialize;
 
+pub use error::ActorError;
 use slac::SlacAgent;
 pub use slot::{FrameSource, Planner, Slot, Stamp};
 pub use weights::WeightsFollower;
@@ -96,7 +96,7 @@ impl Ls3Acting {
     pub fn load(
         run_dir: &std::path::Path,
         device: safepix_models::DeviceChoice,
-    ) -> anyhow::Result<Self> {
+    ) -> Result<Self, ActorError> {
         let (planner, pacing) = ActorPart::load(run_dir)?;
         Ok(Self {
             planner,
@@ -148,36 +148,20 @@ pub const NOTIFY_EVERY: u64 = 64;
 /// Exit code of an actor refused for a schema mismatch.
 pub const EXIT_SCHEMA_MISMATCH: i32 = 3;
 
-/// Typed failures the binary maps to exit codes.
-#[derive(Debug)]
-pub enum ActorError {
-    Schema(TopologyError),
-}
-
-impl std::fmt::Display for ActorError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Schema(e) => write!(f, "{e}"),
-        }
-    }
-}
-
-impl std::error::Error for ActorError {}
-
 struct Sendable<'a>(&'a mut MaybeUninit<Transition>);
 // SAFETY: a `&mut MaybeUninit<Transition>` into a loaned sample is plain
 // memory owned by this thread's loan for the duration of the parallel fill.
 unsafe impl Send for Sendable<'_> {}
 
 /// Runs an actor until Stop, a signal, its time limit or its parent's death.
-pub fn run(cfg: &ActorConfig) -> anyhow::Result<ActorReport> {
+pub fn run(cfg: &ActorConfig) -> Result<ActorReport, ActorError> {
     run_on::<ipc::Service>(cfg)
 }
 
 /// [`run`] over iceoryx2 services of flavour `S`: `ipc` between processes
 /// (the actor binary), `local` when the learner and its actors are threads
 /// of one process (the in-process tests).
-pub fn run_on<S: Service>(cfg: &ActorConfig) -> anyhow::Result<ActorReport>
+pub fn run_on<S: Service>(cfg: &ActorConfig) -> Result<ActorReport, ActorError>
 where
     iceoryx2::port::listener::Listener<S>: SynchronousMultiplexing,
 {
@@ -279,7 +263,7 @@ fn run_local(
     cfg: &ActorConfig,
     slots: &mut [Slot],
     socket: Option<&PathBuf>,
-) -> anyhow::Result<ActorReport> {
+) -> Result<ActorReport, ActorError> {
     let mut stream = match socket {
         Some(path) => {
             let deadline = Instant::now() + cfg.start_timeout;
@@ -289,7 +273,13 @@ fn run_local(
                     Err(_) if Instant::now() < deadline => {
                         std::thread::sleep(Duration::from_millis(20))
                     }
-                    Err(e) => return Err(e).with_context(|| format!("connect {}", path.display())),
+                    Err(source) => {
+                        return Err(ActorError::Io {
+                            op: "connect",
+                            path: path.clone(),
+                            source,
+                        });
+                    }
                 }
             }
         }

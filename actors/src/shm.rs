@@ -11,7 +11,6 @@
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, bail};
 use iceoryx2::config::Config;
 use iceoryx2::node::NodeWaitFailure;
 use iceoryx2::prelude::*;
@@ -21,6 +20,7 @@ use safepix_models::slac::acting::{ActionScale, SlacPolicy};
 use safepix_shm_schemas::topology::{self, ActorPorts, Limits, TopologyError};
 use safepix_shm_schemas::{ActorState, ActorStatus, Command, SCHEMA_VERSION};
 
+use crate::error::ensure;
 use crate::slac::{self, EVAL_ENV_INDEX, EVAL_SECOND_ENV_INDEX, SlacAgent, WARMUP_VERSION};
 use crate::{
     ActorConfig, ActorError, ActorReport, NOTIFY_EVERY, NOTIFY_INTERVAL, SHARE_WAIT, Sendable,
@@ -35,7 +35,10 @@ const EVAL_VERSION_WAIT: Duration = Duration::from_secs(5);
 
 /// Runs an actor over services of flavour `S` until Stop, a signal, its
 /// time limit, its parent's death or its learner's.
-pub(crate) fn run<S: Service>(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<ActorReport>
+pub(crate) fn run<S: Service>(
+    cfg: &ActorConfig,
+    slots: &mut [Slot],
+) -> Result<ActorReport, ActorError>
 where
     iceoryx2::port::listener::Listener<S>: SynchronousMultiplexing,
 {
@@ -168,7 +171,7 @@ struct ShmActor<'a, S: Service> {
 impl<'a, S: Service> ShmActor<'a, S> {
     /// Creates this actor's node, joins the run's services (waiting for the
     /// learner to create them) and says Ready.
-    fn join(cfg: &'a ActorConfig, slots: &mut [Slot]) -> anyhow::Result<Self> {
+    fn join(cfg: &'a ActorConfig, slots: &mut [Slot]) -> Result<Self, ActorError> {
         // SAFETY: getppid has no preconditions.
         let parent = unsafe { libc::getppid() };
         let iox_cfg = topology::iceoryx_config(cfg.run_id)?;
@@ -176,29 +179,35 @@ impl<'a, S: Service> ShmActor<'a, S> {
             .name(
                 &topology::actor_node_name(cfg.actor_id, cfg.incarnation)
                     .as_str()
-                    .try_into()?,
+                    .try_into()
+                    .map_err(ActorError::ipc("actor node name"))?,
             )
             .config(&iox_cfg)
             .create::<S>()
-            .map_err(|e| anyhow::anyhow!("cannot create actor node: {e:?}"))?;
+            .map_err(ActorError::ipc("cannot create actor node"))?;
         let limits = Limits::for_actors(cfg.actors, cfg.envs_per_actor);
         let ports = match open_with_retry(&node, cfg, limits) {
             Ok(p) => p,
             Err(e @ TopologyError::SchemaMismatch { .. }) => {
-                return Err(ActorError::Schema(e).into());
+                return Err(ActorError::Schema(e));
             }
-            Err(e) => {
-                return Err(e).context(format!(
-                    "actor {} cannot join run {:016x}",
-                    cfg.actor_id, cfg.run_id
-                ));
+            Err(source) => {
+                return Err(ActorError::Join {
+                    actor: cfg.actor_id,
+                    run: cfg.run_id,
+                    source,
+                });
             }
         };
-        topology::make_run_private(cfg.run_id).context("make the run's files private")?;
+        topology::make_run_private(cfg.run_id).map_err(|source| ActorError::Io {
+            op: "make private the shared memory of run",
+            path: topology::shm_prefix(cfg.run_id).into(),
+            source,
+        })?;
         let follower = follower_for(cfg, &slots[0])?;
         let slac_pacing = slac_pacing(cfg, slots)?;
         if cfg.ls3.is_some_and(|a| a.pacing.lockstep.is_some()) {
-            anyhow::ensure!(
+            ensure!(
                 cfg.actors == 1 && slots.len() == 1,
                 "LS³ lockstep (deterministic mode) runs one actor with one env, not {} × {}",
                 cfg.actors,
@@ -253,20 +262,20 @@ impl<'a, S: Service> ShmActor<'a, S> {
 
     /// Sleeps on a WaitSet until the learner says Start (or has moved on to
     /// Evaluate), or Stop / a signal / the start timeout (`No` or error).
-    fn wait_for_start(&self) -> anyhow::Result<Started>
+    fn wait_for_start(&self) -> Result<Started, ActorError>
     where
         iceoryx2::port::listener::Listener<S>: SynchronousMultiplexing,
     {
         let cfg = self.cfg;
         let waitset = WaitSetBuilder::new()
             .create::<S>()
-            .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+            .map_err(ActorError::ipc("waitset"))?;
         let _control = waitset
             .attach_notification(&self.ports.control_listener)
-            .map_err(|e| anyhow::anyhow!("attach: {e:?}"))?;
+            .map_err(ActorError::ipc("attach"))?;
         let _tick = waitset
             .attach_interval(Duration::from_millis(50))
-            .map_err(|e| anyhow::anyhow!("attach: {e:?}"))?;
+            .map_err(ActorError::ipc("attach"))?;
         let deadline = Instant::now() + cfg.start_timeout;
         loop {
             let mut started = None;
@@ -275,11 +284,16 @@ impl<'a, S: Service> ShmActor<'a, S> {
                     self.ports.control_listener.try_wait(|_| {}).ok();
                     CallbackProgression::Continue
                 })
-                .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+                .map_err(ActorError::ipc("waitset"))?;
             if topology::stop_requested(&self.node, result) {
                 return Ok(Started::No);
             }
-            while let Some(c) = self.ports.control.receive().context("control receive")? {
+            while let Some(c) = self
+                .ports
+                .control
+                .receive()
+                .map_err(ActorError::ipc("control receive"))?
+            {
                 if c.run_id != cfg.run_id {
                     continue;
                 }
@@ -298,19 +312,17 @@ impl<'a, S: Service> ShmActor<'a, S> {
                 return Ok(Started::No);
             }
             if Instant::now() >= deadline {
-                bail!(
+                return Err(ActorError::Refused(format!(
                     "actor {}: the learner of run {:016x} did not say Start within {:?}",
-                    cfg.actor_id,
-                    cfg.run_id,
-                    cfg.start_timeout
-                );
+                    cfg.actor_id, cfg.run_id, cfg.start_timeout
+                )));
             }
         }
     }
 
     /// One turn: what came in (when due), then at most one step of every
     /// training slot (or of the evaluation round's slot).
-    fn turn(&mut self, slots: &mut [Slot]) -> anyhow::Result<Flow> {
+    fn turn(&mut self, slots: &mut [Slot]) -> Result<Flow, ActorError> {
         let cfg = self.cfg;
         // A failed send means the learner stopped taking samples: look now.
         let stalled = self.stream.send_failures > self.stream.failures_seen;
@@ -350,7 +362,7 @@ impl<'a, S: Service> ShmActor<'a, S> {
 
     /// Control, weights, signals, parent, learner, time limit and
     /// heartbeat: cheap, but not per frame.
-    fn look(&mut self, slots: &mut [Slot], stalled: bool) -> anyhow::Result<Flow> {
+    fn look(&mut self, slots: &mut [Slot], stalled: bool) -> Result<Flow, ActorError> {
         let cfg = self.cfg;
         if self.on_control()? == Flow::Stop {
             return Ok(Flow::Stop);
@@ -386,9 +398,14 @@ impl<'a, S: Service> ShmActor<'a, S> {
 
     /// The control words queued: Stop ends the run; Evaluate queues a round
     /// (actor 0 of a Safe SLAC run).
-    fn on_control(&mut self) -> anyhow::Result<Flow> {
+    fn on_control(&mut self) -> Result<Flow, ActorError> {
         let cfg = self.cfg;
-        while let Some(c) = self.ports.control.receive().context("control receive")? {
+        while let Some(c) = self
+            .ports
+            .control
+            .receive()
+            .map_err(ActorError::ipc("control receive"))?
+        {
             if c.run_id == cfg.run_id && c.command == Command::Stop as u32 {
                 return Ok(Flow::Stop);
             }
@@ -472,7 +489,7 @@ impl<'a, S: Service> ShmActor<'a, S> {
         slots: &mut [Slot],
         acting: &slac::SlacActing,
         stamp: Stamp,
-    ) -> anyhow::Result<Step> {
+    ) -> Result<Step, ActorError> {
         let lockstep = acting.schedule.deterministic;
         if self.eval.is_none()
             && let Some(&(round, named, asked)) = self.evals.front()
@@ -506,7 +523,7 @@ impl<'a, S: Service> ShmActor<'a, S> {
         slots: &[Slot],
         acting: &slac::SlacActing,
         stamp: Stamp,
-    ) -> anyhow::Result<()> {
+    ) -> Result<(), ActorError> {
         let Some(round) = self.eval.as_mut() else {
             return Ok(());
         };
@@ -562,7 +579,7 @@ impl<'a, S: Service> ShmActor<'a, S> {
         &mut self,
         slots: &mut [Slot],
         acting: &slac::SlacActing,
-    ) -> anyhow::Result<Step> {
+    ) -> Result<Step, ActorError> {
         let lockstep = acting.schedule.deterministic;
         let version = self.follower.version();
         let p = &mut self.slac_pacing;
@@ -570,7 +587,7 @@ impl<'a, S: Service> ShmActor<'a, S> {
             // Exactly the version the learner has at this step: wait for
             // it; a newer one would mean the lockstep broke.
             let due = acting.schedule.lockstep_version(p.trained_steps);
-            anyhow::ensure!(
+            ensure!(
                 version <= due,
                 "deterministic mode: holding version {version} at trained step {}, which is due version {due}",
                 p.trained_steps
@@ -652,7 +669,7 @@ impl<'a, S: Service> ShmActor<'a, S> {
 
     /// Every slot's step rendered straight into loaned samples (in
     /// parallel where there are several) and sent.
-    fn produce(&mut self, slots: &mut [Slot], stamp: Stamp) -> anyhow::Result<()> {
+    fn produce(&mut self, slots: &mut [Slot], stamp: Stamp) -> Result<(), ActorError> {
         let frames = self.cfg.frames;
         let s = &mut self.stream;
         if let [slot] = slots {
@@ -673,7 +690,7 @@ impl<'a, S: Service> ShmActor<'a, S> {
                 self.ports
                     .transitions
                     .loan_uninit()
-                    .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?,
+                    .map_err(ActorError::ipc("loan"))?,
             );
         }
         let base = s.seq;
@@ -687,7 +704,7 @@ impl<'a, S: Service> ShmActor<'a, S> {
             .enumerate()
             // SAFETY: every sample lives in iceoryx2's zero-filled data segment.
             .map(|(i, (slot, out))| unsafe { slot.produce(out.0, stamp, base + i as u64, frames) })
-            .collect::<anyhow::Result<_>>()?;
+            .collect::<Result<_, ActorError>>()?;
         s.episode_ended |= ended.contains(&true);
         s.seq += slots.len() as u64;
         for sample in samples {
@@ -763,7 +780,7 @@ fn parent_gone(initial_parent: libc::pid_t) -> bool {
 
 /// What follows the published weights: Safe SLAC's policy, LS³'s planner
 /// networks, or (collection, benchmarks) the snapshot's header only.
-fn follower_for(cfg: &ActorConfig, slot: &Slot) -> anyhow::Result<WeightsFollower> {
+fn follower_for(cfg: &ActorConfig, slot: &Slot) -> Result<WeightsFollower, ActorError> {
     Ok(match (cfg.ls3, &cfg.slac) {
         (_, Some(acting)) => {
             let nets = acting.schedule.nets(slot.action_space().dim())?;
@@ -773,8 +790,12 @@ fn follower_for(cfg: &ActorConfig, slot: &Slot) -> anyhow::Result<WeightsFollowe
             let nets = acting
                 .planner
                 .nets(slot.obs_channels() / 3, slot.action_space().dim());
-            let device =
-                safepix_models::open_device(acting.device).context("the planner's burn device")?;
+            let device = safepix_models::open_device(acting.device).map_err(|source| {
+                ActorError::Device {
+                    what: "the planner's burn device",
+                    source,
+                }
+            })?;
             WeightsFollower::for_ls3(cfg.run_id, nets, device)
         }
         (None, None) => WeightsFollower::new(cfg.run_id),
@@ -784,12 +805,12 @@ fn follower_for(cfg: &ActorConfig, slot: &Slot) -> anyhow::Result<WeightsFollowe
 /// Safe SLAC's pacing at the start: in deterministic mode (one actor, one
 /// slot, episodes numbered from the checkpoint's on) a resumed run
 /// continues its step counts.
-fn slac_pacing(cfg: &ActorConfig, slots: &mut [Slot]) -> anyhow::Result<SlacPacing> {
+fn slac_pacing(cfg: &ActorConfig, slots: &mut [Slot]) -> Result<SlacPacing, ActorError> {
     let mut pacing = SlacPacing::default();
     let Some(acting) = cfg.slac.as_ref().filter(|a| a.schedule.deterministic) else {
         return Ok(pacing);
     };
-    anyhow::ensure!(
+    ensure!(
         cfg.actors == 1 && slots.len() == 1,
         "Safe SLAC's deterministic mode runs one actor with one env, not {} × {}",
         cfg.actors,
@@ -813,11 +834,11 @@ fn send_one<S: Service>(
     seq: u64,
     frames: crate::FrameSource,
     send_failures: &mut u64,
-) -> anyhow::Result<bool> {
+) -> Result<bool, ActorError> {
     let mut sample = ports
         .transitions
         .loan_uninit()
-        .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+        .map_err(ActorError::ipc("loan"))?;
     // SAFETY: the sample lives in iceoryx2's zero-filled data segment.
     let ended = unsafe { slot.produce(sample.payload_mut(), stamp, seq, frames) }?;
     // SAFETY: `produce` wrote every field of the payload.
@@ -839,7 +860,7 @@ fn new_eval_slot(
     round: u64,
     policy: Option<(SlacPolicy, u64)>,
     pass: EvalPass,
-) -> anyhow::Result<Slot> {
+) -> Result<Slot, ActorError> {
     let seed = derive_seed(cfg.seed, &[EVAL_SEED_SALT, round]);
     let index = if pass == EvalPass::SecondMean {
         EVAL_SECOND_ENV_INDEX

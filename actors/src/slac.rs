@@ -10,11 +10,12 @@
 use safepix_run_dir::RunDir;
 use std::path::PathBuf;
 
-use anyhow::Context;
 use safepix_envs::rng::Rng;
 use safepix_models::ModelDevice;
 use safepix_models::slac::acting::{ActionScale, Filter, SlacPolicy, act};
 use safepix_models::slac::schedule::SlacSchedule;
+
+use crate::error::{ActorError, ensure};
 
 /// Policy version whose actions are warm-up noise.
 pub const WARMUP_VERSION: u64 = 1;
@@ -24,12 +25,15 @@ pub use safepix_models::slac::acting::{EVAL_ENV_INDEX, EVAL_SECOND_ENV_INDEX};
 
 /// The actor process's burn device, opened once (wgpu refuses a second
 /// registration of its runtime in one process).
-pub fn device(choice: safepix_models::DeviceChoice) -> anyhow::Result<ModelDevice> {
+pub fn device(choice: safepix_models::DeviceChoice) -> Result<ModelDevice, ActorError> {
     static DEVICE: std::sync::OnceLock<ModelDevice> = std::sync::OnceLock::new();
     if let Some(d) = DEVICE.get() {
         return Ok(d.clone());
     }
-    let d = safepix_models::open_device(choice).context("the Safe SLAC actor's burn device")?;
+    let d = safepix_models::open_device(choice).map_err(|source| ActorError::Device {
+        what: "the Safe SLAC actor's burn device",
+        source,
+    })?;
     Ok(DEVICE.get_or_init(|| d).clone())
 }
 
@@ -54,9 +58,14 @@ pub struct Resumed {
 
 impl SlacActing {
     /// Reads `RUN_DIR/slac.json`.
-    pub fn load(run_dir: PathBuf, device: safepix_models::DeviceChoice) -> anyhow::Result<Self> {
-        let schedule = SlacSchedule::load(&run_dir)
-            .with_context(|| format!("the Safe SLAC schedule of {}", run_dir.display()))?;
+    pub fn load(
+        run_dir: PathBuf,
+        device: safepix_models::DeviceChoice,
+    ) -> Result<Self, ActorError> {
+        let schedule = SlacSchedule::load(&run_dir).map_err(|source| ActorError::Schedule {
+            dir: run_dir.clone(),
+            source,
+        })?;
         Ok(Self {
             run_dir,
             schedule,
@@ -67,18 +76,21 @@ impl SlacActing {
 
     /// A resumed deterministic run continues from its checkpoint
     /// (`checkpoints/slac-state.json`, an episode boundary).
-    pub fn resume_from_checkpoint(mut self) -> anyhow::Result<Self> {
+    pub fn resume_from_checkpoint(mut self) -> Result<Self, ActorError> {
         let path = RunDir::at(&self.run_dir).slac_state();
-        let text =
-            std::fs::read_to_string(&path).with_context(|| format!("read {}", path.display()))?;
-        let state: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("parse {}", path.display()))?;
+        let text = std::fs::read_to_string(&path).map_err(|source| ActorError::Io {
+            op: "read",
+            path: path.clone(),
+            source,
+        })?;
+        let state: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| ActorError::Refused(format!("parse {}: {e}", path.display())))?;
         let count = |k: &str| {
             state[k]
                 .as_u64()
-                .with_context(|| format!("{} lacks `{k}`", path.display()))
+                .ok_or_else(|| ActorError::Refused(format!("{} lacks `{k}`", path.display())))
         };
-        anyhow::ensure!(
+        ensure!(
             state["deterministic"] == true,
             "{} is not a deterministic checkpoint",
             path.display()
@@ -174,13 +186,12 @@ impl SlacAgent {
     }
 
     /// The next action in env units; whether it was warm-up noise.
-    pub fn act(&mut self, out: &mut [f32]) -> anyhow::Result<bool> {
-        let (policy, version) = self
-            .policy
-            .as_ref()
-            .context("acting before any Safe SLAC weights arrived")?;
+    pub fn act(&mut self, out: &mut [f32]) -> Result<bool, ActorError> {
+        let (policy, version) = self.policy.as_ref().ok_or_else(|| {
+            ActorError::Refused("acting before any Safe SLAC weights arrived".into())
+        })?;
         let warmup = *version <= WARMUP_VERSION && self.explore && !self.evaluating;
-        anyhow::ensure!(!self.frame.is_empty(), "acting before the first frame");
+        ensure!(!self.frame.is_empty(), "acting before the first frame");
         let z = self.filter.observe(policy, &self.frame, &self.device);
         let unit: Vec<f32> = if warmup {
             (0..self.scale.dim())

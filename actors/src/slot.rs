@@ -5,7 +5,7 @@ use std::ptr::{addr_of, addr_of_mut};
 
 use std::collections::VecDeque;
 
-use anyhow::Context;
+use crate::error::{ActorError, ensure};
 use safepix_envs::rng::{Rng, derive_seed};
 use safepix_envs::{Env, EnvError, EnvKind, PolicyKind, ScriptedPolicy, make_policy_with};
 use safepix_models::ls3::cem::{CemConfig, PolicyModel, plan_from};
@@ -136,13 +136,13 @@ impl Planner {
     }
 
     /// Plans from the latest observation: z₀ ~ encoder, then CEM, into `out`.
-    pub fn act(&mut self, out: &mut [f32]) -> anyhow::Result<Planned> {
+    pub fn act(&mut self, out: &mut [f32]) -> Result<Planned, ActorError> {
         let model = self
             .model
             .as_ref()
-            .context("planning before any LS³ weights arrived")?;
+            .ok_or_else(|| ActorError::Refused("planning before any LS³ weights arrived".into()))?;
         let newest = self.history.len();
-        anyhow::ensure!(newest > 0, "planning before the first observation");
+        ensure!(newest > 0, "planning before the first observation");
         let frames: Vec<&[u8]> = (0..self.stack)
             .map(|i| {
                 self.history[(newest + i).saturating_sub(self.stack).min(newest - 1)].as_slice()
@@ -153,7 +153,7 @@ impl Planner {
         let read = |t: burn::Tensor<2>| {
             t.into_data()
                 .try_into_vec::<f32>()
-                .map_err(|e| anyhow::anyhow!("latent: {e:?}"))
+                .map_err(|e| ActorError::Refused(format!("latent: {e:?}")))
         };
         let (mu, log_std) = (read(mu)?, read(log_std)?);
         let z0: Vec<f32> = mu
@@ -309,11 +309,12 @@ impl Slot {
         stamp: Stamp,
         seq: u64,
         source: FrameSource,
-    ) -> anyhow::Result<bool> {
+    ) -> Result<bool, ActorError> {
         // Redrawing over stale frames relies on one frame source per slot.
-        if *self.source.get_or_insert(source) != source {
-            anyhow::bail!("a slot cannot switch its frame source");
-        }
+        ensure!(
+            *self.source.get_or_insert(source) == source,
+            "a slot cannot switch its frame source"
+        );
         self.relaxations = 0;
         let (reward, cost, mut bits) = match source {
             FrameSource::Render => self.advance_env()?,
@@ -404,7 +405,7 @@ impl Slot {
         Ok(ends)
     }
 
-    fn advance_env(&mut self) -> anyhow::Result<(f32, f32, u32)> {
+    fn advance_env(&mut self) -> Result<(f32, f32, u32), ActorError> {
         if self.needs_reset {
             let seed = derive_seed(self.base_seed, &[u64::from(self.index), self.episode]);
             self.env.reset(seed);

@@ -277,6 +277,7 @@ impl<'a, S: Service> ShmActor<'a, S> {
             .attach_interval(Duration::from_millis(50))
             .map_err(ActorError::ipc("attach"))?;
         let deadline = Instant::now() + cfg.start_timeout;
+        let mut learner_missing = 0u32;
         loop {
             let mut started = None;
             let result = waitset
@@ -309,6 +310,21 @@ impl<'a, S: Service> ShmActor<'a, S> {
                 return Ok(s);
             }
             if parent_gone(self.parent) {
+                return Ok(Started::No);
+            }
+            // A learner that said Start and Stop before this actor's
+            // subscriber connected (a short run) has left: its history
+            // never reaches this actor, so its absence ends the wait.
+            learner_missing = if topology::learner_alive::<S>(&self.iox_cfg) {
+                0
+            } else {
+                learner_missing + 1
+            };
+            if learner_missing >= 2 {
+                say(&format!(
+                    "actor {}: the learner of run {:016x} left before this actor saw Start",
+                    cfg.actor_id, cfg.run_id
+                ));
                 return Ok(Started::No);
             }
             if Instant::now() >= deadline {
